@@ -1,0 +1,158 @@
+"""The zenoh bus: the only door between acquisition and fusion (DESIGN.md §3, §8).
+
+Key space (contract, DESIGN.md §8), `<site>` being one chunk:
+    lvm/@v1/<site>/obs/<sensor>      lvm.obs/1 JSON, one sample per observation
+    lvm/@v1/<site>/point/<target>    lvm.point/1 JSON, one sample per fused epoch
+    lvm/@v1/<site>/diag/<scope>      JSON events: errors, rejected input, device events
+    lvm/@v1/<site>/status/<device>   JSON device status, every second and on change
+    lvm/@v1/<site>/alive/<device>    liveliness token while the device is up
+    lvm/@v1/<site>/truth/<target>    simulators only: ground truth as lvm.point/1
+    lvm/@v1/<site>/config            queryable: the site file as JSON
+Sessions are peers on explicit endpoints with multicast scouting off unless a site says otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from lvmd.site import DEFAULT_ENDPOINT, ZenohSettings
+
+log = logging.getLogger("lvmd.bus")
+
+PREFIX = "lvm/@v1"
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class Keys:
+    """Key expressions of one site."""
+
+    def __init__(self, site: str) -> None:
+        self.site = site
+        self.base = f"{PREFIX}/{site}"
+
+    def obs(self, sensor: str = "*") -> str:
+        return f"{self.base}/obs/{sensor}"
+
+    def point(self, target: str = "*") -> str:
+        return f"{self.base}/point/{target}"
+
+    def diag(self, scope: str = "**") -> str:
+        return f"{self.base}/diag/{scope}"
+
+    def status(self, device: str = "*") -> str:
+        return f"{self.base}/status/{device}"
+
+    def alive(self, device: str = "*") -> str:
+        return f"{self.base}/alive/{device}"
+
+    def truth(self, target: str = "*") -> str:
+        return f"{self.base}/truth/{target}"
+
+    @property
+    def config(self) -> str:
+        return f"{self.base}/config"
+
+
+def make_config(settings: ZenohSettings | None = None, listen: list[str] | None = None,
+                connect: list[str] | None = None, mode: str | None = None) -> zenoh.Config:
+    """A zenoh config from site settings; explicit arguments override them. Multicast scouting is
+    always off: explicit endpoints are what works in CI, containers and across subnets."""
+    s = settings or ZenohSettings()
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode or s.mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    lst = s.listen if listen is None else listen
+    con = s.connect if connect is None else connect
+    if lst:
+        cfg.insert_json5("listen/endpoints", json.dumps(lst))
+    if con:
+        cfg.insert_json5("connect/endpoints", json.dumps(con))
+    return cfg
+
+
+def client_settings(connect: str | None) -> ZenohSettings:
+    """Settings for a tool that only joins an existing bus (watch, devices, a simulator)."""
+    return ZenohSettings(mode="peer", listen=[], connect=[connect or DEFAULT_ENDPOINT])
+
+
+class Bus:
+    """A zenoh session with lvm's key space, JSON payloads and cached publishers."""
+
+    def __init__(self, site: str, settings: ZenohSettings | None = None, **overrides: Any) -> None:
+        self.keys = Keys(site)
+        self.session = zenoh.open(make_config(settings, **overrides))
+        self._pubs: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def _publisher(self, key: str):
+        with self._lock:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(key, encoding=JSON)
+                self._pubs[key] = pub
+            return pub
+
+    def put(self, key: str, payload: str | bytes) -> None:
+        if self._closed:
+            return
+        self._publisher(key).put(payload)
+
+    def put_json(self, key: str, obj: Any) -> None:
+        self.put(key, json.dumps(obj, separators=(",", ":")))
+
+    def diag(self, scope: str, event: str, **fields: Any) -> None:
+        self.put_json(self.keys.diag(scope), {"event": event, "site": self.keys.site, **fields})
+
+    def subscribe(self, key: str, callback: Callable[[str, bytes], None]):
+        """Callback gets (key, payload bytes); exceptions in it are logged, never propagated."""
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # noqa: BLE001 - a subscriber callback must never kill zenoh's thread
+                log.exception("subscriber callback for %s failed", key)
+        return self.session.declare_subscriber(key, handler)
+
+    def alive_token(self, device: str):
+        return self.session.liveliness().declare_token(self.keys.alive(device))
+
+    def live_devices(self, timeout_s: float = 1.0) -> list[str]:
+        out = []
+        for reply in self.session.liveliness().get(self.keys.alive("*"), timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(out)
+
+    def watch_liveliness(self, callback: Callable[[str, bool], None]):
+        def handler(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+        return self.session.liveliness().declare_subscriber(self.keys.alive("*"), handler, history=True)
+
+    def serve_config(self, document: dict) -> Any:
+        payload = json.dumps(document, default=str)
+
+        def handler(query: zenoh.Query) -> None:
+            query.reply(self.keys.config, payload, encoding=JSON)
+        return self.session.declare_queryable(self.keys.config, handler)
+
+    def get_json(self, key: str, timeout_s: float = 2.0) -> list[Any]:
+        out = []
+        for reply in self.session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(json.loads(reply.ok.payload.to_bytes()))
+        return out
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            log.debug("zenoh close failed", exc_info=True)

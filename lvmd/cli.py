@@ -1,0 +1,318 @@
+"""`lvmd …`: the command line (README.md lists every verb)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+
+from lvmd import __version__
+from lvmd.errors import LvmdError, WireError
+from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml, load_site
+
+log = logging.getLogger("lvmd")
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * verbose
+    logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    def handler(signum, frame):  # noqa: ARG001
+        stop.set()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def format_point(p, truth=None) -> str:
+    """One terminal line for a fused point: mm, U(k=2) = 2√tr Σ (book eq. 8.90), sensors, verdict."""
+    ts = datetime.fromtimestamp(p.t_ns / 1e9).strftime("%H:%M:%S.%f")[:-3]
+    if p.x is None:
+        failed = ", ".join(f"{c.name}" for c in p.checks if not c.passed)
+        return f"{ts}  {p.target:<3} no point            {p.n_obs:2d} obs  {p.verdict.upper()} ({failed})"
+    x = p.x * 1000
+    U = p.expanded_uncertainty() * 1000
+    failed = [c.name for c in p.checks if not c.passed]
+    line = (f"{ts}  {p.target:<3} x={x[0]:8.1f} y={x[1]:8.1f} z={x[2]:8.1f} mm  U(k=2)={U:5.1f} mm  "
+            f"{len(p.sensors):2d} beacons {p.n_obs:2d} obs  {p.verdict.upper()}")
+    if failed:
+        line += f" ({', '.join(failed)})"
+    return line
+
+
+# --- run ----------------------------------------------------------------------------------------
+def cmd_run(args) -> int:
+    from lvmd.daemon import Daemon
+    site = load_site(args.site)
+    if args.listen:
+        site.zenoh.listen = [args.listen]
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    targets = set(args.print_targets.split(",")) if args.print_targets else None
+
+    def show(p):
+        if targets is None or p.target in targets:
+            print(format_point(p), flush=True)
+    daemon = Daemon(site, role=args.role, on_point=show if args.print else None)
+    daemon.start()
+    print(f"lvmd run: site {site.name!r}, {len(site.devices)} device(s), zenoh {site.zenoh.listen or site.zenoh.connect}; "
+          "Ctrl-C stops", file=sys.stderr, flush=True)
+    try:
+        stop.wait(args.duration)
+    finally:
+        daemon.stop()
+    return 0
+
+
+# --- sim ----------------------------------------------------------------------------------------
+def _parse_unplug(specs: list[str]) -> list[tuple[str, float, float]]:
+    out = []
+    for s in specs:
+        try:
+            dev, at, dur = s.split(":")
+            out.append((dev, float(at), float(dur)))
+        except ValueError:
+            raise SystemExit(f"lvmd sim: --unplug {s!r}: expected DEVICE:AT_S:FOR_S, e.g. cricket-A:5:2") from None
+    return out
+
+
+def cmd_sim(args) -> int:
+    from lvmd.bus import Bus, client_settings
+    from lvmd.site import parse_site
+    from sims import SCENARIOS
+    from sims.cricket import CricketSimulator, mscms1_world, site_document
+    if args.scenario not in SCENARIOS:
+        print(f"lvmd sim: unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}", file=sys.stderr)
+        return 2
+    directory = args.dir or tempfile.mkdtemp(prefix="lvmd-sim-")
+    os.makedirs(directory, exist_ok=True)
+    world = mscms1_world(seed=args.seed, clean=args.clean)
+    sim = CricketSimulator(world, directory, unplug=_parse_unplug(args.unplug))
+    doc = site_document(world, sim.transports(), endpoint=args.zenoh)
+    parse_site(doc, "<generated>")  # the simulator never writes a site the daemon would refuse
+    tmp = args.site_out + ".tmp"
+    Path(tmp).write_text(dump_site_toml(doc, f"Site written by `lvmd sim --scenario {args.scenario}`"
+                                             f" (seed {args.seed}) at {datetime.now().isoformat(timespec='seconds')}"))
+    os.replace(tmp, args.site_out)
+    bus = Bus(doc["site"]["name"], client_settings(args.zenoh))
+    sim.bus = bus
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    print(f"lvmd sim: scenario {args.scenario}, {len(world.beacons)} beacons, listeners at "
+          f"{', '.join(sim.transports().values())}; site file {args.site_out}", file=sys.stderr, flush=True)
+    try:
+        sim.run(stop, duration_s=args.duration, site=doc["site"]["name"])
+    finally:
+        bus.close()
+        print(f"lvmd sim: stopped; {json.dumps(world.stats)}", file=sys.stderr, flush=True)
+    return 0
+
+
+# --- demo ---------------------------------------------------------------------------------------
+def cmd_demo(args) -> int:
+    from lvmd.daemon import Daemon
+    directory = tempfile.mkdtemp(prefix="lvmd-demo-")
+    site_path = os.path.join(directory, "site.toml")
+    sim_cmd = [sys.executable, "-m", "lvmd.cli", "sim", "--scenario", args.scenario, "--site-out", site_path,
+               "--dir", directory, "--zenoh", args.zenoh, "--seed", str(args.seed)]
+    sim = subprocess.Popen(sim_cmd, start_new_session=True)
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    daemon = None
+    try:
+        t_end = time.monotonic() + 10
+        while not os.path.exists(site_path):
+            if sim.poll() is not None or time.monotonic() > t_end:
+                print("lvmd demo: the simulator did not start", file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        site = load_site(site_path)
+        print(f"lvmd demo: simulated {args.scenario} site in {directory}; daemon on {site.zenoh.listen[0]}; "
+              "`lvmd watch` in another terminal sees the same points. Ctrl-C stops.", flush=True)
+        print("Probe tip V (book eq. 3.6), U = 2·√tr Σ (book eq. 8.90):", flush=True)
+        daemon = Daemon(site, on_point=lambda p: p.target == "V" and print(format_point(p), flush=True))
+        daemon.start()
+        stop.wait(args.duration)
+    finally:
+        if daemon is not None:
+            daemon.stop()
+        if sim.poll() is None:
+            os.killpg(sim.pid, signal.SIGTERM)
+            try:
+                sim.wait(5)
+            except subprocess.TimeoutExpired:
+                os.killpg(sim.pid, signal.SIGKILL)
+        print("lvmd demo: stopped", flush=True)
+    return 0
+
+
+# --- watch / devices ----------------------------------------------------------------------------
+def cmd_watch(args) -> int:
+    from lvmd.bus import Bus, client_settings
+    from lvmd.model import FusedPoint
+    bus = Bus(args.site or "*", client_settings(args.connect))
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    key = {"points": "point", "obs": "obs", "diag": "diag", "status": "status", "truth": "truth"}[args.what]
+    expr = f"lvm/@v1/{args.site or '*'}/{key}/" + ("**" if key == "diag" else "*")
+
+    def show(k: str, payload: bytes) -> None:
+        if args.json or key != "point":
+            print(payload.decode("utf-8", "replace"), flush=True)
+            return
+        try:
+            print(format_point(FusedPoint.from_json(payload)), flush=True)
+        except WireError as e:
+            print(f"{k}: {e}", file=sys.stderr, flush=True)
+    sub = bus.subscribe(expr, show)
+    print(f"lvmd watch: {expr} on {args.connect or DEFAULT_ENDPOINT}; Ctrl-C stops", file=sys.stderr, flush=True)
+    stop.wait(args.duration)
+    sub.undeclare()
+    bus.close()
+    return 0
+
+
+def cmd_devices(args) -> int:
+    from lvmd.bus import Bus, client_settings
+    bus = Bus(args.site, client_settings(args.connect))
+    status: dict[str, dict] = {}
+    sub = bus.subscribe(bus.keys.status("*"), lambda k, p: status.__setitem__(k.rsplit("/", 1)[-1], json.loads(p)))
+    time.sleep(args.wait)
+    live = bus.live_devices()
+    sub.undeclare()
+    bus.close()
+    if args.json:
+        print(json.dumps({"alive": live, "status": status}, indent=2))
+        return 0
+    if not live and not status:
+        print(f"no devices of site {args.site!r} on {args.connect or DEFAULT_ENDPOINT}")
+        return 1
+    for dev in sorted(set(live) | set(status)):
+        st = status.get(dev, {})
+        state = "alive" if dev in live else "DOWN"
+        print(f"{dev:<16} {state:<6} driver={st.get('driver', '?'):<8} rate={st.get('rate_hz', '?')} Hz  "
+              f"transport={st.get('transport', '?')}  counters={st.get('counters', {})}")
+    return 0
+
+
+# --- fuse ---------------------------------------------------------------------------------------
+def cmd_fuse(args) -> int:
+    from lvmd.fusion.offline import fuse_stream
+    site = load_site(args.site)
+    try:
+        bad = fuse_stream(site, sys.stdin, sys.stdout, method=args.method, window_s=args.window, errors=sys.stderr)
+    except ValueError as e:
+        print(f"lvmd fuse: {e}", file=sys.stderr)
+        return 2
+    return 1 if bad else 0
+
+
+def cmd_drivers(args) -> int:
+    import drivers
+    import sims
+    for group, table in (("drivers", drivers.registry()), ("simulators", drivers.registry("lvmd.sims", sims.BUILTIN))):
+        print(f"{group}:")
+        for name, spec in sorted(table.items()):
+            print(f"  {name:<14} {spec}")
+    print("scenarios:")
+    for name, text in sims.SCENARIOS.items():
+        print(f"  {name:<14} {text}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lvmd", description="Distributed Large-Volume Metrology daemon and tools.")
+    p.add_argument("--version", action="version", version=f"lvmd {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=1, help="more log output (-vv for debug)")
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    r = sub.add_parser("run", help="run drivers and fusion for a site", description=
+                       "Run the daemon: one driver per device of the site file, the fusion loop, status and "
+                       "liveliness on zenoh.")
+    r.add_argument("--site", required=True, help="site file (TOML, DESIGN.md §7)")
+    r.add_argument("--role", choices=["all", "acquire", "fuse"], default="all",
+                   help="all (default): drivers and fusion; acquire: drivers only; fuse: fusion only")
+    r.add_argument("--print", action="store_true", help="print fused points on stdout")
+    r.add_argument("--print-targets", help="with --print: only these targets, e.g. V")
+    r.add_argument("--listen", help="override the site's zenoh listen endpoint")
+    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("sim", help="serve simulated devices and write their site file", description=
+                       "Simulate a site's devices over real OS transports (ptys) and publish ground truth on "
+                       "lvm/@v1/<site>/truth/*. Writes the site file that points `lvmd run` at them.")
+    s.add_argument("--scenario", default="mscms1", help="scenario name (see `lvmd drivers`); default mscms1")
+    s.add_argument("--site-out", required=True, help="where to write the site file")
+    s.add_argument("--dir", help="directory for the device links (default: a new temporary directory)")
+    s.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"the daemon's zenoh endpoint (default {DEFAULT_ENDPOINT})")
+    s.add_argument("--seed", type=int, default=7, help="random seed of the world (default 7)")
+    s.add_argument("--clean", action="store_true", help="no late-cycle errors and no reflection outliers")
+    s.add_argument("--duration", type=float, help="stop after this many seconds")
+    s.add_argument("--unplug", action="append", default=[], metavar="DEV:AT:FOR",
+                   help="pull device DEV at AT s for FOR s (repeatable), e.g. cricket-A:5:2")
+    s.set_defaults(func=cmd_sim)
+
+    d = sub.add_parser("demo", help="simulated site + daemon in one command, printing the probe tip",
+                       description="Start `lvmd sim` and the daemon together and print the fused probe tip V.")
+    d.add_argument("--scenario", default="mscms1", help="scenario (default mscms1)")
+    d.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"daemon endpoint (default {DEFAULT_ENDPOINT})")
+    d.add_argument("--seed", type=int, default=7)
+    d.add_argument("--duration", type=float, help="stop after this many seconds")
+    d.set_defaults(func=cmd_demo)
+
+    w = sub.add_parser("watch", help="print points (or obs, diag, status, truth) from the bus",
+                       description="Subscribe to a running site and print what arrives.")
+    w.add_argument("--site", help="site name (default: every site)")
+    w.add_argument("--connect", help=f"zenoh endpoint to join (default {DEFAULT_ENDPOINT})")
+    w.add_argument("--what", choices=["points", "obs", "diag", "status", "truth"], default="points")
+    w.add_argument("--json", action="store_true", help="print the raw JSON samples")
+    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.set_defaults(func=cmd_watch)
+
+    v = sub.add_parser("devices", help="list live devices of a site (liveliness + status)",
+                       description="List the devices whose liveliness token is up, with their last status.")
+    v.add_argument("--site", default="mscms1", help="site name (default mscms1)")
+    v.add_argument("--connect", help=f"zenoh endpoint (default {DEFAULT_ENDPOINT})")
+    v.add_argument("--wait", type=float, default=1.5, help="seconds to collect status samples (default 1.5)")
+    v.add_argument("--json", action="store_true")
+    v.set_defaults(func=cmd_devices)
+
+    f = sub.add_parser("fuse", help="offline fusion: lvm.obs/1 JSONL on stdin -> lvm.point/1 JSONL on stdout",
+                       description="Group observations into epochs and fuse them with the live loop's code "
+                                   "(DESIGN.md §9). Bad lines are reported on stderr with their line number "
+                                   "and skipped; the exit status is 1 if any line was bad.")
+    f.add_argument("--site", required=True, help="site file")
+    f.add_argument("--method", choices=["cooperative", "competitive"], default="cooperative")
+    f.add_argument("--window", type=float, help="epoch window in s (default: the site's epoch_window_s)")
+    f.set_defaults(func=cmd_fuse)
+
+    g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")
+    g.set_defaults(func=cmd_drivers)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.verbose)
+    try:
+        return args.func(args)
+    except LvmdError as e:
+        print(f"lvmd {args.verb}: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

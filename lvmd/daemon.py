@@ -1,0 +1,260 @@
+"""The daemon: one supervised task per device, the fusion loop, status and liveliness.
+
+Acquisition and fusion meet only on the bus: drivers publish observations, the fusion loop
+subscribes to them like any other subscriber, so the two can run in one process or apart.
+Nothing a device does can stop the daemon: a driver that raises is logged, reported on the diag
+key and restarted after a back-off.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+from drivers import driver_class
+from lvmd.bus import Bus
+from lvmd.errors import WireError
+from lvmd.fusion.engine import fuse_epochs
+from lvmd.fusion.epochs import EpochBuilder
+from lvmd.model import FusedPoint, Observation
+from lvmd.site import DeviceConfig, Site
+
+log = logging.getLogger("lvmd.daemon")
+
+STATUS_PERIOD_S = 1.0
+RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
+#: Extra wait after an epoch's window before it is fused, for observations still in flight.
+EPOCH_GRACE_S = 0.1
+
+
+class DeviceSupervisor:
+    """Runs one driver in a thread; implements the driver's `DeviceLink`."""
+
+    def __init__(self, device: DeviceConfig, site: Site, bus: Bus) -> None:
+        self.device = device
+        self.site = site
+        self.bus = bus
+        self.counters: Counter[str] = Counter()
+        self.up = False
+        self.since_ns = time.time_ns()
+        self.last_reason = ""
+        self._token = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._main, name=f"dev-{device.id}", daemon=True)
+        self._obs_window: list[float] = []
+
+    # --- DeviceLink ---------------------------------------------------------------------------
+    def observation(self, obs: Observation) -> None:
+        self.counters["observations"] += 1
+        self._obs_window.append(time.monotonic())
+        self.bus.put(self.bus.keys.obs(obs.sensor), obs.to_json())
+
+    def diag(self, event: str, **fields: Any) -> None:
+        self.counters[f"diag:{event}"] += 1
+        self.bus.diag(f"device/{self.device.id}", event, t_ns=time.time_ns(), **fields)
+
+    def count(self, counter: str, n: int = 1) -> None:
+        self.counters[counter] += n
+
+    def connected(self, up: bool, reason: str = "") -> None:
+        with self._lock:
+            if up == self.up:
+                return
+            self.up, self.since_ns, self.last_reason = up, time.time_ns(), reason
+            if up:
+                self._token = self.bus.alive_token(self.device.id)
+                log.info("device %s connected on %s", self.device.id, self.device.transport)
+            else:
+                if self._token is not None:
+                    self._token.undeclare()
+                    self._token = None
+                log.warning("device %s disconnected: %s", self.device.id, reason)
+        self.diag("connected" if up else "disconnected", reason=reason, transport=self.device.transport)
+        self.publish_status()
+
+    # --- supervision --------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        now = time.monotonic()
+        self._obs_window = [t for t in self._obs_window if now - t < 5.0]
+        return {"device": self.device.id, "driver": self.device.driver, "transport": self.device.transport,
+                "connected": self.up, "since_ns": self.since_ns, "reason": self.last_reason,
+                "rate_hz": round(len(self._obs_window) / 5.0, 2), "counters": dict(self.counters),
+                "t_ns": time.time_ns()}
+
+    def publish_status(self) -> None:
+        self.bus.put_json(self.bus.keys.status(self.device.id), self.status())
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    def _main(self) -> None:
+        failures = 0
+        while not self._stop.is_set():
+            try:
+                driver = driver_class(self.device.driver)(self.device, self.site, self)
+                driver.run(self._stop)
+                return
+            except Exception as e:  # noqa: BLE001 - a driver bug must not take the daemon down
+                failures += 1
+                delay = RESTART_BACKOFF_S[min(failures - 1, len(RESTART_BACKOFF_S) - 1)]
+                log.exception("driver %s of device %s failed; restarting in %.1f s",
+                              self.device.driver, self.device.id, delay)
+                self.connected(False, f"driver error: {e}")
+                self.diag("driver_error", error=repr(e), restart_in_s=delay)
+                self._stop.wait(delay)
+
+
+class FusionLoop:
+    """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
+
+    def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None,
+                 targets: set[str] | None = None) -> None:
+        self.site = site
+        self.bus = bus
+        self.on_point = on_point
+        self.targets = targets
+        self.builder = EpochBuilder(site)
+        self.counters: Counter[str] = Counter()
+        self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
+        self._sub = None
+        self._thread = threading.Thread(target=self._main, name="fusion", daemon=True)
+        self._stop = threading.Event()
+
+    def start(self) -> None:
+        self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample)
+        self._thread.start()
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        try:
+            self._q.put_nowait((key, payload))
+        except queue.Full:
+            self.counters["queue_full"] += 1
+            self.bus.diag("fusion", "overload", error="fusion queue full; observation dropped", key=key)
+
+    def ingest(self, key: str, payload: bytes) -> list:
+        """Validate one sample and place it; returns epochs it closed. Bad samples are reported."""
+        try:
+            obs = Observation.from_json(payload)
+        except WireError as e:
+            self.counters["bad_samples"] += 1
+            self.bus.diag("fusion", "rejected_input", key=key, error=str(e.located(key)))
+            return []
+        if obs.site != self.site.name:
+            self.counters["wrong_site"] += 1
+            self.bus.diag("fusion", "rejected_input", key=key, error=f"site {obs.site!r} is not {self.site.name!r}")
+            return []
+        if obs.sensor not in self.site.sensors:
+            self.counters["unknown_sensor"] += 1
+            self.bus.diag("fusion", "unknown_sensor", key=key, sensor=obs.sensor,
+                          error=f"sensor {obs.sensor!r} is not declared in {self.site.source}")
+            return []
+        if obs.target is None:
+            self.counters["no_target"] += 1
+            self.bus.diag("fusion", "rejected_input", key=key, error="observation has no target")
+            return []
+        if self.targets is not None and self.builder.group_of(obs.target)[0] not in self.targets \
+                and obs.target not in self.targets:
+            return []
+        self.counters["observations"] += 1
+        return self.builder.add(obs)
+
+    def _publish(self, epochs: list) -> None:
+        if not epochs:
+            return
+        for report in fuse_epochs(self.site, epochs):
+            for problem in report.problems:
+                self.bus.diag("fusion", "unusable_observation", error=problem)
+            for p in report.points:
+                self.counters[f"points:{p.verdict}"] += 1
+                self.bus.put(self.bus.keys.point(p.target), p.to_json())
+                if self.on_point is not None:
+                    try:
+                        self.on_point(p)
+                    except Exception:  # noqa: BLE001
+                        log.exception("point callback failed")
+
+    def _main(self) -> None:
+        grace_ns = int((EPOCH_GRACE_S) * 1e9)
+        while not self._stop.is_set():
+            closed = []
+            try:
+                item = self._q.get(timeout=0.05)
+                if item is not None:
+                    closed += self.ingest(*item)
+            except queue.Empty:
+                pass
+            closed += self.builder.flush(time.time_ns() - grace_ns)
+            try:
+                self._publish(closed)
+            except Exception as e:  # noqa: BLE001 - one bad epoch must not stop fusion
+                self.counters["fusion_errors"] += 1
+                log.exception("fusing %d epoch(s) failed", len(closed))
+                self.bus.diag("fusion", "fusion_error", error=repr(e))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        if self._sub is not None:
+            self._sub.undeclare()
+
+
+class Daemon:
+    """`lvmd run`: drivers and/or fusion for one site on one zenoh session."""
+
+    def __init__(self, site: Site, role: str = "all", on_point: Callable[[FusedPoint], None] | None = None,
+                 bus: Bus | None = None) -> None:
+        self.site = site
+        self.role = role
+        self.bus = bus or Bus(site.name, site.zenoh)
+        self.supervisors = [DeviceSupervisor(d, site, self.bus) for d in site.devices.values()] \
+            if role in ("all", "acquire") else []
+        self.fusion = FusionLoop(site, self.bus, on_point) if role in ("all", "fuse") else None
+        self._stop = threading.Event()
+        self._config_q = None
+
+    def start(self) -> None:
+        self._config_q = self.bus.serve_config(self.site.to_json_dict())
+        if self.fusion is not None:
+            self.fusion.start()
+        for s in self.supervisors:
+            s.start()
+        threading.Thread(target=self._status_loop, name="status", daemon=True).start()
+        log.info("site %s: %d device(s), fusion %s, zenoh %s listen=%s connect=%s", self.site.name,
+                 len(self.supervisors), "on" if self.fusion else "off", self.site.zenoh.mode,
+                 self.site.zenoh.listen, self.site.zenoh.connect)
+
+    def _status_loop(self) -> None:
+        while not self._stop.wait(STATUS_PERIOD_S):
+            for s in self.supervisors:
+                try:
+                    s.publish_status()
+                except Exception:  # noqa: BLE001
+                    log.debug("status publish failed", exc_info=True)
+
+    def wait(self, duration_s: float | None = None) -> None:
+        self._stop.wait(duration_s)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for s in self.supervisors:
+            s.stop()
+        for s in self.supervisors:
+            s.join(2.0)
+        if self.fusion is not None:
+            self.fusion.stop()
+        self.bus.close()

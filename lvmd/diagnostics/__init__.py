@@ -1,0 +1,1 @@
+"""On-line diagnostics of fused epochs (book ch. 6)."""

@@ -1,0 +1,72 @@
+"""Diagnostic checks with thresholds computed at run time from α and σ (book ch. 6).
+
+- observability: enough distances and a geometry that determines the point (book_ch6-8 §5(a) D0);
+- energy: χ² of the normalised residuals against χ²_{1−α}(ν) (book §6.5, eq. 6.18); ν is N − 3
+  (LS redundancy, default) or the book's N − 1 (`dof_mode = "book"`, erratum E2);
+- probe_length: ε_AB = ‖B − A‖ − d_AB within ±z_{1−α/2}·σ_AB (book §6.4, eqs. 6.3–6.8).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats
+
+from lvmd.model import Check
+
+
+def observability_check(n_obs: int, status: str, min_obs: int = 4) -> Check:
+    """D0: at least `min_obs` distances and a solver status of 'ok'."""
+    passed = n_obs >= min_obs and status == "ok"
+    detail = "" if passed else f"{n_obs} observations (need {min_obs}), solver: {status}"
+    return Check("observability", float(n_obs), float(min_obs), None, None, passed, [], detail)
+
+
+def energy_dof(n_obs: int, n_unknowns: int, dof_mode: str) -> int:
+    """ν of the energy test: N − n_unknowns (redundancy) or N − 1 (book eq. 6.18)."""
+    return n_obs - 1 if dof_mode == "book" else n_obs - n_unknowns
+
+
+def energy_check(chi2: float, n_obs: int, alpha: float, dof_mode: str = "redundancy",
+                 n_unknowns: int = 3, normalised_residuals: Sequence[float] = (),
+                 ids: Sequence[str] = ()) -> Check:
+    """D3: χ²* = Σ (r_i/σ_i)² ≤ χ²_{1−α}(ν) (book eqs. 6.16–6.18). On failure the observation with
+    the largest |r_i/σ_i| is named as the suspect (book §6.7 operator hint)."""
+    dof = energy_dof(n_obs, n_unknowns, dof_mode)
+    if dof < 1:
+        return Check("energy", float(chi2), None, alpha, dof, True, [], "no redundancy: not testable")
+    threshold = float(stats.chi2.ppf(1.0 - alpha, dof))
+    passed = bool(chi2 <= threshold)
+    offending: list[str] = []
+    if not passed and len(normalised_residuals):
+        offending = [ids[int(np.argmax(np.abs(normalised_residuals)))]]
+    return Check("energy", float(chi2), threshold, alpha, dof, passed, offending)
+
+
+def probe_length_check(A: np.ndarray, B: np.ndarray, d_AB: float, sigma_AB: float, alpha: float,
+                       targets: tuple[str, str] = ("A", "B")) -> Check:
+    """D4: |‖B − A‖ − d_AB| ≤ z_{1−α/2}·σ_AB (book eqs. 6.3–6.8, two-sided)."""
+    eps = float(np.linalg.norm(np.asarray(B) - np.asarray(A)) - d_AB)
+    threshold = float(stats.norm.ppf(1.0 - alpha / 2.0) * sigma_AB)
+    passed = abs(eps) <= threshold
+    return Check("probe_length", eps, threshold, alpha, None, passed, [] if passed else list(targets))
+
+
+def propagated_sigma_AB(A: np.ndarray, B: np.ndarray, cov_A: np.ndarray, cov_B: np.ndarray,
+                        sigma_d_AB: float) -> float:
+    """σ of ε_AB by the law of propagation: uᵀ(Σ_A + Σ_B)u + σ²_d(A−B), u = (B − A)/‖B − A‖."""
+    u = np.asarray(B) - np.asarray(A)
+    u = u / np.linalg.norm(u)
+    return float(np.sqrt(u @ (np.asarray(cov_A) + np.asarray(cov_B)) @ u + sigma_d_AB**2))
+
+
+def sigma_hat_zero_mean(residuals: Sequence[float]) -> float:
+    """σ̂ = √(Σ ε_j² / M), the zero-mean RMS of book eqs. 6.10 / 6.21 / 6.31."""
+    r = np.asarray(residuals, dtype=float)
+    return float(np.sqrt(np.mean(r * r)))
+
+
+def verdict(checks: Sequence[Check]) -> str:
+    """Book §6.7: the epoch is accepted only if every check passes."""
+    return "accepted" if all(c.passed for c in checks) else "rejected"

@@ -1,0 +1,65 @@
+"""`lvmd fuse`: lvm.obs/1 JSONL in, lvm.point/1 JSONL out (DESIGN.md §9), with the live loop's
+epoch builder and engine. Points come out in input order (the order epochs were opened)."""
+
+from __future__ import annotations
+
+from typing import IO
+
+from lvmd.errors import WireError
+from lvmd.fusion.engine import fuse_epochs
+from lvmd.fusion.epochs import EpochBuilder
+from lvmd.model import Observation
+from lvmd.site import Site
+
+BATCH = 4096  # epochs fused per batched solve
+
+
+def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperative",
+                window_s: float | None = None, errors: IO[str] | None = None) -> int:
+    """Fuse a stream; returns the number of bad lines (each reported on `errors` with its number)."""
+    if method not in ("cooperative",):
+        raise ValueError(f"--method {method}: competitive fusion is not available in this version")
+    builder = EpochBuilder(site, window_s)
+    closed = []
+    bad = 0
+
+    def report(lineno: int, msg: str) -> None:
+        nonlocal bad
+        bad += 1
+        if errors is not None:
+            print(f"line {lineno}: {msg}", file=errors)
+
+    def emit(epochs) -> None:
+        epochs.sort(key=lambda e: e.seq)
+        for rep in fuse_epochs(site, epochs, method):
+            for problem in rep.problems:
+                if errors is not None:
+                    print(f"epoch at t_ns={rep.epoch.t_first_ns}: {problem}", file=errors)
+            for p in rep.points:
+                dst.write(p.to_json() + "\n")
+
+    pending_open: list = []
+    for lineno, line in enumerate(src, start=1):
+        if not line.strip():
+            continue
+        try:
+            obs = Observation.from_json(line)
+        except WireError as e:
+            report(lineno, str(e))
+            continue
+        if obs.sensor not in site.sensors:
+            report(lineno, f"sensor {obs.sensor!r} is not declared in {site.source}")
+            continue
+        if obs.target is None:
+            report(lineno, "field 'target': null; this engine version needs a target")
+            continue
+        closed += builder.add(obs)
+        if len(closed) >= BATCH:
+            # Keep input order: only epochs older than every still-open epoch may go out now.
+            oldest_open = min((e.seq for e in builder._open.values()), default=None)
+            ready = [e for e in closed if oldest_open is None or e.seq < oldest_open]
+            pending_open = [e for e in closed if e not in ready]
+            emit(ready)
+            closed = pending_open
+    emit(closed + builder.flush())
+    return bad

@@ -1,0 +1,344 @@
+"""The wire contract: `lvm.obs/1`, `lvm.point/1` (DESIGN.md §5, §6) and their JSON form.
+
+Every parse validates types, shapes and physical sanity and raises `WireError` naming the field,
+so a bad line or sample is reported and counted, never crashes a loop, never passes silently.
+The site file lives in `lvmd.site`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lvmd.errors import WireError
+
+OBS_SCHEMA = "lvm.obs/1"
+POINT_SCHEMA = "lvm.point/1"
+
+#: Components present for each observation kind, in the order of `cov` (DESIGN.md §5).
+KIND_COMPONENTS: dict[str, tuple[str, ...]] = {
+    "distance": ("d",),
+    "angles": ("theta", "phi"),
+    "hybrid": ("d", "theta", "phi"),
+    "tilt": ("roll", "pitch"),
+}
+
+VERDICTS = ("accepted", "rejected", "degraded")
+
+#: Size limits for anything read from the bus or a file (hardening: no unbounded input).
+MAX_SAMPLE_BYTES = 64 * 1024
+MAX_ID_LEN = 128
+
+
+def _require(d: dict, name: str) -> Any:
+    if name not in d:
+        raise WireError(name, "missing")
+    return d[name]
+
+
+def _as_str(v: Any, name: str, allow_none: bool = False) -> str | None:
+    if v is None and allow_none:
+        return None
+    if not isinstance(v, str) or not v:
+        raise WireError(name, f"expected a non-empty string, got {v!r}")
+    if len(v) > MAX_ID_LEN:
+        raise WireError(name, f"longer than {MAX_ID_LEN} characters")
+    return v
+
+
+def _as_int(v: Any, name: str, allow_none: bool = False) -> int | None:
+    if v is None and allow_none:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise WireError(name, f"expected an integer, got {v!r}")
+    return v
+
+
+def _as_float(v: Any, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise WireError(name, f"expected a number, got {v!r}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise WireError(name, f"not finite: {v!r}")
+    return f
+
+
+def _as_matrix(v: Any, n: int, name: str) -> np.ndarray:
+    try:
+        m = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise WireError(name, f"expected a {n}x{n} matrix of numbers") from None
+    if m.shape != (n, n):
+        raise WireError(name, f"expected a {n}x{n} matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise WireError(name, "contains a non-finite number")
+    return m
+
+
+def check_covariance(m: np.ndarray, name: str = "cov", rtol: float = 1e-9) -> None:
+    """Raise WireError unless `m` is symmetric positive definite (book_ch6-8 §5(c) C4, E21)."""
+    scale = max(float(np.max(np.abs(m))), 1e-300)
+    if not np.allclose(m, m.T, rtol=0.0, atol=rtol * scale):
+        raise WireError(name, "not symmetric")
+    try:
+        np.linalg.cholesky(m)
+    except np.linalg.LinAlgError:
+        raise WireError(name, "not positive definite") from None
+
+
+@dataclass
+class Observation:
+    """One `lvm.obs/1` observation (DESIGN.md §5): SI units, covariance in (d, θ, φ) order."""
+
+    site: str
+    sensor: str
+    target: str | None
+    t_ns: int
+    seq: int
+    kind: str
+    values: dict[str, float]
+    cov: np.ndarray
+    raw: dict[str, Any] = field(default_factory=dict)
+    t_device: int | float | None = None
+    t_host_ns: int | None = None
+    flags: list[str] = field(default_factory=list)
+
+    @property
+    def components(self) -> tuple[str, ...]:
+        return KIND_COMPONENTS[self.kind]
+
+    def vector(self) -> np.ndarray:
+        return np.array([self.values[c] for c in self.components])
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "schema": OBS_SCHEMA,
+            "site": self.site,
+            "sensor": self.sensor,
+            "target": self.target,
+            "t_ns": int(self.t_ns),
+            "seq": int(self.seq),
+            "kind": self.kind,
+        }
+        for c in self.components:
+            d[c] = float(self.values[c])
+        d["cov"] = np.asarray(self.cov, dtype=float).tolist()
+        d["raw"] = self.raw
+        d["t_device"] = self.t_device
+        d["t_host_ns"] = self.t_host_ns
+        d["flags"] = list(self.flags)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), separators=(",", ":"))
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "Observation":
+        """Validate and build; raises WireError naming the first bad field."""
+        if not isinstance(d, dict):
+            raise WireError("(root)", f"expected a JSON object, got {type(d).__name__}")
+        schema = _require(d, "schema")
+        if schema != OBS_SCHEMA:
+            raise WireError("schema", f"expected {OBS_SCHEMA!r}, got {schema!r}")
+        kind = _require(d, "kind")
+        if kind not in KIND_COMPONENTS:
+            raise WireError("kind", f"expected one of {sorted(KIND_COMPONENTS)}, got {kind!r}")
+        comps = KIND_COMPONENTS[kind]
+        values = {c: _as_float(_require(d, c), c) for c in comps}
+        if "d" in values and values["d"] <= 0.0:
+            raise WireError("d", f"distance must be positive, got {values['d']}")
+        cov = _as_matrix(_require(d, "cov"), len(comps), "cov")
+        check_covariance(cov)
+        raw = d.get("raw", {})
+        if raw is None:
+            raw = {}
+        if not isinstance(raw, dict):
+            raise WireError("raw", "expected an object")
+        flags = d.get("flags", [])
+        if not isinstance(flags, list) or not all(isinstance(f, str) for f in flags):
+            raise WireError("flags", "expected a list of strings")
+        t_device = d.get("t_device")
+        if t_device is not None and (isinstance(t_device, bool) or not isinstance(t_device, (int, float))):
+            raise WireError("t_device", f"expected a number or null, got {t_device!r}")
+        t_ns = _as_int(_require(d, "t_ns"), "t_ns")
+        if t_ns < 0:
+            raise WireError("t_ns", "negative timestamp")
+        return cls(
+            site=_as_str(_require(d, "site"), "site"),
+            sensor=_as_str(_require(d, "sensor"), "sensor"),
+            target=_as_str(d.get("target"), "target", allow_none=True),
+            t_ns=t_ns,
+            seq=_as_int(_require(d, "seq"), "seq"),
+            kind=kind,
+            values=values,
+            cov=cov,
+            raw=raw,
+            t_device=t_device,
+            t_host_ns=_as_int(d.get("t_host_ns"), "t_host_ns", allow_none=True),
+            flags=flags,
+        )
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> "Observation":
+        return cls.from_dict(parse_json(text))
+
+
+def parse_json(text: str | bytes) -> Any:
+    """JSON with a size limit; raises WireError instead of leaking decoder exceptions."""
+    if len(text) > MAX_SAMPLE_BYTES:
+        raise WireError("(root)", f"larger than {MAX_SAMPLE_BYTES} bytes")
+    try:
+        return json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise WireError("(root)", f"not valid JSON: {e}") from None
+
+
+@dataclass
+class Check:
+    """One diagnostic check of a fused epoch (DESIGN.md §6 `checks`)."""
+
+    name: str
+    statistic: float | None
+    threshold: float | None
+    alpha: float | None
+    dof: int | None
+    passed: bool
+    offending: list[str] = field(default_factory=list)
+    detail: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {
+            "name": self.name,
+            "statistic": _num_or_none(self.statistic),
+            "threshold": _num_or_none(self.threshold),
+            "alpha": self.alpha,
+            "dof": self.dof,
+            "passed": bool(self.passed),
+            "offending": list(self.offending),
+        }
+        if self.detail:
+            d["detail"] = self.detail
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Check":
+        return cls(
+            name=d["name"],
+            statistic=d.get("statistic"),
+            threshold=d.get("threshold"),
+            alpha=d.get("alpha"),
+            dof=d.get("dof"),
+            passed=bool(d["passed"]),
+            offending=list(d.get("offending", [])),
+            detail=d.get("detail", ""),
+        )
+
+
+def _num_or_none(v: float | None) -> float | None:
+    if v is None:
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+@dataclass
+class FusedPoint:
+    """One `lvm.point/1` fused point (DESIGN.md §6); `x` in m, `cov` in m²."""
+
+    site: str
+    target: str
+    t_ns: int
+    x: np.ndarray | None
+    cov: np.ndarray | None
+    method: str
+    sensors: list[str]
+    n_obs: int
+    dof: int
+    chi2: float | None
+    s0: float | None
+    iterations: int
+    verdict: str
+    checks: list[Check] = field(default_factory=list)
+
+    def expanded_uncertainty(self, k: float = 2.0) -> float | None:
+        """U = k·√tr Σ, the 3D radial expanded uncertainty (book eq. 8.90)."""
+        if self.cov is None:
+            return None
+        return float(k * np.sqrt(np.trace(self.cov)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "schema": POINT_SCHEMA,
+            "site": self.site,
+            "target": self.target,
+            "t_ns": int(self.t_ns),
+            "x": None if self.x is None else [float(v) for v in self.x],
+            "cov": None if self.cov is None else np.asarray(self.cov, dtype=float).tolist(),
+            "method": self.method,
+            "sensors": list(self.sensors),
+            "n_obs": int(self.n_obs),
+            "dof": int(self.dof),
+            "chi2": _num_or_none(self.chi2),
+            "s0": _num_or_none(self.s0),
+            "iterations": int(self.iterations),
+            "verdict": self.verdict,
+            "checks": [c.to_dict() for c in self.checks],
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), separators=(",", ":"))
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "FusedPoint":
+        if not isinstance(d, dict):
+            raise WireError("(root)", "expected a JSON object")
+        if d.get("schema") != POINT_SCHEMA:
+            raise WireError("schema", f"expected {POINT_SCHEMA!r}, got {d.get('schema')!r}")
+        x = d.get("x")
+        if x is not None:
+            x = np.asarray(x, dtype=float)
+            if x.shape != (3,):
+                raise WireError("x", f"expected 3 numbers, got shape {x.shape}")
+        cov = d.get("cov")
+        if cov is not None:
+            cov = _as_matrix(cov, 3, "cov")
+        verdict = d.get("verdict")
+        if verdict not in VERDICTS:
+            raise WireError("verdict", f"expected one of {VERDICTS}, got {verdict!r}")
+        try:
+            checks = [Check.from_dict(c) for c in d.get("checks", [])]
+        except (KeyError, TypeError) as e:
+            raise WireError("checks", f"malformed check: {e}") from None
+        return cls(
+            site=_as_str(_require(d, "site"), "site"),
+            target=_as_str(_require(d, "target"), "target"),
+            t_ns=_as_int(_require(d, "t_ns"), "t_ns"),
+            x=x,
+            cov=cov,
+            method=str(d.get("method", "")),
+            sensors=list(d.get("sensors", [])),
+            n_obs=int(d.get("n_obs", 0)),
+            dof=int(d.get("dof", 0)),
+            chi2=d.get("chi2"),
+            s0=d.get("s0"),
+            iterations=int(d.get("iterations", 0)),
+            verdict=verdict,
+            checks=checks,
+        )
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> "FusedPoint":
+        return cls.from_dict(parse_json(text))
+
+
+
+def __getattr__(name: str):
+    """The site types are part of the same contract (DESIGN.md §7); they live in `lvmd.site`."""
+    if name in ("Site", "SensorConfig", "DeviceConfig", "ProbeConfig", "load_site", "parse_site"):
+        from lvmd import site
+        return getattr(site, name)
+    raise AttributeError(name)

@@ -1,0 +1,334 @@
+"""The site file (DESIGN.md §7, TOML): sensors, devices, probes, zenoh, diagnostics.
+
+`load_site` validates everything up front and raises `SiteError("<file>", "<key>", what)`, so a
+daemon never starts half-configured. Nothing in a site file is executed.
+
+Additive extension of the §7 contract (no version bump: every §7 file still loads unchanged):
+`[[device]]` tables describe a physical device whose bytes feed several sensors (a Cricket listener
+on the probe hears many ceiling beacons; each beacon is a sensor). A `[[sensor]]` with its own
+`driver`/`transport` is still a device by itself. `[diagnostics]` holds α and the dof rule.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lvmd.errors import SiteError
+from lvmd.geometry import rotation
+from lvmd.model import KIND_COMPONENTS
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+MAX_SITE_BYTES = 4 * 1024 * 1024
+ZENOH_MODES = ("peer", "client", "router")
+
+
+@dataclass
+class Sigma:
+    """A-priori standard uncertainties: σ_d = d + d_rel·distance (m), σ_θ, σ_φ (rad)."""
+
+    d: float = 0.0
+    d_rel: float = 0.0
+    theta: float = 0.0
+    phi: float = 0.0
+
+    def distance(self, dist: float | np.ndarray) -> float | np.ndarray:
+        return self.d + self.d_rel * dist
+
+
+@dataclass
+class SensorConfig:
+    id: str
+    system: str
+    kind: str
+    position: np.ndarray
+    rotation_angles: np.ndarray
+    sigma: Sigma
+    driver: str | None = None
+    transport: str | None = None
+    params: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def R(self) -> np.ndarray:
+        return rotation(*self.rotation_angles)
+
+    @property
+    def boresight(self) -> np.ndarray:
+        """The local +z axis in the global frame: the direction the sensor faces."""
+        return self.R[:, 2]
+
+
+@dataclass
+class DeviceConfig:
+    id: str
+    driver: str
+    transport: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ProbeConfig:
+    """A two-target probe with its tip on line AB (book §3.1.2, eq. 3.6)."""
+
+    id: str
+    targets: tuple[str, str]
+    tip: str
+    d_AB: float
+    d_AV: float
+    sigma_d_AB: float = 1e-5
+    sigma_d_AV: float = 1e-5
+    sigma_AB: float | None = None  # empirical σ̂_AB of book eq. 6.10; None: use propagated σ
+
+
+@dataclass
+class ZenohSettings:
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    connect: list[str] = field(default_factory=list)
+
+
+@dataclass
+class DiagnosticsSettings:
+    alpha: float = 0.05
+    dof_mode: str = "redundancy"  # "redundancy" (N − 3) or "book" (N − 1), book_ch6-8 E2
+
+
+@dataclass
+class Site:
+    name: str
+    epoch_window_s: float
+    sensors: dict[str, SensorConfig]
+    devices: dict[str, DeviceConfig]
+    probes: dict[str, ProbeConfig]
+    zenoh: ZenohSettings
+    diagnostics: DiagnosticsSettings
+    source: str = "<site>"
+    document: dict[str, Any] = field(default_factory=dict)
+
+    def probe_of(self, target: str) -> ProbeConfig | None:
+        for p in self.probes.values():
+            if target in p.targets:
+                return p
+        return None
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """The site as served on the config queryable: the parsed TOML document, verbatim."""
+        return self.document
+
+
+def _get(table: dict, key: str, where: str, source: str, types: tuple, default: Any = ...) -> Any:
+    if key not in table:
+        if default is ...:
+            raise SiteError(source, f"{where}.{key}", "missing")
+        return default
+    v = table[key]
+    if isinstance(v, bool) and bool not in types:
+        raise SiteError(source, f"{where}.{key}", f"expected {_names(types)}, got {v!r}")
+    if not isinstance(v, types):
+        raise SiteError(source, f"{where}.{key}", f"expected {_names(types)}, got {v!r}")
+    return v
+
+
+def _names(types: tuple) -> str:
+    return " or ".join(t.__name__ for t in types)
+
+
+def _num(table: dict, key: str, where: str, source: str, default: Any = ..., positive: bool = False,
+         nonneg: bool = False) -> float:
+    v = _get(table, key, where, source, (int, float), default)
+    if v is None:
+        return v
+    v = float(v)
+    if not math.isfinite(v):
+        raise SiteError(source, f"{where}.{key}", "not finite")
+    if positive and v <= 0:
+        raise SiteError(source, f"{where}.{key}", f"must be > 0, got {v}")
+    if nonneg and v < 0:
+        raise SiteError(source, f"{where}.{key}", f"must be >= 0, got {v}")
+    return v
+
+
+def _vec3(table: dict, key: str, where: str, source: str, default: Any = ...) -> np.ndarray:
+    v = _get(table, key, where, source, (list,), default)
+    if len(v) != 3 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in v):
+        raise SiteError(source, f"{where}.{key}", f"expected 3 numbers, got {v!r}")
+    arr = np.array(v, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise SiteError(source, f"{where}.{key}", "not finite")
+    return arr
+
+
+def _str_list(table: dict, key: str, where: str, source: str, default: Any = ...) -> list[str]:
+    v = _get(table, key, where, source, (list,), default)
+    if not all(isinstance(s, str) for s in v):
+        raise SiteError(source, f"{where}.{key}", f"expected a list of strings, got {v!r}")
+    return list(v)
+
+
+def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
+    """Build a validated Site from a parsed TOML document (DESIGN.md §7)."""
+    site_t = _get(doc, "site", "(root)", source, (dict,))
+    name = _get(site_t, "name", "site", source, (str,))
+    if not name or "/" in name or any(c in name for c in "*$?#@ "):
+        raise SiteError(source, "site.name", f"must be one zenoh key chunk without */$?#@ or spaces: {name!r}")
+    window = _num(site_t, "epoch_window_s", "site", source, 0.005, positive=True)
+
+    z_t = _get(doc, "zenoh", "(root)", source, (dict,), {})
+    mode = _get(z_t, "mode", "zenoh", source, (str,), "peer")
+    if mode not in ZENOH_MODES:
+        raise SiteError(source, "zenoh.mode", f"expected one of {ZENOH_MODES}, got {mode!r}")
+    zen = ZenohSettings(
+        mode=mode,
+        listen=_str_list(z_t, "listen", "zenoh", source, [DEFAULT_ENDPOINT] if mode != "client" else []),
+        connect=_str_list(z_t, "connect", "zenoh", source, []),
+    )
+
+    d_t = _get(doc, "diagnostics", "(root)", source, (dict,), {})
+    alpha = _num(d_t, "alpha", "diagnostics", source, 0.05, positive=True)
+    if not alpha < 1:
+        raise SiteError(source, "diagnostics.alpha", f"must be in (0, 1), got {alpha}")
+    dof_mode = _get(d_t, "dof_mode", "diagnostics", source, (str,), "redundancy")
+    if dof_mode not in ("redundancy", "book"):
+        raise SiteError(source, "diagnostics.dof_mode", f"expected 'redundancy' or 'book', got {dof_mode!r}")
+    diag = DiagnosticsSettings(alpha=alpha, dof_mode=dof_mode)
+
+    sensors: dict[str, SensorConfig] = {}
+    devices: dict[str, DeviceConfig] = {}
+    for i, s in enumerate(_get(doc, "sensor", "(root)", source, (list,), [])):
+        where = f"sensor[{i}]"
+        if not isinstance(s, dict):
+            raise SiteError(source, where, "expected a table")
+        sid = _get(s, "id", where, source, (str,))
+        where = f"sensor[{i}] (id={sid!r})"
+        if sid in sensors:
+            raise SiteError(source, f"{where}.id", "duplicate sensor id")
+        kind = _get(s, "kind", where, source, (str,))
+        if kind not in KIND_COMPONENTS:
+            raise SiteError(source, f"{where}.kind", f"expected one of {sorted(KIND_COMPONENTS)}, got {kind!r}")
+        sig_t = _get(s, "sigma", where, source, (dict,), {})
+        sigma = Sigma(
+            d=_num(sig_t, "d", f"{where}.sigma", source, 0.0, nonneg=True),
+            d_rel=_num(sig_t, "d_rel", f"{where}.sigma", source, 0.0, nonneg=True),
+            theta=_num(sig_t, "theta", f"{where}.sigma", source, 0.0, nonneg=True),
+            phi=_num(sig_t, "phi", f"{where}.sigma", source, 0.0, nonneg=True),
+        )
+        if kind in ("distance", "hybrid") and sigma.d <= 0 and sigma.d_rel <= 0:
+            raise SiteError(source, f"{where}.sigma.d", "a distance sensor needs sigma.d or sigma.d_rel > 0")
+        params = {k: v for k, v in s.items() if isinstance(v, dict) and k != "sigma"}
+        sensor = SensorConfig(
+            id=sid,
+            system=_get(s, "system", where, source, (str,), sid),
+            kind=kind,
+            position=_vec3(s, "position", where, source),
+            rotation_angles=_vec3(s, "rotation", where, source, [0.0, 0.0, 0.0]),
+            sigma=sigma,
+            driver=_get(s, "driver", where, source, (str,), None),
+            transport=_get(s, "transport", where, source, (str,), None),
+            params=params,
+        )
+        sensors[sid] = sensor
+        if sensor.driver and sensor.transport:
+            devices[sid] = DeviceConfig(sid, sensor.driver, sensor.transport, {"sensor": sid})
+
+    for i, dv in enumerate(_get(doc, "device", "(root)", source, (list,), [])):
+        where = f"device[{i}]"
+        if not isinstance(dv, dict):
+            raise SiteError(source, where, "expected a table")
+        did = _get(dv, "id", where, source, (str,))
+        where = f"device[{i}] (id={did!r})"
+        if did in devices:
+            raise SiteError(source, f"{where}.id", "duplicate device id")
+        opts = {k: v for k, v in dv.items() if k not in ("id", "driver", "transport")}
+        devices[did] = DeviceConfig(
+            id=did,
+            driver=_get(dv, "driver", where, source, (str,)),
+            transport=_get(dv, "transport", where, source, (str,)),
+            options=opts,
+        )
+
+    probes: dict[str, ProbeConfig] = {}
+    for i, p in enumerate(_get(doc, "probe", "(root)", source, (list,), [])):
+        where = f"probe[{i}]"
+        if not isinstance(p, dict):
+            raise SiteError(source, where, "expected a table")
+        pid = _get(p, "id", where, source, (str,))
+        where = f"probe[{i}] (id={pid!r})"
+        targets = _str_list(p, "targets", where, source)
+        if len(targets) != 2 or targets[0] == targets[1]:
+            raise SiteError(source, f"{where}.targets", f"expected two distinct target ids, got {targets!r}")
+        d_AB = _num(p, "d_AB", where, source, positive=True)
+        d_AV = _num(p, "d_AV", where, source, positive=True)
+        sigma_AB = _num(p, "sigma_AB", where, source, None, positive=True)
+        probes[pid] = ProbeConfig(
+            id=pid,
+            targets=(targets[0], targets[1]),
+            tip=_get(p, "tip", where, source, (str,)),
+            d_AB=d_AB,
+            d_AV=d_AV,
+            sigma_d_AB=_num(p, "sigma_d_AB", where, source, 1e-5, nonneg=True),
+            sigma_d_AV=_num(p, "sigma_d_AV", where, source, 1e-5, nonneg=True),
+            sigma_AB=sigma_AB,
+        )
+    return Site(name=name, epoch_window_s=window, sensors=sensors, devices=devices, probes=probes,
+                zenoh=zen, diagnostics=diag, source=source, document=doc)
+
+
+def load_site(path: str | Path) -> Site:
+    """Read and validate a site file; every problem is a SiteError naming the file and key."""
+    p = Path(path)
+    source = str(p)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise SiteError(source, "(file)", f"cannot read: {e.strerror}") from None
+    if len(data) > MAX_SITE_BYTES:
+        raise SiteError(source, "(file)", f"larger than {MAX_SITE_BYTES} bytes")
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise SiteError(source, "(file)", "not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SiteError(source, "(toml)", str(e)) from None
+    return parse_site(doc, source)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        if not math.isfinite(f):
+            raise ValueError(f"cannot write non-finite {f} to TOML")
+        return repr(f)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(a) for a in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(a)}" for k, a in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_site_toml(doc: dict[str, Any], header: str = "") -> str:
+    """Write a site document as TOML with `[table]` and `[[array]]` headers, values inline.
+
+    Small on purpose: site documents are tables of scalars, lists and inline tables."""
+    out = [f"# {line}" for line in header.splitlines()]
+    for key, val in doc.items():
+        if isinstance(val, dict):
+            out.append(f"\n[{key}]")
+            out += [f"{k} = {_toml_value(v)}" for k, v in val.items()]
+        elif isinstance(val, list) and val and all(isinstance(x, dict) for x in val):
+            for item in val:
+                out.append(f"\n[[{key}]]")
+                out += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+        else:
+            out.insert(len(header.splitlines()), f"{key} = {_toml_value(val)}")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,8 @@
+"""Simulators: a world model plus one byte-exact simulator per driver (entry points `lvmd.sims`)."""
+
+from __future__ import annotations
+
+BUILTIN = {"cricket": "sims.cricket:CricketSimulator"}
+
+#: Scenarios `lvmd sim` can serve.
+SCENARIOS = {"mscms1": "MScMS-I (book §3.2): 16 Cricket beacons on a 3 m ceiling, a probe with listeners A, B"}
