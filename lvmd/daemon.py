@@ -74,7 +74,8 @@ class DeviceSupervisor:
                 if self._token is not None:
                     self._token.undeclare()
                     self._token = None
-                log.warning("device %s disconnected: %s", self.device.id, reason)
+                (log.info if reason == "stopped" else log.warning)(
+                    "device %s disconnected: %s", self.device.id, reason)
         self.diag("connected" if up else "disconnected", reason=reason, transport=self.device.transport)
         self.publish_status()
 

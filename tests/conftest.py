@@ -1,0 +1,45 @@
+"""Shared fixtures: free loopback ports for zenoh (never 7447), a fake DeviceLink."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+class RecordingLink:
+    """A DeviceLink that keeps what a driver reports."""
+
+    def __init__(self) -> None:
+        self.obs = []
+        self.diags = []
+        self.counters: dict[str, int] = {}
+        self.states = []
+
+    def observation(self, obs) -> None:
+        self.obs.append(obs)
+
+    def diag(self, event, **fields) -> None:
+        self.diags.append((event, fields))
+
+    def connected(self, up, reason="") -> None:
+        self.states.append((up, reason))
+
+    def count(self, counter, n=1) -> None:
+        self.counters[counter] = self.counters.get(counter, 0) + n
+
+
+@pytest.fixture
+def link() -> RecordingLink:
+    return RecordingLink()

@@ -1,0 +1,155 @@
+"""Multilateration, probe tip and diagnostics against the book's worked examples."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lvmd.diagnostics.checks import energy_check, probe_length_check, sigma_hat_zero_mean
+from lvmd.fusion.multilateration import DistanceBatch, gauss_newton_step, solve_distances
+from lvmd.fusion.probe import probe_tip, tip_jacobian
+
+# book Table 8.2: six distances from a Cricket to six ceiling devices (z = 2.5 m)
+T82_XYZ = np.array([[1.5, 1.5, 2.5], [1.5, 2.5, 2.5], [2.5, 1.5, 2.5], [2.5, 2.5, 2.5], [3.5, 1.5, 2.5],
+                    [3.5, 2.5, 2.5]])
+T82_D = np.array([2.454, 3.010, 3.005, 3.474, 3.749, 4.127])
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def batch(anchors, d, sigma=0.003, front=DOWN):
+    n = len(d)
+    return DistanceBatch(np.asarray(anchors, float)[None], np.asarray(d, float)[None], np.full((1, n), sigma),
+                         np.ones((1, n), bool), None if front is None else np.tile(front, (1, n, 1)))
+
+
+def test_T_LS_1_one_gauss_newton_step_from_origin():
+    """book §8.5, eqs. 8.47–8.55 (the printed result is one step from X⁰ = 0, erratum E15)."""
+    r = gauss_newton_step(T82_XYZ, T82_D, np.eye(6), np.zeros(3))
+    A_book = [[-0.45750, -0.45750, -0.76249], [-0.39057, -0.65094, -0.65094], [-0.65094, -0.39057, -0.65094],
+              [-0.57735, -0.57735, -0.57735], [-0.76835, -0.32929, -0.54882], [-0.70353, -0.50252, -0.50252]]
+    np.testing.assert_allclose(r["A"], A_book, atol=5e-6)
+    np.testing.assert_allclose(r["N"], [[2.20422, 1.65766, 2.13536], [1.65766, 1.47987, 1.79338],
+                                        [2.13536, 1.79338, 2.31592]], atol=5e-6)
+    np.testing.assert_allclose(r["T"], [2.95590, 2.43018, 3.07627], atol=5e-6)
+    np.testing.assert_allclose(r["dx"], [0.4989, 0.5044, 0.4778], atol=5e-5)
+    np.testing.assert_allclose(r["v"], [0.0014, -0.0036, 0.0028, 0.0011, -0.0054, 0.0034], atol=5e-5)
+    assert r["s0"] == pytest.approx(0.004652, abs=5e-6)
+    np.testing.assert_allclose(r["cov"], [[0.000092, -0.000004, -0.000082], [-0.000004, 0.000238, -0.000180],
+                                          [-0.000082, -0.000180, 0.000224]], atol=1e-6)
+
+
+def test_T_LS_1_converged_solution_below_the_ceiling():
+    sol = solve_distances(batch(T82_XYZ, T82_D, sigma=1.0))
+    assert sol.status[0] == "ok"
+    np.testing.assert_allclose(sol.x[0], [0.498125, 0.487602, 0.500017], atol=2e-6)
+    assert np.sqrt(sol.chi2[0] / 3) == pytest.approx(0.002851, abs=2e-6)
+    # T-DOP-1: PDOP = √tr Q_X at the converged point (P = I, so Q_X = cov)
+    assert np.sqrt(np.trace(sol.cov[0])) == pytest.approx(3.92, abs=0.01)
+
+
+def test_T_DOP_1_at_origin():
+    r = gauss_newton_step(T82_XYZ, T82_D, np.eye(6), np.zeros(3))
+    assert np.sqrt(np.trace(r["Ninv"])) == pytest.approx(5.06, abs=0.01)
+
+
+B6_BEACONS = [[0, 0, 3], [2, 0, 3], [0, 2, 3], [2, 2, 3], [1, 1, 3]]
+B6_D = [2.25610, 2.42693, 2.16564, 2.34307, 1.81384]
+
+
+def test_B6_mirror_solution_rejected():
+    """book_ch1-3 B6: coplanar ceiling beacons; GN started above the plane would return the mirror
+    (0.8, 1.1, 4.8); the solver must return the point in front of the beacons."""
+    for x0 in (None, np.array([[1.0, 1.0, 4.0]])):
+        sol = solve_distances(batch(B6_BEACONS, B6_D), x0=x0)
+        np.testing.assert_allclose(sol.x[0], [0.8, 1.1, 1.2], atol=2e-5)
+    # Beacons facing up (a floor network) put the point on the other side: the mirror is then right.
+    sol = solve_distances(batch(B6_BEACONS, B6_D, front=np.array([0.0, 0.0, 1.0])))
+    np.testing.assert_allclose(sol.x[0], [0.8, 1.1, 4.8], atol=2e-5)
+
+
+def test_unobservable_and_degenerate_geometry():
+    sol = solve_distances(batch(B6_BEACONS[:3], B6_D[:3]))
+    assert sol.status[0] == "unobservable"
+    collinear = [[0, 0, 3], [1, 0, 3], [2, 0, 3], [3, 0, 3], [4, 0, 3]]
+    p = np.array([1.5, 1.0, 1.0])
+    d = np.linalg.norm(np.array(collinear, float) - p, axis=1)
+    assert solve_distances(batch(collinear, d)).status[0] == "degenerate"
+
+
+def test_batched_equals_single():
+    rng = np.random.default_rng(0)
+    B, N = 200, 8
+    anchors = np.concatenate([rng.uniform(0, 6, (B, N, 2)), np.full((B, N, 1), 3.0)], axis=2)
+    truth = np.concatenate([rng.uniform(1, 5, (B, 2)), rng.uniform(0.5, 2, (B, 1))], axis=1)
+    d = np.linalg.norm(anchors - truth[:, None], axis=-1) + rng.normal(0, 0.003, (B, N))
+    mask = rng.random((B, N)) < 0.8
+    mask[:, :4] = True
+    bt = DistanceBatch(anchors, d, np.full((B, N), 0.003), mask, np.tile(DOWN, (B, N, 1)))
+    sol = solve_distances(bt)
+    for b in (0, 17, 199):
+        one = solve_distances(DistanceBatch(anchors[b][mask[b]][None], d[b][mask[b]][None],
+                                            np.full((1, mask[b].sum()), 0.003), np.ones((1, mask[b].sum()), bool),
+                                            np.tile(DOWN, (1, mask[b].sum(), 1))))
+        np.testing.assert_allclose(sol.x[b], one.x[0], atol=1e-9)
+        np.testing.assert_allclose(sol.cov[b], one.cov[0], rtol=1e-9)
+
+
+def test_B4_tip():
+    A = np.array([1000.0, 2000.0, 1500.0]) / 1000
+    B = A + 0.450 * np.array([0.6, 0.0, -0.8])
+    V, _ = probe_tip(A, B, np.eye(6) * 1e-6, 0.540, 0.450, 1e-5, 1e-5)
+    np.testing.assert_allclose(V, [1.324, 2.000, 1.068], atol=1e-9)
+    assert np.linalg.norm(V - B) == pytest.approx(0.090)
+
+
+def test_T_TIP_1_book_example():
+    """book §8.7.3 eqs. 8.91–8.97, J at the measured ‖B − A‖ (E22), ∂/∂d(A−B) negative (E20)."""
+    A = np.array([1.500, 1.300, 2.000])
+    B = np.array([1.700, 0.896, 2.000])
+    SA = 1e-6 * np.array([[15, -1, -12], [-1, 35, -30], [-12, -30, 35]])
+    SB = 1e-6 * np.array([[20, -5, -20], [-5, 20, -15], [-20, -15, 25]])
+    d_AB = float(np.linalg.norm(B - A))
+    assert d_AB == pytest.approx(0.450795, abs=1e-6)
+    J = tip_jacobian(A, B, 0.540, d_AB)
+    assert J[0, 0] == pytest.approx(-0.1979, abs=1e-4) and J[0, 3] == pytest.approx(1.1979, abs=1e-4)
+    assert J[0, 6] == pytest.approx(0.4437, abs=1e-4) and J[1, 6] == pytest.approx(-0.8962, abs=1e-4)
+    assert J[0, 7] == pytest.approx(-0.5315, abs=1e-4) and J[1, 7] == pytest.approx(1.0735, abs=1e-4)
+    cov_AB = np.zeros((6, 6))
+    cov_AB[:3, :3], cov_AB[3:, 3:] = SA, SB
+    _, SV = probe_tip(A, B, cov_AB, 0.540, d_AB, 1e-5, 1e-5)
+    book = [[0.0000292859, -0.0000072138, -0.0000291684], [-0.0000072138, 0.0000300693, -0.0000226986],
+            [-0.0000291684, -0.0000226986, 0.0000372437]]
+    np.testing.assert_allclose(SV, book, atol=2e-10)
+    U = 2 * np.sqrt(np.diag(SV))
+    np.testing.assert_allclose(U, [0.011, 0.011, 0.012], atol=5e-4)
+    assert 2 * np.sqrt(np.trace(SV)) == pytest.approx(0.019657, abs=5e-6)
+    # E21: the book's Σ_A and Σ_B are not positive semi-definite; the wire validator refuses them.
+    from lvmd.errors import WireError
+    from lvmd.model import check_covariance
+    for bad in (SA, SB, SV):
+        with pytest.raises(WireError):
+            check_covariance(bad)
+
+
+def test_T_D4_1_probe_length_limits():
+    """book §6.4.2: σ̂_AB = 17.3 mm, α = 0.05 two-sided → ±33.9 mm (book rounds to 34.0)."""
+    A = np.zeros(3)
+    for eps, passed in ((0.038, False), (0.030, True), (-0.038, False)):
+        c = probe_length_check(A, np.array([0.450 + eps, 0, 0]), 0.450, 0.0173, 0.05)
+        assert c.threshold == pytest.approx(0.0339, abs=1.5e-4)
+        assert c.passed is passed
+        assert c.statistic == pytest.approx(eps)
+
+
+def test_T_D3_1_energy_threshold_book_dof():
+    """book §6.5.2 eq. 6.23: σ̂² = 100 mm², N = 5, α = 0.05, ν = N − 1 → χ² limit 9.4877."""
+    c = energy_check(5.0, 5, 0.05, dof_mode="book")
+    assert c.dof == 4 and c.threshold == pytest.approx(9.4877, abs=1e-4)
+    ef_limit = c.threshold * 100.0 / 5
+    assert ef_limit == pytest.approx(189.75, abs=0.01)
+    assert energy_check(5.0, 5, 0.05).dof == 2  # redundancy mode (E2)
+
+
+def test_T_EST_1_zero_mean_rms():
+    assert sigma_hat_zero_mean([3.0, -4.0]) == pytest.approx(np.sqrt(12.5))
+    assert sigma_hat_zero_mean([1.0, 1.0, 1.0, 1.0]) == pytest.approx(1.0)  # mean is not removed
