@@ -63,7 +63,13 @@ def session(tmp_path_factory):
             bus.subscribe(bus.keys.diag("**"), keep("diag")), bus.subscribe(bus.keys.status("*"), keep("status")),
             bus.subscribe(bus.keys.obs("*"), keep("obs"))]
     subs.append(bus.watch_liveliness(lambda dev, up: rec["alive"].append((time.time_ns(), dev, up))))
-    time.sleep(6.0)
+    watch = _start(["watch", "--connect", endpoint, "--site", "mscms1", "--duration", "6"])
+    time.sleep(3.0)
+    # bad samples on the bus: not JSON, and a well-formed observation from an undeclared sensor
+    bus.put(bus.keys.obs("us-01"), b"{not json")
+    good = next(o for _, _, o in rec["obs"])
+    bus.put_json(bus.keys.obs("ghost"), {**good, "sensor": "ghost"})
+    time.sleep(3.0)
     live_midway = bus.live_devices()
     config = bus.get_json(bus.keys.config)
     devices = subprocess.run([sys.executable, "-m", "lvmd.cli", "devices", "--connect", endpoint, "--site", "mscms1"],
@@ -72,10 +78,11 @@ def session(tmp_path_factory):
     for s in subs:
         s.undeclare()
     bus.close()
+    watch_out = _stop(watch)
     run_out = _stop(run)
     sim_out = _stop(sim)
     yield {"rec": rec, "live": live_midway, "config": config, "devices": devices, "run_out": run_out,
-           "sim_out": sim_out, "run_rc": run.returncode}
+           "sim_out": sim_out, "run_rc": run.returncode, "watch_out": watch_out}
 
 
 def test_tip_points_agree_with_truth_within_uncertainty(session):
@@ -135,3 +142,15 @@ def test_unplug_replug_within_two_seconds(session):
     assert session["run_rc"] in (0, -15)
     b_during = [t for t, _, o in rec["obs"] if o["raw"]["listener"] == "cricket-B" and unplug < t < replug]
     assert len(b_during) > 5
+
+
+def test_watch_prints_points(session):
+    lines = [l for l in session["watch_out"].splitlines() if "  V " in l and " mm " in l]
+    assert lines, session["watch_out"]
+
+
+def test_bad_bus_samples_are_reported(session):
+    diag = [p for _, _, p in session["rec"]["diag"] if p.get("event") in ("rejected_input", "unknown_sensor")]
+    assert any("not valid JSON" in p["error"] and p["key"].endswith("/obs/us-01") for p in diag)
+    assert any(p.get("sensor") == "ghost" for p in diag)
+    assert session["run_rc"] in (0, -15)  # the daemon is still alive and stopped cleanly
