@@ -51,6 +51,10 @@ class EpochBuilder:
         ep.observations.append(obs)
         return closed
 
+    def oldest_open_seq(self) -> int | None:
+        """Creation order of the oldest epoch still open (None when none is)."""
+        return min((e.seq for e in self._open.values()), default=None)
+
     def flush(self, now_ns: int | None = None) -> list[Epoch]:
         """Close epochs whose window ended before `now_ns` (all of them when None), oldest first."""
         out = [e for e in self._open.values() if now_ns is None or now_ns - e.t_first_ns > self.window_ns]

@@ -38,7 +38,6 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
             for p in rep.points:
                 dst.write(p.to_json() + "\n")
 
-    pending_open: list = []
     for lineno, line in enumerate(src, start=1):
         if not line.strip():
             continue
@@ -56,10 +55,9 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
         closed += builder.add(obs)
         if len(closed) >= BATCH:
             # Keep input order: only epochs older than every still-open epoch may go out now.
-            oldest_open = min((e.seq for e in builder._open.values()), default=None)
+            oldest_open = builder.oldest_open_seq()
             ready = [e for e in closed if oldest_open is None or e.seq < oldest_open]
-            pending_open = [e for e in closed if e not in ready]
+            closed = [e for e in closed if not (oldest_open is None or e.seq < oldest_open)]
             emit(ready)
-            closed = pending_open
     emit(closed + builder.flush())
     return bad
