@@ -137,7 +137,10 @@ def test_unplug_replug_within_two_seconds(session):
     assert any(dev == "cricket-A" and up and t >= replug for t, dev, up in rec["alive"])
     # measuring again within 2 s of the device's return
     first = min(t for t, _, o in rec["obs"] if o["raw"]["listener"] == "cricket-A" and t > replug)
-    print(f"cricket-A measuring again {(first - replug) / 1e9:.2f} s after replug")
+    a_times = sorted(t for t, _, o in rec["obs"] if o["raw"]["listener"] == "cricket-A")
+    gap = max(b - a for a, b in zip(a_times, a_times[1:]))
+    print(f"cricket-A unplugged for {(replug - unplug) / 1e9:.2f} s; measuring again "
+          f"{(first - replug) / 1e9:.3f} s after replug; longest gap in its observations {gap / 1e9:.2f} s")
     assert (first - replug) / 1e9 < 2.0
     # the other device never stopped, the daemon never exited
     assert session["run_rc"] in (0, -15)
