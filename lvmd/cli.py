@@ -17,6 +17,7 @@ from pathlib import Path
 
 from lvmd import __version__
 from lvmd.errors import LvmdError, WireError
+from lvmd.procs import stop_group
 from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml, load_site
 
 log = logging.getLogger("lvmd")
@@ -147,12 +148,7 @@ def cmd_demo(args) -> int:
     finally:
         if daemon is not None:
             daemon.stop()
-        if sim.poll() is None:
-            os.killpg(sim.pid, signal.SIGTERM)
-            try:
-                sim.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(sim.pid, signal.SIGKILL)
+        stop_group(sim)
         print("lvmd demo: stopped", flush=True)
     return 0
 

@@ -123,12 +123,10 @@ class DeviceSupervisor:
 class FusionLoop:
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
-    def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None,
-                 targets: set[str] | None = None) -> None:
+    def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None) -> None:
         self.site = site
         self.bus = bus
         self.on_point = on_point
-        self.targets = targets
         self.builder = EpochBuilder(site)
         self.counters: Counter[str] = Counter()
         self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
@@ -167,9 +165,6 @@ class FusionLoop:
         if obs.target is None:
             self.counters["no_target"] += 1
             self.bus.diag("fusion", "rejected_input", key=key, error="observation has no target")
-            return []
-        if self.targets is not None and self.builder.group_of(obs.target)[0] not in self.targets \
-                and obs.target not in self.targets:
             return []
         self.counters["observations"] += 1
         return self.builder.add(obs)

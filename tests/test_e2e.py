@@ -4,8 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import threading
@@ -17,6 +15,7 @@ from scipy import stats
 
 from lvmd.bus import Bus, client_settings
 from lvmd.model import FusedPoint
+from lvmd.procs import stop_group
 
 pytestmark = pytest.mark.e2e
 
@@ -27,13 +26,7 @@ def _start(args, **kw):
 
 
 def _stop(p):
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
+    stop_group(p, 10.0)
     return p.stdout.read()
 
 

@@ -110,11 +110,13 @@ def _network_frame(batch: DistanceBatch) -> tuple[np.ndarray, np.ndarray, np.nda
     return centroid, normal, ratio
 
 
-def initial_guess(batch: DistanceBatch) -> np.ndarray:
-    """Starting points from the linearised difference system, the front side for planar networks."""
+def initial_guess(batch: DistanceBatch, frame: tuple | None = None) -> np.ndarray:
+    """Starting points from the linearised difference system, the front side for planar networks.
+
+    `frame` is `_network_frame(batch)` when the caller already has it."""
     w = batch.weights
     wsum = np.maximum(w.sum(axis=1), 1e-300)
-    centroid, normal, ratio = _network_frame(batch)
+    centroid, normal, ratio = frame if frame is not None else _network_frame(batch)
     a = batch.anchors - centroid[:, None, :]
     a2 = np.sum(a * a, axis=-1)
     d2 = batch.d**2
@@ -158,11 +160,12 @@ def solve_distances(batch: DistanceBatch, x0: np.ndarray | None = None, max_iter
     n_obs = batch.mask.sum(axis=1)
     status = np.full(B, STATUS_OK, dtype=object)
     status[n_obs < min_obs] = STATUS_UNOBSERVABLE
-    x = initial_guess(batch) if x0 is None else np.array(x0, dtype=float)
+    frame = _network_frame(batch)
+    x = initial_guess(batch, frame) if x0 is None else np.array(x0, dtype=float)
     x, iters, converged = _levenberg_marquardt(batch, x, w, max_iter, tol_m)
 
     # Mirror rejection: a point behind a (near-)planar network is reflected and re-solved.
-    centroid, normal, ratio = _network_frame(batch)
+    centroid, normal, ratio = frame
     behind = (np.sum((x - centroid) * normal, axis=1) < 0) & (ratio < 0.2)
     if behind.any():
         h = np.sum((x[behind] - centroid[behind]) * normal[behind], axis=1)
