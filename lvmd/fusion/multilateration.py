@@ -1,10 +1,10 @@
 """Batched multilateration: target positions from distances to known sensor positions.
 
 Model (book eq. 3.9 / 8.46, seed 000 eq. 14): d_i = ‖x − a_i‖ + ε_i, ε_i ~ N(0, σ_i²).
-Solver: weighted Gauss–Newton with Levenberg–Marquardt damping (book eqs. 8.37–8.45 with
-P = diag(σ_i⁻²)), vectorised over epochs with a row mask, so one call fuses thousands of epochs.
-Stopping rule: an epoch has converged when its accepted step is below `tol_m` (default 1 nm), or
-after `max_iter` iterations (then `converged` is False).
+Solver: the cooperative GLS engine (`lvmd.fusion.gls`) with distance rows only: weighted
+Gauss–Newton with Levenberg–Marquardt damping (book eqs. 8.37–8.45 with P = diag(σ_i⁻²)),
+vectorised over epochs. This module keeps the book's single step (`gauss_newton_step`), the
+linearised starting point and the network frame used for the mirror choice.
 
 Starting point: the linearised difference system (each sphere equation minus their weighted mean).
 When the sensors are (nearly) coplanar, as on a ceiling, that system has rank 2 and the point and
@@ -21,13 +21,9 @@ import numpy as np
 
 #: Relative out-of-plane spread below which a network counts as coplanar.
 COPLANAR_RATIO = 1e-2
-#: Normal matrices with a larger condition number are reported as degenerate geometry.
-MAX_CONDITION = 1e10
 
 STATUS_OK = "ok"
 STATUS_UNOBSERVABLE = "unobservable"  # too few distances
-STATUS_DEGENERATE = "degenerate"      # geometry does not determine the point
-STATUS_NOT_CONVERGED = "not_converged"
 
 
 @dataclass
@@ -154,78 +150,18 @@ def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def solve_distances(batch: DistanceBatch, x0: np.ndarray | None = None, max_iter: int = 50,
                     tol_m: float = 1e-9, min_obs: int = 4) -> BatchSolution:
-    """Fuse every epoch of `batch` (book eqs. 3.9–3.10 by weighted LM/GN; covariance eq. 8.42)."""
+    """Fuse every epoch of `batch` (book eqs. 3.9–3.10; covariance eq. 8.42) with the cooperative
+    GLS engine (`lvmd.fusion.gls`, distance rows only), and require `min_obs` distances."""
+    from lvmd.fusion import gls
     B, N = batch.d.shape
-    w = batch.weights
+    ob = gls.ObsBatch.allocate(B, N, 0, 0)
+    ob.d_pos[:], ob.d_val[:], ob.d_var[:], ob.d_mask[:] = batch.anchors, batch.d, batch.sigma**2, batch.mask
+    ob.d_front[:] = batch.front if batch.front is not None else np.array([0.0, 0.0, -1.0])
+    sol = gls.solve(ob, x0=x0, max_iter=max_iter, tol_m=tol_m)
     n_obs = batch.mask.sum(axis=1)
-    status = np.full(B, STATUS_OK, dtype=object)
+    status = sol.status.copy()
     status[n_obs < min_obs] = STATUS_UNOBSERVABLE
-    frame = _network_frame(batch)
-    x = initial_guess(batch, frame) if x0 is None else np.array(x0, dtype=float)
-    x, iters, converged = _levenberg_marquardt(batch, x, w, max_iter, tol_m)
-
-    # Mirror rejection: a point behind a (near-)planar network is reflected and re-solved.
-    centroid, normal, ratio = frame
-    behind = (np.sum((x - centroid) * normal, axis=1) < 0) & (ratio < 0.2)
-    if behind.any():
-        h = np.sum((x[behind] - centroid[behind]) * normal[behind], axis=1)
-        xr = x[behind] - 2.0 * h[:, None] * normal[behind]
-        sub = DistanceBatch(batch.anchors[behind], batch.d[behind], batch.sigma[behind], batch.mask[behind])
-        xr, it2, conv2 = _levenberg_marquardt(sub, xr, w[behind], max_iter, tol_m)
-        x[behind], iters[behind], converged[behind] = xr, iters[behind] + it2, conv2
-
-    g, u = _predicted(x, batch.anchors)
-    r = np.where(batch.mask, batch.d - g, 0.0)
-    H = np.einsum("bni,bn,bnj->bij", u, w, u)
-    cond = np.linalg.cond(H)
-    bad_geom = ~np.isfinite(cond) | (cond > MAX_CONDITION)
-    status[(status == STATUS_OK) & bad_geom] = STATUS_DEGENERATE
-    status[(status == STATUS_OK) & ~converged] = STATUS_NOT_CONVERGED
-    cov = np.full((B, 3, 3), np.nan)
-    good = ~bad_geom
-    cov[good] = np.linalg.inv(H[good])
-    return BatchSolution(x=x, cov=cov, chi2=np.sum(w * r * r, axis=1), dof=n_obs - 3, n_obs=n_obs,
-                         iterations=iters, residuals=r, status=status)
-
-
-def _levenberg_marquardt(batch: DistanceBatch, x: np.ndarray, w: np.ndarray, max_iter: int,
-                         tol_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vectorised LM: per-epoch damping λ, a step is kept only if it lowers Σ w r²."""
-    B = x.shape[0]
-    lam = np.full(B, 1e-6)
-    active = np.ones(B, dtype=bool)
-    iters = np.zeros(B, dtype=int)
-    converged = np.zeros(B, dtype=bool)
-    g, u = _predicted(x, batch.anchors)
-    r = np.where(batch.mask, batch.d - g, 0.0)
-    cost = np.sum(w * r * r, axis=1)
-    eye = np.eye(3)
-    for _ in range(max_iter):
-        if not active.any():
-            break
-        idx = np.nonzero(active)[0]
-        ua, wa, ra = u[idx], w[idx], r[idx]
-        H = np.einsum("bni,bn,bnj->bij", ua, wa, ua)
-        gvec = np.einsum("bni,bn,bn->bi", ua, wa, ra)
-        diagH = np.einsum("bii->bi", H)
-        Hd = H + (lam[idx, None] * np.maximum(diagH, 1e-30))[:, :, None] * eye
-        try:
-            step = np.linalg.solve(Hd, gvec[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            step = np.einsum("bij,bj->bi", np.linalg.pinv(Hd), gvec)
-        x_new = x[idx] + step
-        g_new, u_new = _predicted(x_new, batch.anchors[idx])
-        r_new = np.where(batch.mask[idx], batch.d[idx] - g_new, 0.0)
-        cost_new = np.sum(wa * r_new * r_new, axis=1)
-        better = cost_new <= cost[idx] * (1 + 1e-12) + 1e-300
-        acc = idx[better]
-        x[acc], u[acc], r[acc], cost[acc] = x_new[better], u_new[better], r_new[better], cost_new[better]
-        lam[acc] = np.maximum(lam[acc] / 10.0, 1e-12)
-        lam[idx[~better]] *= 10.0
-        iters[idx] += 1
-        small = np.linalg.norm(step, axis=1) < tol_m
-        done = (better & small) | (lam[idx] > 1e8)
-        converged[idx[better & small]] = True
-        converged[idx[~better & (lam[idx] > 1e8)]] = True  # no further decrease is possible
-        active[idx[done]] = False
-    return x, iters, converged
+    g = np.linalg.norm(sol.x[:, None, :] - batch.anchors, axis=-1)
+    return BatchSolution(x=sol.x, cov=sol.cov, chi2=sol.chi2, dof=n_obs - 3, n_obs=n_obs,
+                         iterations=sol.iterations, residuals=np.where(batch.mask, batch.d - g, 0.0),
+                         status=status)

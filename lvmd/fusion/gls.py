@@ -1,0 +1,348 @@
+"""Cooperative fusion of distance, angular and hybrid sensors by GLS (seed 000 §4.2), batched.
+
+One epoch: unknown X (3); each observation is one block of equations in X:
+- distance (seed 000 eqs. 14–18): r = d̂ − ‖X − X0‖, Ω = 1/σ_d². (Eq. 15 squared, with its weight
+  (2d σ_d)⁻² of eq. 33, has the same solution and covariance to first order; the unsquared form is
+  better conditioned and is the one the book's §8.5 adjustment uses.)
+- angular (seed 000 eqs. 19–24): with x = Rᵀ(X − X0) the local coordinates, the two rows
+      n1·x = 0,  n1 = [sin θ̂, −cos θ̂, 0]
+      n2·x = 0,  n2 = [cos θ̂ sin φ̂, sin θ̂ sin φ̂, −cos φ̂]
+  n1 is seed 000 eq. 20's first row; n2 replaces its second row, which loses the elevation where
+  cos θ = 0 (seed003_global_calibration.md §3.4: row 2 = cos θ (n2·x) + sin θ sin φ (n1·x), so the
+  two forms agree wherever the paper's is defined). Ω = (J Σ_θφ Jᵀ)⁻¹ by the MLPU of seed 000 eqs.
+  30–32, J = ∂(n1·x, n2·x)/∂(θ̂, φ̂) at the current X (≈ diag(ρ cos φ, ρ)).
+- hybrid (seed 000 eqs. 25–27): Rᵀ X − Rᵀ X0 − t(d̂, θ̂, φ̂) = 0, Ω = (J35 Σ J35ᵀ)⁻¹ with J35 of eq. 35.
+GLS (eq. 36) is iterated as Gauss–Newton with Levenberg–Marquardt damping, Ω re-evaluated at each
+iterate, until the step is below `tol_m` (1 nm) or `max_iter`; the covariance is (Cᵀ Ω C)⁻¹ at the
+solution, χ² = Σ rᵀ Ω r, dof = (number of scalar equations) − 3.
+
+Batches hold B epochs with up to Nd distance, Na angular and Nh hybrid rows each (masked padding),
+so the live loop, `lvmd fuse` and Monte Carlo tools share this one vectorised implementation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lvmd.fusion import multilateration as ml
+
+STATUS_OK = "ok"
+STATUS_UNOBSERVABLE = "unobservable"
+STATUS_DEGENERATE = "degenerate"
+STATUS_NOT_CONVERGED = "not_converged"
+STATUS_BEHIND = "behind_sensor"      # the only solution is behind an angular sensor
+MAX_CONDITION = 1e12
+
+
+def _empty(B: int, n: int, *tail: int) -> np.ndarray:
+    return np.zeros((B, n, *tail))
+
+
+@dataclass
+class ObsBatch:
+    """B epochs of observations in the global frame's sensor geometry (all SI)."""
+
+    # distance rows
+    d_pos: np.ndarray     # (B, Nd, 3)
+    d_val: np.ndarray     # (B, Nd)
+    d_var: np.ndarray     # (B, Nd)
+    d_mask: np.ndarray    # (B, Nd) bool
+    d_front: np.ndarray   # (B, Nd, 3) boresights, for the mirror choice of planar networks
+    # angular rows
+    a_pos: np.ndarray     # (B, Na, 3)
+    a_R: np.ndarray       # (B, Na, 3, 3)
+    a_val: np.ndarray     # (B, Na, 2) θ, φ
+    a_cov: np.ndarray     # (B, Na, 2, 2)
+    a_mask: np.ndarray
+    # hybrid rows
+    h_pos: np.ndarray     # (B, Nh, 3)
+    h_R: np.ndarray       # (B, Nh, 3, 3)
+    h_val: np.ndarray     # (B, Nh, 3) d, θ, φ
+    h_cov: np.ndarray     # (B, Nh, 3, 3)
+    h_mask: np.ndarray
+
+    @property
+    def B(self) -> int:
+        return self.d_val.shape[0]
+
+    @classmethod
+    def allocate(cls, B: int, Nd: int, Na: int, Nh: int) -> "ObsBatch":
+        eye = np.broadcast_to(np.eye(3), (B, max(Na, 0), 3, 3)).copy()
+        eyeh = np.broadcast_to(np.eye(3), (B, max(Nh, 0), 3, 3)).copy()
+        return cls(
+            d_pos=_empty(B, Nd, 3), d_val=np.ones((B, Nd)), d_var=np.ones((B, Nd)),
+            d_mask=np.zeros((B, Nd), bool), d_front=_empty(B, Nd, 3),
+            a_pos=_empty(B, Na, 3), a_R=eye, a_val=_empty(B, Na, 2),
+            a_cov=np.broadcast_to(np.eye(2), (B, Na, 2, 2)).copy(), a_mask=np.zeros((B, Na), bool),
+            h_pos=_empty(B, Nh, 3), h_R=eyeh, h_val=np.concatenate([np.ones((B, Nh, 1)), _empty(B, Nh, 2)], axis=2),
+            h_cov=np.broadcast_to(np.eye(3), (B, Nh, 3, 3)).copy(), h_mask=np.zeros((B, Nh), bool))
+
+    def n_equations(self) -> np.ndarray:
+        return self.d_mask.sum(1) + 2 * self.a_mask.sum(1) + 3 * self.h_mask.sum(1)
+
+    def take(self, idx: np.ndarray) -> "ObsBatch":
+        return ObsBatch(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
+
+
+@dataclass
+class Solution:
+    x: np.ndarray          # (B, 3)
+    cov: np.ndarray        # (B, 3, 3)
+    chi2: np.ndarray       # (B,)
+    dof: np.ndarray        # (B,)
+    iterations: np.ndarray
+    status: np.ndarray     # (B,) object
+    d_res: np.ndarray      # (B, Nd) normalised residuals r/σ
+    a_res: np.ndarray      # (B, Na) per-row √(rᵀΩr)
+    h_res: np.ndarray      # (B, Nh)
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.status == STATUS_OK
+
+
+def angle_normals(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """(…, 2, 3): n1, n2, the unit normals of the line of sight (see module docstring)."""
+    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+    n1 = np.stack([st, -ct, np.zeros_like(st)], axis=-1)
+    n2 = np.stack([ct * sp, st * sp, -cp], axis=-1)
+    return np.stack([n1, n2], axis=-2)
+
+
+def line_of_sight(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit local direction of (θ, φ) (DESIGN.md §4)."""
+    cp = np.cos(phi)
+    return np.stack([cp * np.cos(theta), cp * np.sin(theta), np.sin(phi)], axis=-1)
+
+
+def hybrid_jacobian(val: np.ndarray) -> np.ndarray:
+    """∂t/∂(d, θ, φ) of seed 000 eq. 35 (…, 3, 3)."""
+    d, th, ph = val[..., 0], val[..., 1], val[..., 2]
+    ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
+    J = np.zeros(val.shape[:-1] + (3, 3))
+    J[..., 0, 0], J[..., 0, 1], J[..., 0, 2] = cp * ct, -d * cp * st, -d * sp * ct
+    J[..., 1, 0], J[..., 1, 1], J[..., 1, 2] = cp * st, d * cp * ct, -d * sp * st
+    J[..., 2, 0], J[..., 2, 1], J[..., 2, 2] = sp, 0.0, d * cp
+    return J
+
+
+def _inv_sym(M: np.ndarray) -> np.ndarray:
+    """Inverse of a batch of small SPD matrices; masked (identity) padding stays harmless."""
+    return np.linalg.inv(M)
+
+
+class _System:
+    """Residuals, Jacobians and weights of a batch at a given X (the constant parts precomputed)."""
+
+    def __init__(self, b: ObsBatch) -> None:
+        self.b = b
+        self.dw = np.where(b.d_mask, 1.0 / np.where(b.d_mask, b.d_var, 1.0), 0.0)
+        self.an = angle_normals(b.a_val[..., 0], b.a_val[..., 1])                # (B,Na,2,3) local
+        self.aC = np.einsum("bnij,bnkj->bnik", self.an, b.a_R)                     # rows (R n)ᵀ: (B,Na,2,3)
+        self.aq = np.einsum("bnij,bnj->bni", self.aC, b.a_pos)                     # C·X0
+        Jh = hybrid_jacobian(b.h_val)
+        Sh = Jh @ b.h_cov @ np.swapaxes(Jh, -1, -2)
+        Sh[~b.h_mask] = np.eye(3)
+        self.hW = _inv_sym(Sh) * b.h_mask[..., None, None]
+        self.hC = np.swapaxes(b.h_R, -1, -2)                                       # Rᵀ
+        t = line_of_sight(b.h_val[..., 1], b.h_val[..., 2]) * b.h_val[..., :1]
+        self.hq = np.einsum("bnij,bnj->bni", self.hC, b.h_pos) + t
+
+    def angle_weights(self, x: np.ndarray) -> np.ndarray:
+        """Ω of the angular rows by the MLPU at X (seed 000 eqs. 30–32 for the n1/n2 form)."""
+        b = self.b
+        loc = np.einsum("bnji,bnj->bni", b.a_R, x[:, None, :] - b.a_pos)          # Rᵀ(X − X0)
+        th, ph = b.a_val[..., 0], b.a_val[..., 1]
+        st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
+        lx, ly, lz = loc[..., 0], loc[..., 1], loc[..., 2]
+        J = np.zeros(th.shape + (2, 2))
+        J[..., 0, 0] = ct * lx + st * ly
+        J[..., 1, 0] = -st * sp * lx + ct * sp * ly
+        J[..., 1, 1] = ct * cp * lx + st * cp * ly + sp * lz
+        S = J @ b.a_cov @ np.swapaxes(J, -1, -2)
+        S[~b.a_mask] = np.eye(2)
+        return _inv_sym(S) * b.a_mask[..., None, None]
+
+    def normal(self, x: np.ndarray, aW: np.ndarray | None = None):
+        """H = Σ JᵀΩJ, g = Σ JᵀΩr, cost = Σ rᵀΩr and the per-row costs; the angular Ω is taken
+        at `x` unless given (so a trial step is judged with the weights of the current iterate)."""
+        b = self.b
+        B = x.shape[0]
+        diff = x[:, None, :] - b.d_pos
+        g = np.linalg.norm(diff, axis=-1)
+        u = diff / np.where(g > 0, g, 1.0)[..., None]
+        rd = np.where(b.d_mask, b.d_val - g, 0.0)
+        uw = u * self.dw[..., None]
+        H = np.swapaxes(uw, 1, 2) @ u
+        gv = np.einsum("bni,bn->bi", uw, rd)
+        cost_d = self.dw * rd * rd
+
+        if aW is None:
+            aW = self.angle_weights(x)
+        ra = self.aq - (self.aC @ x[:, None, :, None])[..., 0]                   # q − C X
+        WC = aW @ self.aC                                                          # (B,Na,2,3)
+        C2 = self.aC.reshape(B, -1, 3)
+        H += np.swapaxes(C2, 1, 2) @ WC.reshape(B, -1, 3)
+        Wr = (aW @ ra[..., None])[..., 0]
+        gv += (np.swapaxes(C2, 1, 2) @ Wr.reshape(B, -1, 1))[..., 0]
+        cost_a = np.sum(ra * Wr, axis=-1)
+
+        rh = (self.hq - (self.hC @ x[:, None, :, None])[..., 0]) * b.h_mask[..., None]
+        WCh = self.hW @ self.hC
+        C3 = self.hC.reshape(B, -1, 3)
+        H += np.swapaxes(C3, 1, 2) @ WCh.reshape(B, -1, 3)
+        Wrh = (self.hW @ rh[..., None])[..., 0]
+        gv += (np.swapaxes(C3, 1, 2) @ Wrh.reshape(B, -1, 1))[..., 0]
+        cost_h = np.sum(rh * Wrh, axis=-1)
+        cost = cost_d.sum(1) + cost_a.sum(1) + cost_h.sum(1)
+        return H, gv, cost, (cost_d, cost_a, cost_h)
+
+
+def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray]:
+    """Starting points without user input, and a flag for epochs that have none.
+
+    Priority per epoch: (1) hybrid rows → the weighted mean of their points (eq. 26 solved alone);
+    (2) ≥ 2 angular rows → ordinary LS of the line constraints (linear triangulation, seed 001 §2);
+    (3) distances only → linearised multilateration (`multilateration.initial_guess`);
+    (4) one angular sensor and a distance → the camera ray cut by the distance sphere (the root in
+    front of the sensor, nearest the sphere centre's projection).
+    """
+    B = b.B
+    x = np.zeros((B, 3))
+    have = np.zeros(B, bool)
+    nh, na, nd = b.h_mask.sum(1), b.a_mask.sum(1), b.d_mask.sum(1)
+    # (1) hybrid
+    sel = nh > 0
+    if sel.any():
+        pts = b.h_pos[sel] + np.einsum("bnij,bnj->bni", b.h_R[sel],
+                                       line_of_sight(b.h_val[sel, :, 1], b.h_val[sel, :, 2]) * b.h_val[sel, :, :1])
+        w = b.h_mask[sel].astype(float)
+        x[sel] = (pts * w[..., None]).sum(1) / w.sum(1)[:, None]
+        have[sel] = True
+    # (2) angular OLS
+    sel = ~have & (na >= 2)
+    if sel.any():
+        an = angle_normals(b.a_val[sel, :, 0], b.a_val[sel, :, 1])
+        C = np.einsum("bnij,bnkj->bnik", an, b.a_R[sel]) * b.a_mask[sel][..., None, None]
+        q = np.einsum("bnij,bnj->bni", C, b.a_pos[sel])
+        H = np.einsum("bnki,bnkj->bij", C, C)
+        g = np.einsum("bnki,bnk->bi", C, q)
+        ok = np.linalg.cond(H) < 1e12
+        idx = np.nonzero(sel)[0]
+        x[idx[ok]] = np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
+        have[idx[ok]] = True
+    # (3) distances only
+    sel = ~have & (na == 0) & (nd >= 4)
+    if sel.any():
+        db = ml.DistanceBatch(b.d_pos[sel], b.d_val[sel], np.sqrt(b.d_var[sel]), b.d_mask[sel], b.d_front[sel])
+        x[sel] = ml.initial_guess(db)
+        have[sel] = True
+    # (4) one ray and a sphere
+    sel = ~have & (na >= 1) & (nd >= 1)
+    for i in np.nonzero(sel)[0]:  # rare configurations; a short loop over those epochs only
+        k = int(np.argmax(b.a_mask[i]))
+        j = int(np.argmax(b.d_mask[i]))
+        u = b.a_R[i, k] @ line_of_sight(b.a_val[i, k, 0], b.a_val[i, k, 1])
+        o = b.a_pos[i, k] - b.d_pos[i, j]
+        # |o + s u|² = d²  →  s² + 2 (o·u) s + |o|² − d² = 0
+        ou, disc = o @ u, (o @ u) ** 2 - (o @ o - b.d_val[i, j] ** 2)
+        if disc < 0:
+            continue
+        roots = [s for s in (-ou + np.sqrt(disc), -ou - np.sqrt(disc)) if s > 0]
+        if roots:
+            x[i] = b.a_pos[i, k] + min(roots) * u if len(roots) == 1 else b.a_pos[i, k] + roots[0] * u
+            have[i] = True
+    return x, have
+
+
+def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9) -> Solution:
+    """Cooperative GLS of every epoch in `b` (seed 000 eq. 36, iterated); see the module docstring."""
+    B = b.B
+    sysm = _System(b)
+    n_eq = b.n_equations()
+    status = np.full(B, STATUS_OK, dtype=object)
+    if x0 is None:
+        x, have = initial_guess(b)
+    else:
+        x, have = np.array(x0, float), np.ones(B, bool)
+    status[~have] = STATUS_UNOBSERVABLE
+    status[n_eq < 3] = STATUS_UNOBSERVABLE
+    x, iters, conv = _lm(sysm, x, have & (n_eq >= 3), max_iter, tol_m)
+
+    # Mirror rejection for distance-only epochs on (near-)planar networks (book_ch1-3 §4.2.3).
+    donly = (b.a_mask.sum(1) == 0) & (b.h_mask.sum(1) == 0) & (b.d_mask.sum(1) >= 3) & have
+    if donly.any():
+        idx = np.nonzero(donly)[0]
+        db = ml.DistanceBatch(b.d_pos[idx], b.d_val[idx], np.sqrt(b.d_var[idx]), b.d_mask[idx], b.d_front[idx])
+        centroid, normal, ratio = ml._network_frame(db)
+        h = np.sum((x[idx] - centroid) * normal, axis=1)
+        behind = (h < 0) & (ratio < 0.2)
+        if behind.any():
+            j = idx[behind]
+            xr = x[j] - 2.0 * h[behind][:, None] * normal[behind]
+            sub = _System(b.take(j))
+            xr, it2, c2 = _lm(sub, xr, np.ones(len(j), bool), max_iter, tol_m)
+            x[j], iters[j], conv[j] = xr, iters[j] + it2, c2
+
+    H, _, cost, (cd, ca, ch) = sysm.normal(x)
+    ev = np.linalg.eigvalsh(H)
+    bad = ~np.all(np.isfinite(ev), axis=1) | (ev[:, 0] <= ev[:, 2] / MAX_CONDITION)
+    status[(status == STATUS_OK) & bad] = STATUS_DEGENERATE
+    status[(status == STATUS_OK) & ~conv] = STATUS_NOT_CONVERGED
+    # a triangulated point must lie in front of the angular sensors (the line constraint is two-sided)
+    if b.a_mask.any():
+        loc = np.einsum("bnji,bnj->bni", b.a_R, x[:, None, :] - b.a_pos)
+        dirs = line_of_sight(b.a_val[..., 0], b.a_val[..., 1])
+        behind = ((np.sum(loc * dirs, -1) < 0) & b.a_mask).any(1)
+        status[(status == STATUS_OK) & behind] = STATUS_BEHIND
+    cov = np.full((B, 3, 3), np.nan)
+    good = ~bad
+    cov[good] = np.linalg.inv(H[good])
+    return Solution(x=x, cov=cov, chi2=cost, dof=n_eq - 3, iterations=iters, status=status,
+                    d_res=np.sqrt(cd) * np.sign(np.where(b.d_mask, b.d_val - np.linalg.norm(x[:, None] - b.d_pos, axis=-1), 0)),
+                    a_res=np.sqrt(np.maximum(ca, 0)), h_res=np.sqrt(np.maximum(ch, 0)))
+
+
+def _lm(sysm: _System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: float):
+    """Vectorised Levenberg–Marquardt over epochs; a step is kept only if it lowers rᵀΩr."""
+    B = x.shape[0]
+    x = x.copy()
+    lam = np.full(B, 1e-6)
+    active = active.copy()
+    iters = np.zeros(B, int)
+    conv = np.zeros(B, bool)
+    eye = np.eye(3)
+    aW = sysm.angle_weights(x)
+    H, g, cost, _ = sysm.normal(x, aW)
+    for it in range(max_iter):
+        if not active.any():
+            break
+        if B > 64 and active.sum() < B // 4:   # a few stragglers: finish them on a compact batch
+            idx = np.nonzero(active)[0]
+            xs, its, cs = _lm(_System(sysm.b.take(idx)), x[idx], np.ones(len(idx), bool), max_iter - it, tol_m)
+            x[idx], iters[idx], conv[idx] = xs, iters[idx] + its, cs
+            break
+        # whole-batch evaluations: cheaper than re-slicing the batch as epochs converge
+        diag = np.einsum("bii->bi", H)
+        Hd = H + (lam[:, None] * np.maximum(diag, 1e-30))[:, :, None] * eye
+        Hd[~active] = eye
+        step = np.linalg.solve(Hd, g[..., None])[..., 0]
+        step[~active] = 0.0
+        x_new = x + step
+        _, _, cost_new, _ = sysm.normal(x_new, aW)         # judged with the current weights
+        better = active & (cost_new <= cost * (1 + 1e-12) + 1e-300)
+        worse = active & ~better
+        x[better] = x_new[better]
+        lam[better] = np.maximum(lam[better] / 10, 1e-12)
+        lam[worse] *= 10
+        iters[active] += 1
+        small = np.linalg.norm(step, axis=1) < tol_m
+        stuck = worse & (lam > 1e8)
+        done = (better & small) | stuck
+        conv[done] = True
+        active &= ~done
+        aW = sysm.angle_weights(x)                          # Ω re-evaluated at the new iterate
+        H, g, cost, _ = sysm.normal(x, aW)
+    return x, iters, conv
