@@ -16,13 +16,6 @@ from scipy import stats
 from lvmd.model import Check
 
 
-def observability_check(n_obs: int, status: str, min_obs: int = 4) -> Check:
-    """D0: at least `min_obs` distances and a solver status of 'ok'."""
-    passed = n_obs >= min_obs and status == "ok"
-    detail = "" if passed else f"{n_obs} observations (need {min_obs}), solver: {status}"
-    return Check("observability", float(n_obs), float(min_obs), None, None, passed, [], detail)
-
-
 def energy_dof(n_obs: int, n_unknowns: int, dof_mode: str) -> int:
     """ν of the energy test: N − n_unknowns (redundancy) or N − 1 (book eq. 6.18)."""
     return n_obs - 1 if dof_mode == "book" else n_obs - n_unknowns

@@ -1,8 +1,10 @@
 """Fuse closed epochs into `lvm.point/1` points: the one code path of the live loop and `lvmd fuse`.
 
-Per epoch and target: every distance observation becomes a row (sensor position from the site,
-σ from the observation's own `cov`); all (epoch, target) pairs are solved in one batched call
-(`multilateration.solve_distances`); probes get their tip V (book eq. 3.6) with Σ_V (book §8.7.3)
+Per epoch and target: every distance, angular and hybrid observation becomes a block of rows
+(sensor pose from the site, covariance from the observation's own `cov`); all (epoch, target)
+pairs are solved in one batched call of the cooperative GLS (`gls.solve`). Competitive fusion
+(seed 000 eqs. 9–11) solves every (epoch, target, system) alone in one batched call, then
+combines the positions. Probes get their tip V (book eq. 3.6) with Σ_V (book §8.7.3)
 and the probe-length check (book §6.4). Rejected epochs are returned too, with the failing checks.
 """
 
@@ -12,15 +14,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvmd.diagnostics.checks import (energy_check, observability_check, probe_length_check,
-                                     propagated_sigma_AB, verdict)
+from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB, verdict
 from lvmd.fusion.epochs import Epoch
-from lvmd.fusion.multilateration import DistanceBatch, solve_distances
+from lvmd.fusion import gls
 from lvmd.fusion.probe import joint_cov, probe_tip
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
 
-SUPPORTED_KINDS = ("distance",)
+SUPPORTED_KINDS = ("distance", "angles", "hybrid")
+METHODS = ("cooperative", "competitive")
 
 
 @dataclass
@@ -32,73 +34,169 @@ class FuseReport:
     problems: list[str] = field(default_factory=list)
 
 
-def _rows(site: Site, obs_list: list[Observation], problems: list[str]) -> list[tuple]:
-    rows = []
+def _usable(site: Site, obs_list: list[Observation], problems: list[str]) -> list[Observation]:
+    out = []
     for o in obs_list:
-        sensor = site.sensors.get(o.sensor)
-        if sensor is None:
+        if o.sensor not in site.sensors:
             problems.append(f"observation from unknown sensor {o.sensor!r} (not in {site.source})")
-            continue
-        if o.kind not in SUPPORTED_KINDS:
+        elif o.kind not in SUPPORTED_KINDS:
             problems.append(f"sensor {o.sensor!r}: kind {o.kind!r} is not fused by this engine version")
-            continue
-        rows.append((o.sensor, sensor.position, o.values["d"], float(np.sqrt(o.cov[0, 0])),
-                     sensor.boresight, o.t_ns))
-    return rows
+        else:
+            out.append(o)
+    return out
+
+
+def build_batch(site: Site, jobs: list[list[Observation]]) -> gls.ObsBatch:
+    """One ObsBatch row-set per job (a target's observations in one epoch), from the site geometry
+    and each observation's own value and covariance."""
+    counts = [[sum(o.kind == k for o in job) for k in SUPPORTED_KINDS] for job in jobs]
+    Nd, Na, Nh = (max([c[i] for c in counts], default=0) for i in range(3))
+    b = gls.ObsBatch.allocate(len(jobs), Nd, Na, Nh)
+    for i, job in enumerate(jobs):
+        kd = ka = kh = 0
+        for o in job:
+            s = site.sensors[o.sensor]
+            if o.kind == "distance":
+                b.d_pos[i, kd], b.d_val[i, kd], b.d_var[i, kd] = s.position, o.values["d"], o.cov[0, 0]
+                b.d_front[i, kd], b.d_mask[i, kd] = s.boresight, True
+                kd += 1
+            elif o.kind == "angles":
+                b.a_pos[i, ka], b.a_R[i, ka] = s.position, s.R
+                b.a_val[i, ka] = (o.values["theta"], o.values["phi"])
+                b.a_cov[i, ka], b.a_mask[i, ka] = o.cov, True
+                ka += 1
+            else:
+                b.h_pos[i, kh], b.h_R[i, kh] = s.position, s.R
+                b.h_val[i, kh] = (o.values["d"], o.values["theta"], o.values["phi"])
+                b.h_cov[i, kh], b.h_mask[i, kh] = o.cov, True
+                kh += 1
+    return b
+
+
+def _row_residuals(sol: gls.Solution, i: int, job: list[Observation]) -> list[float]:
+    """|normalised residual| of each observation of job i, in job order."""
+    kd = ka = kh = 0
+    out = []
+    for o in job:
+        if o.kind == "distance":
+            out.append(abs(float(sol.d_res[i, kd])))
+            kd += 1
+        elif o.kind == "angles":
+            out.append(float(sol.a_res[i, ka]))
+            ka += 1
+        else:
+            out.append(float(sol.h_res[i, kh]))
+            kh += 1
+    return out
+
+
+def _observability(job: list[Observation], status: str) -> Check:
+    n_d = sum(o.kind == "distance" for o in job)
+    only_d = n_d == len(job)
+    need = 4 if only_d else 1  # book: ≥ 4 distances for an over-defined multilateration (§3.2.2)
+    n_eq = sum(len(o.components) for o in job)
+    passed = status == "ok" and n_eq >= 3 and (not only_d or n_d >= need)
+    detail = "" if passed else f"{len(job)} observations ({n_eq} equations), solver: {status}"
+    return Check("observability", float(len(job)), float(need), None, None, passed, [], detail)
 
 
 def fuse_epochs(site: Site, epochs: list[Epoch], method: str = "cooperative") -> list[FuseReport]:
     """Fuse every epoch in one batched solve; returns one report per epoch in the given order."""
-    if method != "cooperative":
-        raise ValueError(f"method {method!r} is not available in this version (only 'cooperative')")
+    if method not in METHODS:
+        raise ValueError(f"method {method!r}: expected one of {METHODS}")
     reports = [FuseReport(e, []) for e in epochs]
-    jobs: list[tuple[int, str, list[tuple]]] = []  # (report index, target, rows)
+    targets: list[tuple[int, str, list[Observation], int]] = []
     for i, ep in enumerate(epochs):
         for target in ep.targets:
-            obs = [o for o in ep.observations if o.target == target]
-            jobs.append((i, target, _rows(site, obs, reports[i].problems)))
-    if not jobs:
-        return reports
-    n_max = max(1, max(len(r) for _, _, r in jobs))
-    B = len(jobs)
-    anchors = np.zeros((B, n_max, 3))
-    front = np.zeros((B, n_max, 3))
-    d = np.ones((B, n_max))
-    sigma = np.ones((B, n_max))
-    mask = np.zeros((B, n_max), dtype=bool)
-    for b, (_, _, rows) in enumerate(jobs):
-        for k, (_, pos, dist, sig, bore, _) in enumerate(rows):
-            anchors[b, k], d[b, k], sigma[b, k], front[b, k], mask[b, k] = pos, dist, sig, bore, True
-    sol = solve_distances(DistanceBatch(anchors, d, sigma, mask, front))
-
-    alpha, dof_mode = site.diagnostics.alpha, site.diagnostics.dof_mode
+            obs = _usable(site, [o for o in ep.observations if o.target == target], reports[i].problems)
+            targets.append((i, target, obs, ep.t_first_ns))
+    points = (_cooperative if method == "cooperative" else _competitive)(site, targets)
     solved: dict[tuple[int, str], FusedPoint] = {}
-    for b, (i, target, rows) in enumerate(jobs):
-        ids = [r[0] for r in rows]
-        n = len(rows)
-        checks = [observability_check(n, str(sol.status[b]))]
-        ok = checks[0].passed
-        if ok:
-            norm_res = sol.residuals[b, :n] / sigma[b, :n]
-            checks.append(energy_check(float(sol.chi2[b]), n, alpha, dof_mode, 3, norm_res, ids))
-        t_ns = int(np.mean([r[5] for r in rows])) if rows else reports[i].epoch.t_first_ns
-        p = FusedPoint(
-            site=site.name, target=target, t_ns=t_ns,
-            x=sol.x[b].copy() if ok else None, cov=sol.cov[b].copy() if ok else None,
-            method=method, sensors=sorted(set(ids)), n_obs=n, dof=max(n - 3, 0),
-            chi2=float(sol.chi2[b]) if ok else None,
-            s0=float(np.sqrt(sol.chi2[b] / (n - 3))) if ok and n > 3 else None,
-            iterations=int(sol.iterations[b]), verdict=verdict(checks), checks=checks,
-        )
+    for (i, target, _, _), p in zip(targets, points):
         reports[i].points.append(p)
         solved[(i, target)] = p
-
     for i, ep in enumerate(epochs):
         probe = site.probe_of(ep.targets[0]) if len(ep.targets) == 2 else None
         if probe is not None:
             reports[i].points.append(_tip_point(site, probe, solved[(i, probe.targets[0])],
                                                 solved[(i, probe.targets[1])], method))
     return reports
+
+
+def _cooperative(site: Site, targets) -> list[FusedPoint]:
+    jobs = [obs for _, _, obs, _ in targets]
+    if not jobs:
+        return []
+    sol = gls.solve(build_batch(site, jobs))
+    alpha, dof_mode = site.diagnostics.alpha, site.diagnostics.dof_mode
+    out = []
+    for b, (i, target, job, t0) in enumerate(targets):
+        ids = [o.sensor for o in job]
+        n_eq = sum(len(o.components) for o in job)
+        checks = [_observability(job, str(sol.status[b]))]
+        ok = checks[0].passed
+        if ok:
+            checks.append(energy_check(float(sol.chi2[b]), n_eq, alpha, dof_mode, 3,
+                                       _row_residuals(sol, b, job), ids))
+        out.append(FusedPoint(
+            site=site.name, target=target, t_ns=_mean_t(job, t0),
+            x=sol.x[b].copy() if ok else None, cov=sol.cov[b].copy() if ok else None,
+            method="cooperative", sensors=sorted(set(ids)), n_obs=len(job), dof=max(n_eq - 3, 0),
+            chi2=float(sol.chi2[b]) if ok else None,
+            s0=float(np.sqrt(sol.chi2[b] / (n_eq - 3))) if ok and n_eq > 3 else None,
+            iterations=int(sol.iterations[b]), verdict=verdict(checks), checks=checks))
+    return out
+
+
+def _competitive(site: Site, targets) -> list[FusedPoint]:
+    """Seed 000 eqs. 9–11: each system (the site's `system`) localises alone with its own
+    covariance, then the GLS of those positions; systems that cannot localise alone are named."""
+    sub_jobs: list[list[Observation]] = []
+    owner: list[tuple[int, str]] = []
+    for k, (_, _, job, _) in enumerate(targets):
+        systems: dict[str, list[Observation]] = {}
+        for o in job:
+            systems.setdefault(site.sensors[o.sensor].system, []).append(o)
+        for name, obs in sorted(systems.items()):
+            sub_jobs.append(obs)
+            owner.append((k, name))
+    sol = gls.solve(build_batch(site, sub_jobs)) if sub_jobs else None
+    per_target: list[list[tuple[str, int, bool]]] = [[] for _ in targets]
+    for j, (k, name) in enumerate(owner):
+        ok = _observability(sub_jobs[j], str(sol.status[j])).passed
+        per_target[k].append((name, j, ok))
+    out = []
+    for k, (i, target, job, t0) in enumerate(targets):
+        good = [j for _, j, ok in per_target[k] if ok]
+        failed = [name for name, _, ok in per_target[k] if not ok]
+        used = sorted({o.sensor for j in good for o in sub_jobs[j]})
+        check = Check("competitive_systems", float(len(good)), 1.0, None, None, bool(good), failed,
+                      "" if not failed else f"cannot localise alone: {', '.join(failed)}")
+        base = dict(site=site.name, target=target, t_ns=_mean_t(job, t0), method="competitive", sensors=used,
+                    n_obs=sum(len(sub_jobs[j]) for j in good))
+        if not good:
+            out.append(FusedPoint(x=None, cov=None, dof=0, chi2=None, s0=None, iterations=0,
+                                  verdict="rejected", checks=[check], **base))
+            continue
+        W = np.linalg.inv(sol.cov[good])                       # Σ_i⁻¹, eq. 11 blocks
+        cov = np.linalg.inv(W.sum(axis=0))                     # (Aᵀ W A)⁻¹
+        x = cov @ np.einsum("kij,kj->i", W, sol.x[good])       # eq. 10
+        e = sol.x[good] - x
+        chi2 = float(np.einsum("ki,kij,kj->", e, W, e))
+        dof = 3 * (len(good) - 1)
+        checks = [check]
+        if dof > 0:
+            checks.append(energy_check(chi2, dof + 3, site.diagnostics.alpha, "redundancy", 3))
+        out.append(FusedPoint(x=x, cov=cov, dof=dof, chi2=chi2,
+                              s0=float(np.sqrt(chi2 / dof)) if dof else None,
+                              iterations=int(sol.iterations[good].max()),
+                              verdict="accepted" if all(c.passed for c in checks) else "rejected",
+                              checks=checks, **base))
+    return out
+
+
+def _mean_t(job: list[Observation], default: int) -> int:
+    return int(np.mean([o.t_ns for o in job])) if job else default
 
 
 def _tip_point(site: Site, probe, pa: FusedPoint, pb: FusedPoint, method: str) -> FusedPoint:

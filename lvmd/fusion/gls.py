@@ -33,6 +33,7 @@ STATUS_UNOBSERVABLE = "unobservable"
 STATUS_DEGENERATE = "degenerate"
 STATUS_NOT_CONVERGED = "not_converged"
 STATUS_BEHIND = "behind_sensor"      # the only solution is behind an angular sensor
+STATUS_AMBIGUOUS = "ambiguous"       # two solutions fit the observations equally well
 MAX_CONDITION = 1e12
 
 
@@ -162,6 +163,7 @@ class _System:
         J[..., 1, 0] = -st * sp * lx + ct * sp * ly
         J[..., 1, 1] = ct * cp * lx + st * cp * ly + sp * lz
         S = J @ b.a_cov @ np.swapaxes(J, -1, -2)
+        S += np.eye(2) * 1e-24   # (1e-12 m)²: keeps a point at a sensor's origin from dividing by 0
         S[~b.a_mask] = np.eye(2)
         return _inv_sym(S) * b.a_mask[..., None, None]
 
@@ -200,8 +202,9 @@ class _System:
         return H, gv, cost, (cost_d, cost_a, cost_h)
 
 
-def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray]:
-    """Starting points without user input, and a flag for epochs that have none.
+def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Starting points without user input, a flag for epochs that have none, and a flag for
+    epochs with two equally good starting points (a ray and a sphere cutting twice in front).
 
     Priority per epoch: (1) hybrid rows → the weighted mean of their points (eq. 26 solved alone);
     (2) ≥ 2 angular rows → ordinary LS of the line constraints (linear triangulation, seed 001 §2);
@@ -212,6 +215,7 @@ def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray]:
     B = b.B
     x = np.zeros((B, 3))
     have = np.zeros(B, bool)
+    ambiguous = np.zeros(B, bool)
     nh, na, nd = b.h_mask.sum(1), b.a_mask.sum(1), b.d_mask.sum(1)
     # (1) hybrid
     sel = nh > 0
@@ -246,15 +250,23 @@ def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray]:
         j = int(np.argmax(b.d_mask[i]))
         u = b.a_R[i, k] @ line_of_sight(b.a_val[i, k, 0], b.a_val[i, k, 1])
         o = b.a_pos[i, k] - b.d_pos[i, j]
-        # |o + s u|² = d²  →  s² + 2 (o·u) s + |o|² − d² = 0
+        # |o + s u|² = d²  →  s² + 2 (o·u) s + |o|² − d² = 0; only roots in front of the sensor
         ou, disc = o @ u, (o @ u) ** 2 - (o @ o - b.d_val[i, j] ** 2)
-        if disc < 0:
+        roots = [s for s in (-ou + np.sqrt(max(disc, 0.0)), -ou - np.sqrt(max(disc, 0.0))) if s > 0]
+        if not roots:
             continue
-        roots = [s for s in (-ou + np.sqrt(disc), -ou - np.sqrt(disc)) if s > 0]
-        if roots:
-            x[i] = b.a_pos[i, k] + min(roots) * u if len(roots) == 1 else b.a_pos[i, k] + roots[0] * u
-            have[i] = True
-    return x, have
+        cands = np.array([b.a_pos[i, k] + s * u for s in roots])
+        if len(cands) == 2:  # keep the candidate the other observations prefer
+            one = b.take(np.array([i, i]))
+            _, _, cost, _ = _System(one).normal(cands)
+            if abs(cost[0] - cost[1]) <= 1e-6 * max(1.0, cost.max()) + 1.0:
+                ambiguous[i] = True
+            cands = cands[np.argsort(cost)]
+        x[i] = cands[0]
+        have[i] = True
+    return x, have, ambiguous
+
+
 
 
 def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9) -> Solution:
@@ -264,9 +276,9 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
     n_eq = b.n_equations()
     status = np.full(B, STATUS_OK, dtype=object)
     if x0 is None:
-        x, have = initial_guess(b)
+        x, have, ambiguous = initial_guess(b)
     else:
-        x, have = np.array(x0, float), np.ones(B, bool)
+        x, have, ambiguous = np.array(x0, float), np.ones(B, bool), np.zeros(B, bool)
     status[~have] = STATUS_UNOBSERVABLE
     status[n_eq < 3] = STATUS_UNOBSERVABLE
     x, iters, conv = _lm(sysm, x, have & (n_eq >= 3), max_iter, tol_m)
@@ -291,6 +303,7 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
     bad = ~np.all(np.isfinite(ev), axis=1) | (ev[:, 0] <= ev[:, 2] / MAX_CONDITION)
     status[(status == STATUS_OK) & bad] = STATUS_DEGENERATE
     status[(status == STATUS_OK) & ~conv] = STATUS_NOT_CONVERGED
+    status[(status == STATUS_OK) & ambiguous & (n_eq == 3)] = STATUS_AMBIGUOUS
     # a triangulated point must lie in front of the angular sensors (the line constraint is two-sided)
     if b.a_mask.any():
         loc = np.einsum("bnji,bnj->bni", b.a_R, x[:, None, :] - b.a_pos)
@@ -326,7 +339,8 @@ def _lm(sysm: _System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: 
             break
         # whole-batch evaluations: cheaper than re-slicing the batch as epochs converge
         diag = np.einsum("bii->bi", H)
-        Hd = H + (lam[:, None] * np.maximum(diag, 1e-30))[:, :, None] * eye
+        floor = 1e-12 * diag.sum(axis=1, keepdims=True) + 1e-300   # keeps rank-deficient H solvable
+        Hd = H + (lam[:, None] * np.maximum(diag, floor))[:, :, None] * eye
         Hd[~active] = eye
         step = np.linalg.solve(Hd, g[..., None])[..., 0]
         step[~active] = 0.0

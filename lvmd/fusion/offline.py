@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import IO
 
 from lvmd.errors import WireError
-from lvmd.fusion.engine import fuse_epochs
+from lvmd.fusion.engine import METHODS, fuse_epochs
 from lvmd.fusion.epochs import EpochBuilder
 from lvmd.model import Observation
 from lvmd.site import Site
@@ -17,8 +17,8 @@ BATCH = 4096  # epochs fused per batched solve
 def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperative",
                 window_s: float | None = None, errors: IO[str] | None = None) -> int:
     """Fuse a stream; returns the number of bad lines (each reported on `errors` with its number)."""
-    if method not in ("cooperative",):
-        raise ValueError(f"--method {method}: competitive fusion is not available in this version")
+    if method not in METHODS:
+        raise ValueError(f"--method {method}: expected one of {METHODS}")
     builder = EpochBuilder(site, window_s)
     closed = []
     bad = 0
