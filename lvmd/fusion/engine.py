@@ -178,11 +178,9 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
             out.append(FusedPoint(x=None, cov=None, dof=0, chi2=None, s0=None, iterations=0,
                                   verdict="rejected", checks=[check], **base))
             continue
-        W = np.linalg.inv(sol.cov[good])                       # Σ_i⁻¹, eq. 11 blocks
-        cov = np.linalg.inv(W.sum(axis=0))                     # (Aᵀ W A)⁻¹
-        x = cov @ np.einsum("kij,kj->i", W, sol.x[good])       # eq. 10
-        e = sol.x[good] - x
-        chi2 = float(np.einsum("ki,kij,kj->", e, W, e))
+        xg, cg, chi2g, _ = gls.combine_competitive(sol.x[good][None], sol.cov[good][None],
+                                                   np.ones((1, len(good)), bool))
+        x, cov, chi2 = xg[0], cg[0], float(chi2g[0])
         dof = 3 * (len(good) - 1)
         checks = [check]
         if dof > 0:

@@ -360,3 +360,25 @@ def _lm(sysm: _System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: 
         aW = sysm.angle_weights(x)                          # Ω re-evaluated at the new iterate
         H, g, cost, _ = sysm.normal(x, aW)
     return x, iters, conv
+
+
+def combine_competitive(x: np.ndarray, cov: np.ndarray, ok: np.ndarray):
+    """Competitive fusion, seed 000 eqs. 9–11: X = (Aᵀ W A)⁻¹ Aᵀ W b with A = [I … I]ᵀ and
+    W = blockdiag(Σ_i⁻¹), over the systems that localised alone (`ok`, shape (B, S)).
+
+    Returns x (B, 3), cov (B, 3, 3), χ² (B,) of the positions about x, and the number of systems
+    used; epochs where no system localised get NaN."""
+    B, S = ok.shape
+    covs = np.where(ok[..., None, None], cov, np.eye(3))
+    W = np.linalg.inv(covs) * ok[..., None, None]
+    N = W.sum(axis=1)
+    used = ok.sum(axis=1)
+    N[used == 0] = np.eye(3)
+    C = np.linalg.inv(N)
+    xs = np.where(ok[..., None], x, 0.0)
+    X = np.einsum("bij,bj->bi", C, np.einsum("bsij,bsj->bi", W, xs))
+    e = np.where(ok[..., None], x - X[:, None, :], 0.0)
+    chi2 = np.einsum("bsi,bsij,bsj->b", e, W, e)
+    X[used == 0] = np.nan
+    C[used == 0] = np.nan
+    return X, C, chi2, used
