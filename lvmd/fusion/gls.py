@@ -134,6 +134,15 @@ def _inv_sym(M: np.ndarray) -> np.ndarray:
     return np.linalg.inv(M)
 
 
+def _inv2(M: np.ndarray) -> np.ndarray:
+    """Closed-form inverse of a batch of 2×2 matrices (much faster than a batched LAPACK call)."""
+    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(M)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
 class _System:
     """Residuals, Jacobians and weights of a batch at a given X (the constant parts precomputed)."""
 
@@ -165,7 +174,16 @@ class _System:
         S = J @ b.a_cov @ np.swapaxes(J, -1, -2)
         S += np.eye(2) * 1e-24   # (1e-12 m)²: keeps a point at a sensor's origin from dividing by 0
         S[~b.a_mask] = np.eye(2)
-        return _inv_sym(S) * b.a_mask[..., None, None]
+        return _inv2(S) * b.a_mask[..., None, None]
+
+    def cost(self, x: np.ndarray, aW: np.ndarray) -> np.ndarray:
+        """Σ rᵀΩr at `x` with the given angular weights (for judging a trial step)."""
+        b = self.b
+        rd = np.where(b.d_mask, b.d_val - np.linalg.norm(x[:, None, :] - b.d_pos, axis=-1), 0.0)
+        ra = self.aq - (self.aC @ x[:, None, :, None])[..., 0]
+        rh = (self.hq - (self.hC @ x[:, None, :, None])[..., 0]) * b.h_mask[..., None]
+        return ((self.dw * rd * rd).sum(1) + np.einsum("bni,bnij,bnj->b", ra, aW, ra)
+                + np.einsum("bni,bnij,bnj->b", rh, self.hW, rh))
 
     def normal(self, x: np.ndarray, aW: np.ndarray | None = None):
         """H = Σ JᵀΩJ, g = Σ JᵀΩr, cost = Σ rᵀΩr and the per-row costs; the angular Ω is taken
@@ -345,7 +363,7 @@ def _lm(sysm: _System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: 
         step = np.linalg.solve(Hd, g[..., None])[..., 0]
         step[~active] = 0.0
         x_new = x + step
-        _, _, cost_new, _ = sysm.normal(x_new, aW)         # judged with the current weights
+        cost_new = sysm.cost(x_new, aW)                     # judged with the current weights
         better = active & (cost_new <= cost * (1 + 1e-12) + 1e-300)
         worse = active & ~better
         x[better] = x_new[better]
