@@ -1,0 +1,113 @@
+"""IR camera pixels ↔ (θ, φ) with intrinsics and Brown distortion, covariance propagated.
+
+Camera frame (DESIGN.md §7): z is the optical axis into the scene, x and y are parallel to the
+image's u and v axes. Pinhole with skew (book eqs. 3.11–3.14, seed 001 eq. 33):
+    u = c_u + f_u·x_d + s·y_d,   v = c_v + f_v·y_d
+with the distorted normalised coordinates (Brown–Conrady; k = [k1, k2, p1, p2, k3]):
+    r² = x² + y²,  radial = 1 + k1 r² + k2 r⁴ + k3 r⁶
+    x_d = x·radial + 2 p1 x y + p2 (r² + 2x²)
+    y_d = y·radial + p1 (r² + 2y²) + 2 p2 x y
+of x = X/Z, y = Y/Z. The direction (x, y, 1) gives θ = atan2(y, x), φ = atan2(1, √(x²+y²)) (DESIGN
+§4: the principal point is at φ = 90°). Σ_θφ = J Σ_uv Jᵀ through the chain pixels → distorted →
+undistorted → angles; near the principal point σ_θ grows as 1/r while (ρ cos φ)·σ_θ, what the
+fusion rows use, stays finite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CameraModel:
+    size: tuple[int, int] = (1024, 768)
+    f: tuple[float, float] = (1236.0, 1236.0)
+    c: tuple[float, float] = (512.0, 384.0)
+    skew: float = 0.0
+    k: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    sigma_px: float = 0.5
+    _undistort_iter: int = field(default=20, repr=False)
+
+    @classmethod
+    def from_params(cls, p: dict) -> "CameraModel":
+        """From a site file's `camera = {…}` table (DESIGN.md §7)."""
+        return cls(size=tuple(p.get("size", (1024, 768))), f=tuple(p["f"]), c=tuple(p["c"]),
+                   skew=float(p.get("skew", 0.0)), k=tuple(p.get("k", (0.0,) * 5)),
+                   sigma_px=float(p.get("sigma_px", 0.5)))
+
+    # --- forward -------------------------------------------------------------------------------
+    def distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k1, k2, p1, p2, k3 = self.k
+        r2 = x * x + y * y
+        radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return xd, yd
+
+    def distortion_jacobian(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """∂(x_d, y_d)/∂(x, y), (…, 2, 2)."""
+        k1, k2, p1, p2, k3 = self.k
+        r2 = x * x + y * y
+        radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+        dradial = k1 + 2 * k2 * r2 + 3 * k3 * r2**2          # ∂radial/∂(r²)
+        J = np.empty(np.shape(x) + (2, 2))
+        J[..., 0, 0] = radial + x * dradial * 2 * x + 2 * p1 * y + 6 * p2 * x
+        J[..., 0, 1] = x * dradial * 2 * y + 2 * p1 * x + 2 * p2 * y
+        J[..., 1, 0] = y * dradial * 2 * x + 2 * p1 * x + 2 * p2 * y
+        J[..., 1, 1] = radial + y * dradial * 2 * y + 6 * p1 * y + 2 * p2 * x
+        return J
+
+    def project(self, X_local: np.ndarray) -> np.ndarray:
+        """Pixels (…, 2) of points in the camera frame (Z > 0)."""
+        X_local = np.asarray(X_local, float)
+        x, y = X_local[..., 0] / X_local[..., 2], X_local[..., 1] / X_local[..., 2]
+        xd, yd = self.distort(x, y)
+        return np.stack([self.c[0] + self.f[0] * xd + self.skew * yd, self.c[1] + self.f[1] * yd], axis=-1)
+
+    # --- inverse -------------------------------------------------------------------------------
+    def undistort(self, xd: np.ndarray, yd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Solve distort(x, y) = (x_d, y_d) by Newton's method from (x_d, y_d)."""
+        x, y = np.array(xd, float), np.array(yd, float)
+        for _ in range(self._undistort_iter):
+            fx, fy = self.distort(x, y)
+            ex, ey = fx - xd, fy - yd
+            J = self.distortion_jacobian(x, y)
+            det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+            dx = (J[..., 1, 1] * ex - J[..., 0, 1] * ey) / det
+            dy = (-J[..., 1, 0] * ex + J[..., 0, 0] * ey) / det
+            x, y = x - dx, y - dy
+            if np.all(np.abs(dx) + np.abs(dy) < 1e-15):
+                break
+        return x, y
+
+    def pixels_to_angles(self, uv: np.ndarray, cov_uv: np.ndarray | None = None):
+        """(θ, φ) (…, 2) and their covariance (…, 2, 2) from pixels and the pixel covariance
+        (default σ_px² I, book §8.8.1: 0.5 px per coordinate, no u–v covariance)."""
+        uv = np.asarray(uv, float)
+        if cov_uv is None:
+            cov_uv = np.eye(2) * self.sigma_px**2
+        yd = (uv[..., 1] - self.c[1]) / self.f[1]
+        xd = (uv[..., 0] - self.c[0] - self.skew * yd) / self.f[0]
+        x, y = self.undistort(xd, yd)
+        r2 = np.maximum(x * x + y * y, 1e-300)
+        r = np.sqrt(r2)
+        theta = np.arctan2(y, x)
+        phi = np.arctan2(1.0, r)
+        # chain rule: angles ← undistorted ← distorted ← pixels
+        A = np.empty(np.shape(x) + (2, 2))
+        A[..., 0, 0], A[..., 0, 1] = -y / r2, x / r2                     # ∂θ/∂(x, y)
+        A[..., 1, 0], A[..., 1, 1] = -x / (r * (1 + r2)), -y / (r * (1 + r2))   # ∂φ/∂(x, y)
+        D = np.linalg.inv(self.distortion_jacobian(x, y))                # ∂(x, y)/∂(x_d, y_d)
+        K = np.zeros(np.shape(x) + (2, 2))                               # ∂(x_d, y_d)/∂(u, v)
+        K[..., 0, 0] = 1.0 / self.f[0]
+        K[..., 0, 1] = -self.skew / (self.f[0] * self.f[1])
+        K[..., 1, 1] = 1.0 / self.f[1]
+        J = A @ D @ K
+        cov = J @ cov_uv @ np.swapaxes(J, -1, -2)
+        return np.stack([theta, phi], axis=-1), cov
+
+    def in_view(self, uv: np.ndarray) -> np.ndarray:
+        uv = np.asarray(uv)
+        return (uv[..., 0] >= 0) & (uv[..., 0] < self.size[0]) & (uv[..., 1] >= 0) & (uv[..., 1] < self.size[1])
