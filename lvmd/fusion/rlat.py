@@ -1,0 +1,103 @@
+"""Rotary-laser (R-LAT / iGPS-like) transmitter: pulse times ↔ (θ, φ) of a receiver.
+
+The book describes the principle only in words (book §2.2); this is the planar-fan model of
+book_ch1-3.md §3.3 [D], in lvmd's angle names (DESIGN.md §4: θ azimuth, φ elevation; the book
+and the digest call them φ and θ). docs/rlat-model.md states the model and its assumptions.
+
+Transmitter frame: z along the spin axis, x along the head direction when the strobe fires
+(head angle ψ = 0). The head turns at ω = 2π·rev_hz. Fan k (k = 1, 2) is the half-plane through
+the spin axis' origin that contains the horizontal emission direction e_r(ψ − γ_k), tilted by λ_k
+from the spin axis; γ_k is its head-angle lag (the site's `rlat.beta = [γ1, γ2]`).
+A receiver in direction s = [cos φ cos θ, cos φ sin θ, sin φ] is hit by fan k when
+n_k(ψ)·s = 0 and e_r(ψ − γ_k)·s > 0, n_k(ψ) = sin λ_k e_z − cos λ_k e_t(ψ − γ_k); that is at
+    ψ_k = θ + γ_k − asin(tan λ_k tan φ)                         (digest eq. D1)
+and t_k = t_strobe + ψ_k/ω. Inversion: ω(t2 − t1) − (γ2 − γ1) = g(φ) with
+g(φ) = asin(tan λ1 tan φ) − asin(tan λ2 tan φ), strictly increasing for λ1 > 0 > λ2, solved by
+bisection; then θ = ω(t1 − t_s) − γ1 + asin(tan λ1 tan φ). Covariance by the implicit-function
+Jacobian of (θ, φ) with respect to (t_s, t1, t2) with independent timing jitter.
+Not modelled: conical (non-planar) fans (the book's "cone central angle", not given), ω drift
+within a revolution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Transmitter:
+    rev_hz: float
+    tilt: tuple[float, float] = (np.radians(30.0), np.radians(-30.0))   # λ1, λ2
+    gamma: tuple[float, float] = (0.0, np.pi / 2)                       # γ1, γ2
+    fan_extent: float | None = None   # |φ| the fans' optics reach (rad); None: only the geometric limit
+
+    @classmethod
+    def from_params(cls, p: dict) -> "Transmitter":
+        """From a site file's `rlat = {rev_hz, tilt, beta, cone}` table (DESIGN.md §7)."""
+        if any(abs(c) > 0 for c in p.get("cone", (0.0, 0.0))):
+            raise ValueError("rlat.cone: conical fans are not modelled; only planar fans (cone = [0, 0])")
+        return cls(float(p["rev_hz"]), tuple(p.get("tilt", (np.radians(30), np.radians(-30)))),
+                   tuple(p.get("beta", (0.0, np.pi / 2))), p.get("fan_extent"))
+
+    @property
+    def omega(self) -> float:
+        return 2 * np.pi * self.rev_hz
+
+    def _g(self, phi):
+        l1, l2 = self.tilt
+        return np.arcsin(np.tan(l1) * np.tan(phi)) - np.arcsin(np.tan(l2) * np.tan(phi))
+
+    def _dg(self, phi):
+        sec2 = 1.0 / np.cos(phi) ** 2
+        out = 0.0
+        for lam, sign in zip(self.tilt, (1.0, -1.0)):
+            a = np.tan(lam) * np.tan(phi)
+            out = out + sign * np.tan(lam) * sec2 / np.sqrt(np.maximum(1 - a * a, 1e-300))
+        return out
+
+    @property
+    def max_elevation(self) -> float:
+        """|φ| where a fan stops reaching the receiver: |tan λ_k tan φ| = 1."""
+        return float(np.pi / 2 - max(abs(self.tilt[0]), abs(self.tilt[1])))
+
+    def hit_times(self, theta, phi) -> np.ndarray:
+        """Times of fan 1 and fan 2 after the strobe, in [0, T_rev) (eqs. D1–D2)."""
+        theta, phi = np.asarray(theta, float), np.asarray(phi, float)
+        psi = np.stack([theta + g - np.arcsin(np.tan(lam) * np.tan(phi)) for lam, g in zip(self.tilt, self.gamma)], -1)
+        return np.mod(psi, 2 * np.pi) / self.omega
+
+    def angles(self, t_strobe, t1, t2, sigma_t: float = 0.0, sigma_strobe: float | None = None):
+        """(θ, φ) (…, 2), their covariance (…, 2, 2), and a validity mask, from pulse times in s."""
+        t_strobe, t1, t2 = (np.asarray(a, float) for a in (t_strobe, t1, t2))
+        w = self.omega
+        g1, g2 = self.gamma
+        dpsi = np.mod(w * (t2 - t1) - (g2 - g1) + np.pi, 2 * np.pi) - np.pi
+        gmax = self._g(self.max_elevation * (1 - 1e-12))
+        valid = np.abs(dpsi) < gmax
+        target = np.clip(dpsi, -gmax, gmax)
+        lo = np.full_like(target, -self.max_elevation)   # g is monotonic: bisection never fails
+        hi = np.full_like(target, self.max_elevation)
+        for _ in range(64):
+            mid = 0.5 * (lo + hi)
+            up = self._g(mid) < target
+            lo, hi = np.where(up, mid, lo), np.where(up, hi, mid)
+        phi = 0.5 * (lo + hi)
+        if self.fan_extent is not None:
+            valid &= np.abs(phi) <= self.fan_extent
+        h1 = np.arcsin(np.tan(self.tilt[0]) * np.tan(phi))
+        theta = np.mod(w * (t1 - t_strobe) - g1 + h1 + np.pi, 2 * np.pi) - np.pi
+        # Jacobian with respect to (t_s, t1, t2)
+        dg = self._dg(phi)
+        a1 = np.tan(self.tilt[0]) * np.tan(phi)
+        dh1 = np.tan(self.tilt[0]) / np.cos(phi) ** 2 / np.sqrt(np.maximum(1 - a1 * a1, 1e-300))
+        J = np.zeros(np.shape(phi) + (2, 3))
+        J[..., 1, 1], J[..., 1, 2] = -w / dg, w / dg
+        J[..., 0, 0] = -w
+        J[..., 0, 1] = w - dh1 * w / dg
+        J[..., 0, 2] = dh1 * w / dg
+        s_s = sigma_t if sigma_strobe is None else sigma_strobe
+        S = np.diag([s_s**2, sigma_t**2, sigma_t**2])
+        cov = J @ S @ np.swapaxes(J, -1, -2)
+        return np.stack([theta, phi], -1), cov, valid
