@@ -47,6 +47,15 @@ def speed_of_sound(T_C: float) -> float:
     return 331.3 * math.sqrt(1.0 + T_C / 273.15)
 
 
+SPEED_OF_LIGHT = 299_792_458.0
+
+
+def tdoa_distance(dt_s: float, s_m_s: float, c_m_s: float = SPEED_OF_LIGHT) -> float:
+    """d = Δt / (1/s − 1/c), book eq. 3.7 (the RF pulse's own flight time included). The driver
+    uses d ≈ s·Δt (eq. 3.8): the difference is 4 µm at 3.4 m (book_ch1-3 B5), far below σ."""
+    return dt_s / (1.0 / s_m_s - 1.0 / c_m_s)
+
+
 class CricketParseError(ValueError):
     pass
 

@@ -67,3 +67,70 @@ def test_offline_order_across_batches(monkeypatch):
         if p.x is not None:
             np.testing.assert_allclose(p.x, q.x, rtol=0, atol=1e-12)
             np.testing.assert_allclose(p.cov, q.cov, rtol=1e-6)
+
+
+def _mixed_site_and_obs(tmp_path, rng):
+    """A site with two trackers (hybrid), three cameras (one system, angles) and four distance
+    sensors (each its own system); one target measured 30 times."""
+    import json
+
+    import numpy as np
+
+    from lvmd.geometry import rotation
+    from lvmd.model import Observation
+    sensors = [("lt-1", "LT1", "hybrid", [0, 0, 1.5], [0, 0, 0.3]), ("lt-2", "LT2", "hybrid", [8, 1, 1.4], [0, 0, 2.5]),
+               ("cam-1", "PS", "angles", [1, 6, 3], [2.8, 0, 0]), ("cam-2", "PS", "angles", [4, 6, 3], [2.8, 0, 0]),
+               ("cam-3", "PS", "angles", [7, 6, 3], [2.8, 0, 0])] + \
+              [(f"ifm-{k}", f"IFM{k}", "distance", p, [0, 0, 0]) for k, p in
+               enumerate([[0, 8, 4], [8, 8, 4.5], [0, -2, 5], [8, -2, 4]])]
+    sig = {"hybrid": {"d": 1e-5, "d_rel": 2.5e-6, "theta": 1.4e-5, "phi": 1.4e-5},
+           "angles": {"theta": 5e-5, "phi": 5e-5}, "distance": {"d": 1e-5}}
+    doc = {"site": {"name": "mixed", "epoch_window_s": 0.01},
+           "sensor": [{"id": i, "system": s, "kind": k, "position": p, "rotation": r, "sigma": sig[k]}
+                      for i, s, k, p, r in sensors]}
+    site_path = tmp_path / "mixed.toml"
+    site_path.write_text(dump_site_toml(doc))
+    X = np.array([4.0, 3.0, 1.0])
+    lines = []
+    for e in range(30):
+        for i, s, k, p, r in sensors:
+            R = rotation(*r)
+            loc = R.T @ (X - np.array(p, float))
+            rho = np.linalg.norm(loc)
+            th, ph = np.arctan2(loc[1], loc[0]), np.arcsin(loc[2] / rho)
+            sd = sig[k].get("d", 0) + sig[k].get("d_rel", 0) * rho
+            if k == "distance":
+                vals, cov = {"d": rho + rng.normal(0, sd)}, [[sd**2]]
+            elif k == "angles":
+                sa = sig[k]["theta"]
+                vals, cov = {"theta": th + rng.normal(0, sa), "phi": ph + rng.normal(0, sa)}, np.eye(2) * sa**2
+            else:
+                sa = sig[k]["theta"]
+                vals = {"d": rho + rng.normal(0, sd), "theta": th + rng.normal(0, sa), "phi": ph + rng.normal(0, sa)}
+                cov = np.diag([sd**2, sa**2, sa**2])
+            o = Observation("mixed", i, "P", 10**9 + e * 10**8, e, k, vals, np.asarray(cov, float))
+            lines.append(json.dumps(o.to_dict()))
+    return site_path, "\n".join(lines) + "\n", X
+
+
+def test_fuse_every_kind_both_methods(tmp_path):
+    import numpy as np
+    site_path, src, X = _mixed_site_and_obs(tmp_path, np.random.default_rng(1))
+    out = {}
+    for method in ("cooperative", "competitive"):
+        res = subprocess.run([sys.executable, "-m", "lvmd.cli", "fuse", "--site", str(site_path), "--method", method],
+                             input=src, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        out[method] = [FusedPoint.from_json(l) for l in res.stdout.splitlines()]
+        assert len(out[method]) == 30
+    coop, comp = out["cooperative"], out["competitive"]
+    assert all(p.verdict == "accepted" or p.x is not None for p in coop)
+    assert {s for s in coop[0].sensors} == {"lt-1", "lt-2", "cam-1", "cam-2", "cam-3", "ifm-0", "ifm-1", "ifm-2", "ifm-3"}
+    nees = [(p.x - X) @ np.linalg.solve(p.cov, p.x - X) for p in coop]
+    assert np.mean(nees) < 3 + 3 * np.sqrt(6 / 30)
+    # competitive: the interferometers cannot localise alone and are named; LT1, LT2, PS are used
+    chk = next(c for c in comp[0].checks if c.name == "competitive_systems")
+    assert sorted(chk.offending) == ["IFM0", "IFM1", "IFM2", "IFM3"] and chk.statistic == 3
+    assert not any(s.startswith("ifm") for s in comp[0].sensors)
+    # cooperative uses the distances the competitive method must drop: it is at least as precise
+    assert np.trace(coop[0].cov) <= np.trace(comp[0].cov)

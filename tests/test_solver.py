@@ -153,3 +153,35 @@ def test_T_D3_1_energy_threshold_book_dof():
 def test_T_EST_1_zero_mean_rms():
     assert sigma_hat_zero_mean([3.0, -4.0]) == pytest.approx(np.sqrt(12.5))
     assert sigma_hat_zero_mean([1.0, 1.0, 1.0, 1.0]) == pytest.approx(1.0)  # mean is not removed
+
+
+def test_T_LS_2_weighted_step_and_full_covariance():
+    """book §8.7.2, Table 8.3: N and T reproduce with P = (10 Σ_d)⁻¹ and Δd = d − G⁰ (E17, E19);
+    Σ̂_P of eq. 8.85 with Σ_d, Σ_C as printed and Σ_B = 5.11e−8 I (E18, the missing eq. 8.77)."""
+    from lvmd.uncertainty.mlpu import adjustment_covariance, beacon_jacobian
+    Sd = 1e-7 * np.diag([16, 13, 24, 20, 18, 25])
+    SC = 1e-7 * np.diag([16, 18, 13, 15, 18, 11])
+    P = np.linalg.inv(10 * Sd)
+    r = gauss_newton_step(T82_XYZ, T82_D, P, np.zeros(3))
+    np.testing.assert_allclose(r["N"], [[111733.29583, 88095.63587, 113249.52959],
+                                        [88095.63587, 84823.62483, 101797.90745],
+                                        [113249.52959, 101797.90745, 130088.37849]], rtol=1e-9)
+    np.testing.assert_allclose(r["T"], [154188.3339, 135275.7790, 169894.6794], rtol=1e-8)
+    np.testing.assert_allclose(r["x"], [0.4983, 0.5016, 0.4797], atol=5e-5)
+    A = r["A"]
+    cov = adjustment_covariance(A, np.linalg.inv(Sd), Sd, beacon_jacobian(T82_XYZ, np.zeros(3)),
+                                5.11e-8 * np.eye(18), -np.eye(6), SC)
+    book = np.array([[1.478e-5, -3.7e-7, -1.303e-5], [-3.7e-7, 3.844e-5, -2.950e-5], [-1.303e-5, -2.950e-5, 3.615e-5]])
+    np.testing.assert_allclose(np.diag(cov), np.diag(book), rtol=0.01)
+    off = ~np.eye(3, dtype=bool)
+    np.testing.assert_allclose(cov[off], book[off], atol=2e-7)
+    # with P = Σ_d⁻¹ and no other inputs the sandwich is N⁻¹ (book eq. 8.74's first term)
+    np.testing.assert_allclose(adjustment_covariance(A, np.linalg.inv(Sd), Sd),
+                               np.linalg.inv(A.T @ np.linalg.inv(Sd) @ A), rtol=1e-9)
+
+
+def test_B5_tdoa_distance():
+    """book eqs. 3.7 vs 3.8: Δt = 10 ms, s = 340 m/s → 3.4000039 m vs 3.4 m."""
+    from drivers.cricket import tdoa_distance
+    assert tdoa_distance(0.010, 340.0) == pytest.approx(3.4000039, abs=1e-7)
+    assert 340.0 * 0.010 == pytest.approx(3.4)

@@ -1,0 +1,1 @@
+"""Uncertainty evaluation (book ch. 8): MLPU of adjusted quantities."""
