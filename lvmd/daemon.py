@@ -162,9 +162,10 @@ class FusionLoop:
             self.bus.diag("fusion", "unknown_sensor", key=key, sensor=obs.sensor,
                           error=f"sensor {obs.sensor!r} is not declared in {self.site.source}")
             return []
-        if obs.target is None:
+        if obs.target is None and obs.kind != "angles":
             self.counters["no_target"] += 1
-            self.bus.diag("fusion", "rejected_input", key=key, error="observation has no target")
+            self.bus.diag("fusion", "rejected_input", key=key,
+                          error="target null is only meaningful for angular (camera) observations")
             return []
         self.counters["observations"] += 1
         return self.builder.add(obs)

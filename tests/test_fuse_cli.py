@@ -134,3 +134,55 @@ def test_fuse_every_kind_both_methods(tmp_path):
     assert not any(s.startswith("ifm") for s in comp[0].sensors)
     # cooperative uses the distances the competitive method must drop: it is at least as precise
     assert np.trace(coop[0].cov) <= np.trace(comp[0].cov)
+
+
+def test_fuse_unlabelled_camera_blobs(tmp_path):
+    """Camera observations with target null (DESIGN.md §5): matched by epipolar geometry and
+    triangulated; two markers per epoch come out as blob-1, blob-2 at the right places."""
+    import json
+
+    import numpy as np
+
+    from lvmd.fusion.camera import CameraModel
+    from lvmd.model import Observation
+    rng = np.random.default_rng(9)
+    cam = CameraModel()
+    cams = []
+    for k in range(4):
+        a = 2 * np.pi * k / 4 + 0.3
+        C = np.array([3 * np.cos(a), 3 * np.sin(a), 3.0])
+        z = np.array([0, 0, 1.0]) - C
+        z /= np.linalg.norm(z)
+        x = np.cross([0, 0, 1.0], z)
+        x /= np.linalg.norm(x)
+        cams.append((f"cam-{k}", C, np.column_stack([x, np.cross(z, x), z])))
+    # the site stores (ω, φ, κ); recover them from R = Rx(ω) Ry(φ) Rz(κ) (seed 000 eq. 6)
+    def angles_of(R):
+        phi = np.arcsin(R[0, 2])
+        return [float(np.arctan2(-R[1, 2], R[2, 2])), float(phi), float(np.arctan2(-R[0, 1], R[0, 0]))]
+    doc = {"site": {"name": "cams", "epoch_window_s": 0.005},
+           "sensor": [{"id": n, "kind": "angles", "position": list(C), "rotation": angles_of(R),
+                       "sigma": {"theta": 1e-3, "phi": 1e-3}} for n, C, R in cams]}
+    site_path = tmp_path / "cams.toml"
+    site_path.write_text(dump_site_toml(doc))
+    markers = np.array([[-0.4, 0.2, 1.0], [0.5, -0.3, 1.2]])
+    lines = []
+    for e in range(10):
+        for n, C, R in cams:
+            uv = cam.project((markers - C) @ R) + rng.normal(0, 0.5, (2, 2))
+            ang, cov = cam.pixels_to_angles(uv)
+            for j in rng.permutation(2):
+                o = Observation("cams", n, None, 10**9 + e * 10**8 + 1000, e, "angles",
+                                {"theta": float(ang[j, 0]), "phi": float(ang[j, 1])}, cov[j],
+                                raw={"u": float(uv[j, 0]), "v": float(uv[j, 1])})
+                lines.append(json.dumps(o.to_dict()))
+    res = subprocess.run([sys.executable, "-m", "lvmd.cli", "fuse", "--site", str(site_path)],
+                         input="\n".join(lines) + "\n", capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    pts = [FusedPoint.from_json(l) for l in res.stdout.splitlines()]
+    assert len(pts) == 20 and {p.target for p in pts} == {"blob-1", "blob-2"}
+    for p in pts:
+        truth = markers[int(np.argmin(np.linalg.norm(markers - p.x, axis=1)))]
+        assert p.verdict == "accepted" and len(p.sensors) == 4
+        e = p.x - truth
+        assert e @ np.linalg.solve(p.cov, e) < 16.0

@@ -124,6 +124,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
     keep = sorted(best)
     seeds = [[groups[gi][pairs[best[gi][1]][1]], groups[gi][pairs[best[gi][1]][2]]] for gi in keep]
     X = psol.x[[best[gi][1] for gi in keep]]
+    XC = psol.cov[[best[gi][1] for gi in keep]]
     gate = stats.chi2.ppf(0.999, 2)
     new_groups = [list(s) for s in seeds]
     for vi, v in enumerate(views):
@@ -134,7 +135,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
         cols_free = [j for j in range(len(v.angles)) if j not in taken]
         if not rows_free or not cols_free:
             continue
-        cost = _miss(v, X[rows_free])[:, cols_free]
+        cost = _miss(v, X[rows_free], XC[rows_free])[:, cols_free]
         rows, cols = linear_sum_assignment(np.where(cost <= gate, cost, 1e12))
         for i, j in zip(rows, cols):
             if cost[i, j] <= gate:
@@ -162,8 +163,9 @@ def _triangulate(views: list[View], groups: list[list[tuple[int, int]]]):
     return solve(b)
 
 
-def _miss(v: View, X: np.ndarray) -> np.ndarray:
-    """(n_points, n_blobs) χ² of each blob's angular rows at each point (the fusion rows' metric)."""
+def _miss(v: View, X: np.ndarray, X_cov: np.ndarray) -> np.ndarray:
+    """(n_points, n_blobs) χ² of each blob's angular rows at each point, the point's own
+    covariance included: r = (n1·x, n2·x), S = Ω⁻¹ + C Σ_X Cᵀ (the fusion rows' metric)."""
     n, nb = len(X), len(v.angles)
     b = ObsBatch.allocate(n * nb, 0, 1, 0)
     b.a_pos[:, 0], b.a_R[:, 0] = v.position, v.R
@@ -172,7 +174,11 @@ def _miss(v: View, X: np.ndarray) -> np.ndarray:
     b.a_mask[:] = True
     sysm = _System(b)
     x = np.repeat(np.nan_to_num(X), nb, axis=0)
-    cost = sysm.cost(x, sysm.angle_weights(x)).reshape(n, nb)
+    Sx = np.repeat(np.nan_to_num(X_cov), nb, axis=0)
+    C = sysm.aC[:, 0]                                                  # (n·nb, 2, 3)
+    r = sysm.aq[:, 0] - np.einsum("bij,bj->bi", C, x)
+    S = np.linalg.inv(sysm.angle_weights(x)[:, 0]) + C @ Sx @ np.swapaxes(C, 1, 2)
+    cost = np.einsum("bi,bij,bj->b", r, np.linalg.inv(S), r).reshape(n, nb)
     # a point behind the camera is no match
     loc = (x - v.position) @ v.R
     behind = (np.einsum("bi,bi->b", loc, line_of_sight(b.a_val[:, 0, 0], b.a_val[:, 0, 1])) <= 0).reshape(n, nb)

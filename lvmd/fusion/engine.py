@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB, verdict
-from lvmd.fusion.epochs import Epoch
+from lvmd.fusion.correspondence import View, match_blobs
+from lvmd.fusion.epochs import UNLABELLED, Epoch
 from lvmd.fusion import gls
 from lvmd.fusion.probe import joint_cov, probe_tip
 from lvmd.model import Check, FusedPoint, Observation
@@ -107,6 +108,9 @@ def fuse_epochs(site: Site, epochs: list[Epoch], method: str = "cooperative") ->
     reports = [FuseReport(e, []) for e in epochs]
     targets: list[tuple[int, str, list[Observation], int]] = []
     for i, ep in enumerate(epochs):
+        if ep.group == UNLABELLED:
+            reports[i].points += _unlabelled(site, ep, reports[i].problems)
+            continue
         for target in ep.targets:
             obs = _usable(site, [o for o in ep.observations if o.target == target], reports[i].problems)
             targets.append((i, target, obs, ep.t_first_ns))
@@ -190,6 +194,36 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
                               iterations=int(sol.iterations[good].max()),
                               verdict="accepted" if all(c.passed for c in checks) else "rejected",
                               checks=checks, **base))
+    return out
+
+
+def _unlabelled(site: Site, ep: Epoch, problems: list[str]) -> list[FusedPoint]:
+    """Camera blobs without a target (book §3.3.3): views per camera, epipolar matching, then
+    each matched marker triangulated and checked. Points are named `blob-<k>` in the order of
+    their x coordinate; identities across epochs are for a tracker to keep."""
+    by_cam: dict[str, list[Observation]] = {}
+    for o in _usable(site, ep.observations, problems):
+        if o.kind == "angles":
+            by_cam.setdefault(o.sensor, []).append(o)
+    views, index = [], []
+    for cam, obs in sorted(by_cam.items()):
+        s = site.sensors[cam]
+        views.append(View(cam, s.position, s.R, np.array([[o.values["theta"], o.values["phi"]] for o in obs]),
+                          np.array([o.cov for o in obs])))
+        index.append(obs)
+    matches = match_blobs(views, alpha=site.diagnostics.alpha) if len(views) >= 2 else []
+    matches = sorted((m for m in matches if m.x is not None), key=lambda m: tuple(m.x))
+    out = []
+    for k, m in enumerate(matches):
+        obs = [index[vi][bj] for vi, bj in m.views]
+        check = Check("triangulation_residual", m.chi2, None, site.diagnostics.alpha, m.dof, m.accepted)
+        out.append(FusedPoint(site=site.name, target=f"blob-{k + 1}", t_ns=_mean_t(obs, ep.t_first_ns), x=m.x,
+                              cov=m.cov, method="cooperative", sensors=sorted({o.sensor for o in obs}),
+                              n_obs=len(obs), dof=m.dof, chi2=m.chi2,
+                              s0=float(np.sqrt(m.chi2 / m.dof)) if m.dof > 0 else None, iterations=0,
+                              verdict="accepted" if m.accepted else "rejected", checks=[check]))
+    if not matches:
+        problems.append(f"{sum(map(len, index))} unlabelled blob(s) in {len(views)} camera(s) matched no marker")
     return out
 
 

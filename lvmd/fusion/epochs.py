@@ -9,6 +9,9 @@ from dataclasses import dataclass, field
 from lvmd.model import Observation
 from lvmd.site import Site
 
+#: Epoch group of observations without a target (camera blobs to be matched).
+UNLABELLED = "(unlabelled)"
+
 
 @dataclass
 class Epoch:
@@ -28,7 +31,9 @@ class EpochBuilder:
         self._open: dict[str, Epoch] = {}
         self._count = 0
 
-    def group_of(self, target: str) -> tuple[str, tuple[str, ...]]:
+    def group_of(self, target: str | None) -> tuple[str, tuple[str, ...]]:
+        if target is None:  # unlabelled camera blobs: matched by epipolar geometry at fusion
+            return UNLABELLED, ()
         probe = self.site.probe_of(target)
         if probe is not None:
             return probe.id, probe.targets
@@ -36,8 +41,6 @@ class EpochBuilder:
 
     def add(self, obs: Observation) -> list[Epoch]:
         """Place `obs`; an observation past its group's window closes that epoch first."""
-        if obs.target is None:
-            raise ValueError("observation without a target cannot be placed in an epoch")
         group, targets = self.group_of(obs.target)
         closed: list[Epoch] = []
         ep = self._open.get(group)

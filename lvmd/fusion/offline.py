@@ -49,8 +49,8 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
         if obs.sensor not in site.sensors:
             report(lineno, f"sensor {obs.sensor!r} is not declared in {site.source}")
             continue
-        if obs.target is None:
-            report(lineno, "field 'target': null; this engine version needs a target")
+        if obs.target is None and obs.kind != "angles":
+            report(lineno, "field 'target': null is only meaningful for angular (camera) observations")
             continue
         closed += builder.add(obs)
         if len(closed) >= BATCH:
