@@ -370,9 +370,10 @@ def _lm(sysm: _System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: 
         lam[better] = np.maximum(lam[better] / 10, 1e-12)
         lam[worse] *= 10
         iters[active] += 1
-        small = np.linalg.norm(step, axis=1) < tol_m
+        # a step below tol_m ends the iteration whether or not rounding let it lower the cost
+        small = active & (np.linalg.norm(step, axis=1) < tol_m)
         stuck = worse & (lam > 1e8)
-        done = (better & small) | stuck
+        done = small | stuck
         conv[done] = True
         active &= ~done
         aW = sysm.angle_weights(x)                          # Ω re-evaluated at the new iterate
