@@ -1,6 +1,6 @@
 """Diagnostic checks with thresholds computed at run time from α and σ (book ch. 6).
 
-- observability: enough distances and a geometry that determines the point (book_ch6-8 §5(a) D0);
+- observability (in `lvmd.fusion.engine`): a solvable geometry (book_ch6-8 §5(a) D0);
 - energy: χ² of the normalised residuals against χ²_{1−α}(ν) (book §6.5, eq. 6.18); ν is N − 3
   (LS redundancy, default) or the book's N − 1 (`dof_mode = "book"`, erratum E2);
 - probe_length: ε_AB = ‖B − A‖ − d_AB within ±z_{1−α/2}·σ_AB (book §6.4, eqs. 6.3–6.8).
