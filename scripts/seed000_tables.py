@@ -8,14 +8,13 @@ markdown for docs/validation.md. Parameters as in the paper, with our reading of
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import sys
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from lvmd.fusion.gls import combine_competitive, solve  # noqa: E402
+from lvmd.fusion.gls import competitive, solve  # noqa: E402
 from tests.netsim import observe, random_sensors  # noqa: E402
 
 SIG_D = (0.0, 2.5e-6)            # eq. 37/39: 2.5·d·10⁻³ read as mm per m
@@ -23,23 +22,10 @@ SIG_LT = np.radians(8e-4)        # eq. 37: degrees
 SIG_CAM = np.radians(3e-3)       # eq. 40: degrees
 
 
-def only(b, **keep):
-    s = copy.copy(b)
-    for prefix in ("d", "a", "h"):
-        m = getattr(b, f"{prefix}_mask").copy()
-        sel = np.zeros(m.shape[1], bool)
-        if keep.get(prefix) is not None:
-            sel[keep[prefix]] = True
-        setattr(s, f"{prefix}_mask", m & sel)
-    return s
-
-
 def both(b, systems):
-    coop = solve(b)
-    subs = [solve(only(b, **s)) for s in systems]
-    ok = np.stack([s.ok for s in subs], 1)
-    xc, _, _, used = combine_competitive(np.stack([s.x for s in subs], 1), np.stack([s.cov for s in subs], 1), ok)
-    return coop, xc, used
+    """Cooperative solution, competitive positions and the number of systems used."""
+    x, _, _, used, _ = competitive(b, systems)
+    return solve(b), x, used
 
 
 def stats_mm(e):
@@ -102,12 +88,12 @@ def table_53(rng, reps=30):
     b = observe(rng, [lt, cams], X, SIG_D, SIG_CAM)
     # LT is hybrid row 0; cameras are angular rows 0, 1, 2 (central camera = 1)
     configs = {
-        "LT": solve(only(b, h=[0])).x,
-        "PS": solve(only(b, a=[0, 1, 2])).x,
+        "LT": solve(b.restricted(h=[0])).x,
+        "PS": solve(b.restricted(a=[0, 1, 2])).x,
         "Competitive LT + PS": both(b, [{"h": [0]}, {"a": [0, 1, 2]}])[1],
         "Cooperative LT + PS": solve(b).x,
-        "Cooperative LT + 2C": solve(only(b, h=[0], a=[0, 2])).x,
-        "Cooperative LT + 1C": solve(only(b, h=[0], a=[1])).x,
+        "Cooperative LT + 2C": solve(b.restricted(h=[0], a=[0, 2])).x,
+        "Cooperative LT + 1C": solve(b.restricted(h=[0], a=[1])).x,
     }
     print("| config | d_AB | σ | d_BC | σ | d_AC | σ |")
     print("|---|---|---|---|---|---|---|")

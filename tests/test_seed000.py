@@ -9,39 +9,20 @@ with d in mm it would be 0.25 % of the range, implausible for a tracker) and ang
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
 
-from lvmd.fusion.gls import combine_competitive, solve
+from lvmd.fusion.gls import competitive, solve
 from tests.netsim import observe, random_sensors
 
 LT_SIG = ((0.0, 2.5e-6), np.radians(8e-4))
 CAM_SIG = np.radians(3e-3)
 
 
-def only(b, d=None, a=None, h=None):
-    """The same observations with every row outside one system masked out."""
-    s = copy.copy(b)
-    for prefix, keep in (("d", d), ("a", a), ("h", h)):
-        m = getattr(b, f"{prefix}_mask").copy()
-        if keep is None:
-            m[:] = False
-        else:
-            sel = np.zeros(m.shape[1], bool)
-            sel[keep] = True
-            m &= sel
-        setattr(s, f"{prefix}_mask", m)
-    return s
-
-
 def _fuse_both(b, systems):
-    coop = solve(b)
-    subs = [solve(only(b, **sys)) for sys in systems]
-    ok = np.stack([s.ok for s in subs], axis=1)
-    xc, _, _, used = combine_competitive(np.stack([s.x for s in subs], 1), np.stack([s.cov for s in subs], 1), ok)
-    return coop, xc, used
+    """Cooperative solution, competitive positions and the number of systems used."""
+    x, _, _, used, _ = competitive(b, systems)
+    return solve(b), x, used
 
 
 def test_i_laser_trackers_cooperative_equals_competitive():
@@ -106,7 +87,7 @@ def test_iii_systems_that_cannot_localise_alone(label, n_cam, lt_kind):
     b = observe(rng, [lt, cams], X, LT_SIG[0], CAM_SIG)
     lt_sys = {"h": [0]} if lt_kind == "hybrid" else {"d": [0]}
     coop = solve(b)
-    alone = [solve(only(b, **lt_sys)), solve(only(b, a=list(range(n_cam))))]
+    alone = [solve(b.restricted(**lt_sys)), solve(b.restricted(a=list(range(n_cam))))]
     # cooperative localises every point from all sensors together
     assert coop.ok.mean() > 0.97, (label, np.unique(coop.status, return_counts=True))
     e = np.linalg.norm(coop.x - X, axis=1)[coop.ok]

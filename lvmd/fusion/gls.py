@@ -86,6 +86,18 @@ class ObsBatch:
     def take(self, idx: np.ndarray) -> "ObsBatch":
         return ObsBatch(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
 
+    def restricted(self, d=None, a=None, h=None) -> "ObsBatch":
+        """The same epochs with only the given row slots of each kind (None: none of that kind),
+        e.g. one system's sensors for competitive fusion."""
+        out = ObsBatch(**{k: getattr(self, k) for k in self.__dataclass_fields__})
+        for prefix, keep in (("d", d), ("a", a), ("h", h)):
+            m = getattr(self, f"{prefix}_mask")
+            sel = np.zeros(m.shape[1], bool)
+            if keep is not None:
+                sel[keep] = True
+            setattr(out, f"{prefix}_mask", m & sel)
+        return out
+
 
 @dataclass
 class Solution:
@@ -401,3 +413,13 @@ def combine_competitive(x: np.ndarray, cov: np.ndarray, ok: np.ndarray):
     X[used == 0] = np.nan
     C[used == 0] = np.nan
     return X, C, chi2, used
+
+
+def competitive(b: ObsBatch, systems: list[dict]):
+    """Competitive fusion of a batch (seed 000 §4.1): each system — a dict of row slots
+    {"d": [...], "a": [...], "h": [...]} — localises alone, then `combine_competitive`.
+    Returns (x, cov, χ², systems used, per-system solutions)."""
+    subs = [solve(b.restricted(**s)) for s in systems]
+    ok = np.stack([s.ok for s in subs], axis=1)
+    x, cov, chi2, used = combine_competitive(np.stack([s.x for s in subs], 1), np.stack([s.cov for s in subs], 1), ok)
+    return x, cov, chi2, used, subs
