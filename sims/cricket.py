@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import math
 import os
-import tty
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from sims.transport import PtyPort
 from sims.world import Beacon, ProbeMotion, mscms1_beacons, sound_speed_air
 
 US_PERIOD_US = 25.0     # 40 kHz carrier: one late cycle is 25 µs
@@ -229,80 +229,6 @@ def site_document(world: CricketWorld, transports: dict[str, str], name: str = "
         doc["device"].append({"id": lst.device_id, "driver": "cricket", "transport": transports[lst.device_id],
                               "target": lst.target})
     return doc
-
-
-class PtyPort:
-    """One simulated serial device: a pty whose slave is reachable through a stable symlink.
-
-    `unplug` closes the pty (the reader sees EIO, as when a USB-serial adapter is pulled);
-    `plug` makes a new one behind the same path."""
-
-    def __init__(self, link_path: str) -> None:
-        self.link_path = link_path
-        self.master: int | None = None
-        self.slave: int | None = None
-        self.dropped_bytes = 0
-        self._rx = bytearray()
-
-    @property
-    def plugged(self) -> bool:
-        return self.master is not None
-
-    def plug(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)           # a device line: no echo, no line editing
-        os.set_blocking(master, False)
-        tmp = self.link_path + ".new"
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        os.symlink(os.ttyname(slave), tmp)
-        os.replace(tmp, self.link_path)
-        self.master, self.slave = master, slave
-
-    def unplug(self) -> None:
-        for fd in (self.master, self.slave):
-            if fd is not None:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-        self.master = self.slave = None
-        if os.path.lexists(self.link_path):
-            os.unlink(self.link_path)
-
-    def write(self, data: bytes) -> None:
-        """Write like a UART: bytes nobody reads in time are lost, never block the world."""
-        if self.master is None:
-            self.dropped_bytes += len(data)
-            return
-        try:
-            n = os.write(self.master, data)
-            self.dropped_bytes += len(data) - n
-        except (BlockingIOError, OSError):
-            self.dropped_bytes += len(data)
-
-    def read_commands(self) -> list[str]:
-        """Complete command lines the host sent (e.g. `G CF`)."""
-        if self.master is None:
-            return []
-        try:
-            while True:
-                chunk = os.read(self.master, 1024)
-                if not chunk:
-                    break
-                self._rx += chunk
-                if len(self._rx) > 4096:
-                    self._rx = self._rx[-1024:]
-        except (BlockingIOError, OSError):
-            pass
-        cmds = []
-        while b"\n" in self._rx or b"\r" in self._rx:
-            idx = min(i for i in (self._rx.find(b"\n"), self._rx.find(b"\r")) if i >= 0)
-            cmd = bytes(self._rx[:idx]).strip().decode("ascii", "replace")
-            del self._rx[: idx + 1]
-            if cmd:
-                cmds.append(cmd)
-        return cmds
 
 
 class CricketSimulator:

@@ -1,0 +1,171 @@
+"""OS transports simulated devices are served over: ptys for serial devices, TCP servers."""
+
+from __future__ import annotations
+
+import os
+import socket
+import tty
+
+
+class PtyPort:
+    """One simulated serial device: a pty whose slave is reachable through a stable symlink.
+
+    `unplug` closes the pty (the reader sees EIO, as when a USB-serial adapter is pulled);
+    `plug` makes a new one behind the same path."""
+
+    def __init__(self, link_path: str) -> None:
+        self.link_path = link_path
+        self.master: int | None = None
+        self.slave: int | None = None
+        self.dropped_bytes = 0
+        self._rx = bytearray()
+
+    @property
+    def plugged(self) -> bool:
+        return self.master is not None
+
+    def plug(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)           # a device line: no echo, no line editing
+        os.set_blocking(master, False)
+        tmp = self.link_path + ".new"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.link_path)
+        self.master, self.slave = master, slave
+
+    def unplug(self) -> None:
+        for fd in (self.master, self.slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self.master = self.slave = None
+        if os.path.lexists(self.link_path):
+            os.unlink(self.link_path)
+
+    def write(self, data: bytes) -> None:
+        """Write like a UART: bytes nobody reads in time are lost, never block the world."""
+        if self.master is None:
+            self.dropped_bytes += len(data)
+            return
+        try:
+            n = os.write(self.master, data)
+            self.dropped_bytes += len(data) - n
+        except (BlockingIOError, OSError):
+            self.dropped_bytes += len(data)
+
+    def read_commands(self) -> list[str]:
+        """Complete command lines the host sent (e.g. `G CF`)."""
+        if self.master is None:
+            return []
+        try:
+            while True:
+                chunk = os.read(self.master, 1024)
+                if not chunk:
+                    break
+                self._rx += chunk
+                if len(self._rx) > 4096:
+                    self._rx = self._rx[-1024:]
+        except (BlockingIOError, OSError):
+            pass
+        return _split_lines(self._rx)
+
+
+class TcpPort:
+    """A TCP server for one client at a time (like an instrument's network interface), with the
+    PtyPort interface: `write`, `read_commands`, `plug`/`unplug` (close and reopen the listener)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.host, self.port = host, port
+        self.server: socket.socket | None = None
+        self.client: socket.socket | None = None
+        self.dropped_bytes = 0
+        self._rx = bytearray()
+
+    @property
+    def url(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    @property
+    def plugged(self) -> bool:
+        return self.server is not None
+
+    def plug(self) -> None:
+        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        srv.bind((self.host, self.port))
+        self.port = srv.getsockname()[1]
+        srv.listen(1)
+        srv.setblocking(False)
+        self.server = srv
+
+    def _accept(self) -> None:
+        if self.server is None or self.client is not None:
+            return
+        try:
+            c, _ = self.server.accept()
+        except (BlockingIOError, OSError):
+            return
+        c.setblocking(False)
+        c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.client = c
+        self._rx.clear()
+
+    def drop_client(self) -> None:
+        """Close the current connection (the instrument resets its link)."""
+        if self.client is not None:
+            try:
+                self.client.close()
+            except OSError:
+                pass
+            self.client = None
+
+    def unplug(self) -> None:
+        self.drop_client()
+        if self.server is not None:
+            self.server.close()
+            self.server = None
+
+    def write(self, data: bytes) -> None:
+        self._accept()
+        if self.client is None:
+            self.dropped_bytes += len(data)
+            return
+        try:
+            self.client.sendall(data)
+        except OSError:
+            self.dropped_bytes += len(data)
+            self.drop_client()
+
+    def read_commands(self) -> list[str]:
+        self._accept()
+        if self.client is None:
+            return []
+        try:
+            while True:
+                chunk = self.client.recv(4096)
+                if not chunk:
+                    self.drop_client()
+                    break
+                self._rx += chunk
+                if len(self._rx) > 65536:
+                    self._rx = self._rx[-4096:]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self.drop_client()
+        return _split_lines(self._rx)
+
+
+def _split_lines(buf: bytearray) -> list[str]:
+    cmds = []
+    while b"\n" in buf or b"\r" in buf:
+        idx = min(i for i in (buf.find(b"\n"), buf.find(b"\r")) if i >= 0)
+        cmd = bytes(buf[:idx]).strip().decode("ascii", "replace")
+        del buf[: idx + 1]
+        if cmd:
+            cmds.append(cmd)
+    return cmds
