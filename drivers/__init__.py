@@ -5,7 +5,7 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 
 #: Drivers shipped with lvmd, so a source checkout works without installed entry points.
-BUILTIN = {"cricket": "drivers.cricket:CricketDriver"}
+BUILTIN = {"cricket": "drivers.cricket:CricketDriver", "geocom": "drivers.geocom:GeoComDriver"}
 
 
 def _load(spec: str):

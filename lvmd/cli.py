@@ -46,7 +46,7 @@ def format_point(p, truth=None) -> str:
     U = p.expanded_uncertainty() * 1000
     failed = [c.name for c in p.checks if not c.passed]
     line = (f"{ts}  {p.target:<3} x={x[0]:8.1f} y={x[1]:8.1f} z={x[2]:8.1f} mm  U(k=2)={U:5.1f} mm  "
-            f"{len(p.sensors):2d} beacons {p.n_obs:2d} obs  {p.verdict.upper()}")
+            f"{len(p.sensors):2d} sensors {p.n_obs:2d} obs  {p.verdict.upper()}")
     if failed:
         line += f" ({', '.join(failed)})"
     return line
@@ -92,31 +92,31 @@ def cmd_sim(args) -> int:
     from lvmd.bus import Bus, client_settings
     from lvmd.site import parse_site
     from sims import SCENARIOS
-    from sims.cricket import CricketSimulator, mscms1_world, site_document
+    from sims.scenarios import build
     if args.scenario not in SCENARIOS:
         print(f"lvmd sim: unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}", file=sys.stderr)
         return 2
     directory = args.dir or tempfile.mkdtemp(prefix="lvmd-sim-")
     os.makedirs(directory, exist_ok=True)
-    world = mscms1_world(seed=args.seed, clean=args.clean)
-    sim = CricketSimulator(world, directory, unplug=_parse_unplug(args.unplug))
-    doc = site_document(world, sim.transports(), endpoint=args.zenoh)
+    sc = build(args.scenario, directory, args.zenoh, seed=args.seed, clean=args.clean,
+               unplug=_parse_unplug(args.unplug))
+    doc = sc.site
     parse_site(doc, "<generated>")  # the simulator never writes a site the daemon would refuse
     tmp = args.site_out + ".tmp"
     Path(tmp).write_text(dump_site_toml(doc, f"Site written by `lvmd sim --scenario {args.scenario}`"
                                              f" (seed {args.seed}) at {datetime.now().isoformat(timespec='seconds')}"))
     os.replace(tmp, args.site_out)
     bus = Bus(doc["site"]["name"], client_settings(args.zenoh))
-    sim.bus = bus
+    sc.runner.bus = bus
     stop = threading.Event()
     _stop_on_signals(stop)
-    print(f"lvmd sim: scenario {args.scenario}, {len(world.beacons)} beacons, listeners at "
-          f"{', '.join(sim.transports().values())}; site file {args.site_out}", file=sys.stderr, flush=True)
+    print(f"lvmd sim: scenario {args.scenario}, devices at {', '.join(sc.transports.values())}; "
+          f"site file {args.site_out}", file=sys.stderr, flush=True)
     try:
-        sim.run(stop, duration_s=args.duration, site=doc["site"]["name"])
+        sc.runner.run(stop, duration_s=args.duration, site=doc["site"]["name"])
     finally:
         bus.close()
-        print(f"lvmd sim: stopped; {json.dumps(world.stats)}", file=sys.stderr, flush=True)
+        print(f"lvmd sim: stopped; {json.dumps(sc.runner.stats)}", file=sys.stderr, flush=True)
     return 0
 
 
@@ -141,8 +141,9 @@ def cmd_demo(args) -> int:
         site = load_site(site_path)
         print(f"lvmd demo: simulated {args.scenario} site in {directory}; daemon on {site.zenoh.listen[0]}; "
               "`lvmd watch` in another terminal sees the same points. Ctrl-C stops.", flush=True)
-        print("Probe tip V (book eq. 3.6), U = 2·√tr Σ (book eq. 8.90):", flush=True)
-        daemon = Daemon(site, on_point=lambda p: p.target == "V" and print(format_point(p), flush=True))
+        tips = {p.tip for p in site.probes.values()}
+        print("Probe tips (book eq. 3.6)" if tips else "Fused points", "with U = 2·√tr Σ (book eq. 8.90):", flush=True)
+        daemon = Daemon(site, on_point=lambda p: (not tips or p.target in tips) and print(format_point(p), flush=True))
         daemon.start()
         stop.wait(args.duration)
     finally:

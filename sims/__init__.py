@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-BUILTIN = {"cricket": "sims.cricket:CricketSimulator"}
+BUILTIN = {"cricket": "sims.cricket:CricketSimulator", "geocom": "sims.geocom:GeoComSimulator"}
 
-#: Scenarios `lvmd sim` can serve.
-SCENARIOS = {"mscms1": "MScMS-I (book §3.2): 16 Cricket beacons on a 3 m ceiling, a probe with listeners A, B"}
+#: Scenarios `lvmd sim` can serve (built by `sims.scenarios.build`).
+SCENARIOS = {
+    "mscms1": "MScMS-I (book §3.2): 16 Cricket beacons on a 3 m ceiling, a probe with listeners A, B",
+    "geocom": "one GeoCOM instrument on a pty measuring a reflector moving on a slow circle",
+}

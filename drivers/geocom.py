@@ -1,0 +1,276 @@
+"""Leica GeoCOM (total stations / TS, MS, TM30/50, Nova) over serial or TCP (anchors.md §4.3).
+
+ASCII, lines ending CR LF. Request `%R1Q,<RPC>[,<TrId>[,<CRC16>]]:<p1>,<p2>,…`, reply
+`%R1P,<COM_RC>,<TrId>[,<CRC16>]:<RC>[,<v1>,…]`. COM_RC is the communication layer's code, RC the
+procedure's. Transaction ids (0…32767) are echoed, which is how a late reply after a time-out is
+recognised and discarded (GeoComPy #55). Angles in radians, distances in metres.
+
+RPCs used: 0 COM_NullProc (ping), 2008 TMC_DoMeasure(Command, Inclination), 2108
+TMC_GetSimpleMea(WaitTime, Inclination) → Hz, V, SlopeDistance, 2082 TMC_GetCoordinate →
+E, N, H, …, 2167 TMC_GetFullMeas. Return codes 1283 (no full correction) and 1284 (accuracy not
+guaranteed) carry valid data: kept, with a `warning:<rc>` flag; 1285 means angles without a
+distance: an `angles` observation.
+
+Our assumptions (not confirmed from a Leica document, see docs/protocols/geocom.md): the CRC is
+CRC-16/ARC of the line without its CRC field, written in decimal; the 2167 reply order is
+Hz, V, AccAngle, CrossIncl, LengthIncl, AccIncl, SlopeDist, DistTime.
+
+Angles: Hz is the horizontal circle reading, clockwise seen from above; V the zenith angle. In the
+instrument's local frame (x at Hz = 0, z up) DESIGN.md §4's azimuth is θ = −Hz and the elevation
+φ = π/2 − V.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import serial
+
+from drivers.base import Driver
+from drivers.cricket import LineFramer
+from drivers.transport import open_serial
+from lvmd.model import Observation
+
+RC_OK = 0
+WARNINGS = {1283: "no_full_correction", 1284: "accuracy_not_guaranteed"}
+RC_ANGLE_OK = 1285
+RC_BUSY = 1293
+MAX_TRID = 32767
+_REPLY = re.compile(r"^%R1P,(\d+),(\d+)(?:,(\d+))?:(\d+)(?:,(.*))?$")
+
+
+def crc16_arc(data: bytes) -> int:
+    """CRC-16/ARC (poly 0x8005 reflected, init 0, no final xor)."""
+    crc = 0
+    for b in data:
+        crc ^= b
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
+    return crc
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v + '"'
+    return str(int(v))
+
+
+def format_request(rpc: int, trid: int | None = None, params=(), crc: bool = False) -> bytes:
+    """`%R1Q,<RPC>[,<TrId>[,<CRC>]]:<params>\\r\\n`."""
+    head = f"%R1Q,{rpc}" if trid is None else f"%R1Q,{rpc},{trid}"
+    body = ",".join(_fmt(p) for p in params)
+    if crc:
+        if trid is None:
+            raise ValueError("a CRC needs a transaction id")
+        head += f",{crc16_arc((head + ':' + body).encode('ascii'))}"
+    return (head + ":" + body + "\r\n").encode("ascii")
+
+
+class GeoComError(ValueError):
+    pass
+
+
+@dataclass
+class Reply:
+    com_rc: int
+    trid: int
+    rc: int
+    values: list[str]
+    crc: int | None = None
+
+    def floats(self, n: int) -> list[float]:
+        if len(self.values) < n:
+            raise GeoComError(f"reply has {len(self.values)} values, expected {n}")
+        try:
+            out = [float(v) for v in self.values[:n]]
+        except ValueError:
+            raise GeoComError(f"non-numeric value in {self.values[:n]}") from None
+        if not all(math.isfinite(v) for v in out):
+            raise GeoComError("non-finite value")
+        return out
+
+
+def parse_reply(line: bytes) -> Reply:
+    """Parse one reply line; checks the CRC when the reply carries one."""
+    try:
+        text = line.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise GeoComError("non-ASCII bytes") from None
+    m = _REPLY.match(text)
+    if not m:
+        raise GeoComError(f"not a GeoCOM reply: {text[:60]!r}")
+    com_rc, trid, crc, rc, rest = m.groups()
+    values = [v.strip().strip('"') for v in rest.split(",")] if rest else []
+    if crc is not None:
+        head = f"%R1P,{com_rc},{trid}"
+        body = text[text.index(":") + 1:]
+        if crc16_arc((head + ":" + body).encode("ascii")) != int(crc):
+            raise GeoComError("CRC mismatch")
+    return Reply(int(com_rc), int(trid), int(rc), values, int(crc) if crc else None)
+
+
+def hz_v_to_angles(hz: float, v: float) -> tuple[float, float]:
+    """(θ, φ) of DESIGN.md §4 from the horizontal circle reading and the zenith angle."""
+    theta = math.remainder(-hz, 2 * math.pi)
+    return theta, math.pi / 2 - v
+
+
+class GeoComDriver(Driver):
+    """Polls a GeoCOM instrument: DoMeasure then GetSimpleMea (or GetFullMeas), one observation
+    per cycle. Options (site `[[device]]`): `sensor`, `target`, `rate_hz` (10), `timeout_s` (1.0),
+    `crc` (false), `program` (TMC_MEASURE_PRG, 1 DISTANCE), `full` (use 2167), `baudrate`."""
+
+    name = "geocom"
+    MAX_TIMEOUTS = 3
+
+    def __init__(self, device, site, link) -> None:
+        super().__init__(device, site, link)
+        o = device.options
+        self.sensor = site.sensors.get(o.get("sensor", device.id))
+        if self.sensor is None:
+            raise ValueError(f"device {device.id!r}: sensor {o.get('sensor', device.id)!r} not in the site")
+        self.target = o.get("target")
+        if not isinstance(self.target, str):
+            raise ValueError(f"device {device.id!r}: a GeoCOM device needs target = \"<reflector id>\"")
+        self.period = 1.0 / float(o.get("rate_hz", 10.0))
+        self.timeout = float(o.get("timeout_s", 1.0))
+        self.crc = bool(o.get("crc", False))
+        self.program = int(o.get("program", 1))
+        self.full = bool(o.get("full", False))
+        self.baudrate = int(o.get("baudrate", 115200))
+        self._trid = 0
+        self.seq = 0
+
+    # --- transactions -----------------------------------------------------------------------
+    def _next_trid(self) -> int:
+        self._trid = self._trid % MAX_TRID + 1
+        return self._trid
+
+    def call(self, port, framer: LineFramer, rpc: int, params=()) -> Reply | None:
+        """Send one request and wait for the reply with the same transaction id. Replies with
+        another id (late answers to timed-out requests) are counted and discarded."""
+        trid = self._next_trid()
+        port.write(format_request(rpc, trid, params, self.crc))
+        deadline = time.monotonic() + self.timeout
+        while time.monotonic() < deadline:
+            data = port.read(port.in_waiting or 1)
+            if not data:
+                continue
+            for line in framer.feed(data):
+                self.link.count("lines")
+                try:
+                    reply = parse_reply(line)
+                except GeoComError as e:
+                    self.link.count("parse_errors")
+                    self.link.diag("bad_line", device=self.device.id, error=str(e))
+                    continue
+                if reply.trid != trid:
+                    self.link.count("late_replies")
+                    continue
+                return reply
+        self.link.count("timeouts")
+        self.link.diag("timeout", device=self.device.id, rpc=rpc, timeout_s=self.timeout)
+        return None
+
+    # --- conversion -------------------------------------------------------------------------
+    def observation(self, reply: Reply, rpc: int, t_ns: int) -> Observation | None:
+        """Reply of 2108/2167 → hybrid (or angles, RC 1285) observation in the sensor's frame."""
+        try:
+            if rpc == 2167:
+                hz, v, acc_ang, _, _, _, sd, _ = reply.floats(8)
+            else:
+                hz, v, sd = reply.floats(3)
+                acc_ang = None
+        except GeoComError as e:
+            self.link.count("short_replies")
+            self.link.diag("short_reply", device=self.device.id, rpc=rpc, rc=reply.rc, error=str(e))
+            return None
+        theta, phi = hz_v_to_angles(hz, v)
+        sig = self.sensor.sigma
+        s_th = acc_ang if acc_ang and acc_ang > 0 else sig.theta
+        s_ph = acc_ang if acc_ang and acc_ang > 0 else sig.phi
+        flags = [f"warning:{reply.rc}"] if reply.rc in WARNINGS else []
+        raw = {"rpc": rpc, "rc": reply.rc, "Hz": hz, "V": v, "SlopeDistance": sd, "device": self.device.id}
+        self.seq += 1
+        if reply.rc == RC_ANGLE_OK or sd <= 0:
+            return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "angles",
+                               {"theta": theta, "phi": phi}, np.diag([s_th**2, s_ph**2]), raw,
+                               t_host_ns=t_ns, flags=flags + ["no_distance"])
+        s_d = float(sig.distance(sd))
+        return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "hybrid",
+                           {"d": sd, "theta": theta, "phi": phi}, np.diag([s_d**2, s_th**2, s_ph**2]), raw,
+                           t_host_ns=t_ns, flags=flags)
+
+    def measure_once(self, port, framer: LineFramer) -> bool:
+        """One measurement cycle; False when the instrument did not answer."""
+        r = self.call(port, framer, 2008, (self.program, 1))
+        if r is None:
+            return False
+        rpc, params = (2167, (int(self.timeout * 500), 1)) if self.full else (2108, (int(self.timeout * 500), 1))
+        t_ns = time.time_ns()
+        r = self.call(port, framer, rpc, params)
+        if r is None:
+            return False
+        if r.com_rc != 0:
+            self.link.count("com_errors")
+            self.link.diag("com_error", device=self.device.id, rpc=rpc, com_rc=r.com_rc)
+        elif r.rc in (RC_OK, RC_ANGLE_OK) or r.rc in WARNINGS:
+            obs = self.observation(r, rpc, t_ns)
+            if obs is not None:
+                self.link.observation(obs)
+        elif r.rc == RC_BUSY:
+            self.link.count("busy")
+        else:
+            self.link.count(f"rc:{r.rc}")
+            self.link.diag("return_code", device=self.device.id, rpc=rpc, rc=r.rc)
+        return True
+
+    def run(self, stop: threading.Event) -> None:
+        url = self.device.transport
+        last_error = None
+        while not stop.is_set():
+            try:
+                port = open_serial(url, timeout=0.05, baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1)
+            except (serial.SerialException, OSError, ValueError) as e:
+                if str(e) != last_error:
+                    self.link.diag("open_failed", device=self.device.id, transport=url, error=str(e))
+                    last_error = str(e)
+                stop.wait(self.retry_interval_s)
+                continue
+            last_error = None
+            framer = LineFramer(max_line=1024)
+            reason = "stopped"
+            try:
+                port.write(b"\n")  # flush the instrument's input buffer
+                if self.call(port, framer, 0) is None:
+                    reason = "no answer to COM_NullProc"
+                else:
+                    self.link.connected(True)
+                    misses = 0
+                    next_t = time.monotonic()
+                    while not stop.is_set():
+                        misses = 0 if self.measure_once(port, framer) else misses + 1
+                        if misses >= self.MAX_TIMEOUTS:
+                            reason = f"{misses} consecutive time-outs"
+                            break
+                        next_t += self.period
+                        stop.wait(max(0.0, next_t - time.monotonic()))
+            except (serial.SerialException, OSError) as e:
+                reason = f"device lost: {e}"
+            finally:
+                try:
+                    port.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            self.link.connected(False, reason)
+            if not stop.is_set():
+                stop.wait(self.retry_interval_s)

@@ -1,0 +1,59 @@
+"""Scenarios `lvmd sim` serves: each builds its simulators and the site file pointing at them."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass
+class Scenario:
+    name: str
+    site: dict
+    runner: Any          # .run(stop, duration_s=…, site=…), .stats
+    transports: dict[str, str]
+
+
+def build(name: str, directory: str, endpoint: str, seed: int = 7, clean: bool = False,
+          unplug: list[tuple[str, float, float]] | None = None) -> Scenario:
+    unplug = unplug or []
+    if name == "mscms1":
+        from sims.cricket import CricketSimulator, mscms1_world, site_document
+        world = mscms1_world(seed=seed, clean=clean)
+        sim = CricketSimulator(world, directory, unplug=unplug)
+        return Scenario(name, site_document(world, sim.transports(), endpoint=endpoint), _CricketRunner(sim, world),
+                        sim.transports())
+    if name == "geocom":
+        from sims import geocom
+        from sims.transport import PtyPort
+        from lvmd.geometry import rotation
+        port = PtyPort(os.path.join(directory, "geocom-1"))
+        doc = geocom.site_document(port.link_path, endpoint)
+        s = doc["sensor"][0]
+        inst = geocom.GeoComInstrument(
+            __import__("numpy").array(s["position"], float), rotation(*s["rotation"]), geocom.circle_target(),
+            seed=seed, faults=geocom.Faults() if clean else geocom.Faults.realistic())
+        sim = geocom.GeoComSimulator(inst, port, unplug=[(at, dur) for dev, at, dur in unplug if dev == "geocom-1"])
+        return Scenario(name, doc, sim, {"geocom-1": port.link_path})
+    raise KeyError(name)
+
+
+class _CricketRunner:
+    def __init__(self, sim, world) -> None:
+        self.sim, self.world = sim, world
+
+    @property
+    def bus(self):
+        return self.sim.bus
+
+    @bus.setter
+    def bus(self, b) -> None:
+        self.sim.bus = b
+
+    @property
+    def stats(self):
+        return self.world.stats
+
+    def run(self, stop, duration_s=None, site="mscms1") -> None:
+        self.sim.run(stop, duration_s=duration_s, site=site)
