@@ -5,7 +5,8 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 
 #: Drivers shipped with lvmd, so a source checkout works without installed entry points.
-BUILTIN = {"cricket": "drivers.cricket:CricketDriver", "geocom": "drivers.geocom:GeoComDriver"}
+BUILTIN = {"cricket": "drivers.cricket:CricketDriver", "geocom": "drivers.geocom:GeoComDriver",
+           "emscon": "drivers.emscon:EmsconDriver"}
 
 
 def _load(spec: str):

@@ -36,6 +36,24 @@ def build(name: str, directory: str, endpoint: str, seed: int = 7, clean: bool =
             seed=seed, faults=geocom.Faults() if clean else geocom.Faults.realistic())
         sim = geocom.GeoComSimulator(inst, port, unplug=[(at, dur) for dev, at, dur in unplug if dev == "geocom-1"])
         return Scenario(name, doc, sim, {"geocom-1": port.link_path})
+    if name == "emscon":
+        import numpy as np
+
+        from lvmd.geometry import rotation
+        from sims import emscon, geocom
+        from sims.transport import TcpPort
+        port = TcpPort()
+        port.plug()                              # bind now, so the site file can name the port
+        doc = geocom.site_document(port.url, endpoint)
+        doc["site"]["name"] = "emscon"
+        dev = doc["device"][0]
+        dev.update(id="emscon-1", driver="emscon")
+        for k in ("full", "crc", "program"):
+            dev.pop(k, None)
+        s = doc["sensor"][0]
+        tracker = emscon.Tracker(np.array(s["position"], float), rotation(*s["rotation"]), geocom.circle_target(),
+                                 seed=seed, faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic())
+        return Scenario(name, doc, emscon.EmsconSimulator(tracker, port), {"emscon-1": port.url})
     raise KeyError(name)
 
 

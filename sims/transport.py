@@ -140,6 +140,25 @@ class TcpPort:
             self.dropped_bytes += len(data)
             self.drop_client()
 
+    def read_bytes(self) -> bytes:
+        """Whatever the client sent since the last call (binary protocols)."""
+        self._accept()
+        if self.client is None:
+            return b""
+        out = bytearray()
+        try:
+            while True:
+                chunk = self.client.recv(4096)
+                if not chunk:
+                    self.drop_client()
+                    break
+                out += chunk
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self.drop_client()
+        return bytes(out)
+
     def read_commands(self) -> list[str]:
         self._accept()
         if self.client is None:

@@ -1,4 +1,4 @@
-"""End to end: `lvmd sim --scenario geocom` (a pty) and `lvmd run` as separate processes, zenoh on
+"""End to end: `lvmd sim --scenario geocom|emscon` and `lvmd run` as separate processes, zenoh on
 a free loopback port; points against the truth key; unplug and replug of the serial device."""
 
 from __future__ import annotations
@@ -24,18 +24,20 @@ def _start(args):
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
 
 
-def test_geocom_end_to_end_with_replug(tmp_path):
+@pytest.mark.parametrize("scenario, unplug", [("geocom", ["--unplug", "geocom-1:5:1.5"]), ("emscon", [])])
+def test_tracker_end_to_end(tmp_path, scenario, unplug):
+    """GeoCOM over a pty (with a pulled and re-inserted adapter) and emScon over TCP."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     site = tmp_path / "site.toml"
-    sim = _start(["sim", "--scenario", "geocom", "--site-out", str(site), "--dir", str(tmp_path),
-                  "--zenoh", endpoint, "--clean", "--unplug", "geocom-1:5:1.5"])
+    sim = _start(["sim", "--scenario", scenario, "--site-out", str(site), "--dir", str(tmp_path),
+                  "--zenoh", endpoint, "--clean", *unplug])
     try:
         t_end = time.time() + 20
         while not site.exists():
             assert sim.poll() is None and time.time() < t_end
             time.sleep(0.05)
         run = _start(["run", "--site", str(site)])
-        bus = Bus("geocom", client_settings(endpoint))
+        bus = Bus(scenario, client_settings(endpoint))
         rec = {"point": [], "truth": [], "diag": [], "obs": []}
         lock = threading.Lock()
 
@@ -63,8 +65,10 @@ def test_geocom_end_to_end_with_replug(tmp_path):
     for p in pts:
         xt = np.array([np.interp(p["t_ns"], tt, xs[:, k]) for k in range(3)])
         errs.append(np.linalg.norm(np.array(p["x"]) - xt))
-    print(f"geocom median |x − truth| = {np.median(errs) * 1e3:.3f} mm over {len(errs)} points")
+    print(f"{scenario} median |x − truth| = {np.median(errs) * 1e3:.3f} mm over {len(errs)} points")
     assert np.median(errs) < 2e-4, np.median(errs)   # σ ≈ 10–20 µm plus ~ms of host-clock timing at 52 mm/s
+    if not unplug:
+        return
     diag = [p for _, p in rec["diag"]]
     replug = next(p["t_ns"] for p in diag if p.get("event") == "replugged")
     assert any(p.get("event") == "disconnected" and p["t_ns"] < replug for p in diag)

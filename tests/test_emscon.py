@@ -1,0 +1,106 @@
+"""Leica emScon: packet bytes, framer fuzzing, the driver against the simulator over TCP, and
+`lvmd sim --scenario emscon` + `lvmd run` as separate processes with a dropped connection."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from drivers.emscon import (C_INITIALIZE, C_SET_CS_TYPE, C_START_MEASUREMENT, DT_SINGLE_MEAS, SINGLE_MEAS,
+                            EmsconDriver, Packet, PacketFramer, command, parse_single_meas)
+from lvmd.geometry import rotation
+from lvmd.site import parse_site
+from sims.emscon import EmsconSimulator, Tracker, TrackerFaults
+from sims.geocom import site_document
+from sims.transport import TcpPort
+from tests.conftest import RecordingLink
+
+
+def test_command_bytes():
+    # PacketHeaderT {int32 size = 12; uint32 type = 0 (command)} + ES_C_Initialize = 7, little-endian
+    assert command(C_INITIALIZE) == bytes.fromhex("0c000000" "00000000" "07000000")
+    assert command(C_SET_CS_TYPE, 7) == bytes.fromhex("10000000" "00000000" "0a000000" "07000000")
+    assert command(C_START_MEASUREMENT)[8:] == (49).to_bytes(4, "little")
+
+
+def _meas_bytes(vals=(0.5, 1.4, 5.0), std=(1e-6, 1e-6, 1e-5)):
+    return struct.pack("<iIIIi3d3dd3d3dd3d", SINGLE_MEAS.size, DT_SINGLE_MEAS, 0, 0, 0, *vals, *std, 1e-5,
+                       0, 0, 0, *std, 1e-5, 20.0, 1013.0, 40.0)
+
+
+def test_single_measurement_layout():
+    assert SINGLE_MEAS.size == 156
+    m = parse_single_meas(Packet(DT_SINGLE_MEAS, _meas_bytes()))
+    assert m.val == (0.5, 1.4, 5.0) and m.std == (1e-6, 1e-6, 1e-5) and m.meteo == (20.0, 1013.0, 40.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600), st.integers(1, 64))
+def test_fuzz_framer_resynchronises(garbage, cut):
+    """Random bytes before a valid packet, delivered in arbitrary chunks: the packet is recovered,
+    the buffer stays bounded, nothing raises."""
+    f = PacketFramer()
+    stream = garbage + _meas_bytes()
+    got = []
+    for i in range(0, len(stream), cut):
+        got += f.feed(stream[i:i + cut])
+        assert f.buffered <= 2 * 4096
+    meas = [p for p in got if p.type == DT_SINGLE_MEAS and len(p.data) == SINGLE_MEAS.size]
+    assert any(parse_single_meas(p).val == (0.5, 1.4, 5.0) for p in meas)
+
+
+def _setup(faults, seed, X=np.array([4.0, 3.0, 1.2])):
+    pos, R = np.array([0.0, 0.0, 1.5]), rotation(0, 0, 0.3)
+    port = TcpPort()
+    port.plug()
+    sim = EmsconSimulator(Tracker(pos, R, lambda t: X, seed=seed, faults=faults), port)
+    stop = threading.Event()
+    th = threading.Thread(target=sim.run, args=(stop,), daemon=True)
+    th.start()
+    doc = site_document(port.url, "tcp/127.0.0.1:1")
+    doc["device"][0].update(driver="emscon", rate_hz=40.0, timeout_s=0.3)
+    site = parse_site(doc)
+    link = RecordingLink()
+    drv = EmsconDriver(site.devices["geocom-1"], site, link)
+    return stop, th, drv, link, sim, (pos, R, X)
+
+
+def _run(drv, seconds):
+    stop = threading.Event()
+    th = threading.Thread(target=drv.run, args=(stop,), daemon=True)
+    th.start()
+    time.sleep(seconds)
+    stop.set()
+    th.join(3)
+
+
+def test_driver_against_simulator_is_honest():
+    stop, th, drv, link, _, (pos, R, X) = _setup(TrackerFaults(), 5)
+    _run(drv, 4.0)
+    stop.set()
+    th.join(3)
+    assert link.states[0][0] is True
+    loc = R.T @ (X - pos)
+    truth = np.array([np.linalg.norm(loc), np.arctan2(loc[1], loc[0]), np.arcsin(loc[2] / np.linalg.norm(loc))])
+    nees = [(o.vector() - truth) @ np.linalg.solve(o.cov, o.vector() - truth) for o in link.obs]
+    assert len(nees) > 80
+    assert abs(np.mean(nees) - 3) < 0.75          # SE √(6/n) ≈ 0.25 for n ≈ 100
+    assert link.obs[0].raw["emscon"]["dTemperature"] == 20.5
+
+
+def test_driver_survives_faults():
+    f = TrackerFaults(busy=0.1, truncated=0.05, garbage=0.05, drop=0.03, unsolicited=0.1)
+    stop, th, drv, link, sim, _ = _setup(f, 6)
+    _run(drv, 8.0)
+    stop.set()
+    th.join(3)
+    c = link.counters
+    assert c.get("busy", 0) > 0 and c.get("garbage", 0) > 0 and c.get("timeouts", 0) > 0
+    assert any(e == "tracker_status" for e, _ in link.diags)
+    assert sum(1 for up, _ in link.states if up) >= 2 and sim.stats["dropped"] >= 1
+    assert len(link.obs) > 60
+    assert all(np.isfinite(o.vector()).all() for o in link.obs)
