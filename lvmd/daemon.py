@@ -19,7 +19,7 @@ from typing import Any
 from drivers import driver_class
 from lvmd.bus import Bus
 from lvmd.errors import WireError
-from lvmd.fusion.engine import fuse_epochs
+from lvmd.fusion.engine import SUPPORTED_KINDS, fuse_epochs
 from lvmd.fusion.epochs import EpochBuilder
 from lvmd.model import FusedPoint, Observation
 from lvmd.site import DeviceConfig, Site
@@ -30,6 +30,7 @@ STATUS_PERIOD_S = 1.0
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
 #: Extra wait after an epoch's window before it is fused, for observations still in flight.
 EPOCH_GRACE_S = 0.1
+NOT_FUSED_PERIOD_S = 5.0
 
 
 class DeviceSupervisor:
@@ -129,6 +130,7 @@ class FusionLoop:
         self.on_point = on_point
         self.builder = EpochBuilder(site)
         self.counters: Counter[str] = Counter()
+        self._not_fused: dict[str, float] = {}
         self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
         self._sub = None
         self._thread = threading.Thread(target=self._main, name="fusion", daemon=True)
@@ -161,6 +163,17 @@ class FusionLoop:
             self.counters["unknown_sensor"] += 1
             self.bus.diag("fusion", "unknown_sensor", key=key, sensor=obs.sensor,
                           error=f"sensor {obs.sensor!r} is not declared in {self.site.source}")
+            return []
+        if obs.kind not in SUPPORTED_KINDS:
+            # published for every subscriber; fusion does not use this kind yet: said per sensor at
+            # most every NOT_FUSED_PERIOD_S, with the count, so a late subscriber learns it too
+            self.counters[f"not_fused:{obs.sensor}"] += 1
+            now = time.monotonic()
+            if now - self._not_fused.get(obs.sensor, -1e9) >= NOT_FUSED_PERIOD_S:
+                self._not_fused[obs.sensor] = now
+                self.bus.diag("fusion", "not_fused", sensor=obs.sensor, kind=obs.kind,
+                              count=self.counters[f"not_fused:{obs.sensor}"],
+                              error=f"kind {obs.kind!r} observations are published but not fused by this version")
             return []
         if obs.target is None and obs.kind != "angles":
             self.counters["no_target"] += 1

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 BUILTIN = {"cricket": "sims.cricket:CricketSimulator", "geocom": "sims.geocom:GeoComSimulator",
-           "emscon": "sims.emscon:EmsconSimulator"}
+           "emscon": "sims.emscon:EmsconSimulator",
+           "cia410": "sims.inclinometers:TiltSimulator", "mm7": "sims.inclinometers:TiltSimulator"}
 
 #: Scenarios `lvmd sim` can serve (built by `sims.scenarios.build`).
 SCENARIOS = {
     "mscms1": "MScMS-I (book §3.2): 16 Cricket beacons on a 3 m ceiling, a probe with listeners A, B",
     "geocom": "one GeoCOM instrument on a pty measuring a reflector moving on a slow circle",
     "emscon": "one emScon laser-tracker server on TCP measuring a reflector moving on a slow circle",
+    "tilt": "a CiA 410 inclinometer and a Bosch MM7.10 IMU on a probe, on a socketcand CAN bus",
 }

@@ -54,6 +54,25 @@ def build(name: str, directory: str, endpoint: str, seed: int = 7, clean: bool =
         tracker = emscon.Tracker(np.array(s["position"], float), rotation(*s["rotation"]), geocom.circle_target(),
                                  seed=seed, faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic())
         return Scenario(name, doc, emscon.EmsconSimulator(tracker, port), {"emscon-1": port.url})
+    if name == "tilt":
+        import math
+
+        from sims.inclinometers import TiltSimulator
+        from sims.socketcand import SocketcandServer
+        srv = SocketcandServer()
+        srv.plug()
+        doc = {
+            "site": {"name": "tilt", "epoch_window_s": 0.01},
+            "zenoh": {"mode": "peer", "listen": [endpoint], "connect": []},
+            "sensor": [{"id": "incl-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0],
+                        "inclinometer": {"resolution_deg": 0.01, "sigma_rad": math.radians(0.01)}},
+                       {"id": "imu-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0],
+                        "imu": {"sigma_g": 0.002}}],
+            "device": [{"id": "cia410-1", "driver": "cia410", "transport": srv.url, "sensor": "incl-1", "node_id": 16},
+                       {"id": "mm7-1", "driver": "mm7", "transport": srv.url, "sensor": "imu-1"}],
+        }
+        sim = TiltSimulator(srv, unplug=[(at, dur) for dev, at, dur in unplug if dev in ("can", "cia410-1", "mm7-1")])
+        return Scenario(name, doc, sim, {"cia410-1": srv.url, "mm7-1": srv.url})
     raise KeyError(name)
 
 
