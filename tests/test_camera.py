@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lvmd.fusion.camera import CameraModel
+from lvmd.sensors.camera import CameraModel
 from lvmd.fusion.gls import ObsBatch, solve
 from lvmd.geometry import rotation
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lvmd.fusion.camera import CameraModel
+from lvmd.sensors.camera import CameraModel
 from lvmd.fusion.correspondence import View, epipolar_residual, fundamental_matrix, match_blobs
 
 

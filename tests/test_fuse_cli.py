@@ -143,7 +143,7 @@ def test_fuse_unlabelled_camera_blobs(tmp_path):
 
     import numpy as np
 
-    from lvmd.fusion.camera import CameraModel
+    from lvmd.sensors.camera import CameraModel
     from lvmd.model import Observation
     rng = np.random.default_rng(9)
     cam = CameraModel()

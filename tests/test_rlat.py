@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import brentq
 
 from lvmd.fusion.gls import ObsBatch, solve
-from lvmd.fusion.rlat import Transmitter
+from lvmd.sensors.rlat import Transmitter
 
 TX = Transmitter(rev_hz=50.0, tilt=(np.radians(30), np.radians(-30)), gamma=(0.0, np.radians(90)))
 
