@@ -7,7 +7,8 @@ from importlib.metadata import entry_points
 #: Drivers shipped with lvmd, so a source checkout works without installed entry points.
 BUILTIN = {"cricket": "drivers.cricket:CricketDriver", "geocom": "drivers.geocom:GeoComDriver",
            "emscon": "drivers.emscon:EmsconDriver",
-           "cia410": "drivers.cia410:CiA410Driver", "mm7": "drivers.mm7:MM7Driver"}
+           "cia410": "drivers.cia410:CiA410Driver", "mm7": "drivers.mm7:MM7Driver",
+           "rlat-can": "drivers.rlat_can:RlatCanDriver"}
 
 
 def _load(spec: str):

@@ -27,6 +27,8 @@ def _setup_logging(verbose: int) -> None:
     level = logging.WARNING - 10 * verbose
     logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    # python-can's socketcand client warns on every frame split across two TCP reads (normal)
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
 
 def _stop_on_signals(stop: threading.Event) -> None:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 BUILTIN = {"cricket": "sims.cricket:CricketSimulator", "geocom": "sims.geocom:GeoComSimulator",
            "emscon": "sims.emscon:EmsconSimulator",
-           "cia410": "sims.inclinometers:TiltSimulator", "mm7": "sims.inclinometers:TiltSimulator"}
+           "cia410": "sims.inclinometers:TiltSimulator", "mm7": "sims.inclinometers:TiltSimulator",
+           "rlat-can": "sims.rlat:RlatSimulator"}
 
 #: Scenarios `lvmd sim` can serve (built by `sims.scenarios.build`).
 SCENARIOS = {
@@ -12,4 +13,5 @@ SCENARIOS = {
     "geocom": "one GeoCOM instrument on a pty measuring a reflector moving on a slow circle",
     "emscon": "one emScon laser-tracker server on TCP measuring a reflector moving on a slow circle",
     "tilt": "a CiA 410 inclinometer and a Bosch MM7.10 IMU on a probe, on a socketcand CAN bus",
+    "rlat": "4 rotary-laser transmitters and a 2-photodiode V-bar probe on a socketcand CAN receiver node",
 }

@@ -73,6 +73,15 @@ def build(name: str, directory: str, endpoint: str, seed: int = 7, clean: bool =
         }
         sim = TiltSimulator(srv, unplug=[(at, dur) for dev, at, dur in unplug if dev in ("can", "cia410-1", "mm7-1")])
         return Scenario(name, doc, sim, {"cia410-1": srv.url, "mm7-1": srv.url})
+    if name == "rlat":
+        from sims.rlat import RlatSimulator, default_network
+        from sims.rlat import site_document as rlat_site
+        from sims.socketcand import SocketcandServer
+        srv = SocketcandServer()
+        srv.plug()
+        net = default_network(seed=seed, occlusion=0.0 if clean else 0.01)
+        sim = RlatSimulator(net, srv, unplug=[(at, dur) for dev, at, dur in unplug if dev == "rlat-1"])
+        return Scenario(name, rlat_site(net, srv.url, endpoint), sim, {"rlat-1": srv.url})
     raise KeyError(name)
 
 

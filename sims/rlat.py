@@ -1,0 +1,196 @@
+"""Simulated rotary-laser network: transmitters with two tilted fan beams and a strobe, a probe
+with two photodiodes on a CAN receiver node, served over socketcand (docs/protocols/rlat-can.md).
+
+The fan hits are found by root-finding on the rotating half-planes themselves (sign change of
+n_k(ψ)·s over one turn, refined by Brent's method, back-plane roots rejected), not with the
+closed-form model the driver uses, so the two are independent. Each unit has its own speed
+(≥ 1 % apart), per-unit tilt offsets and beam lags; timing jitter N(0, σ_t) on every edge;
+occlusion drops single pulses; a fan reaches elevations up to ±`fan_extent`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import brentq
+
+from lvmd.geometry import rotation
+
+TICK_S = 1.0 / 24e6
+
+
+@dataclass
+class SimTransmitter:
+    sensor_id: str
+    position: np.ndarray
+    angles: tuple[float, float, float]          # (ω, φ, κ) of the spin frame
+    rev_hz: float
+    tilt: tuple[float, float]
+    gamma: tuple[float, float]
+    phase_s: float = 0.0
+
+    @property
+    def R(self) -> np.ndarray:
+        return rotation(*self.angles)
+
+    def hit_angles(self, s_local: np.ndarray) -> list[float | None]:
+        """Head angle ψ at which each fan sweeps over the local direction s (None: no hit)."""
+        out = []
+        for lam, gam in zip(self.tilt, self.gamma):
+            def f(psi):
+                a = psi - gam
+                return math.sin(lam) * s_local[2] - math.cos(lam) * (-math.sin(a) * s_local[0] + math.cos(a) * s_local[1])
+            grid = np.linspace(0.0, 2 * math.pi, 25)
+            vals = [f(p) for p in grid]
+            hit = None
+            for p0, p1, v0, v1 in zip(grid[:-1], grid[1:], vals[:-1], vals[1:]):
+                if v0 * v1 <= 0 and v0 != v1:
+                    r = brentq(f, p0, p1, xtol=1e-13)
+                    a = r - gam
+                    if math.cos(a) * s_local[0] + math.sin(a) * s_local[1] > 0:   # the emitting half
+                        hit = r
+                        break
+            out.append(hit)
+        return out
+
+
+@dataclass
+class RlatNetwork:
+    transmitters: list[SimTransmitter]
+    probe_A: np.ndarray
+    probe_axis: np.ndarray
+    d_AB: float = 0.20
+    d_AV: float = 0.30
+    sigma_t: float = 30e-9
+    occlusion: float = 0.0
+    fan_extent: float = math.radians(40.0)
+    seed: int = 1
+    clock_offset_s: float = 1234.5
+    rng: np.random.Generator = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+
+    def diodes(self) -> list[np.ndarray]:
+        return [self.probe_A, self.probe_A - self.d_AB * self.probe_axis]
+
+    def truth(self) -> dict[str, np.ndarray]:
+        return {"A": self.probe_A, "B": self.probe_A - self.d_AB * self.probe_axis,
+                "V": self.probe_A - self.d_AV * self.probe_axis}
+
+    def events(self, t0: float, t1: float) -> list[tuple[float, int, int]]:
+        """(time, diode, kind) of every pulse edge in [t0, t1): strobes and fan hits."""
+        out = []
+        for tx in self.transmitters:
+            T = 1.0 / tx.rev_hz
+            n0 = math.ceil((t0 - tx.phase_s) / T)
+            t_s = tx.phase_s + n0 * T
+            while t_s < t1:
+                for d, p in enumerate(self.diodes()):
+                    v = tx.R.T @ (p - tx.position)
+                    s = v / np.linalg.norm(v)
+                    if math.asin(s[2]) > self.fan_extent or math.asin(s[2]) < -self.fan_extent:
+                        continue
+                    if self.rng.random() >= self.occlusion:
+                        out.append((t_s + self.rng.normal(0, self.sigma_t), d, 0))
+                    for psi in tx.hit_angles(s):
+                        if psi is not None and self.rng.random() >= self.occlusion:
+                            out.append((t_s + psi / (2 * math.pi * tx.rev_hz) + self.rng.normal(0, self.sigma_t), d, 1))
+                t_s += T
+        out.sort()
+        return out
+
+
+def default_network(seed: int = 1, occlusion: float = 0.0) -> RlatNetwork:
+    """Four transmitters around a 10 × 8 m area, a V-bar probe (d_AB 200 mm) near the middle."""
+    rng = np.random.default_rng(seed)
+    spots = [(0.0, 0.0, 2.2), (10.0, 0.5, 1.6), (9.5, 8.0, 2.4), (0.5, 7.5, 1.4)]
+    speeds = (49.2, 50.0, 50.9, 51.7)
+    txs = []
+    for k, (pos, hz) in enumerate(zip(spots, speeds)):
+        txs.append(SimTransmitter(
+            f"tx-{k + 1}", np.array(pos), (rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(-math.pi, math.pi)),
+            hz, (math.radians(30 + rng.normal(0, 0.5)), math.radians(-30 + rng.normal(0, 0.5))),
+            (0.0, math.radians(90 + rng.normal(0, 1.0))), phase_s=rng.uniform(0, 1 / hz)))
+    axis = np.array([0.1, -0.05, 1.0])
+    return RlatNetwork(txs, np.array([4.8, 3.9, 1.3]), axis / np.linalg.norm(axis), seed=seed, occlusion=occlusion)
+
+
+class RlatSimulator:
+    """Real-time pulse events of node `node_id` on a SocketcandServer; truth of A, B, V on the bus."""
+
+    def __init__(self, net: RlatNetwork, server, node_id: int = 1, unplug: list[tuple[float, float]] | None = None) -> None:
+        self.net, self.server, self.node = net, server, node_id
+        self.unplug = list(unplug or [])
+        self.bus = None
+        self.stats = {"events": 0}
+        self._seq = 0
+
+    def frame(self, t: float, diode: int, kind: int) -> bytes:
+        ticks = int(round((t + self.net.clock_offset_s) / TICK_S)) % (1 << 40)
+        width = 480 if kind == 0 else 48            # 20 µs strobe, 2 µs fan
+        b0 = (diode & 3) | (kind & 3) << 2 | (self._seq & 0xF) << 4
+        self._seq = (self._seq + 1) % 16
+        return bytes([b0]) + width.to_bytes(2, "little") + ticks.to_bytes(5, "little")
+
+    def run(self, stop, duration_s: float | None = None, site: str = "rlat") -> None:
+        import time as _time
+        if not self.server.plugged:
+            self.server.plug()
+        t0_mono, t0_ns = _time.monotonic(), _time.time_ns()
+        t_done, next_truth, next_hb, replug_at = 0.0, 0.0, 0.0, None
+        pending: list[tuple[float, int, int]] = []
+        while not stop.is_set():
+            t = _time.monotonic() - t0_mono
+            if duration_s is not None and t >= duration_s:
+                break
+            if self.unplug and replug_at is None and t >= self.unplug[0][0]:
+                replug_at = t + self.unplug.pop(0)[1]
+                self.server.unplug()
+                if self.bus:
+                    self.bus.diag("sim", "unplugged", device="rlat-1", t_ns=_time.time_ns())
+            if replug_at is not None and t >= replug_at:
+                self.server.plug()
+                replug_at = None
+                if self.bus:
+                    self.bus.diag("sim", "replugged", device="rlat-1", t_ns=_time.time_ns())
+            self.server.poll()
+            if t + 0.02 > t_done:
+                pending += self.net.events(t_done, t_done + 0.05)
+                t_done += 0.05
+            while pending and pending[0][0] <= t:
+                te, d, kind = pending.pop(0)
+                self.server.frame(0x300 + self.node, self.frame(te, d, kind), _time.time())
+                self.stats["events"] += 1
+            if t >= next_hb:
+                self.server.frame(0x700 + self.node, bytes([0x05, 2, 75]), _time.time())
+                next_hb += 1.0
+            if self.bus is not None and t >= next_truth:
+                for target, x in self.net.truth().items():
+                    self.bus.put_json(self.bus.keys.truth(target), {
+                        "schema": "lvm.point/1", "site": site, "target": target, "t_ns": t0_ns + int(t * 1e9),
+                        "x": [float(v) for v in x], "cov": [[0.0] * 3 for _ in range(3)], "method": "truth",
+                        "sensors": [], "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0,
+                        "verdict": "accepted", "checks": []})
+                next_truth += 0.05
+            stop.wait(0.0005)
+        self.server.unplug()
+
+
+def site_document(net: RlatNetwork, transport: str, endpoint: str, node_id: int = 1) -> dict:
+    """The calibrated site of the simulated network (transmitter poses and internal parameters)."""
+    return {
+        "site": {"name": "rlat", "epoch_window_s": 0.021},
+        "zenoh": {"mode": "peer", "listen": [endpoint], "connect": []},
+        "diagnostics": {"alpha": 0.01},
+        "sensor": [{"id": tx.sensor_id, "system": tx.sensor_id, "kind": "angles",
+                    "position": [float(v) for v in tx.position], "rotation": [float(a) for a in tx.angles],
+                    "sigma": {"theta": 1e-5, "phi": 1e-5},
+                    "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)}}
+                   for tx in net.transmitters],
+        "device": [{"id": "rlat-1", "driver": "rlat-can", "transport": transport, "node_id": node_id,
+                    "targets": ["A", "B"], "sigma_t_s": net.sigma_t}],
+        "probe": [{"id": "vbar", "targets": ["A", "B"], "tip": "V", "d_AB": net.d_AB, "d_AV": net.d_AV}],
+    }
