@@ -8,7 +8,8 @@ from importlib.metadata import entry_points
 BUILTIN = {"cricket": "drivers.cricket:CricketDriver", "geocom": "drivers.geocom:GeoComDriver",
            "emscon": "drivers.emscon:EmsconDriver",
            "cia410": "drivers.cia410:CiA410Driver", "mm7": "drivers.mm7:MM7Driver",
-           "rlat-can": "drivers.rlat_can:RlatCanDriver"}
+           "rlat-can": "drivers.rlat_can:RlatCanDriver",
+           "wiimote": "drivers.wiimote:WiimoteDriver", "pixart-serial": "drivers.pixart_serial:PixartSerialDriver"}
 
 
 def _load(spec: str):

@@ -1,0 +1,208 @@
+"""A simulated Wii Remote IR camera (MScMS-II's camera node, book §3.3.4): HID reports over a TCP
+byte stream (one length byte per report), since CI machines have no virtual HID device.
+
+World: the camera's pose and intrinsics, markers moving by a given function. Model: pinhole +
+Brown distortion (the site's camera model), 1024×768 integer output (8× of 128×96), at most 4
+blobs, sticky slots (a blob keeps its slot while visible, a new one takes the lowest free slot, as
+the chip does), a 45°×30° field of view, marker-size visibility (16 mm: 0.05–3.5 m, 40 mm:
+0.3–6.0 m, book §3.3.4), centroid noise 0.5 px, ≈100 Hz with its own phase, occasional false
+blobs. Answers the IR initialisation with 0x22 acks and streams only once configured; packs its own
+report bytes (never imports the driver).
+"""
+
+from __future__ import annotations
+
+import socket
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lvmd.sensors.camera import CameraModel
+
+RANGE = {0.016: (0.05, 3.5), 0.040: (0.3, 6.0)}
+
+
+def pack_extended(blobs: list[tuple[int, int, int, int]]) -> bytes:
+    """12 bytes, 3 per slot: Xlo, Ylo, [Yhi:2 Xhi:2 size:4]; an empty slot is FF FF FF."""
+    out = bytearray(b"\xff" * 12)
+    for slot, x, y, size in blobs:
+        out[3 * slot:3 * slot + 3] = bytes([x & 0xFF, y & 0xFF, ((y >> 8) & 3) << 6 | ((x >> 8) & 3) << 4 | (size & 0xF)])
+    return bytes(out)
+
+
+def pack_basic(blobs: list[tuple[int, int, int, int]]) -> bytes:
+    """10 bytes, slots (0, 1) and (2, 3) in 5 bytes each."""
+    slots = {s: (x, y) for s, x, y, _ in blobs}
+    out = bytearray()
+    for a, b in ((0, 1), (2, 3)):
+        x1, y1 = slots.get(a, (0x3FF, 0x3FF))
+        x2, y2 = slots.get(b, (0x3FF, 0x3FF))
+        lo1 = (x1 & 0xFF, y1 & 0xFF) if a in slots else (0xFF, 0xFF)
+        lo2 = (x2 & 0xFF, y2 & 0xFF) if b in slots else (0xFF, 0xFF)
+        hi = ((y1 >> 8) & 3) << 6 | ((x1 >> 8) & 3) << 4 | ((y2 >> 8) & 3) << 2 | ((x2 >> 8) & 3)
+        out += bytes([lo1[0], lo1[1], hi, lo2[0], lo2[1]])
+    return bytes(out)
+
+
+def pack_full(blobs: list[tuple[int, int, int, int]]) -> bytes:
+    out = bytearray(b"\xff" * 36)
+    ext = pack_extended(blobs)
+    for slot, x, y, size in blobs:
+        out[9 * slot:9 * slot + 9] = ext[3 * slot:3 * slot + 3] + bytes([max(0, x // 8 - size) & 0x7F, max(0, y // 8 - size) & 0x7F,
+                                                                          min(127, x // 8 + size), min(95, y // 8 + size), 0, 200])
+    return bytes(out)
+
+
+@dataclass
+class WiimoteCamera:
+    position: np.ndarray
+    R: np.ndarray                       # camera → world
+    model: CameraModel
+    markers: "callable"                 # t → (n, 3) marker positions
+    marker_diameter: float = 0.040
+    rate_hz: float = 100.0
+    sigma_px: float = 0.5
+    false_blob: float = 0.002
+    seed: int = 1
+    slots: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self.phase = self.rng.uniform(0, 1 / self.rate_hz)   # unsynchronised cameras
+
+    def blobs(self, t: float) -> list[tuple[int, int, int, int]]:
+        """(slot, x, y, size) of what the chip reports at time t."""
+        X = np.atleast_2d(self.markers(t))
+        loc = (X - self.position) @ self.R
+        lo, hi = RANGE.get(self.marker_diameter, (0.3, 6.0))
+        seen = {}
+        for k, p in enumerate(loc):
+            dist = np.linalg.norm(p)
+            if p[2] <= 0 or not lo <= dist <= hi:
+                continue
+            uv = self.model.project(p) + self.rng.normal(0, self.sigma_px, 2)
+            if not self.model.in_view(uv):
+                continue
+            size = int(np.clip(round(self.marker_diameter * self.model.f[0] / dist / 8), 1, 15))
+            seen[k] = (int(round(uv[0])), int(round(uv[1])), size)
+        if self.rng.random() < self.false_blob:
+            seen[-1] = (int(self.rng.integers(0, 1024)), int(self.rng.integers(0, 768)), 1)
+        # sticky slots: keep the slot of a marker still in view, new ones take the lowest free slot
+        self.slots = {k: s for k, s in self.slots.items() if k in seen}
+        for k in seen:
+            if k not in self.slots:
+                free = [s for s in range(4) if s not in self.slots.values()]
+                if free:
+                    self.slots[k] = free[0]
+        return sorted((s, *seen[k]) for k, s in self.slots.items())
+
+    def report(self, t: float, mode_report: int) -> list[bytes]:
+        b = self.blobs(t)
+        buttons, accel = b"\x00\x00", b"\x80\x80\x9a"
+        if mode_report == 0x33:
+            return [bytes([0x33]) + buttons + accel + pack_extended(b)]
+        if mode_report == 0x37:
+            return [bytes([0x37]) + buttons + accel + pack_basic(b) + b"\x00" * 6]
+        if mode_report == 0x36:
+            return [bytes([0x36]) + buttons + pack_basic(b) + b"\x00" * 9]
+        full = pack_full(b)
+        return [bytes([0x3E]) + buttons + accel[:1] + full[:18], bytes([0x3F]) + buttons + accel[1:2] + full[18:]]
+
+
+class WiimoteSimulator:
+    """One camera on a TCP report stream; `refuse_acks` simulates a remote whose IR never comes up."""
+
+    def __init__(self, cam: WiimoteCamera, host: str = "127.0.0.1", port: int = 0, refuse_acks: bool = False) -> None:
+        self.cam, self.refuse_acks = cam, refuse_acks
+        self.host, self.port = host, port
+        self.server = None
+        self.client = None
+        self.bus = None
+        self.stats = {"reports": 0, "acks": 0}
+        self._rx = bytearray()
+        self._mode = None
+
+    @property
+    def url(self) -> str:
+        return f"hidstream://{self.host}:{self.port}"
+
+    @property
+    def plugged(self) -> bool:
+        return self.server is not None
+
+    def plug(self) -> None:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, self.port))
+        self.port = s.getsockname()[1]
+        s.listen(1)
+        s.setblocking(False)
+        self.server = s
+
+    def unplug(self) -> None:
+        for s in (self.client, self.server):
+            if s is not None:
+                s.close()
+        self.client = self.server = None
+        self._mode = None
+
+    def _send(self, rep: bytes) -> None:
+        try:
+            self.client.sendall(bytes([len(rep)]) + rep)
+        except OSError:
+            self.client, self._mode = None, None
+
+    def _poll(self) -> None:
+        if self.client is None:
+            try:
+                self.client, _ = self.server.accept()
+                self.client.setblocking(False)
+                self._rx.clear()
+                self._mode = None
+            except (BlockingIOError, OSError):
+                return
+        try:
+            while True:
+                chunk = self.client.recv(4096)
+                if not chunk:
+                    self.client, self._mode = None, None
+                    return
+                self._rx += chunk
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self.client, self._mode = None, None
+            return
+        while self._rx and len(self._rx) >= 1 + self._rx[0]:
+            n = self._rx[0]
+            rep = bytes(self._rx[1:1 + n])
+            del self._rx[:1 + n]
+            if not rep:
+                continue
+            rid = rep[0]
+            if rid in (0x12, 0x13, 0x16, 0x1A) and not self.refuse_acks:
+                if rid == 0x12 and len(rep) >= 3:
+                    self._mode = rep[2]
+                self._send(bytes([0x22, 0, 0, rid, 0]))
+                self.stats["acks"] += 1
+
+    def run(self, stop, duration_s: float | None = None, site: str = "cams") -> None:
+        import time as _time
+        if not self.plugged:
+            self.plug()
+        t0 = _time.monotonic()
+        period = 1.0 / self.cam.rate_hz
+        next_t = self.cam.phase
+        while not stop.is_set():
+            t = _time.monotonic() - t0
+            if duration_s is not None and t >= duration_s:
+                break
+            self._poll()
+            if t >= next_t:
+                if self.client is not None and self._mode is not None:
+                    for rep in self.cam.report(t, self._mode):
+                        self._send(rep)
+                        self.stats["reports"] += 1
+                next_t += period
+            stop.wait(0.0005)
+        self.unplug()
