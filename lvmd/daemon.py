@@ -28,9 +28,12 @@ log = logging.getLogger("lvmd.daemon")
 
 STATUS_PERIOD_S = 1.0
 RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
-#: Extra wait after an epoch's window before it is fused, for observations still in flight.
-EPOCH_GRACE_S = 0.1
+#: Extra wait after an epoch's window before it is fused, for observations still in flight (a
+#: rotary-laser revolution is reported after it ends; a loaded host delays some drivers).
+EPOCH_GRACE_S = 0.25
 NOT_FUSED_PERIOD_S = 5.0
+#: Observations taken off the queue per fusion step.
+MAX_BATCH = 2000
 
 
 class DeviceSupervisor:
@@ -204,11 +207,13 @@ class FusionLoop:
             closed = []
             try:
                 item = self._q.get(timeout=0.05)
-                if item is not None:
-                    closed += self.ingest(*item)
+                closed += self.ingest(*item)
+                for _ in range(MAX_BATCH - 1):      # drain what is waiting: one batched solve for all
+                    closed += self.ingest(*self._q.get_nowait())
             except queue.Empty:
-                pass
-            closed += self.builder.flush(time.time_ns() - grace_ns)
+                # caught up: epochs whose window has passed on the wall clock are complete. (While a
+                # backlog is drained, epochs close only by the observations' own times.)
+                closed += self.builder.flush(time.time_ns() - grace_ns)
             try:
                 self._publish(closed)
             except Exception as e:  # noqa: BLE001 - one bad epoch must not stop fusion

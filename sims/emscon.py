@@ -153,5 +153,5 @@ class EmsconSimulator:
                     "sensors": [], "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0,
                     "verdict": "accepted", "checks": []})
                 next_truth += self.truth_period
-            stop.wait(0.0005)
+            stop.wait(0.001)
         self.port.unplug()

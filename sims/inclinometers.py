@@ -129,5 +129,5 @@ class TiltSimulator:
             for cid, data in self.cia.frames(t, roll, pitch, nmt) + self.mm7.frames(t, roll, pitch):
                 self.server.frame(cid, data, _time.time())
                 self.stats["frames"] += 1
-            stop.wait(0.001)
+            stop.wait(0.002)
         self.server.unplug()

@@ -57,5 +57,5 @@ class PixartSerialSimulator:
                 self.port.write(self.frame(t))
                 self.stats["frames"] += 1
                 next_t += 1.0 / self.cam.rate_hz
-            stop.wait(0.0005)
+            stop.wait(0.002)
         self.port.unplug()

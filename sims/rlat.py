@@ -68,17 +68,22 @@ class RlatNetwork:
     fan_extent: float = math.radians(40.0)
     seed: int = 1
     clock_offset_s: float = 1234.5
+    pose: "callable" = None              # t → (A, axis); None: the probe stays at probe_A / probe_axis
     rng: np.random.Generator = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
 
-    def diodes(self) -> list[np.ndarray]:
-        return [self.probe_A, self.probe_A - self.d_AB * self.probe_axis]
+    def _at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.pose(t) if self.pose is not None else (self.probe_A, self.probe_axis)
 
-    def truth(self) -> dict[str, np.ndarray]:
-        return {"A": self.probe_A, "B": self.probe_A - self.d_AB * self.probe_axis,
-                "V": self.probe_A - self.d_AV * self.probe_axis}
+    def diodes(self, t: float = 0.0) -> list[np.ndarray]:
+        A, axis = self._at(t)
+        return [A, A - self.d_AB * axis]
+
+    def truth(self, t: float = 0.0) -> dict[str, np.ndarray]:
+        A, axis = self._at(t)
+        return {"A": A, "B": A - self.d_AB * axis, "V": A - self.d_AV * axis}
 
     def events(self, t0: float, t1: float) -> list[tuple[float, int, int]]:
         """(time, diode, kind) of every pulse edge in [t0, t1): strobes and fan hits."""
@@ -88,7 +93,7 @@ class RlatNetwork:
             n0 = math.ceil((t0 - tx.phase_s) / T)
             t_s = tx.phase_s + n0 * T
             while t_s < t1:
-                for d, p in enumerate(self.diodes()):
+                for d, p in enumerate(self.diodes(t_s)):
                     v = tx.R.T @ (p - tx.position)
                     s = v / np.linalg.norm(v)
                     if math.asin(s[2]) > self.fan_extent or math.asin(s[2]) < -self.fan_extent:
@@ -168,14 +173,14 @@ class RlatSimulator:
                 self.server.frame(0x700 + self.node, bytes([0x05, 2, 75]), _time.time())
                 next_hb += 1.0
             if self.bus is not None and t >= next_truth:
-                for target, x in self.net.truth().items():
+                for target, x in self.net.truth(t).items():
                     self.bus.put_json(self.bus.keys.truth(target), {
                         "schema": "lvm.point/1", "site": site, "target": target, "t_ns": t0_ns + int(t * 1e9),
                         "x": [float(v) for v in x], "cov": [[0.0] * 3 for _ in range(3)], "method": "truth",
                         "sensors": [], "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0,
                         "verdict": "accepted", "checks": []})
                 next_truth += 0.05
-            stop.wait(0.0005)
+            stop.wait(0.002)
         self.server.unplug()
 
 

@@ -204,5 +204,5 @@ class WiimoteSimulator:
                         self._send(rep)
                         self.stats["reports"] += 1
                 next_t += period
-            stop.wait(0.0005)
+            stop.wait(0.002)
         self.unplug()

@@ -23,12 +23,18 @@ class Epoch:
 
 
 class EpochBuilder:
-    """Groups a stream of observations into epochs; `add` returns the epochs it closed."""
+    """Groups a stream of observations into epochs; `add` returns the epochs it closed.
+
+    An observation joins the open epoch of its group whose first observation is within the window
+    of it, else it opens a new one; so observations that arrive late (a slow driver, a longer
+    transport) still land in their epoch. An epoch is closed when an observation of its group
+    arrives more than two windows after the epoch's start (nothing of that epoch can still come
+    in input order), or by `flush`."""
 
     def __init__(self, site: Site, window_s: float | None = None) -> None:
         self.site = site
         self.window_ns = int(round((window_s if window_s is not None else site.epoch_window_s) * 1e9))
-        self._open: dict[str, Epoch] = {}
+        self._open: dict[str, list[Epoch]] = {}
         self._count = 0
 
     def group_of(self, target: str | None) -> tuple[str, tuple[str, ...]]:
@@ -40,27 +46,31 @@ class EpochBuilder:
         return target, (target,)
 
     def add(self, obs: Observation) -> list[Epoch]:
-        """Place `obs`; an observation past its group's window closes that epoch first."""
+        """Place `obs`; returns the epochs of its group that can no longer grow."""
         group, targets = self.group_of(obs.target)
-        closed: list[Epoch] = []
-        ep = self._open.get(group)
-        if ep is not None and abs(obs.t_ns - ep.t_first_ns) > self.window_ns:
-            closed.append(self._open.pop(group))
-            ep = None
-        if ep is None:
-            ep = Epoch(group, targets, obs.t_ns, seq=self._count)
+        eps = self._open.setdefault(group, [])
+        for ep in eps:
+            if abs(obs.t_ns - ep.t_first_ns) <= self.window_ns:
+                ep.observations.append(obs)
+                break
+        else:
+            eps.append(Epoch(group, targets, obs.t_ns, [obs], seq=self._count))
             self._count += 1
-            self._open[group] = ep
-        ep.observations.append(obs)
-        return closed
+        done = [e for e in eps if obs.t_ns - e.t_first_ns > 2 * self.window_ns]
+        if done:
+            self._open[group] = [e for e in eps if obs.t_ns - e.t_first_ns <= 2 * self.window_ns]
+        return done
 
     def oldest_open_seq(self) -> int | None:
         """Creation order of the oldest epoch still open (None when none is)."""
-        return min((e.seq for e in self._open.values()), default=None)
+        return min((e.seq for eps in self._open.values() for e in eps), default=None)
 
     def flush(self, now_ns: int | None = None) -> list[Epoch]:
         """Close epochs whose window ended before `now_ns` (all of them when None), oldest first."""
-        out = [e for e in self._open.values() if now_ns is None or now_ns - e.t_first_ns > self.window_ns]
-        for e in out:
-            del self._open[e.group]
+        out = []
+        for group, eps in list(self._open.items()):
+            done = [e for e in eps if now_ns is None or now_ns - e.t_first_ns > self.window_ns]
+            if done:
+                self._open[group] = [e for e in eps if not (now_ns is None or now_ns - e.t_first_ns > self.window_ns)]
+                out += done
         return sorted(out, key=lambda e: e.seq)

@@ -1,0 +1,183 @@
+"""Scenario `workshop`: every instrument family around one hand-held probe, in one process.
+
+The MScMS-I room (6 × 5 m, 3 m ceiling) with the Cricket probe (A, B, tip V; d_AB 450 mm):
+- 16 Cricket beacons on the ceiling, listeners at A and B (two ptys);
+- 2 laser trackers measuring a reflector at A: one GeoCOM (pty), one emScon (TCP);
+- 4 rotary-laser transmitters, photodiodes at A and B on one CAN receiver node (socketcand);
+- 12 IR cameras seeing a marker at A: 11 Wii Remotes (HID report streams), 1 PixArt module (pty);
+- a CiA 410 inclinometer and a Bosch MM7.10 on the probe (a second socketcand bus).
+All simulators follow one probe motion (held still, moved slowly, held still …), so the daemon's
+fused A combines every family that measures positions; tilt is published (not fused yet).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+
+import numpy as np
+
+from lvmd.geometry import rotation
+from lvmd.sensors.camera import CameraModel
+from sims import emscon, geocom
+from sims.cricket import CricketSimulator, mscms1_world
+from sims.cricket import site_document as cricket_site
+from sims.inclinometers import TiltSimulator
+from sims.pixart_serial import PixartSerialSimulator
+from sims.rlat import RlatNetwork, RlatSimulator, SimTransmitter
+from sims.socketcand import SocketcandServer
+from sims.transport import PtyPort, TcpPort
+from sims.wiimote import WiimoteCamera, WiimoteSimulator
+
+CAMERA = {"size": [1024, 768], "f": [1236.0, 1236.0], "c": [512.0, 384.0], "skew": 0.0,
+          "k": [0.0, 0.0, 0.0, 0.0, 0.0], "sigma_px": 0.5}
+
+
+def _look_at(C, target) -> np.ndarray:
+    z = np.asarray(target, float) - C
+    z /= np.linalg.norm(z)
+    x = np.cross([0, 0, 1.0], z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _angles_of(R) -> list[float]:
+    """(ω, φ, κ) of R = Rx(ω) Ry(φ) Rz(κ) (seed 000 eq. 6)."""
+    return [float(math.atan2(-R[1, 2], R[2, 2])), float(math.asin(R[0, 2])), float(math.atan2(-R[0, 1], R[0, 0]))]
+
+
+class _Tilt:
+    """Roll and pitch of the probe axis, for the inclinometer simulators."""
+
+    def __init__(self, motion) -> None:
+        self.motion = motion
+
+    def at(self, t: float) -> tuple[float, float]:
+        ax = self.motion.pose(t).axis
+        return math.atan2(ax[1], ax[2]), math.atan2(-ax[0], math.hypot(ax[1], ax[2]))
+
+
+class WorkshopRunner:
+    def __init__(self, sims: list, truth_sim) -> None:
+        self.sims, self.truth_sim = sims, truth_sim
+        self._bus = None
+
+    @property
+    def bus(self):
+        return self._bus
+
+    @bus.setter
+    def bus(self, b) -> None:
+        self._bus = b
+        self.truth_sim.bus = b          # one source of truth for A, B, V
+
+    @property
+    def stats(self) -> dict:
+        return {type(s).__name__ + f"-{i}": getattr(s, "stats", {}) for i, s in enumerate(self.sims)}
+
+    def run(self, stop, duration_s=None, site="workshop") -> None:
+        threads = [threading.Thread(target=s.run, args=(stop,), kwargs={"duration_s": duration_s, "site": site},
+                                    daemon=True, name=type(s).__name__) for s in self.sims]
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive() and not stop.is_set():
+                t.join(0.2)
+        stop.set()
+        for t in threads:
+            t.join(3)
+
+
+def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False):
+    world = mscms1_world(seed=seed, clean=clean)
+    motion = world.motion
+    A = lambda t: motion.pose(t).A  # noqa: E731
+    cricket = CricketSimulator(world, directory)
+    doc = cricket_site(world, cricket.transports(), name="workshop", endpoint=endpoint)
+    sims = [cricket]
+
+    # laser trackers: GeoCOM on a pty, emScon on TCP, both on the reflector at A
+    for k, (pos, kappa) in enumerate((((-2.0, 2.5, 1.5), 0.0), ((8.0, 2.4, 1.6), math.pi))):
+        sid = f"lt-{k + 1}"
+        s_ang = 18e-6 / 2 / 5.0
+        doc["sensor"].append({"id": sid, "system": f"LT{k + 1}", "kind": "hybrid", "position": list(pos),
+                              "rotation": [0.0, 0.0, kappa], "sigma": {"d": 10e-6, "d_rel": 0.55e-6, "theta": s_ang, "phi": s_ang},
+                              "driver": "geocom" if k == 0 else "emscon"})
+        if k == 0:
+            port = PtyPort(os.path.join(directory, "geocom-1"))
+            inst = geocom.GeoComInstrument(np.array(pos), rotation(0, 0, kappa), A, seed=seed + 11,
+                                           faults=geocom.Faults() if clean else geocom.Faults.realistic())
+            sims.append(geocom.GeoComSimulator(inst, port))
+            doc["device"].append({"id": "geocom-1", "driver": "geocom", "transport": port.link_path, "sensor": sid,
+                                  "target": "A", "rate_hz": 20.0, "timeout_s": 0.5, "full": True})
+        else:
+            port = TcpPort()
+            port.plug()
+            tr = emscon.Tracker(np.array(pos), rotation(0, 0, kappa), A, seed=seed + 12,
+                                faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic())
+            sims.append(emscon.EmsconSimulator(tr, port))
+            doc["device"].append({"id": "emscon-1", "driver": "emscon", "transport": port.url, "sensor": sid,
+                                  "target": "A", "rate_hz": 20.0, "timeout_s": 0.5})
+
+    # rotary lasers: four transmitters around the room, photodiodes at A and B
+    rng = np.random.default_rng(seed)
+    txs = []
+    for k, (pos, hz) in enumerate(zip(((-1.0, -1.0, 2.2), (7.0, -0.5, 1.6), (6.5, 6.0, 2.4), (-0.5, 5.5, 1.4)),
+                                      (49.2, 50.0, 50.9, 51.7))):
+        txs.append(SimTransmitter(f"tx-{k + 1}", np.array(pos), (rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(-3, 3)),
+                                  hz, (math.radians(30 + rng.normal(0, 0.5)), math.radians(-30 + rng.normal(0, 0.5))),
+                                  (0.0, math.radians(90 + rng.normal(0, 1.0))), phase_s=rng.uniform(0, 1 / hz)))
+    net = RlatNetwork(txs, np.zeros(3), np.array([0, 0, 1.0]), d_AB=motion.d_AB, d_AV=motion.d_AV, seed=seed,
+                      occlusion=0.0 if clean else 0.01, pose=lambda t: (motion.pose(t).A, motion.pose(t).axis))
+    can1 = SocketcandServer()
+    can1.plug()
+    sims.append(RlatSimulator(net, can1))
+    for tx in txs:
+        doc["sensor"].append({"id": tx.sensor_id, "system": tx.sensor_id, "kind": "angles",
+                              "position": [float(v) for v in tx.position], "rotation": [float(a) for a in tx.angles],
+                              "sigma": {"theta": 1e-5, "phi": 1e-5}, "driver": "rlat-can",
+                              "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)}})
+    doc["device"].append({"id": "rlat-1", "driver": "rlat-can", "transport": can1.url, "node_id": 1,
+                          "targets": ["A", "B"], "sigma_t_s": net.sigma_t})
+
+    # IR cameras: 12 around the room at 2.8 m, looking at the middle of the working volume
+    model = CameraModel.from_params(CAMERA)
+    for k in range(12):
+        a = 2 * math.pi * k / 12
+        C = np.array([3.0 + 3.4 * math.cos(a), 2.5 + 2.9 * math.sin(a), 2.8])
+        R = _look_at(C, [3.0, 2.5, 1.6])
+        sid = f"cam-{k + 1:02d}"
+        # 50 Hz, unsynchronised, as in the book's MScMS-II tests (book §3.3.4; the chip can do 100 Hz)
+        cam = WiimoteCamera(C, R, model, A, marker_diameter=0.040, rate_hz=50.0, seed=seed + 100 + k)
+        driver = "pixart-serial" if k == 11 else "wiimote"
+        doc["sensor"].append({"id": sid, "system": "MScMS-II", "kind": "angles", "position": [float(v) for v in C],
+                              "rotation": _angles_of(R), "sigma": {"theta": 1e-3, "phi": 1e-3}, "camera": CAMERA,
+                              "driver": driver})
+        if k == 11:
+            port = PtyPort(os.path.join(directory, "pixart-1"))
+            sims.append(PixartSerialSimulator(cam, port))
+            doc["device"].append({"id": "pixart-1", "driver": driver, "transport": port.link_path, "sensor": sid,
+                                  "target": "A"})
+        else:
+            sim = WiimoteSimulator(cam)
+            sim.plug()
+            sims.append(sim)
+            doc["device"].append({"id": f"wii-{k + 1:02d}", "driver": driver, "transport": sim.url, "sensor": sid,
+                                  "target": "A"})
+
+    # probe inclinometers on their own CAN bus
+    can2 = SocketcandServer()
+    can2.plug()
+    sims.append(TiltSimulator(can2, motion=_Tilt(motion)))
+    doc["sensor"] += [{"id": "incl-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0], "driver": "cia410",
+                       "inclinometer": {"resolution_deg": 0.01, "sigma_rad": math.radians(0.01)}},
+                      {"id": "imu-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0], "driver": "mm7",
+                       "imu": {"sigma_g": 0.002}}]
+    doc["device"] += [{"id": "cia410-1", "driver": "cia410", "transport": can2.url, "sensor": "incl-1", "node_id": 16,
+                       "target": "A"},
+                      {"id": "mm7-1", "driver": "mm7", "transport": can2.url, "sensor": "imu-1", "target": "A"}]
+    for s in doc["sensor"]:
+        s.setdefault("driver", "cricket")
+    transports = {d["id"]: d["transport"] for d in doc["device"]}
+    return doc, WorkshopRunner(sims, cricket), transports
