@@ -154,7 +154,9 @@ class EmsconDriver(Driver):
             raise ValueError(f"device {device.id!r}: an emScon device needs target = \"<reflector id>\"")
         self.period = 1.0 / float(o.get("rate_hz", 10.0))
         self.timeout = float(o.get("timeout_s", 1.0))
+        self.status_every_s = float(o.get("status_every_s", 5.0))
         self.seq = 0
+        self._status = None
 
     def handle(self, p: Packet, t_ns: int) -> tuple[str, object]:
         """Classify one packet: ('answer', (cmd, status)), ('meas', SingleMeas), ('status', code)
@@ -218,6 +220,24 @@ class EmsconDriver(Driver):
         r = self._await(port, framer, "answer", cmd)
         return None if r is None else r[1][1]
 
+    def system_status(self, port, framer) -> None:
+        """ES_C_GetSystemStatus; a change of the status words is a diag event."""
+        port.write(command(C_GET_SYSTEM_STATUS))
+        deadline = time.monotonic() + self.timeout
+        while time.monotonic() < deadline:
+            data = port.read(port.in_waiting or 1)
+            for p in framer.feed(data) if data else []:
+                if p.type == DT_COMMAND and len(p.data) == SYSTEM_STATUS.size:
+                    f = SYSTEM_STATUS.unpack(p.data)
+                    status = {"result": f[3], "processor": f[4], "laser": f[5], "adm": f[6], "weather": f[7],
+                              "serial": f[8]}
+                    if status != self._status:
+                        self._status = status
+                        self.link.diag("tracker_system_status", device=self.device.id, **status)
+                    return
+                self.handle(p, time.time_ns())
+        self.link.count("timeouts")
+
     def initialise(self, port, framer) -> str | None:
         """None when the tracker is ready, else the reason."""
         for pkt, cmd in ((command(C_INITIALIZE), C_INITIALIZE), (command(C_SET_UNITS, 0, 0, 0, 0, 0), C_SET_UNITS),
@@ -250,7 +270,11 @@ class EmsconDriver(Driver):
                     self.link.connected(True)
                     misses = 0
                     next_t = time.monotonic()
+                    next_status = next_t
                     while not stop.is_set():
+                        if time.monotonic() >= next_status:
+                            self.system_status(port, framer)
+                            next_status += self.status_every_s
                         t_ns = time.time_ns()
                         port.write(command(C_START_MEASUREMENT))
                         r = self._await(port, framer, "meas", C_START_MEASUREMENT)

@@ -149,6 +149,9 @@ class GeoComDriver(Driver):
         self.baudrate = int(o.get("baudrate", 115200))
         self._trid = 0
         self.seq = 0
+        self.cycle = 0
+        self.coords_every = int(o.get("coordinates_every", 10))
+        self._coords: list[float] | None = None
 
     # --- transactions -----------------------------------------------------------------------
     def _next_trid(self) -> int:
@@ -200,6 +203,8 @@ class GeoComDriver(Driver):
         s_ph = acc_ang if acc_ang and acc_ang > 0 else sig.phi
         flags = [f"warning:{reply.rc}"] if reply.rc in WARNINGS else []
         raw = {"rpc": rpc, "rc": reply.rc, "Hz": hz, "V": v, "SlopeDistance": sd, "device": self.device.id}
+        if self._coords is not None:    # the instrument's own E, N, H (2082), when last asked for
+            raw["ENH"], self._coords = self._coords, None
         self.seq += 1
         if reply.rc == RC_ANGLE_OK or sd <= 0:
             return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "angles",
@@ -215,6 +220,14 @@ class GeoComDriver(Driver):
         r = self.call(port, framer, 2008, (self.program, 1))
         if r is None:
             return False
+        self.cycle += 1
+        if self.coords_every and self.cycle % self.coords_every == 0:
+            c = self.call(port, framer, 2082, (int(self.timeout * 500), 1))
+            if c is not None and c.rc in (RC_OK, *WARNINGS):
+                try:
+                    self._coords = c.floats(3)
+                except GeoComError:
+                    self.link.count("short_replies")
         rpc, params = (2167, (int(self.timeout * 500), 1)) if self.full else (2108, (int(self.timeout * 500), 1))
         t_ns = time.time_ns()
         r = self.call(port, framer, rpc, params)

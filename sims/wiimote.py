@@ -153,6 +153,8 @@ class WiimoteSimulator:
             self.client, self._mode = None, None
 
     def _poll(self) -> None:
+        if self.server is None:         # unplugged
+            return
         if self.client is None:
             try:
                 self.client, _ = self.server.accept()

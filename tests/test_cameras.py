@@ -38,6 +38,52 @@ def test_basic_and_full_round_trip():
     assert got == blobs
 
 
+def test_input_report_layouts():
+    blobs = [(0, 100, 200, 2), (2, 300, 400, 5)]
+    r36 = bytes([0x36, 0, 0]) + pack_basic(blobs) + b"\0" * 9
+    r33 = bytes([0x33, 0, 0, 0x80, 0x80, 0x9A]) + pack_extended(blobs)
+    full = pack_full(blobs)
+    for rep in (r36, r33):
+        assert [(b.slot, b.x, b.y) for b in ir_blobs(rep, {})] == [(0, 100, 200), (2, 300, 400)]
+    half = {}
+    assert ir_blobs(bytes([0x3E, 0, 0, 0]) + full[:18], half) == []
+    assert [(b.slot, b.x, b.y, b.size) for b in ir_blobs(bytes([0x3F, 0, 0, 0]) + full[18:], half)] == blobs
+    assert ir_blobs(bytes([0x30, 0, 0]), {}) is None       # buttons only: not an IR report
+
+
+def test_wiimote_replug():
+    """The report stream goes away for 1 s (the remote out of range): the driver reports the loss,
+    reconnects, initialises the camera again and measures within 2 s of its return."""
+    M = np.array([0.2, 0.1, 1.0])
+    site, C, R = _site("hidstream://127.0.0.1:1")
+    cam = WiimoteCamera(C, R, CameraModel.from_params(CAM_P), lambda t: M, false_blob=0.0, seed=5)
+    sim = WiimoteSimulator(cam)
+    sim.plug()
+    stop = threading.Event()
+    th = threading.Thread(target=sim.run, args=(stop,), kwargs={"duration_s": 12}, daemon=True)
+    th.start()
+    site.devices["wii-1"].transport = sim.url
+    link = RecordingLink()
+    drv = WiimoteDriver(site.devices["wii-1"], site, link)
+    s2 = threading.Event()
+    t2 = threading.Thread(target=drv.run, args=(s2,), daemon=True)
+    t2.start()
+    time.sleep(2.0)
+    sim.unplug()
+    time.sleep(1.0)
+    sim.plug()
+    time.sleep(3.0)
+    s2.set()
+    t2.join(5)
+    stop.set()
+    th.join(3)
+    assert [up for up, _ in link.states][:3] == [True, False, True]
+    ts = np.sort([o.t_host_ns for o in link.obs]) / 1e9
+    gap = float(np.max(np.diff(ts)))
+    print(f"wiimote: longest gap {gap:.2f} s for a 1.0 s outage")
+    assert gap < 1.0 + 2.0
+
+
 def test_register_write_report():
     assert write_register(0xB00033, b"\x03") == bytes([0x16, 0x04, 0xB0, 0x00, 0x33, 0x01, 0x03]) + b"\0" * 15
 

@@ -90,6 +90,8 @@ def test_driver_against_simulator_is_honest():
     assert len(nees) > 80
     assert abs(np.mean(nees) - 3) < 0.75          # SE √(6/n) ≈ 0.25 for n ≈ 100
     assert link.obs[0].raw["emscon"]["dTemperature"] == 20.5
+    (status,) = [f for e, f in link.diags if e == "tracker_system_status"]      # asked every 5 s, said on change
+    assert status["serial"] == 123456
 
 
 def test_driver_survives_faults():

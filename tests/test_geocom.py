@@ -147,6 +147,8 @@ def test_driver_against_simulator_static_target_is_honest():
     truth = np.array([np.linalg.norm(loc), np.arctan2(loc[1], loc[0]), np.arcsin(loc[2] / np.linalg.norm(loc))])
     nees = [(o.vector() - truth) @ np.linalg.solve(o.cov, o.vector() - truth) for o in obs]
     assert abs(np.mean(nees) - 3) < 0.75
+    enh = [o.raw["ENH"] for o in obs if "ENH" in o.raw]            # 2082 every 10th cycle
+    assert enh and np.allclose(enh[0], X, atol=1e-9)
 
 
 def test_driver_survives_injected_faults():
