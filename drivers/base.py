@@ -25,17 +25,75 @@ class DeviceLink(Protocol):
 
 
 class Driver(ABC):
-    """One device: open the transport, read, convert, publish; retry when the device is lost."""
+    """One device: open the transport, run a session on it, and when the device is lost say why,
+    close it and open it again every `retry_interval_s` (the loop every driver shares)."""
 
     name: str = "?"
     #: Seconds between reconnection attempts; the device must be measuring within 2 s of its return.
     retry_interval_s: float = 0.5
+    #: Exceptions of `open` that mean "not there (yet)", and of `session` that mean "lost".
+    open_errors: tuple[type[BaseException], ...] = (OSError, ValueError)
+    lost_errors: tuple[type[BaseException], ...] = (OSError,)
+    #: The diag event when the device cannot be opened.
+    open_failed_event: str = "open_failed"
 
     def __init__(self, device: DeviceConfig, site: Site, link: DeviceLink) -> None:
         self.device = device
         self.site = site
         self.link = link
 
+    # --- options every driver reads the same way ------------------------------------------
+    def sensor_option(self):
+        """The site sensor named by the device's `sensor` option (default: the device id)."""
+        sid = self.device.options.get("sensor", self.device.id)
+        sensor = self.site.sensors.get(sid)
+        if sensor is None:
+            raise ValueError(f"device {self.device.id!r}: sensor {sid!r} is not in the site")
+        return sensor
+
+    def target_option(self, what: str = "target") -> str:
+        """The device's required `target` option."""
+        target = self.device.options.get("target")
+        if not isinstance(target, str):
+            raise ValueError(f"device {self.device.id!r}: a {self.name} device needs target = \"<{what} id>\"")
+        return target
+
+    # --- the connection loop ----------------------------------------------------------------
     @abstractmethod
+    def open(self) -> Any:
+        """Open the transport; raise one of `open_errors` when the device is not there."""
+
+    @abstractmethod
+    def session(self, handle: Any, stop: threading.Event) -> str:
+        """Talk to the device until `stop` or until it is lost; return why it ended."""
+
+    def close(self, handle: Any) -> None:
+        handle.close()
+
     def run(self, stop: threading.Event) -> None:
-        """Run until `stop` is set; return only then."""
+        """Run until `stop` is set; return only then. Never raises for a device's behaviour."""
+        last_error = None
+        while not stop.is_set():
+            try:
+                handle = self.open()
+            except self.open_errors as e:
+                if str(e) != last_error:
+                    self.link.diag(self.open_failed_event, device=self.device.id, transport=self.device.transport,
+                                   error=str(e))
+                    last_error = str(e)
+                stop.wait(self.retry_interval_s)
+                continue
+            last_error = None
+            reason = "stopped"
+            try:
+                reason = self.session(handle, stop) or "stopped"
+            except self.lost_errors as e:
+                reason = f"device lost: {e}"
+            finally:
+                try:
+                    self.close(handle)
+                except Exception:  # noqa: BLE001 - closing a dead device may fail in many ways
+                    pass
+            self.link.connected(False, reason)
+            if not stop.is_set():
+                stop.wait(self.retry_interval_s)

@@ -45,9 +45,7 @@ class CiA410Driver(CanDriver):
         self.node = int(o.get("node_id", 0x10))
         if not 1 <= self.node <= 127:
             raise ValueError(f"device {device.id!r}: node_id {self.node} outside 1…127")
-        self.sensor = site.sensors.get(o.get("sensor", device.id))
-        if self.sensor is None:
-            raise ValueError(f"device {device.id!r}: sensor {o.get('sensor', device.id)!r} not in the site")
+        self.sensor = self.sensor_option()
         p = self.sensor.params.get("inclinometer", {})
         self.resolution = float(p.get("resolution_deg", 0.01))
         # the sensor's noise plus the quantisation of a 16-bit slope (resolution²/12)

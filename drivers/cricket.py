@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import serial
 
 from drivers.base import Driver
 from drivers.transport import open_serial
@@ -290,35 +289,15 @@ class CricketDriver(Driver):
         if framer.overlong > before:
             self.link.count("garbage", framer.overlong - before)
 
-    def run(self, stop: threading.Event) -> None:
-        url = self.device.transport
-        last_error = None
+    def open(self):
+        return open_serial(self.device.transport, **SERIAL_SETTINGS)
+
+    def session(self, port, stop: threading.Event) -> str:
+        self.link.connected(True)
+        framer = LineFramer()
+        port.write(b"G CF\r\n")
         while not stop.is_set():
-            try:
-                port = open_serial(url, **SERIAL_SETTINGS)
-            except (serial.SerialException, OSError, ValueError) as e:
-                if str(e) != last_error:
-                    self.link.diag("open_failed", device=self.device.id, transport=url, error=str(e))
-                    last_error = str(e)
-                stop.wait(self.retry_interval_s)
-                continue
-            last_error = None
-            self.link.connected(True)
-            framer = LineFramer()
-            reason = "stopped"
-            try:
-                port.write(b"G CF\r\n")
-                while not stop.is_set():
-                    data = port.read(port.in_waiting or 1)
-                    if data:
-                        self.handle_bytes(data, framer, time.time_ns())
-            except (serial.SerialException, OSError) as e:
-                reason = f"device lost: {e}"
-            finally:
-                try:
-                    port.close()
-                except Exception:  # noqa: BLE001 - closing a dead port may fail in many ways
-                    pass
-            self.link.connected(False, reason)
-            if not stop.is_set():
-                stop.wait(self.retry_interval_s)
+            data = port.read(port.in_waiting or 1)
+            if data:
+                self.handle_bytes(data, framer, time.time_ns())
+        return "stopped"

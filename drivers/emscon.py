@@ -23,7 +23,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import serial
 
 from drivers.base import Driver
 from drivers.transport import open_serial
@@ -146,12 +145,8 @@ class EmsconDriver(Driver):
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
         o = device.options
-        self.sensor = site.sensors.get(o.get("sensor", device.id))
-        if self.sensor is None:
-            raise ValueError(f"device {device.id!r}: sensor {o.get('sensor', device.id)!r} not in the site")
-        self.target = o.get("target")
-        if not isinstance(self.target, str):
-            raise ValueError(f"device {device.id!r}: an emScon device needs target = \"<reflector id>\"")
+        self.sensor = self.sensor_option()
+        self.target = self.target_option("reflector")
         self.period = 1.0 / float(o.get("rate_hz", 10.0))
         self.timeout = float(o.get("timeout_s", 1.0))
         self.status_every_s = float(o.get("status_every_s", 5.0))
@@ -247,57 +242,34 @@ class EmsconDriver(Driver):
                 return f"command {cmd} answered {status}"
         return None
 
-    def run(self, stop: threading.Event) -> None:
-        url = self.device.transport
-        last_error = None
+    def open(self):
+        return open_serial(self.device.transport, timeout=0.05)
+
+    def session(self, port, stop: threading.Event) -> str:
+        framer = PacketFramer()
+        why = self.initialise(port, framer)
+        if why is not None:
+            return f"initialisation failed: {why}"
+        self.link.connected(True)
+        misses = 0
+        next_t = next_status = time.monotonic()
         while not stop.is_set():
-            try:
-                port = open_serial(url, timeout=0.05)
-            except (serial.SerialException, OSError, ValueError) as e:
-                if str(e) != last_error:
-                    self.link.diag("open_failed", device=self.device.id, transport=url, error=str(e))
-                    last_error = str(e)
-                stop.wait(self.retry_interval_s)
-                continue
-            last_error = None
-            framer = PacketFramer()
-            reason = "stopped"
-            try:
-                why = self.initialise(port, framer)
-                if why is not None:
-                    reason = f"initialisation failed: {why}"
-                else:
-                    self.link.connected(True)
-                    misses = 0
-                    next_t = time.monotonic()
-                    next_status = next_t
-                    while not stop.is_set():
-                        if time.monotonic() >= next_status:
-                            self.system_status(port, framer)
-                            next_status += self.status_every_s
-                        t_ns = time.time_ns()
-                        port.write(command(C_START_MEASUREMENT))
-                        r = self._await(port, framer, "meas", C_START_MEASUREMENT)
-                        if r is None:
-                            misses += 1
-                            if misses >= self.MAX_TIMEOUTS:
-                                reason = f"{misses} consecutive time-outs"
-                                break
-                        else:
-                            misses = 0
-                            if r[0] == "meas":
-                                self.link.observation(self.observation(r[1], t_ns))
-                            elif r[1][1] == RS_SERVER_BUSY:
-                                self.link.count("busy")
-                        next_t += self.period
-                        stop.wait(max(0.0, next_t - time.monotonic()))
-            except (serial.SerialException, OSError) as e:
-                reason = f"connection lost: {e}"
-            finally:
-                try:
-                    port.close()
-                except Exception:  # noqa: BLE001
-                    pass
-            self.link.connected(False, reason)
-            if not stop.is_set():
-                stop.wait(self.retry_interval_s)
+            if time.monotonic() >= next_status:
+                self.system_status(port, framer)
+                next_status += self.status_every_s
+            t_ns = time.time_ns()
+            port.write(command(C_START_MEASUREMENT))
+            r = self._await(port, framer, "meas", C_START_MEASUREMENT)
+            if r is None:
+                misses += 1
+                if misses >= self.MAX_TIMEOUTS:
+                    return f"{misses} consecutive time-outs"
+            else:
+                misses = 0
+                if r[0] == "meas":
+                    self.link.observation(self.observation(r[1], t_ns))
+                elif r[1][1] == RS_SERVER_BUSY:
+                    self.link.count("busy")
+            next_t += self.period
+            stop.wait(max(0.0, next_t - time.monotonic()))
+        return "stopped"

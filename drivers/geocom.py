@@ -29,7 +29,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import serial
 
 from drivers.base import Driver
 from drivers.cricket import LineFramer
@@ -135,12 +134,8 @@ class GeoComDriver(Driver):
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
         o = device.options
-        self.sensor = site.sensors.get(o.get("sensor", device.id))
-        if self.sensor is None:
-            raise ValueError(f"device {device.id!r}: sensor {o.get('sensor', device.id)!r} not in the site")
-        self.target = o.get("target")
-        if not isinstance(self.target, str):
-            raise ValueError(f"device {device.id!r}: a GeoCOM device needs target = \"<reflector id>\"")
+        self.sensor = self.sensor_option()
+        self.target = self.target_option("reflector")
         self.period = 1.0 / float(o.get("rate_hz", 10.0))
         self.timeout = float(o.get("timeout_s", 1.0))
         self.crc = bool(o.get("crc", False))
@@ -247,43 +242,22 @@ class GeoComDriver(Driver):
             self.link.diag("return_code", device=self.device.id, rpc=rpc, rc=r.rc)
         return True
 
-    def run(self, stop: threading.Event) -> None:
-        url = self.device.transport
-        last_error = None
+    def open(self):
+        return open_serial(self.device.transport, timeout=0.05, baudrate=self.baudrate, bytesize=8, parity="N",
+                           stopbits=1)
+
+    def session(self, port, stop: threading.Event) -> str:
+        framer = LineFramer(max_line=1024)
+        port.write(b"\n")  # flush the instrument's input buffer
+        if self.call(port, framer, 0) is None:
+            return "no answer to COM_NullProc"
+        self.link.connected(True)
+        misses = 0
+        next_t = time.monotonic()
         while not stop.is_set():
-            try:
-                port = open_serial(url, timeout=0.05, baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1)
-            except (serial.SerialException, OSError, ValueError) as e:
-                if str(e) != last_error:
-                    self.link.diag("open_failed", device=self.device.id, transport=url, error=str(e))
-                    last_error = str(e)
-                stop.wait(self.retry_interval_s)
-                continue
-            last_error = None
-            framer = LineFramer(max_line=1024)
-            reason = "stopped"
-            try:
-                port.write(b"\n")  # flush the instrument's input buffer
-                if self.call(port, framer, 0) is None:
-                    reason = "no answer to COM_NullProc"
-                else:
-                    self.link.connected(True)
-                    misses = 0
-                    next_t = time.monotonic()
-                    while not stop.is_set():
-                        misses = 0 if self.measure_once(port, framer) else misses + 1
-                        if misses >= self.MAX_TIMEOUTS:
-                            reason = f"{misses} consecutive time-outs"
-                            break
-                        next_t += self.period
-                        stop.wait(max(0.0, next_t - time.monotonic()))
-            except (serial.SerialException, OSError) as e:
-                reason = f"device lost: {e}"
-            finally:
-                try:
-                    port.close()
-                except Exception:  # noqa: BLE001
-                    pass
-            self.link.connected(False, reason)
-            if not stop.is_set():
-                stop.wait(self.retry_interval_s)
+            misses = 0 if self.measure_once(port, framer) else misses + 1
+            if misses >= self.MAX_TIMEOUTS:
+                return f"{misses} consecutive time-outs"
+            next_t += self.period
+            stop.wait(max(0.0, next_t - time.monotonic()))
+        return "stopped"

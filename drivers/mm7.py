@@ -58,9 +58,7 @@ class MM7Driver(CanDriver):
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
         o = device.options
-        self.sensor = site.sensors.get(o.get("sensor", device.id))
-        if self.sensor is None:
-            raise ValueError(f"device {device.id!r}: sensor {o.get('sensor', device.id)!r} not in the site")
+        self.sensor = self.sensor_option()
         p = self.sensor.params.get("imu", {})
         self.sigma_g = float(p.get("sigma_g", 0.002))
         self.still_dps = float(p.get("still_dps", 2.0))

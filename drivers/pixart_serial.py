@@ -16,8 +16,6 @@ from __future__ import annotations
 import threading
 import time
 
-import serial
-
 from drivers.pixart import decode_extended
 from drivers.transport import open_serial
 from drivers.wiimote import WiimoteDriver
@@ -72,53 +70,36 @@ class PixartSerialDriver(WiimoteDriver):
     name = "pixart-serial"
     SILENCE_S = 1.0
 
-    def run(self, stop: threading.Event) -> None:
-        last = None
+    open_failed_event = "open_failed"
+
+    def open(self):
+        return open_serial(self.device.transport, baudrate=115200)
+
+    def session(self, port, stop: threading.Event) -> str:
+        framer = FrameFramer()
+        up, last_frame, seq = False, time.monotonic(), None
+        port.write(b"I\r\n")
         while not stop.is_set():
-            try:
-                port = open_serial(self.device.transport, baudrate=115200)
-            except (serial.SerialException, OSError, ValueError) as e:
-                if str(e) != last:
-                    self.link.diag("open_failed", device=self.device.id, transport=self.device.transport, error=str(e))
-                    last = str(e)
-                stop.wait(self.retry_interval_s)
+            data = port.read(port.in_waiting or 1)
+            now = time.monotonic()
+            if not data:
+                if now - last_frame > self.SILENCE_S:
+                    return f"no frames for {self.SILENCE_S} s"
                 continue
-            last = None
-            framer = FrameFramer()
-            reason, up, last_frame, seq = "stopped", False, time.monotonic(), None
-            try:
-                port.write(b"I\r\n")
-                while not stop.is_set():
-                    data = port.read(port.in_waiting or 1)
-                    now = time.monotonic()
-                    if not data:
-                        if now - last_frame > self.SILENCE_S:
-                            reason = f"no frames for {self.SILENCE_S} s"
-                            break
-                        continue
-                    before = (framer.bad_crc, framer.garbage)
-                    for s, t_us, blobs in framer.feed(data):
-                        last_frame = now
-                        if not up:
-                            self.link.connected(True)
-                            up = True
-                        if seq is not None and s != (seq + 1) % 256:
-                            self.link.count("lost_frames", (s - seq - 1) % 256)
-                        seq = s
-                        for o in self.observations(decode_extended(blobs), time.time_ns()):
-                            o.t_device = t_us
-                            self.link.observation(o)
-                    if framer.bad_crc > before[0]:
-                        self.link.count("bad_crc", framer.bad_crc - before[0])
-                    if framer.garbage > before[1]:
-                        self.link.count("garbage", framer.garbage - before[1])
-            except (serial.SerialException, OSError) as e:
-                reason = f"device lost: {e}"
-            finally:
-                try:
-                    port.close()
-                except Exception:  # noqa: BLE001
-                    pass
-            self.link.connected(False, reason)
-            if not stop.is_set():
-                stop.wait(self.retry_interval_s)
+            before = (framer.bad_crc, framer.garbage)
+            for s, t_us, blobs in framer.feed(data):
+                last_frame = now
+                if not up:
+                    self.link.connected(True)
+                    up = True
+                if seq is not None and s != (seq + 1) % 256:
+                    self.link.count("lost_frames", (s - seq - 1) % 256)
+                seq = s
+                for o in self.observations(decode_extended(blobs), time.time_ns()):
+                    o.t_device = t_us
+                    self.link.observation(o)
+            if framer.bad_crc > before[0]:
+                self.link.count("bad_crc", framer.bad_crc - before[0])
+            if framer.garbage > before[1]:
+                self.link.count("garbage", framer.garbage - before[1])
+        return "stopped"

@@ -76,6 +76,7 @@ class RlatCanDriver(CanDriver):
         # per-edge timing σ: the receiver's jitter plus the 24 MHz timestamp quantisation (tick²/12)
         self.sigma_t = math.sqrt(float(o.get("sigma_t_s", 30e-9)) ** 2 + TICK_S**2 / 12.0)
         self.tol = float(o.get("period_tol_s", 20e-6))
+        self.track_tol = max(20 * self.sigma_t, 0.5e-6)
         self.lock_rad = math.radians(float(o.get("lock_deg", 0.5)))
         self.track_rad = math.radians(float(o.get("track_deg", 0.1)))
         self.max_el = math.radians(float(o.get("max_elevation_deg", 40.0)))
@@ -136,7 +137,9 @@ class RlatCanDriver(CanDriver):
             if fresh:
                 n = max(1, round((t - tr.t_strobe) / tr.period))
                 r = abs(t - tr.t_strobe - n * tr.period)
-                if r < best:
+                # a tracked unit's strobe is predicted to within its jitter: a tight window keeps
+                # another unit's strobe (0.6 % of revolutions fall within 20 µs) from being taken
+                if r < min(best, self.track_tol):
                     best, owner, revs = r, sid, n
             else:                             # never seen, or lost (occlusion, a pulled cable): acquire
                 for s in recent:

@@ -149,15 +149,14 @@ def ir_blobs(report: bytes, half: dict) -> list | None:
 
 class WiimoteDriver(Driver):
     name = "wiimote"
+    open_failed_event = "not_found"
     ACK_TIMEOUT_S = 0.5
     IR_TIMEOUT_S = 2.0
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
         o = device.options
-        self.sensor = site.sensors.get(o.get("sensor", device.id))
-        if self.sensor is None:
-            raise ValueError(f"device {device.id!r}: sensor {o.get('sensor', device.id)!r} not in the site")
+        self.sensor = self.sensor_option()
         if "camera" not in self.sensor.params:
             raise ValueError(f"sensor {self.sensor.id!r}: a camera needs a `camera = {{…}}` table")
         self.camera = CameraModel.from_params(self.sensor.params["camera"])
@@ -206,58 +205,37 @@ class WiimoteDriver(Driver):
                                    t_host_ns=t_ns))
         return out
 
-    def run(self, stop: threading.Event) -> None:
-        last = None
+    def open(self):
+        return open_hid(self.device.transport)
+
+    def session(self, t, stop: threading.Event) -> str:
+        if not self.initialise(t):
+            return "IR initialisation not acknowledged"
+        half: dict = {}
+        up = False
+        last_ir = time.monotonic()
         while not stop.is_set():
-            try:
-                t = open_hid(self.device.transport)
-            except (HidUnavailable, ValueError) as e:
-                if str(e) != last:
-                    self.link.diag("not_found", device=self.device.id, transport=self.device.transport, error=str(e))
-                    last = str(e)
-                stop.wait(self.retry_interval_s)
+            r = t.read(0.1)
+            now = time.monotonic()
+            if r is None:
+                if now - last_ir > self.IR_TIMEOUT_S:
+                    self.link.diag("no_ir_reports", device=self.device.id,
+                                   error=f"initialised, but no IR report for {self.IR_TIMEOUT_S} s")
+                    return "no IR reports"
                 continue
-            last = None
-            reason = "stopped"
             try:
-                if not self.initialise(t):
-                    reason = "IR initialisation not acknowledged"
-                else:
-                    half: dict = {}
-                    up = False
-                    last_ir = time.monotonic()
-                    while not stop.is_set():
-                        r = t.read(0.1)
-                        now = time.monotonic()
-                        if r is None:
-                            if now - last_ir > self.IR_TIMEOUT_S:
-                                self.link.diag("no_ir_reports", device=self.device.id,
-                                               error=f"initialised, but no IR report for {self.IR_TIMEOUT_S} s")
-                                reason = "no IR reports"
-                                break
-                            continue
-                        try:
-                            blobs = ir_blobs(r, half)
-                        except ValueError as e:
-                            self.link.count("bad_reports")
-                            self.link.diag("bad_report", device=self.device.id, error=str(e))
-                            continue
-                        if blobs is None:
-                            continue
-                        last_ir = now
-                        if not up:
-                            self.link.connected(True)
-                            up = True
-                        self.link.count("ir_reports")
-                        for o in self.observations(blobs, time.time_ns()):
-                            self.link.observation(o)
-            except OSError as e:
-                reason = f"device lost: {e}"
-            finally:
-                try:
-                    t.close()
-                except Exception:  # noqa: BLE001
-                    pass
-            self.link.connected(False, reason)
-            if not stop.is_set():
-                stop.wait(self.retry_interval_s)
+                blobs = ir_blobs(r, half)
+            except ValueError as e:
+                self.link.count("bad_reports")
+                self.link.diag("bad_report", device=self.device.id, error=str(e))
+                continue
+            if blobs is None:
+                continue
+            last_ir = now
+            if not up:
+                self.link.connected(True)
+                up = True
+            self.link.count("ir_reports")
+            for o in self.observations(blobs, time.time_ns()):
+                self.link.observation(o)
+        return "stopped"
