@@ -185,3 +185,31 @@ def test_B5_tdoa_distance():
     from drivers.cricket import tdoa_distance
     assert tdoa_distance(0.010, 340.0) == pytest.approx(3.4000039, abs=1e-7)
     assert 340.0 * 0.010 == pytest.approx(3.4)
+
+
+def test_T_D2_1_transmitter_receiver_check():
+    """book §6.6.2 eqs. 6.33–6.35: σ̂_TR = 12.9 mm, α = 0.05 → ±25.28 mm; link 1 (31.4 mm) fails."""
+    from lvmd.diagnostics.checks import sidak_alpha, transmitter_receiver_check
+    d_R = [2104.8, 1713.4, 1831.4, 2355.6, 2215.2]
+    d_T = [2136.2, 1695.5, 1818.7, 2357.7, 2221.9]
+    c = transmitter_receiver_check(d_T, d_R, 12.9, 0.05)
+    assert c.threshold == pytest.approx(25.28, abs=0.01) and not c.passed and c.offending == ["1"]
+    assert c.statistic == pytest.approx(31.4, abs=1e-9)
+    # Šidák: the five links together at 5 % → α_link = 1.02 %, limit ±33.2 mm: link 1 then passes
+    s = transmitter_receiver_check(d_T, d_R, 12.9, 0.05, sidak=True)
+    assert s.alpha == pytest.approx(sidak_alpha(0.05, 5)) and s.threshold == pytest.approx(33.2, abs=0.1)
+    assert s.passed
+
+
+def test_T_D3_2_and_3_energy_from_residuals():
+    """book eqs. 6.24–6.27: residuals of d_M − d_C give EF ≈ 902.5 mm² → χ²* = 45.12 → reject; after
+    correcting d_M1 to 2004.8 mm the book re-solves (beacons only in its Fig. 6.8) and reports
+    EF ≅ 41 mm² → χ²* = 2.05 → accept (σ̂² = 100 mm², ν = N − 1)."""
+    from lvmd.diagnostics.checks import energy_from_residuals
+    d_M = np.array([2104.8, 1713.4, 1831.4, 2355.6, 2215.2])
+    d_C = np.array([2060.7, 1716.5, 1865.9, 2381.9, 2189.2])
+    ef, c = energy_from_residuals(d_M - d_C, 10.0, 0.05)
+    assert ef == pytest.approx(902.5, abs=2.0) and c.statistic == pytest.approx(45.12, abs=0.1) and not c.passed
+    from lvmd.diagnostics.checks import energy_check
+    c2 = energy_check(5 * 41.0 / 100.0, 5, 0.05, dof_mode="book")
+    assert c2.statistic == pytest.approx(2.05) and c2.passed

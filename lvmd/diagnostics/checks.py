@@ -63,3 +63,30 @@ def sigma_hat_zero_mean(residuals: Sequence[float]) -> float:
 def verdict(checks: Sequence[Check]) -> str:
     """Book §6.7: the epoch is accepted only if every check passes."""
     return "accepted" if all(c.passed for c in checks) else "rejected"
+
+
+def sidak_alpha(alpha: float, n: int) -> float:
+    """α per test so that n independent tests together have a false-alarm rate α (Šidák)."""
+    return 1.0 - (1.0 - alpha) ** (1.0 / n)
+
+
+def transmitter_receiver_check(d_T: Sequence[float], d_R: Sequence[float], sigma_TR: float, alpha: float,
+                               ids: Sequence[str] = (), sidak: bool = False) -> Check:
+    """D2, sensor physical diagnostics (book §6.6, eqs. 6.28–6.35): each link measured both ways;
+    ε_TR,i = d_T,i − d_R,i must satisfy |ε_TR,i| ≤ z_{1−α/2}·σ̂_TR. With `sidak` the per-link α is
+    chosen so that the whole epoch's false-alarm rate is α (book_ch6-8 §5(a))."""
+    eps = np.asarray(d_T, float) - np.asarray(d_R, float)
+    a = sidak_alpha(alpha, len(eps)) if sidak else alpha
+    threshold = float(stats.norm.ppf(1.0 - a / 2.0) * sigma_TR)
+    bad = np.nonzero(np.abs(eps) > threshold)[0]
+    names = list(ids) if len(ids) == len(eps) else [str(i + 1) for i in range(len(eps))]
+    worst = float(eps[np.argmax(np.abs(eps))]) if len(eps) else 0.0
+    return Check("sensor_physical", worst, threshold, a, None, len(bad) == 0, [names[i] for i in bad])
+
+
+def energy_from_residuals(residuals: Sequence[float], sigma_hat: float, alpha: float, dof_mode: str = "book",
+                          n_unknowns: int = 3) -> tuple[float, Check]:
+    """EF = Σ ε²/N (book eq. 6.15) and the energy test χ²* = N·EF/σ̂² (eqs. 6.16–6.18)."""
+    eps = np.asarray(residuals, float)
+    ef = float(np.mean(eps * eps))
+    return ef, energy_check(len(eps) * ef / sigma_hat**2, len(eps), alpha, dof_mode, n_unknowns)
