@@ -134,6 +134,7 @@ class FusionLoop:
         self.builder = EpochBuilder(site)
         self.counters: Counter[str] = Counter()
         self._not_fused: dict[str, float] = {}
+        self._late_said = 0.0
         self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
         self._sub = None
         self._thread = threading.Thread(target=self._main, name="fusion", daemon=True)
@@ -182,6 +183,17 @@ class FusionLoop:
             self.counters["no_target"] += 1
             self.bus.diag("fusion", "rejected_input", key=key,
                           error="target null is only meaningful for angular (camera) observations")
+            return []
+        now = time.time_ns()
+        late_ns = self.builder.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
+        if now - obs.t_ns > late_ns and not self.builder.would_join(obs):
+            # its epoch was fused already: counted and reported (every 5 s), not fused alone
+            self.counters["late_observations"] += 1
+            if now / 1e9 - self._late_said >= NOT_FUSED_PERIOD_S:
+                self._late_said = now / 1e9
+                self.bus.diag("fusion", "late_observations", count=self.counters["late_observations"],
+                              sensor=obs.sensor, lateness_s=round((now - obs.t_ns) / 1e9, 3),
+                              error="observation arrived after its epoch was fused")
             return []
         self.counters["observations"] += 1
         return self.builder.add(obs)

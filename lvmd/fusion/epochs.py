@@ -61,6 +61,11 @@ class EpochBuilder:
             self._open[group] = [e for e in eps if obs.t_ns - e.t_first_ns <= 2 * self.window_ns]
         return done
 
+    def would_join(self, obs: Observation) -> bool:
+        """True when an open epoch of the observation's group would take it."""
+        group, _ = self.group_of(obs.target)
+        return any(abs(obs.t_ns - e.t_first_ns) <= self.window_ns for e in self._open.get(group, []))
+
     def oldest_open_seq(self) -> int | None:
         """Creation order of the oldest epoch still open (None when none is)."""
         return min((e.seq for eps in self._open.values() for e in eps), default=None)
