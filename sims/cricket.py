@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sims.transport import PtyPort
+from sims.transport import PtyPort, publish_truth
 from sims.world import Beacon, ProbeMotion, mscms1_beacons, sound_speed_air
 
 US_PERIOD_US = 25.0     # 40 kHz carrier: one late cycle is 25 µs
@@ -251,13 +251,8 @@ class CricketSimulator:
 
     def _truth(self, t: float, t_ns: int, site: str) -> None:
         pose = self.world.motion.pose(t)
-        zero = [[0.0] * 3 for _ in range(3)]
         for target, x in (("A", pose.A), ("B", pose.B), ("V", pose.V)):
-            self.bus.put_json(self.bus.keys.truth(target), {
-                "schema": "lvm.point/1", "site": site, "target": target, "t_ns": t_ns,
-                "x": [float(v) for v in x], "cov": zero, "method": "truth", "sensors": [], "n_obs": 0,
-                "dof": 0, "chi2": None, "s0": None, "iterations": 0, "verdict": "accepted", "checks": [],
-                "moving": pose.moving})
+            publish_truth(self.bus, site, target, x, t_ns, moving=pose.moving)
 
     def run(self, stop, duration_s: float | None = None, site: str = "mscms1", t0_ns: int | None = None) -> None:
         import time as _time

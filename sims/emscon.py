@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sims.transport import publish_truth
+
 HDR = "<iI"
 RESULT = "<iIII"
 SINGLE = "<iIIIi3d3dd3d3dd3d"
@@ -146,12 +148,7 @@ class EmsconSimulator:
                 for r in replies:
                     self.port.write(r)
             if self.bus is not None and t >= next_truth:
-                X = self.tracker.target(t)
-                self.bus.put_json(self.bus.keys.truth(self.target_id), {
-                    "schema": "lvm.point/1", "site": site, "target": self.target_id, "t_ns": t0_ns + int(t * 1e9),
-                    "x": [float(v) for v in X], "cov": [[0.0] * 3 for _ in range(3)], "method": "truth",
-                    "sensors": [], "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0,
-                    "verdict": "accepted", "checks": []})
+                publish_truth(self.bus, site, self.target_id, self.tracker.target(t), t0_ns + int(t * 1e9))
                 next_truth += self.truth_period
             stop.wait(0.001)
         self.port.unplug()

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from lvmd.geometry import rotation
+from sims.transport import publish_truth
 
 TICK_S = 1.0 / 24e6
 
@@ -174,11 +175,7 @@ class RlatSimulator:
                 next_hb += 1.0
             if self.bus is not None and t >= next_truth:
                 for target, x in self.net.truth(t).items():
-                    self.bus.put_json(self.bus.keys.truth(target), {
-                        "schema": "lvm.point/1", "site": site, "target": target, "t_ns": t0_ns + int(t * 1e9),
-                        "x": [float(v) for v in x], "cov": [[0.0] * 3 for _ in range(3)], "method": "truth",
-                        "sensors": [], "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0,
-                        "verdict": "accepted", "checks": []})
+                    publish_truth(self.bus, site, target, x, t0_ns + int(t * 1e9))
                 next_truth += 0.05
             stop.wait(0.002)
         self.server.unplug()

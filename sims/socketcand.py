@@ -13,6 +13,8 @@ import socket
 import time
 from dataclasses import dataclass, field
 
+from sims.transport import listen
+
 
 @dataclass
 class _Client:
@@ -41,13 +43,8 @@ class SocketcandServer:
         return self.server is not None
 
     def plug(self) -> None:
-        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        srv.bind((self.host, self.port))
-        self.port = srv.getsockname()[1]
-        srv.listen(8)
-        srv.setblocking(False)
-        self.server = srv
+        self.server = listen(self.host, self.port, backlog=8)
+        self.port = self.server.getsockname()[1]
 
     def drop_clients(self) -> None:
         for c in self.clients:

@@ -74,6 +74,25 @@ class PtyPort:
         return _split_lines(self._rx)
 
 
+def listen(host: str, port: int, backlog: int = 1) -> socket.socket:
+    """A non-blocking listening TCP socket (port 0: any free one)."""
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind((host, port))
+    srv.listen(backlog)
+    srv.setblocking(False)
+    return srv
+
+
+def publish_truth(bus, site: str, target: str, x, t_ns: int, **extra) -> None:
+    """Ground truth of a target on `lvm/@v1/<site>/truth/<target>` as lvm.point/1 (zero covariance)."""
+    bus.put_json(bus.keys.truth(target), {
+        "schema": "lvm.point/1", "site": site, "target": target, "t_ns": int(t_ns),
+        "x": [float(v) for v in x], "cov": [[0.0] * 3 for _ in range(3)], "method": "truth", "sensors": [],
+        "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0, "verdict": "accepted", "checks": [],
+        **extra})
+
+
 class TcpPort:
     """A TCP server for one client at a time (like an instrument's network interface), with the
     PtyPort interface: `write`, `read_commands`, `plug`/`unplug` (close and reopen the listener)."""
@@ -94,13 +113,8 @@ class TcpPort:
         return self.server is not None
 
     def plug(self) -> None:
-        srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        srv.bind((self.host, self.port))
-        self.port = srv.getsockname()[1]
-        srv.listen(1)
-        srv.setblocking(False)
-        self.server = srv
+        self.server = listen(self.host, self.port)
+        self.port = self.server.getsockname()[1]
 
     def _accept(self) -> None:
         if self.server is None or self.client is not None:

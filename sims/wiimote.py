@@ -12,12 +12,12 @@ report bytes (never imports the driver).
 
 from __future__ import annotations
 
-import socket
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from lvmd.sensors.camera import CameraModel
+from sims.transport import listen
 
 RANGE = {0.016: (0.05, 3.5), 0.040: (0.3, 6.0)}
 
@@ -131,13 +131,8 @@ class WiimoteSimulator:
         return self.server is not None
 
     def plug(self) -> None:
-        s = socket.socket()
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        s.bind((self.host, self.port))
-        self.port = s.getsockname()[1]
-        s.listen(1)
-        s.setblocking(False)
-        self.server = s
+        self.server = listen(self.host, self.port)
+        self.port = self.server.getsockname()[1]
 
     def unplug(self) -> None:
         for s in (self.client, self.server):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 
 import pytest
 
@@ -43,3 +45,9 @@ class RecordingLink:
 @pytest.fixture
 def link() -> RecordingLink:
     return RecordingLink()
+
+
+def start_lvmd(*args: str) -> subprocess.Popen:
+    """`python -m lvmd.cli ARGS` as its own process group (stopped with lvmd.procs.stop_group)."""
+    return subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)

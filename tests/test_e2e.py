@@ -16,13 +16,13 @@ from scipy import stats
 from lvmd.bus import Bus, client_settings
 from lvmd.model import FusedPoint
 from lvmd.procs import stop_group
+from tests.conftest import start_lvmd
 
 pytestmark = pytest.mark.e2e
 
 
-def _start(args, **kw):
-    return subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True, **kw)
+def _start(args):
+    return start_lvmd(*args)
 
 
 def _stop(p):

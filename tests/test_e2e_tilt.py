@@ -5,8 +5,6 @@ not fuse them yet (said every 5 s per sensor)."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
 import time
 
@@ -15,7 +13,7 @@ import pytest
 
 from lvmd.bus import Bus, client_settings
 from lvmd.procs import stop_group
-from tests.conftest import free_port
+from tests.conftest import free_port, start_lvmd
 
 pytestmark = pytest.mark.e2e
 
@@ -23,8 +21,7 @@ pytestmark = pytest.mark.e2e
 def test_tilt_end_to_end(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     site = tmp_path / "site.toml"
-    start = lambda args: subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=subprocess.PIPE,  # noqa: E731
-                                          stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    start = lambda args: start_lvmd(*args)  # noqa: E731
     sim = start(["sim", "--scenario", "tilt", "--site-out", str(site), "--dir", str(tmp_path), "--zenoh", endpoint])
     try:
         t_end = time.time() + 20

@@ -4,8 +4,6 @@ a free loopback port; points against the truth key; unplug and replug of the ser
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
 import time
 
@@ -14,14 +12,13 @@ import pytest
 
 from lvmd.bus import Bus, client_settings
 from lvmd.procs import stop_group
-from tests.conftest import free_port
+from tests.conftest import free_port, start_lvmd
 
 pytestmark = pytest.mark.e2e
 
 
 def _start(args):
-    return subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    return start_lvmd(*args)
 
 
 @pytest.mark.parametrize("scenario, unplug", [("geocom", ["--unplug", "geocom-1:5:1.5"]), ("emscon", [])])
