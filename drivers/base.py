@@ -11,8 +11,11 @@ import threading
 from abc import ABC, abstractmethod
 from typing import Any, Protocol
 
+from drivers.io import LiveIO
 from lvmd.model import Observation
 from lvmd.site import DeviceConfig, Site
+
+LIVE_IO = LiveIO()
 
 
 class DeviceLink(Protocol):
@@ -22,6 +25,7 @@ class DeviceLink(Protocol):
     def diag(self, event: str, **fields: Any) -> None: ...
     def connected(self, up: bool, reason: str = "") -> None: ...
     def count(self, counter: str, n: int = 1) -> None: ...
+    # optional: `io` (drivers.io.LiveIO, RecordingIO or ReplayIO); the live one when absent
 
 
 class Driver(ABC):
@@ -36,11 +40,20 @@ class Driver(ABC):
     lost_errors: tuple[type[BaseException], ...] = (OSError,)
     #: The diag event when the device cannot be opened.
     open_failed_event: str = "open_failed"
+    #: The device clock: seconds per `t_device` unit (None: the device stamps nothing, observations
+    #: keep host time), its counter's modulus, and whether the driver feeds the clock itself with
+    #: (device time, arrival) pairs of its frames (when observations are reported long after the
+    #: device time they carry, e.g. a rotary-laser revolution) instead of each observation's.
+    clock_tick_s: float | None = None
+    clock_wrap: int | None = None
+    clock_fed_by_driver: bool = False
 
     def __init__(self, device: DeviceConfig, site: Site, link: DeviceLink) -> None:
         self.device = device
         self.site = site
         self.link = link
+        #: Transports and the clock: live, recording, or replaying (drivers.io).
+        self.io = getattr(link, "io", None) or LIVE_IO
 
     # --- options every driver reads the same way ------------------------------------------
     def sensor_option(self):
@@ -57,6 +70,12 @@ class Driver(ABC):
         if not isinstance(target, str):
             raise ValueError(f"device {self.device.id!r}: a {self.name} device needs target = \"<{what} id>\"")
         return target
+
+    def clock_sample(self, t_device: float, t_host_ns: int) -> None:
+        """A (device time, host arrival) pair for the device clock model (`clock_fed_by_driver`)."""
+        feed = getattr(self.link, "clock_sample", None)
+        if feed is not None:
+            feed(t_device, t_host_ns)
 
     # --- the connection loop ----------------------------------------------------------------
     @abstractmethod
@@ -77,11 +96,13 @@ class Driver(ABC):
             try:
                 handle = self.open()
             except self.open_errors as e:
+                if stop.is_set():   # a replay that ran out, or a stop while opening
+                    break
                 if str(e) != last_error:
                     self.link.diag(self.open_failed_event, device=self.device.id, transport=self.device.transport,
                                    error=str(e))
                     last_error = str(e)
-                stop.wait(self.retry_interval_s)
+                self.io.wait(stop, self.retry_interval_s)
                 continue
             last_error = None
             reason = "stopped"
@@ -96,4 +117,4 @@ class Driver(ABC):
                     pass
             self.link.connected(False, reason)
             if not stop.is_set():
-                stop.wait(self.retry_interval_s)
+                self.io.wait(stop, self.retry_interval_s)

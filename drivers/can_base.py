@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import can
 
@@ -24,18 +23,18 @@ class CanDriver(Driver):
         """Hook after the bus is open (e.g. send NMT start)."""
 
     def open(self):
-        return open_can(self.device.transport)
+        return self.io.open("can", open_can, self.device.transport)
 
     def close(self, bus) -> None:
         bus.shutdown()
 
     def session(self, bus, stop: threading.Event) -> str:
         up = False
-        last_frame = time.monotonic()
+        last_frame = self.io.monotonic()
         self.on_open(bus)
         while not stop.is_set():
             msg = bus.recv(timeout=0.1)
-            now = time.monotonic()
+            now = self.io.monotonic()
             if msg is None:
                 if now - last_frame > self.silence_s:
                     return f"no frames for {self.silence_s:.1f} s"
@@ -46,7 +45,7 @@ class CanDriver(Driver):
                 up = True
             self.link.count("frames")
             try:
-                self.handle(msg, time.time_ns())
+                self.handle(msg, self.io.now_ns())
             except (ValueError, IndexError, OverflowError) as e:
                 self.link.count("bad_frames")
                 self.link.diag("bad_frame", device=self.device.id, can_id=msg.arbitration_id,

@@ -38,6 +38,7 @@ def decode_tpdo1(data: bytes, resolution_deg: float) -> tuple[float, float]:
 
 class CiA410Driver(CanDriver):
     name = "cia410"
+    clock_tick_s = 1.0           # t_device: the CAN interface's frame time stamp, s
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)

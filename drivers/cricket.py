@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 import re
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -259,6 +258,8 @@ class CricketDriver(Driver):
     observation. Disconnects are reported and the port is reopened every `retry_interval_s`."""
 
     name = "cricket"
+    clock_tick_s = 1e-3          # TS: the listener's system time in ms (32-bit)
+    clock_wrap = 1 << 32
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -290,7 +291,7 @@ class CricketDriver(Driver):
             self.link.count("garbage", framer.overlong - before)
 
     def open(self):
-        return open_serial(self.device.transport, **SERIAL_SETTINGS)
+        return self.io.open("serial", open_serial, self.device.transport, **SERIAL_SETTINGS)
 
     def session(self, port, stop: threading.Event) -> str:
         self.link.connected(True)
@@ -299,5 +300,5 @@ class CricketDriver(Driver):
         while not stop.is_set():
             data = port.read(port.in_waiting or 1)
             if data:
-                self.handle_bytes(data, framer, time.time_ns())
+                self.handle_bytes(data, framer, self.io.now_ns())
         return "stopped"

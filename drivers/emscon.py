@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import struct
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -188,14 +187,14 @@ class EmsconDriver(Driver):
     def _await(self, port, framer: PacketFramer, want: str, cmd: int | None = None):
         """Read until a packet of kind `want` (and command `cmd`) arrives; interleaved unsolicited
         packets are handled on the way. None on time-out."""
-        deadline = time.monotonic() + self.timeout
-        while time.monotonic() < deadline:
+        deadline = self.io.monotonic() + self.timeout
+        while self.io.monotonic() < deadline:
             data = port.read(port.in_waiting or 1)
             if not data:
                 continue
             before = framer.garbage
             for p in framer.feed(data):
-                kind, val = self.handle(p, time.time_ns())
+                kind, val = self.handle(p, self.io.now_ns())
                 if kind == "status":
                     self.link.diag("tracker_status", device=self.device.id, code=val)
                 elif kind == "error":
@@ -218,8 +217,8 @@ class EmsconDriver(Driver):
     def system_status(self, port, framer) -> None:
         """ES_C_GetSystemStatus; a change of the status words is a diag event."""
         port.write(command(C_GET_SYSTEM_STATUS))
-        deadline = time.monotonic() + self.timeout
-        while time.monotonic() < deadline:
+        deadline = self.io.monotonic() + self.timeout
+        while self.io.monotonic() < deadline:
             data = port.read(port.in_waiting or 1)
             for p in framer.feed(data) if data else []:
                 if p.type == DT_COMMAND and len(p.data) == SYSTEM_STATUS.size:
@@ -230,7 +229,7 @@ class EmsconDriver(Driver):
                         self._status = status
                         self.link.diag("tracker_system_status", device=self.device.id, **status)
                     return
-                self.handle(p, time.time_ns())
+                self.handle(p, self.io.now_ns())
         self.link.count("timeouts")
 
     def initialise(self, port, framer) -> str | None:
@@ -243,7 +242,7 @@ class EmsconDriver(Driver):
         return None
 
     def open(self):
-        return open_serial(self.device.transport, timeout=0.05)
+        return self.io.open("serial", open_serial, self.device.transport, timeout=0.05)
 
     def session(self, port, stop: threading.Event) -> str:
         framer = PacketFramer()
@@ -252,12 +251,12 @@ class EmsconDriver(Driver):
             return f"initialisation failed: {why}"
         self.link.connected(True)
         misses = 0
-        next_t = next_status = time.monotonic()
+        next_t = next_status = self.io.monotonic()
         while not stop.is_set():
-            if time.monotonic() >= next_status:
+            if self.io.monotonic() >= next_status:
                 self.system_status(port, framer)
                 next_status += self.status_every_s
-            t_ns = time.time_ns()
+            t_ns = self.io.now_ns()
             port.write(command(C_START_MEASUREMENT))
             r = self._await(port, framer, "meas", C_START_MEASUREMENT)
             if r is None:
@@ -271,5 +270,5 @@ class EmsconDriver(Driver):
                 elif r[1][1] == RS_SERVER_BUSY:
                     self.link.count("busy")
             next_t += self.period
-            stop.wait(max(0.0, next_t - time.monotonic()))
+            self.io.wait(stop, max(0.0, next_t - self.io.monotonic()))
         return "stopped"

@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 import re
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,8 +157,8 @@ class GeoComDriver(Driver):
         another id (late answers to timed-out requests) are counted and discarded."""
         trid = self._next_trid()
         port.write(format_request(rpc, trid, params, self.crc))
-        deadline = time.monotonic() + self.timeout
-        while time.monotonic() < deadline:
+        deadline = self.io.monotonic() + self.timeout
+        while self.io.monotonic() < deadline:
             data = port.read(port.in_waiting or 1)
             if not data:
                 continue
@@ -224,7 +223,7 @@ class GeoComDriver(Driver):
                 except GeoComError:
                     self.link.count("short_replies")
         rpc, params = (2167, (int(self.timeout * 500), 1)) if self.full else (2108, (int(self.timeout * 500), 1))
-        t_ns = time.time_ns()
+        t_ns = self.io.now_ns()
         r = self.call(port, framer, rpc, params)
         if r is None:
             return False
@@ -243,7 +242,7 @@ class GeoComDriver(Driver):
         return True
 
     def open(self):
-        return open_serial(self.device.transport, timeout=0.05, baudrate=self.baudrate, bytesize=8, parity="N",
+        return self.io.open("serial", open_serial, self.device.transport, timeout=0.05, baudrate=self.baudrate, bytesize=8, parity="N",
                            stopbits=1)
 
     def session(self, port, stop: threading.Event) -> str:
@@ -253,11 +252,11 @@ class GeoComDriver(Driver):
             return "no answer to COM_NullProc"
         self.link.connected(True)
         misses = 0
-        next_t = time.monotonic()
+        next_t = self.io.monotonic()
         while not stop.is_set():
             misses = 0 if self.measure_once(port, framer) else misses + 1
             if misses >= self.MAX_TIMEOUTS:
                 return f"{misses} consecutive time-outs"
             next_t += self.period
-            stop.wait(max(0.0, next_t - time.monotonic()))
+            self.io.wait(stop, max(0.0, next_t - self.io.monotonic()))
         return "stopped"

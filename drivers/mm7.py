@@ -54,6 +54,7 @@ def tilt_from_gravity(a: np.ndarray, sigma_g: float) -> tuple[float, float, np.n
 
 class MM7Driver(CanDriver):
     name = "mm7"
+    clock_tick_s = 1.0           # t_device: the CAN interface's frame time stamp, s
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)

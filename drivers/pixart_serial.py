@@ -14,7 +14,6 @@ Wii Remote driver makes them.
 from __future__ import annotations
 
 import threading
-import time
 
 from drivers.pixart import decode_extended
 from drivers.transport import open_serial
@@ -68,20 +67,22 @@ class FrameFramer:
 
 class PixartSerialDriver(WiimoteDriver):
     name = "pixart-serial"
+    clock_tick_s = 1e-6          # t_us: the MCU clock, µs (u32)
+    clock_wrap = 1 << 32
     SILENCE_S = 1.0
 
     open_failed_event = "open_failed"
 
     def open(self):
-        return open_serial(self.device.transport, baudrate=115200)
+        return self.io.open("serial", open_serial, self.device.transport, baudrate=115200)
 
     def session(self, port, stop: threading.Event) -> str:
         framer = FrameFramer()
-        up, last_frame, seq = False, time.monotonic(), None
+        up, last_frame, seq = False, self.io.monotonic(), None
         port.write(b"I\r\n")
         while not stop.is_set():
             data = port.read(port.in_waiting or 1)
-            now = time.monotonic()
+            now = self.io.monotonic()
             if not data:
                 if now - last_frame > self.SILENCE_S:
                     return f"no frames for {self.SILENCE_S} s"
@@ -95,7 +96,7 @@ class PixartSerialDriver(WiimoteDriver):
                 if seq is not None and s != (seq + 1) % 256:
                     self.link.count("lost_frames", (s - seq - 1) % 256)
                 seq = s
-                for o in self.observations(decode_extended(blobs), time.time_ns()):
+                for o in self.observations(decode_extended(blobs), self.io.now_ns()):
                     o.t_device = t_us
                     self.link.observation(o)
             if framer.bad_crc > before[0]:

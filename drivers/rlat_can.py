@@ -65,6 +65,8 @@ class RlatCanDriver(CanDriver):
     0.1° per revolution, 5°/s, as seen from a transmitter), `max_elevation_deg` (40)."""
 
     name = "rlat-can"
+    clock_tick_s = 1.0           # t_device: the node clock in seconds, unwrapped by the driver
+    clock_fed_by_driver = True   # fed at each pulse frame: an observation comes a revolution later
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -109,6 +111,7 @@ class RlatCanDriver(CanDriver):
             t = self._node_time(ev.ticks)
             # node clock → host time: the smallest host-minus-node difference seen (latency floor)
             off = t_ns - int(t * 1e9)
+            self.clock_sample(t, t_ns)
             self._offset_ns = off if self._offset_ns is None else min(self._offset_ns, off)
             if ev.diode >= len(self.targets):
                 self.link.count("unknown_diode")

@@ -169,9 +169,9 @@ class WiimoteDriver(Driver):
     def _write_acked(self, t, report: bytes, what: str, tries: int = 3) -> bool:
         for attempt in range(tries):
             t.write(report)
-            deadline = time.monotonic() + self.ACK_TIMEOUT_S
-            while time.monotonic() < deadline:
-                r = t.read(deadline - time.monotonic())
+            deadline = self.io.monotonic() + self.ACK_TIMEOUT_S
+            while self.io.monotonic() < deadline:
+                r = t.read(deadline - self.io.monotonic())
                 if r and r[0] == 0x22 and len(r) >= 5 and r[3] == report[0]:
                     if r[4] == 0:
                         return True
@@ -206,17 +206,17 @@ class WiimoteDriver(Driver):
         return out
 
     def open(self):
-        return open_hid(self.device.transport)
+        return self.io.open("hid", open_hid, self.device.transport)
 
     def session(self, t, stop: threading.Event) -> str:
         if not self.initialise(t):
             return "IR initialisation not acknowledged"
         half: dict = {}
         up = False
-        last_ir = time.monotonic()
+        last_ir = self.io.monotonic()
         while not stop.is_set():
             r = t.read(0.1)
-            now = time.monotonic()
+            now = self.io.monotonic()
             if r is None:
                 if now - last_ir > self.IR_TIMEOUT_S:
                     self.link.diag("no_ir_reports", device=self.device.id,
@@ -236,6 +236,6 @@ class WiimoteDriver(Driver):
                 self.link.connected(True)
                 up = True
             self.link.count("ir_reports")
-            for o in self.observations(blobs, time.time_ns()):
+            for o in self.observations(blobs, self.io.now_ns()):
                 self.link.observation(o)
         return "stopped"

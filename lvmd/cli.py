@@ -217,6 +217,44 @@ def cmd_fuse(args) -> int:
     return 1 if bad else 0
 
 
+# --- record / replay ----------------------------------------------------------------------------
+def cmd_record(args) -> int:
+    from lvmd.record import record
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    print(f"lvmd record: {args.site} -> {args.out}; "
+          + (f"{args.duration} s" if args.duration else "Ctrl-C stops"), file=sys.stderr, flush=True)
+    counts = record(args.site, args.out, args.duration, stop, compress=args.gzip)
+    print(f"lvmd record: done; events per device: {json.dumps(counts)}", file=sys.stderr)
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from lvmd.bus import Bus
+    from lvmd.record import SITE_FILE, replay
+    from lvmd.site import load_site as _load
+    bus = None
+    if not args.no_publish:
+        site = _load(os.path.join(args.dir, SITE_FILE))
+        if args.listen:
+            site.zenoh.listen = [args.listen]
+        bus = Bus(site.name, site.zenoh)
+    out = open(args.points_out, "w", encoding="utf-8") if args.points_out else None
+    try:
+        summary = replay(args.dir, pace=args.pace, points_out=out, bus=bus, method=args.method, errors=sys.stderr)
+    except (OSError, ValueError) as e:
+        print(f"lvmd replay: {e}", file=sys.stderr)
+        return 2
+    finally:
+        if out is not None:
+            out.close()
+        if bus is not None:
+            bus.close()
+    print(f"lvmd replay: {summary['points']} point(s); "
+          + ", ".join(f"{d}: {v['observations']} obs" for d, v in summary["devices"].items()), file=sys.stderr)
+    return 0
+
+
 def cmd_drivers(args) -> int:
     import drivers
     import sims
@@ -295,6 +333,29 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--method", choices=["cooperative", "competitive"], default="cooperative")
     f.add_argument("--window", type=float, help="epoch window in s (default: the site's epoch_window_s)")
     f.set_defaults(func=cmd_fuse)
+
+    rc = sub.add_parser("record", help="run a site and record every device's bytes and observations",
+                        description="Run the daemon like `lvmd run` and write, per device, every byte (CAN frame, "
+                                    "HID report) in both directions with host time stamps (lvm.rec/1, "
+                                    "docs/recording.md), plus observations.jsonl and the site file, into DIR.")
+    rc.add_argument("--site", required=True, help="site file")
+    rc.add_argument("--out", required=True, help="recording directory (created)")
+    rc.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    rc.add_argument("--gzip", action="store_true", help="compress the device recordings (.rec.jsonl.gz)")
+    rc.set_defaults(func=cmd_record)
+
+    rp = sub.add_parser("replay", help="feed a recording through the drivers and fusion again",
+                        description="Replay DIR (from `lvmd record`) through the same drivers, device clocks and "
+                                    "fusion; publish observations and points as live and write lvm.point/1 "
+                                    "lines. --pace fast (default) is deterministic: the same recording always "
+                                    "gives the same points.")
+    rp.add_argument("dir", metavar="DIR", help="recording directory")
+    rp.add_argument("--pace", choices=["fast", "recorded"], default="fast")
+    rp.add_argument("--points-out", metavar="FILE", help="write the lvm.point/1 lines here")
+    rp.add_argument("--method", choices=["cooperative", "competitive"], default="cooperative")
+    rp.add_argument("--listen", help="override the recorded site's zenoh listen endpoint")
+    rp.add_argument("--no-publish", action="store_true", help="do not open zenoh; only write --points-out")
+    rp.set_defaults(func=cmd_replay)
 
     g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")
     g.set_defaults(func=cmd_drivers)

@@ -100,3 +100,82 @@ class ClockModel:
         g = np.array([1.0, t_dev - tm])
         u = float(np.sqrt(g @ cov @ g + rms**2))
         return int(round(self.predict_s(t_dev) * 1e9)), u
+
+
+class DeviceClock:
+    """One device's clock on line: unwraps its counter, feeds a `ClockModel`, stamps observations
+    with site time, and reports jumps and stalls (issue 5, DESIGN.md §11).
+
+    `tick_s` is the length of one `t_device` unit; `wrap` the counter's modulus in units (None when
+    it does not wrap). Until the model has two blocks of readings an observation keeps its host
+    time and is flagged `clock_unsynced`; after a jump it is re-synchronised the same way.
+    """
+
+    def __init__(self, tick_s: float, wrap: int | None = None, stall_s: float = 1.0,
+                 model: ClockModel | None = None) -> None:
+        self.tick_s = tick_s
+        self.wrap = wrap
+        self.stall_s = stall_s
+        self.model = model or ClockModel()
+        self.stalls = 0
+        self._last_raw: float | None = None
+        self._wraps = 0
+        self._last_change: tuple[float, int] | None = None    # (device s, host ns) when it last moved
+        self._stalled = False
+        self.last_u_s: float | None = None
+
+    def _seconds(self, raw: float) -> float:
+        if self.wrap is not None and self._last_raw is not None and raw < self._last_raw - self.wrap / 2:
+            self._wraps += 1
+        self._last_raw = raw
+        return (raw + self._wraps * (self.wrap or 0)) * self.tick_s
+
+    def sample(self, t_device: float, t_host_ns: int) -> list[str]:
+        """Feed one (device time, host arrival time) pair; returns events: "jump", "stall",
+        "resumed"."""
+        t = self._seconds(t_device)
+        events: list[str] = []
+        if self._last_change is not None and t == self._last_change[0]:
+            if not self._stalled and t_host_ns - self._last_change[1] > self.stall_s * 1e9:
+                self._stalled = True
+                self.stalls += 1
+                events.append("stall")
+            return events          # a frozen counter says nothing new about offset or drift
+        if self._stalled:
+            self._stalled = False
+            events.append("resumed")
+        self._last_change = (t, t_host_ns)
+        if self.model.add(t, t_host_ns) == "jump":
+            events.append("jump")
+        return events
+
+    def site_ns(self, t_device: float) -> int | None:
+        """Site time of a device time stamp, None until synchronised (or while stalled)."""
+        if not self.model.ready or self._stalled:
+            return None
+        t = (t_device + self._wraps * (self.wrap or 0)) * self.tick_s
+        if self.wrap is not None and self._last_raw is not None and t_device > self._last_raw + self.wrap / 2:
+            t -= self.wrap * self.tick_s     # a stamp from just before the last wrap
+        ns, self.last_u_s = self.model.to_site_ns(t)
+        return ns
+
+    def state(self) -> dict:
+        """For the device's status sample."""
+        m = self.model
+        return {"synced": m.ready and not self._stalled, "drift_ppm": round(m.drift * 1e6, 3) if m.ready else None,
+                "u_s": self.last_u_s, "jumps": m.jumps, "stalls": self.stalls}
+
+
+def stamp(clock: DeviceClock | None, obs, feed: bool = True) -> list[str]:
+    """Give `obs` its site time from its `t_device` (feeding the clock first when `feed`); returns
+    the clock's events. Observations without a device time keep their host time."""
+    if clock is None or obs.t_device is None:
+        return []
+    host = obs.t_host_ns if obs.t_host_ns is not None else obs.t_ns
+    events = clock.sample(float(obs.t_device), host) if feed else []
+    ns = clock.site_ns(float(obs.t_device))
+    if ns is None:
+        obs.flags.append("clock_unsynced")
+    else:
+        obs.t_ns = ns
+    return events

@@ -17,7 +17,9 @@ from collections.abc import Callable
 from typing import Any
 
 from drivers import driver_class
+from drivers.io import LiveIO
 from lvmd.bus import Bus
+from lvmd.clocks import DeviceClock, stamp
 from lvmd.errors import WireError
 from lvmd.fusion.engine import SUPPORTED_KINDS, fuse_epochs
 from lvmd.fusion.epochs import EpochBuilder
@@ -39,8 +41,15 @@ MAX_BATCH = 2000
 class DeviceSupervisor:
     """Runs one driver in a thread; implements the driver's `DeviceLink`."""
 
-    def __init__(self, device: DeviceConfig, site: Site, bus: Bus) -> None:
+    def __init__(self, device: DeviceConfig, site: Site, bus: Bus, io: LiveIO | None = None) -> None:
         self.device = device
+        #: The driver's transports and clock (drivers.io); a RecordingIO for `lvmd record`.
+        self.io = io or LiveIO()
+        cls = driver_class(device.driver)
+        self.clock = DeviceClock(cls.clock_tick_s, cls.clock_wrap) if cls.clock_tick_s else None
+        self._clock_fed_by_driver = cls.clock_fed_by_driver
+        #: Called with every observation after it is stamped (the recorder keeps them).
+        self.on_observation: Callable[[Observation], None] | None = None
         self.site = site
         self.bus = bus
         self.counters: Counter[str] = Counter()
@@ -55,9 +64,24 @@ class DeviceSupervisor:
 
     # --- DeviceLink ---------------------------------------------------------------------------
     def observation(self, obs: Observation) -> None:
+        self._clock_events(stamp(self.clock, obs, feed=not self._clock_fed_by_driver))
         self.counters["observations"] += 1
+        if self.on_observation is not None:
+            self.on_observation(obs)
         self._obs_window.append(time.monotonic())
         self.bus.put(self.bus.keys.obs(obs.sensor), obs.to_json())
+
+    def clock_sample(self, t_device: float, t_host_ns: int) -> None:
+        if self.clock is not None:
+            self._clock_events(self.clock.sample(t_device, t_host_ns))
+
+    def _clock_events(self, events: list[str]) -> None:
+        for ev in events:
+            why = {"jump": "device clock jumped: re-synchronising (observations keep host time until then)",
+                   "stall": f"device clock has not advanced for {self.clock.stall_s} s: not trusted",
+                   "resumed": "device clock advancing again: re-synchronising"}[ev]
+            log.warning("device %s: %s", self.device.id, why)
+            self.diag(f"clock_{ev}", error=why, clock=self.clock.state())
 
     def diag(self, event: str, **fields: Any) -> None:
         self.counters[f"diag:{event}"] += 1
@@ -90,6 +114,7 @@ class DeviceSupervisor:
         return {"device": self.device.id, "driver": self.device.driver, "transport": self.device.transport,
                 "connected": self.up, "since_ns": self.since_ns, "reason": self.last_reason,
                 "rate_hz": round(len(self._obs_window) / 5.0, 2), "counters": dict(self.counters),
+                "clock": self.clock.state() if self.clock is not None else None,
                 "t_ns": time.time_ns()}
 
     def publish_status(self) -> None:
@@ -244,11 +269,12 @@ class Daemon:
     """`lvmd run`: drivers and/or fusion for one site on one zenoh session."""
 
     def __init__(self, site: Site, role: str = "all", on_point: Callable[[FusedPoint], None] | None = None,
-                 bus: Bus | None = None) -> None:
+                 bus: Bus | None = None, io_for: Callable[[str], LiveIO] | None = None) -> None:
         self.site = site
         self.role = role
         self.bus = bus or Bus(site.name, site.zenoh)
-        self.supervisors = [DeviceSupervisor(d, site, self.bus) for d in site.devices.values()] \
+        self.supervisors = [DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None)
+                            for d in site.devices.values()] \
             if role in ("all", "acquire") else []
         self.fusion = FusionLoop(site, self.bus, on_point) if role in ("all", "fuse") else None
         self._stop = threading.Event()

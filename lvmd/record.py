@@ -1,0 +1,228 @@
+"""Recording and replay (issue 5 item 6; file format in docs/recording.md).
+
+`record` runs the daemon as `lvmd run` does, with every device's transport tapped
+(`drivers.io.RecordingIO`): DIR holds `site.toml` (the site as loaded), one `<device>.rec.jsonl`
+per device (a `lvm.rec/1` header naming device, driver, transport, settings and date, then every
+open, close, error and every chunk of bytes, CAN frame or HID report in both directions with its
+host time), and `observations.jsonl` (every observation as published).
+
+`replay` feeds a recording through the same drivers (`drivers.io.ReplayIO`: the recorded input at
+its recorded times, a virtual clock) and the same device clocks. With `pace="fast"` each device is
+replayed in turn, the observations are merged in order of arrival and fused by the offline path of
+`lvmd fuse`: deterministic, so replaying twice gives identical points. With `pace="recorded"` the
+devices run in threads at the recorded pace and a live fusion loop fuses what they publish.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import logging
+import os
+import platform
+import shutil
+import threading
+import time
+from collections import Counter
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import IO, Any
+
+from drivers import driver_class
+from drivers.io import RecordingIO, RecordWriter, ReplayIO, read_recording
+from lvmd import __version__
+from lvmd.clocks import DeviceClock, stamp
+from lvmd.model import Observation
+from lvmd.site import Site, load_site
+
+log = logging.getLogger("lvmd.record")
+
+SITE_FILE = "site.toml"
+OBS_FILE = "observations.jsonl"
+REC_SUFFIXES = (".rec.jsonl", ".rec.jsonl.gz")
+
+
+def _open_text(path: str | Path, mode: str) -> IO[str]:
+    return gzip.open(path, mode + "t", encoding="utf-8") if str(path).endswith(".gz") else \
+        open(path, mode, encoding="utf-8")
+
+
+def header_for(site: Site, device_id: str) -> dict[str, Any]:
+    """The `lvm.rec/1` header of one device (gpsd-log style: what, how, when, where)."""
+    d = site.devices[device_id]
+    return {"device": d.id, "driver": d.driver, "transport": d.transport, "settings": dict(d.options),
+            "site": site.name, "date": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+            "lvmd": __version__, "host": platform.node(), "python": platform.python_version()}
+
+
+def record(site_path: str, out_dir: str, duration_s: float | None, stop: threading.Event,
+           compress: bool = False, on_point=None) -> dict[str, int]:
+    """`lvmd record`: run the site's devices (and fusion) with every transport tapped; returns the
+    number of events written per device."""
+    from lvmd.daemon import Daemon
+    site = load_site(site_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(site_path, out / SITE_FILE)
+    suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
+    writers = {d: RecordWriter(_open_text(out / f"{d}{suffix}", "w"), header_for(site, d)) for d in site.devices}
+    obs_file = open(out / OBS_FILE, "w", encoding="utf-8")
+    obs_lock = threading.Lock()
+
+    def keep(obs: Observation) -> None:
+        with obs_lock:
+            obs_file.write(obs.to_json() + "\n")
+
+    daemon = Daemon(site, on_point=on_point, io_for=lambda dev: RecordingIO(writers[dev]))
+    for s in daemon.supervisors:
+        s.on_observation = keep
+    daemon.start()
+    try:
+        stop.wait(duration_s)
+    finally:
+        daemon.stop()
+        for w in writers.values():
+            w.close()
+        obs_file.close()
+    return {d: w.events for d, w in writers.items()}
+
+
+class ReplayLink:
+    """The DeviceLink of a replayed driver: the supervisor's clock stamping and counters, and the
+    observations kept (and published, when a bus is given)."""
+
+    def __init__(self, device_id: str, driver_name: str, io: ReplayIO, bus=None) -> None:
+        cls = driver_class(driver_name)
+        self.device_id = device_id
+        self.io = io
+        self.clock = DeviceClock(cls.clock_tick_s, cls.clock_wrap) if cls.clock_tick_s else None
+        self._fed_by_driver = cls.clock_fed_by_driver
+        self.bus = bus
+        self.obs: list[Observation] = []
+        self.diags: list[tuple[str, dict]] = []
+        self.counters: Counter[str] = Counter()
+
+    def observation(self, obs: Observation) -> None:
+        for ev in stamp(self.clock, obs, feed=not self._fed_by_driver):
+            self.diag(f"clock_{ev}")
+        self.counters["observations"] += 1
+        self.obs.append(obs)
+        if self.bus is not None:
+            self.bus.put(self.bus.keys.obs(obs.sensor), obs.to_json())
+
+    def clock_sample(self, t_device: float, t_host_ns: int) -> None:
+        if self.clock is not None:
+            for ev in self.clock.sample(t_device, t_host_ns):
+                self.diag(f"clock_{ev}")
+
+    def diag(self, event: str, **fields: Any) -> None:
+        self.counters[f"diag:{event}"] += 1
+        self.diags.append((event, fields))
+        if self.bus is not None:
+            self.bus.diag(f"device/{self.device_id}", event, t_ns=self.io.now_ns(), replay=True, **fields)
+
+    def connected(self, up: bool, reason: str = "") -> None:
+        self.counters["connects" if up else "disconnects"] += 1
+
+    def count(self, counter: str, n: int = 1) -> None:
+        self.counters[counter] += n
+
+
+def recordings(directory: str | Path) -> dict[str, Path]:
+    """device id → recording file of a recording directory."""
+    out = {}
+    for p in sorted(Path(directory).iterdir()):
+        for suf in REC_SUFFIXES:
+            if p.name.endswith(suf):
+                out[p.name[: -len(suf)]] = p
+    return out
+
+
+def _load(directory: str | Path) -> tuple[Site, dict[str, tuple[dict, list]]]:
+    d = Path(directory)
+    if not (d / SITE_FILE).is_file():
+        raise FileNotFoundError(f"{d}: not a recording (no {SITE_FILE})")
+    site = load_site(d / SITE_FILE)
+    recs = {}
+    for dev, path in recordings(d).items():
+        if dev not in site.devices:
+            raise ValueError(f"{path}: device {dev!r} is not in {d / SITE_FILE}")
+        with _open_text(path, "r") as f:
+            text = f.read()
+        recs[dev] = read_recording(path, io.StringIO(text))
+    if not recs:
+        raise FileNotFoundError(f"{d}: no *.rec.jsonl files")
+    return site, recs
+
+
+def replay_device(site: Site, device_id: str, events: list, pace: str = "fast", bus=None) -> ReplayLink:
+    """Run one device's driver over its recording until the recording ends."""
+    stop = threading.Event()
+    rio = ReplayIO(events, stop, pace)
+    dev = site.devices[device_id]
+    link = ReplayLink(device_id, dev.driver, rio, bus)
+    driver_class(dev.driver)(dev, site, link).run(stop)
+    return link
+
+
+def replay(directory: str, pace: str = "fast", points_out: IO[str] | None = None, bus=None,
+           method: str = "cooperative", errors: IO[str] | None = None) -> dict[str, Any]:
+    """`lvmd replay`: returns a summary (observations and diag events per device, points)."""
+    site, recs = _load(directory)
+    summary: dict[str, Any] = {"devices": {}, "points": 0}
+    if pace == "fast":
+        links = {dev: replay_device(site, dev, events, "fast", bus) for dev, (_, events) in recs.items()}
+        # the order the live loop saw them in: arrival time, then device, then the driver's order
+        keyed = sorted((o.t_host_ns if o.t_host_ns is not None else o.t_ns, di, k, o)
+                       for di, dev in enumerate(sorted(links)) for k, o in enumerate(links[dev].obs))
+        merged = [o for *_, o in keyed]
+        summary["points"] = _fuse(site, merged, points_out, bus, method, errors)
+    else:
+        from lvmd.daemon import FusionLoop
+        points = Counter()
+
+        def on_point(p):
+            points["n"] += 1
+            if points_out is not None:
+                points_out.write(p.to_json() + "\n")
+        if bus is None:
+            raise ValueError("a replay at the recorded pace publishes as live: it needs a bus")
+        loop = FusionLoop(site, bus, on_point)
+        loop.start()
+        links = {}
+        threads = []
+        for dev, (_, events) in recs.items():
+            def run(dev=dev, events=events):
+                links[dev] = replay_device(site, dev, events, "recorded", bus)
+            threads.append(threading.Thread(target=run, name=f"replay-{dev}", daemon=True))
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        time.sleep(0.6)       # the loop's grace for the last epochs
+        loop.stop()
+        summary["points"] = points["n"]
+    for dev, link in sorted(links.items()):
+        summary["devices"][dev] = {"observations": len(link.obs), "counters": dict(link.counters)}
+    return summary
+
+
+def _fuse(site: Site, merged: list[Observation], points_out, bus, method, errors) -> int:
+    from lvmd.fusion.offline import fuse_stream
+
+    class _Sink(io.StringIO):
+        n = 0
+
+        def write(self, s: str) -> int:
+            if points_out is not None:
+                points_out.write(s)
+            if bus is not None and s.strip():
+                target = json.loads(s)["target"]
+                bus.put(bus.keys.point(target), s.rstrip("\n"))
+            self.n += s.count("\n")
+            return len(s)
+    sink = _Sink()
+    src = io.StringIO("".join(o.to_json() + "\n" for o in merged))
+    fuse_stream(site, src, sink, method=method, errors=errors or open(os.devnull, "w"))
+    return sink.n
