@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import Driver
-from drivers.transport import open_serial
+from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
 SERIAL_SETTINGS = dict(baudrate=115200, bytesize=8, parity="N", stopbits=1, xonxoff=True)
@@ -298,7 +298,7 @@ class CricketDriver(Driver):
         framer = LineFramer()
         port.write(b"G CF\r\n")
         while not stop.is_set():
-            data = port.read(port.in_waiting or 1)
+            data = read_available(port)
             if data:
                 self.handle_bytes(data, framer, self.io.now_ns())
         return "stopped"

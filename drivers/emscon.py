@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.base import Driver
-from drivers.transport import open_serial
+from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
 # ES_DataType
@@ -189,7 +189,7 @@ class EmsconDriver(Driver):
         packets are handled on the way. None on time-out."""
         deadline = self.io.monotonic() + self.timeout
         while self.io.monotonic() < deadline:
-            data = port.read(port.in_waiting or 1)
+            data = read_available(port)
             if not data:
                 continue
             before = framer.garbage
@@ -219,7 +219,7 @@ class EmsconDriver(Driver):
         port.write(command(C_GET_SYSTEM_STATUS))
         deadline = self.io.monotonic() + self.timeout
         while self.io.monotonic() < deadline:
-            data = port.read(port.in_waiting or 1)
+            data = read_available(port)
             for p in framer.feed(data) if data else []:
                 if p.type == DT_COMMAND and len(p.data) == SYSTEM_STATUS.size:
                     f = SYSTEM_STATUS.unpack(p.data)

@@ -31,7 +31,7 @@ import numpy as np
 
 from drivers.base import Driver
 from drivers.cricket import LineFramer
-from drivers.transport import open_serial
+from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
 RC_OK = 0
@@ -159,7 +159,7 @@ class GeoComDriver(Driver):
         port.write(format_request(rpc, trid, params, self.crc))
         deadline = self.io.monotonic() + self.timeout
         while self.io.monotonic() < deadline:
-            data = port.read(port.in_waiting or 1)
+            data = read_available(port)
             if not data:
                 continue
             for line in framer.feed(data):

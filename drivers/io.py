@@ -97,6 +97,18 @@ class _Tap:
 
 class SerialTap(_Tap):
     @property
+    def wrapped(self) -> Any:
+        return self._h
+
+    @property
+    def timeout(self) -> float | None:
+        return self._h.timeout
+
+    @timeout.setter
+    def timeout(self, value: float | None) -> None:
+        self._h.timeout = value
+
+    @property
     def in_waiting(self) -> int:
         return self._io(lambda: self._h.in_waiting)
 
@@ -212,7 +224,8 @@ class ReplayIO(LiveIO):
     #: A recorded close that the driver does not reproduce by itself is forced after this long.
     CLOSE_SLACK_NS = 10_000_000_000
 
-    def __init__(self, events: list[dict[str, Any]], stop: threading.Event, pace: str = "fast") -> None:
+    def __init__(self, events: list[dict[str, Any]], stop: threading.Event, pace: str = "fast",
+                 t0_ns: int | None = None) -> None:
         if pace not in ("fast", "recorded"):
             raise ValueError(f"pace {pace!r}: expected 'fast' or 'recorded'")
         self.events = events
@@ -221,7 +234,7 @@ class ReplayIO(LiveIO):
         self.pace = pace
         self.t = events[0]["t"] if events else 0
         self._wall0 = time.monotonic()
-        self._t0 = self.t
+        self._t0 = t0_ns if t0_ns is not None else self.t     # recorded time at the wall-clock start
         self.tx_mismatches = 0
         self.pending = b""
 

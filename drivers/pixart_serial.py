@@ -16,7 +16,7 @@ from __future__ import annotations
 import threading
 
 from drivers.pixart import decode_extended
-from drivers.transport import open_serial
+from drivers.transport import open_serial, read_available
 from drivers.wiimote import WiimoteDriver
 
 SYNC = b"\xa5\x5a"
@@ -81,7 +81,7 @@ class PixartSerialDriver(WiimoteDriver):
         up, last_frame, seq = False, self.io.monotonic(), None
         port.write(b"I\r\n")
         while not stop.is_set():
-            data = port.read(port.in_waiting or 1)
+            data = read_available(port)
             now = self.io.monotonic()
             if not data:
                 if now - last_frame > self.SILENCE_S:

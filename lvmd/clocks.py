@@ -31,6 +31,9 @@ class ClockModel:
     _fit: tuple[float, float, float, np.ndarray] | None = None   # t0, drift, rms, cov of (t0, drift)
     _last_dev: float | None = None
     jumps: int = 0
+    #: Blocks before the line is trusted enough to call a departure from it a jump.
+    warmup_blocks: int = 5
+    rebases: int = 0
 
     def __post_init__(self) -> None:
         self._minima = deque(maxlen=self.n_blocks)
@@ -44,7 +47,15 @@ class ClockModel:
         elif self._fit is not None and abs(host - self.predict_s(t_dev)) > self.jump_s + 0.5:
             event = "jump"     # far off the line: not latency (latency is < 0.5 s here)
         elif self._fit is not None and host - self.predict_s(t_dev) < -self.jump_s:
-            event = "jump"     # earlier than the lower envelope allows: the device clock moved forward
+            # earlier than the lower envelope allows: the device clock moved forward, or, while the
+            # line is young, its first blocks were delayed (a start-up backlog): then start again
+            # quietly
+            event = "jump" if len(self._minima) >= self.warmup_blocks else "rebase"
+        if event == "rebase":
+            event = None
+            self.rebases += 1
+            self._minima.clear()
+            self._block = self._block_start = self._fit = None
         if event:
             self.jumps += 1
             self._minima.clear()

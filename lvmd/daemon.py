@@ -152,9 +152,12 @@ class DeviceSupervisor:
 class FusionLoop:
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
-    def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None) -> None:
+    def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None,
+                 now_ns: Callable[[], int] = time.time_ns) -> None:
         self.site = site
         self.bus = bus
+        #: The site time now (a replay at the recorded pace runs on the recording's time).
+        self.now_ns = now_ns
         self.on_point = on_point
         self.builder = EpochBuilder(site)
         self.counters: Counter[str] = Counter()
@@ -209,7 +212,7 @@ class FusionLoop:
             self.bus.diag("fusion", "rejected_input", key=key,
                           error="target null is only meaningful for angular (camera) observations")
             return []
-        now = time.time_ns()
+        now = self.now_ns()
         late_ns = self.builder.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
         if now - obs.t_ns > late_ns and not self.builder.would_join(obs):
             # its epoch was fused already: counted and reported (every 5 s), not fused alone
@@ -250,7 +253,7 @@ class FusionLoop:
             except queue.Empty:
                 # caught up: epochs whose window has passed on the wall clock are complete. (While a
                 # backlog is drained, epochs close only by the observations' own times.)
-                closed += self.builder.flush(time.time_ns() - grace_ns)
+                closed += self.builder.flush(self.now_ns() - grace_ns)
             try:
                 self._publish(closed)
             except Exception as e:  # noqa: BLE001 - one bad epoch must not stop fusion

@@ -19,7 +19,6 @@ import gzip
 import io
 import json
 import logging
-import os
 import platform
 import shutil
 import threading
@@ -156,10 +155,11 @@ def _load(directory: str | Path) -> tuple[Site, dict[str, tuple[dict, list]]]:
     return site, recs
 
 
-def replay_device(site: Site, device_id: str, events: list, pace: str = "fast", bus=None) -> ReplayLink:
+def replay_device(site: Site, device_id: str, events: list, pace: str = "fast", bus=None,
+                  t0_ns: int | None = None) -> ReplayLink:
     """Run one device's driver over its recording until the recording ends."""
     stop = threading.Event()
-    rio = ReplayIO(events, stop, pace)
+    rio = ReplayIO(events, stop, pace, t0_ns)
     dev = site.devices[device_id]
     link = ReplayLink(device_id, dev.driver, rio, bus)
     driver_class(dev.driver)(dev, site, link).run(stop)
@@ -188,13 +188,15 @@ def replay(directory: str, pace: str = "fast", points_out: IO[str] | None = None
                 points_out.write(p.to_json() + "\n")
         if bus is None:
             raise ValueError("a replay at the recorded pace publishes as live: it needs a bus")
-        loop = FusionLoop(site, bus, on_point)
+        t_rec0 = min(events[0]["t"] for _, events in recs.values() if events)
+        offset = time.time_ns() - t_rec0        # the fusion loop runs on the recording's time
+        loop = FusionLoop(site, bus, on_point, now_ns=lambda: time.time_ns() - offset)
         loop.start()
         links = {}
         threads = []
         for dev, (_, events) in recs.items():
             def run(dev=dev, events=events):
-                links[dev] = replay_device(site, dev, events, "recorded", bus)
+                links[dev] = replay_device(site, dev, events, "recorded", bus, t_rec0)
             threads.append(threading.Thread(target=run, name=f"replay-{dev}", daemon=True))
         for t in threads:
             t.start()
@@ -222,7 +224,18 @@ def _fuse(site: Site, merged: list[Observation], points_out, bus, method, errors
                 bus.put(bus.keys.point(target), s.rstrip("\n"))
             self.n += s.count("\n")
             return len(s)
-    sink = _Sink()
+    class _Problems(io.StringIO):
+        """Fusion's remarks, counted by text (a tilt sensor says the same thing every epoch)."""
+        seen: Counter[str] = Counter()
+
+        def write(self, s: str) -> int:
+            for line in filter(None, s.splitlines()):
+                self.seen[line.split(": ", 1)[-1]] += 1
+            return len(s)
+    sink, problems = _Sink(), _Problems()
     src = io.StringIO("".join(o.to_json() + "\n" for o in merged))
-    fuse_stream(site, src, sink, method=method, errors=errors or open(os.devnull, "w"))
+    fuse_stream(site, src, sink, method=method, errors=problems)
+    if errors is not None:
+        for text, n in sorted(problems.seen.items()):
+            print(f"replay: {n} × {text}", file=errors)
     return sink.n

@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "data" / "golden"
 #: scenario → seconds recorded; together they exercise every driver
-SCENARIOS = {"mscms1": 5.0, "workshop": 2.0}
+SCENARIOS = {"mscms1": 5.0, "workshop": 4.0}
 
 
 def free_port() -> int:
