@@ -255,6 +255,26 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def cmd_sigma(args) -> int:
+    from lvmd.diagnostics.sigma_estimate import estimate
+    site = load_site(args.site)
+    with open(args.reference, encoding="utf-8") as ref:
+        art = estimate(site, sys.stdin, ref, max_dt_s=args.max_dt, errors=sys.stderr)
+    art["provenance"] = {"reference": os.path.abspath(args.reference), "site_file": os.path.abspath(args.site)}
+    text = json.dumps(art, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    else:
+        print(text)
+    print(f"{'sensor':<12} {'comp':<6} {'M':>6} {'mean':>12} {'sigma_hat':>12} {'GOF p':>7}", file=sys.stderr)
+    for sid, comps in art["sensors"].items():
+        for c, st in comps.items():
+            p = "-" if st["gof_p"] is None else f"{st['gof_p']:.3f}"
+            print(f"{sid:<12} {c:<6} {st['n']:>6} {st['mean']:>12.4g} {st['sigma_hat']:>12.4g} {p:>7}", file=sys.stderr)
+    print(f"skipped: {json.dumps(art['skipped'])}", file=sys.stderr)
+    return 0 if art["sensors"] else 1
+
+
 def cmd_drivers(args) -> int:
     import drivers
     import sims
@@ -356,6 +376,19 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--listen", help="override the recorded site's zenoh listen endpoint")
     rp.add_argument("--no-publish", action="store_true", help="do not open zenoh; only write --points-out")
     rp.set_defaults(func=cmd_replay)
+
+    sg = sub.add_parser("sigma", help="estimate each sensor's σ̂ from observations of reference positions",
+                        description="Calibration-phase σ̂ (book §§6.4.1/6.5.1/6.6.1): lvm.obs/1 JSONL on stdin, "
+                                    "reference positions (lvm.point/1 lines: a tracker's points, an artefact, or "
+                                    "`lvmd watch --what truth --json` of a simulator) in --reference. Prints the "
+                                    "lvm.sigma/1 artefact (per sensor and component: M, mean, zero-mean RMS σ̂, "
+                                    "SD, χ² normality test) and a table on stderr.")
+    sg.add_argument("--site", required=True, help="site file")
+    sg.add_argument("--reference", required=True, help="JSONL of reference positions (target, t_ns, x)")
+    sg.add_argument("--max-dt", type=float, default=0.002,
+                    help="largest time between an observation and its reference, s (default 0.002)")
+    sg.add_argument("--out", help="write the artefact here instead of stdout")
+    sg.set_defaults(func=cmd_sigma)
 
     g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")
     g.set_defaults(func=cmd_drivers)

@@ -94,8 +94,32 @@ class ZenohSettings:
 
 @dataclass
 class DiagnosticsSettings:
+    """`[diagnostics]`: the on-line checks of book ch. 6 (docs/diagnostics.md)."""
+
     alpha: float = 0.05
     dof_mode: str = "redundancy"  # "redundancy" (N − 3) or "book" (N − 1), book_ch6-8 E2
+    per_link_alpha: str = "book"  # D2: "book" (α per link) or "sidak" (α for the epoch)
+    exclude_and_resolve: bool = False   # drop the one suspect observation, re-solve: "degraded"
+    domain: str = "warn"          # D1 outside the operating domain: "warn" or "reject"
+    sigma_test: str = "warn"      # D5 a-priori vs a-posteriori σ: "warn" or "reject"
+
+
+FUSION_MODES = ("epoch", "static", "dynamic")
+
+
+@dataclass
+class FusionSettings:
+    """`[fusion]`: how each target is fused (DESIGN.md §11; docs/fusion-modes.md)."""
+
+    mode: str = "epoch"           # every target: "epoch", "static" (averaged) or "dynamic" (tracked)
+    targets: dict[str, str] = field(default_factory=dict)   # per-target mode
+    static_period_s: float = 1.0  # averaging period (book: 1 s MScMS-II, 2 s iGPS)
+    dynamic_accel: float = 1.0    # m/s²: σ of the white-noise acceleration of the tracked target
+    dynamic_history_s: float = 0.5   # out-of-order observations accepted this far back
+    dynamic_rate_hz: float = 0.0  # points published per target per second (0: one per update)
+
+    def mode_of(self, target: str | None) -> str:
+        return self.targets.get(target, self.mode) if target is not None else "epoch"
 
 
 @dataclass
@@ -108,6 +132,7 @@ class Site:
     zenoh: ZenohSettings
     diagnostics: DiagnosticsSettings
     source: str = "<site>"
+    fusion: FusionSettings = field(default_factory=FusionSettings)
     document: dict[str, Any] = field(default_factory=dict)
 
     def probe_of(self, target: str) -> ProbeConfig | None:
@@ -195,7 +220,19 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
     dof_mode = _get(d_t, "dof_mode", "diagnostics", source, (str,), "redundancy")
     if dof_mode not in ("redundancy", "book"):
         raise SiteError(source, "diagnostics.dof_mode", f"expected 'redundancy' or 'book', got {dof_mode!r}")
-    diag = DiagnosticsSettings(alpha=alpha, dof_mode=dof_mode)
+    choices = {}
+    for key, allowed in (("per_link_alpha", ("book", "sidak")), ("domain", ("warn", "reject")),
+                         ("sigma_test", ("warn", "reject"))):
+        choices[key] = _get(d_t, key, "diagnostics", source, (str,), allowed[0])
+        if choices[key] not in allowed:
+            raise SiteError(source, f"diagnostics.{key}", f"expected one of {allowed}, got {choices[key]!r}")
+    diag = DiagnosticsSettings(alpha=alpha, dof_mode=dof_mode,
+                               exclude_and_resolve=_get(d_t, "exclude_and_resolve", "diagnostics", source, (bool,),
+                                                        False), **choices)
+    if diag.exclude_and_resolve and diag.dof_mode == "book":
+        raise SiteError(source, "diagnostics.exclude_and_resolve",
+                        "exclude-and-resolve is an extension of the book: it cannot be combined with dof_mode = 'book'")
+    fusion = _fusion_settings(_get(doc, "fusion", "(root)", source, (dict,), {}), source)
 
     sensors: dict[str, SensorConfig] = {}
     devices: dict[str, DeviceConfig] = {}
@@ -275,7 +312,23 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
             sigma_AB=sigma_AB,
         )
     return Site(name=name, epoch_window_s=window, sensors=sensors, devices=devices, probes=probes,
-                zenoh=zen, diagnostics=diag, source=source, document=doc)
+                zenoh=zen, diagnostics=diag, source=source, document=doc, fusion=fusion)
+
+
+def _fusion_settings(f_t: dict, source: str) -> FusionSettings:
+    mode = _get(f_t, "mode", "fusion", source, (str,), "epoch")
+    if mode not in FUSION_MODES:
+        raise SiteError(source, "fusion.mode", f"expected one of {FUSION_MODES}, got {mode!r}")
+    targets = _get(f_t, "targets", "fusion", source, (dict,), {})
+    for t, m in targets.items():
+        if m not in FUSION_MODES:
+            raise SiteError(source, f"fusion.targets.{t}", f"expected one of {FUSION_MODES}, got {m!r}")
+    return FusionSettings(
+        mode=mode, targets=dict(targets),
+        static_period_s=_num(f_t, "static_period_s", "fusion", source, 1.0, positive=True),
+        dynamic_accel=_num(f_t, "dynamic_accel", "fusion", source, 1.0, positive=True),
+        dynamic_history_s=_num(f_t, "dynamic_history_s", "fusion", source, 0.5, positive=True),
+        dynamic_rate_hz=_num(f_t, "dynamic_rate_hz", "fusion", source, 0.0, nonneg=True))
 
 
 def load_site(path: str | Path) -> Site:

@@ -68,10 +68,17 @@ def make(name: str, seconds: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", help="comma-separated scenarios (default: all)")
+    ap.add_argument("--points-only", action="store_true",
+                    help="keep the recordings, write expected_points.jsonl again (fusion changed, drivers did not)")
     args = ap.parse_args()
     names = args.only.split(",") if args.only else list(SCENARIOS)
     for n in names:
-        make(n, SCENARIOS[n])
+        if args.points_only:
+            out = GOLDEN / n
+            subprocess.run(lvmd("replay", str(out), "--no-publish", "--points-out", str(out / "expected_points.jsonl")),
+                           check=True, cwd=ROOT)
+        else:
+            make(n, SCENARIOS[n])
 
 
 if __name__ == "__main__":

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB, verdict
+from lvmd.diagnostics.chain import chain_verdict, observability, run_chain, suspect, advisory
+from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB
 from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
 from lvmd.fusion import gls
@@ -91,16 +92,6 @@ def _row_residuals(sol: gls.Solution, i: int, job: list[Observation]) -> list[fl
     return out
 
 
-def _observability(job: list[Observation], status: str) -> Check:
-    n_d = sum(o.kind == "distance" for o in job)
-    only_d = n_d == len(job)
-    need = 4 if only_d else 1  # book: ≥ 4 distances for an over-defined multilateration (§3.2.2)
-    n_eq = sum(len(o.components) for o in job)
-    passed = status == "ok" and n_eq >= 3 and (not only_d or n_d >= need)
-    detail = "" if passed else f"{len(job)} observations ({n_eq} equations), solver: {status}"
-    return Check("observability", float(len(job)), float(need), None, None, passed, [], detail)
-
-
 def fuse_epochs(site: Site, epochs: list[Epoch], method: str = "cooperative") -> list[FuseReport]:
     """Fuse every epoch in one batched solve; returns one report per epoch in the given order."""
     if method not in METHODS:
@@ -132,24 +123,68 @@ def _cooperative(site: Site, targets) -> list[FusedPoint]:
     if not jobs:
         return []
     sol = gls.solve(build_batch(site, jobs))
-    alpha, dof_mode = site.diagnostics.alpha, site.diagnostics.dof_mode
-    out = []
-    for b, (i, target, job, t0) in enumerate(targets):
-        ids = [o.sensor for o in job]
-        n_eq = sum(len(o.components) for o in job)
-        checks = [_observability(job, str(sol.status[b]))]
-        ok = checks[0].passed
-        if ok:
-            checks.append(energy_check(float(sol.chi2[b]), n_eq, alpha, dof_mode, 3,
-                                       _row_residuals(sol, b, job), ids))
-        out.append(FusedPoint(
-            site=site.name, target=target, t_ns=_mean_t(job, t0),
-            x=sol.x[b].copy() if ok else None, cov=sol.cov[b].copy() if ok else None,
-            method="cooperative", sensors=sorted(set(ids)), n_obs=len(job), dof=max(n_eq - 3, 0),
-            chi2=float(sol.chi2[b]) if ok else None,
-            s0=float(np.sqrt(sol.chi2[b] / (n_eq - 3))) if ok and n_eq > 3 else None,
-            iterations=int(sol.iterations[b]), verdict=verdict(checks), checks=checks))
+    out = [_point(site, target, job, t0, sol, b) for b, (_, target, job, t0) in enumerate(targets)]
+    if site.diagnostics.exclude_and_resolve:
+        _exclude_and_resolve(site, targets, sol, out)
     return out
+
+
+def _point(site: Site, target: str, job: list[Observation], t0: int, sol: gls.Solution, b: int) -> FusedPoint:
+    """One solved target with its diagnostics chain (book_ch6-8 §5(a): D0, D1, D2, D3, D5)."""
+    ids = [o.sensor for o in job]
+    n_eq = sum(len(o.components) for o in job)
+    ok = str(sol.status[b]) == "ok"
+    checks = run_chain(site, job, str(sol.status[b]), sol.x[b] if ok else None, float(sol.chi2[b]),
+                       _row_residuals(sol, b, job))
+    ok = checks[0].passed
+    return FusedPoint(
+        site=site.name, target=target, t_ns=_mean_t(job, t0),
+        x=sol.x[b].copy() if ok else None, cov=sol.cov[b].copy() if ok else None,
+        method="cooperative", sensors=sorted(set(ids)), n_obs=len(job), dof=max(n_eq - 3, 0),
+        chi2=float(sol.chi2[b]) if ok else None,
+        s0=float(np.sqrt(sol.chi2[b] / (n_eq - 3))) if ok and n_eq > 3 else None,
+        iterations=int(sol.iterations[b]), verdict=chain_verdict(site, checks), checks=checks)
+
+
+#: Checks whose failure one bad observation can explain (and its exclusion cure).
+EXCLUDABLE = ("energy", "sensor_physical")
+
+
+def _exclude_and_resolve(site: Site, targets, sol: gls.Solution, points: list[FusedPoint]) -> None:
+    """The optional extension of book_ch6-8 §5(a): an epoch rejected by D3 or D2 is solved again
+    without its most suspect observation when redundancy allows (ν ≥ 1 after it); if every check
+    then passes the point is published as `degraded`, naming what was excluded and why. One
+    batched solve for all such epochs. Off by default, and refused with dof_mode = "book"."""
+    redo = []
+    for b, p in enumerate(points):
+        if p.verdict != "rejected" or p.x is None:
+            continue
+        failed = {c.name for c in p.checks if not c.passed and c.name not in advisory(site.diagnostics)}
+        if not failed or not failed <= set(EXCLUDABLE):
+            continue
+        job = targets[b][2]
+        k = suspect(job, _row_residuals(sol, b, job))
+        rest = job[:k] + job[k + 1:]
+        if sum(len(o.components) for o in rest) - 3 < 1:
+            continue
+        redo.append((b, k, rest))
+    if not redo:
+        return
+    sol2 = gls.solve(build_batch(site, [rest for _, _, rest in redo]))
+    for j, (b, k, rest) in enumerate(redo):
+        _, target, job, t0 = targets[b]
+        p2 = _point(site, target, rest, t0, sol2, j)
+        if p2.verdict != "accepted":
+            continue
+        was = [c for c in points[b].checks if not c.passed and c.name in EXCLUDABLE]
+        o = job[k]
+        note = Check("excluded", float(_row_residuals(sol, b, job)[k]), None, site.diagnostics.alpha, None, True,
+                     [o.sensor], f"{o.kind} observation seq {o.seq} of {o.sensor} excluded after "
+                     + ", ".join(f"{c.name} {c.statistic:.4g} > {c.threshold:.4g}" for c in was)
+                     + "; re-solved")
+        p2.checks.append(note)
+        p2.verdict = "degraded"
+        points[b] = p2
 
 
 def _competitive(site: Site, targets) -> list[FusedPoint]:
@@ -167,7 +202,7 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
     sol = gls.solve(build_batch(site, sub_jobs)) if sub_jobs else None
     per_target: list[list[tuple[str, int, bool]]] = [[] for _ in targets]
     for j, (k, name) in enumerate(owner):
-        ok = _observability(sub_jobs[j], str(sol.status[j])).passed
+        ok = observability(sub_jobs[j], str(sol.status[j])).passed
         per_target[k].append((name, j, ok))
     out = []
     for k, (i, target, job, t0) in enumerate(targets):
@@ -250,6 +285,7 @@ def _tip_point(site: Site, probe, pa: FusedPoint, pb: FusedPoint, method: str) -
     checks = [length] + inherited
     chi2 = (pa.chi2 or 0.0) + (pb.chi2 or 0.0)
     s0 = float(np.sqrt(chi2 / base["dof"])) if base["dof"] > 0 else None
-    return FusedPoint(x=V, cov=cov_V, chi2=chi2, s0=s0,
-                      verdict="accepted" if all(c.passed for c in checks) else "rejected",
-                      checks=checks, **base)
+    parts = (pa.verdict, pb.verdict)
+    tip_verdict = "rejected" if not length.passed or "rejected" in parts else \
+        "degraded" if "degraded" in parts else "accepted"
+    return FusedPoint(x=V, cov=cov_V, chi2=chi2, s0=s0, verdict=tip_verdict, checks=checks, **base)

@@ -1,0 +1,158 @@
+"""The on-line diagnostics of one solved target, in the book's order (book_ch6-8 §5(a) A1):
+
+  D0 observability → D1 operating domain → D2 sensor physical (T/R) → D3 energy →
+  (D4 distance model, on the probe tip: `lvmd.fusion.engine`) → D5 a-priori vs a-posteriori σ.
+
+Thresholds come from α and the observations' own σ at run time (`[diagnostics]` of the site).
+D1 and D5 are warnings by default (`domain`/`sigma_test = "warn"`): they are reported, with
+`passed: false` when they fail, but decide the verdict only when set to "reject". D2 runs only
+where an epoch holds two independent measurements of one link (the two directions of an
+ultrasound link, two faces of a tracker); otherwise it is not reported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats
+
+from lvmd.diagnostics.checks import energy_check, energy_dof, transmitter_receiver_check
+from lvmd.fusion.ultrasound import feasible
+from lvmd.model import Check, Observation
+from lvmd.site import DiagnosticsSettings, Site
+
+#: Observation flags that mean "outside the device's operating domain".
+DOMAIN_FLAGS = ("out_of_range", "extrapolated")
+#: Cricket cone (book ch. 3): no reception beyond 80° off the transducer axis or beyond 6 m.
+US_CONE_DEG = 80.0
+US_RANGE_M = 6.0
+
+
+def observability(job: Sequence[Observation], status: str) -> Check:
+    """D0: enough equations and a solvable geometry (≥ 4 distances for a multilateration alone,
+    book §3.2.2; the solver's verdict for everything else)."""
+    n_d = sum(o.kind == "distance" for o in job)
+    only_d = n_d == len(job)
+    need = 4 if only_d else 1
+    n_eq = sum(len(o.components) for o in job)
+    passed = status == "ok" and n_eq >= 3 and (not only_d or n_d >= need)
+    detail = "" if passed else f"{len(job)} observations ({n_eq} equations), solver: {status}"
+    return Check("observability", float(len(job)), float(need), None, None, passed, [], detail)
+
+
+def operating_domain(site: Site, job: Sequence[Observation], x: np.ndarray) -> Check | None:
+    """D1: each observation inside its sensor's operating domain at the solved position: flagged
+    by the device, beyond a sensor's `domain = {d_max, half_angle_deg}`, or, for ultrasound
+    sensors, outside the 80°/6 m cone and the feasible region of book Table 7.3. Returns None
+    when no observation has a domain to check."""
+    bad: list[str] = []
+    checked = 0
+    worst = 0.0
+    for o in job:
+        s = site.sensors[o.sensor]
+        if any(f in DOMAIN_FLAGS for f in o.flags):
+            bad.append(o.sensor)
+            checked += 1
+            continue
+        dom = s.params.get("domain")
+        us = "ultrasound" in s.params
+        if dom is None and not us:
+            continue
+        checked += 1
+        v = x - s.position
+        r = float(np.linalg.norm(v))
+        ang = float(np.degrees(np.arccos(np.clip(v @ s.boresight / max(r, 1e-12), -1.0, 1.0))))
+        worst = max(worst, ang)
+        d_max = float(dom.get("d_max", np.inf)) if dom else US_RANGE_M
+        half = float(dom.get("half_angle_deg", 180.0)) if dom else US_CONE_DEG
+        out = r > d_max or ang > half or (us and not bool(feasible(r * 1000.0, ang)))
+        if out:
+            bad.append(o.sensor)
+    if not checked:
+        return None
+    return Check("operating_domain", worst, None, None, None, not bad, sorted(set(bad)),
+                 "" if not bad else f"{len(bad)} observation(s) outside the operating domain")
+
+
+def sensor_physical(job: Sequence[Observation], d: DiagnosticsSettings) -> Check | None:
+    """D2 (book §6.6, eqs. 6.28–6.35): a link measured twice in one epoch (the same sensor and
+    target, distance) must agree within z_{1−α/2}·σ_TR, σ_TR the σ of the difference. With
+    `per_link_alpha = "sidak"` the epoch's false-alarm rate is α. None when no link is doubled."""
+    by_link: dict[str, list[Observation]] = {}
+    for o in job:
+        if o.kind in ("distance", "hybrid"):
+            by_link.setdefault(o.sensor, []).append(o)
+    pairs = [(v[0], v[1]) for v in by_link.values() if len(v) >= 2]
+    if not pairs:
+        return None
+    # every link is tested against its own σ: normalise so one threshold fits all
+    eps = [(a.values["d"] - b.values["d"]) / np.sqrt(a.cov[0, 0] + b.cov[0, 0]) for a, b in pairs]
+    c = transmitter_receiver_check(eps, np.zeros(len(eps)), 1.0, d.alpha, [a.sensor for a, _ in pairs],
+                                   sidak=d.per_link_alpha == "sidak")
+    c.detail = (f"{len(pairs)} link(s) measured twice in the epoch (both directions, or repeated); "
+                "statistic and threshold in σ of the difference")
+    return c
+
+
+def energy(chi2: float, n_eq: int, d: DiagnosticsSettings, residuals: Sequence[float],
+           ids: Sequence[str]) -> Check:
+    """D3 (book §6.5): χ² of the normalised residuals against χ²_{1−α}(ν)."""
+    return energy_check(chi2, n_eq, d.alpha, d.dof_mode, 3, residuals, ids)
+
+
+def sigma_ratio(chi2: float, n_eq: int, d: DiagnosticsSettings) -> Check | None:
+    """D5 (book §8.6): the a-posteriori s₀ = √(χ²/ν) against the a-priori 1, two-sided:
+    χ²_{α/2}(ν) ≤ χ² ≤ χ²_{1−α/2}(ν). A small s₀ means σ a-priori too pessimistic (the
+    covariance published is then too large); a large one, too optimistic or a blunder."""
+    nu = energy_dof(n_eq, 3, "redundancy")
+    if nu < 1:
+        return None
+    lo, hi = stats.chi2.ppf(d.alpha / 2, nu), stats.chi2.ppf(1 - d.alpha / 2, nu)
+    s0 = float(np.sqrt(chi2 / nu))
+    passed = bool(lo <= chi2 <= hi)
+    detail = f"s0 within [{np.sqrt(lo / nu):.3f}, {np.sqrt(hi / nu):.3f}]"
+    if not passed:
+        detail += ": σ a-priori too " + ("pessimistic" if chi2 < lo else "optimistic")
+    return Check("sigma", s0, float(np.sqrt(hi / nu)), d.alpha, nu, passed, [], detail)
+
+
+def advisory(d: DiagnosticsSettings) -> set[str]:
+    """Checks that are reported but do not decide the verdict."""
+    out = set()
+    if d.domain == "warn":
+        out.add("operating_domain")
+    if d.sigma_test == "warn":
+        out.add("sigma")
+    return out
+
+
+def run_chain(site: Site, job: Sequence[Observation], status: str, x: np.ndarray | None, chi2: float,
+              residuals: Sequence[float]) -> list[Check]:
+    """D0, D1, D2, D3, D5 for one solved target, in that order (D0 alone when it fails)."""
+    d = site.diagnostics
+    checks = [observability(job, status)]
+    if not checks[0].passed or x is None:
+        return checks
+    ids = [o.sensor for o in job]
+    n_eq = sum(len(o.components) for o in job)
+    for c in (operating_domain(site, job, x), sensor_physical(job, d), energy(chi2, n_eq, d, residuals, ids),
+              sigma_ratio(chi2, n_eq, d)):
+        if c is not None:
+            checks.append(c)
+    warn = advisory(d)
+    for c in checks:
+        if c.name in warn and not c.passed:
+            c.detail = (c.detail + "; " if c.detail else "") + "warning only"
+    return checks
+
+
+def chain_verdict(site: Site, checks: Sequence[Check]) -> str:
+    """Book §6.7: accepted when every deciding check passes."""
+    warn = advisory(site.diagnostics)
+    return "accepted" if all(c.passed for c in checks if c.name not in warn) else "rejected"
+
+
+def suspect(job: Sequence[Observation], residuals: Sequence[float]) -> int:
+    """The observation with the largest |normalised residual| (book §6.7 operator hint)."""
+    return int(np.argmax(np.abs(np.asarray(residuals, float)))) if len(job) else -1
