@@ -21,8 +21,8 @@ from drivers.io import LiveIO
 from lvmd.bus import Bus
 from lvmd.clocks import DeviceClock, stamp
 from lvmd.errors import WireError
-from lvmd.fusion.engine import SUPPORTED_KINDS, fuse_epochs
-from lvmd.fusion.epochs import EpochBuilder
+from lvmd.fusion.core import FusionCore
+from lvmd.fusion.engine import SUPPORTED_KINDS
 from lvmd.model import FusedPoint, Observation
 from lvmd.site import DeviceConfig, Site
 
@@ -159,7 +159,7 @@ class FusionLoop:
         #: The site time now (a replay at the recorded pace runs on the recording's time).
         self.now_ns = now_ns
         self.on_point = on_point
-        self.builder = EpochBuilder(site)
+        self.core = FusionCore(site)
         self.counters: Counter[str] = Counter()
         self._not_fused: dict[str, float] = {}
         self._late_said = 0.0
@@ -213,8 +213,8 @@ class FusionLoop:
                           error="target null is only meaningful for angular (camera) observations")
             return []
         now = self.now_ns()
-        late_ns = self.builder.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
-        if now - obs.t_ns > late_ns and not self.builder.would_join(obs):
+        late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
+        if now - obs.t_ns > late_ns and not self.core.would_join(obs):
             # its epoch was fused already: counted and reported (every 5 s), not fused alone
             self.counters["late_observations"] += 1
             if now / 1e9 - self._late_said >= NOT_FUSED_PERIOD_S:
@@ -224,22 +224,33 @@ class FusionLoop:
                               error="observation arrived after its epoch was fused")
             return []
         self.counters["observations"] += 1
-        return self.builder.add(obs)
+        try:
+            epochs, tracked = self.core.add(obs)
+        except Exception as e:  # noqa: BLE001 - one observation must not stop fusion
+            self.counters["fusion_errors"] += 1
+            log.exception("placing an observation of %s failed", obs.sensor)
+            self.bus.diag("fusion", "fusion_error", sensor=obs.sensor, error=repr(e))
+            return []
+        self._emit(tracked)
+        return epochs
+
+    def _emit(self, points: list[FusedPoint]) -> None:
+        for p in points:
+            self.counters[f"points:{p.verdict}"] += 1
+            self.bus.put(self.bus.keys.point(p.target), p.to_json())
+            if self.on_point is not None:
+                try:
+                    self.on_point(p)
+                except Exception:  # noqa: BLE001
+                    log.exception("point callback failed")
 
     def _publish(self, epochs: list) -> None:
         if not epochs:
             return
-        for report in fuse_epochs(self.site, epochs):
+        for report in self.core.fuse(epochs):
             for problem in report.problems:
                 self.bus.diag("fusion", "unusable_observation", error=problem)
-            for p in report.points:
-                self.counters[f"points:{p.verdict}"] += 1
-                self.bus.put(self.bus.keys.point(p.target), p.to_json())
-                if self.on_point is not None:
-                    try:
-                        self.on_point(p)
-                    except Exception:  # noqa: BLE001
-                        log.exception("point callback failed")
+            self._emit(report.points)
 
     def _main(self) -> None:
         grace_ns = int((EPOCH_GRACE_S) * 1e9)
@@ -253,9 +264,15 @@ class FusionLoop:
             except queue.Empty:
                 # caught up: epochs whose window has passed on the wall clock are complete. (While a
                 # backlog is drained, epochs close only by the observations' own times.)
-                closed += self.builder.flush(self.now_ns() - grace_ns)
+                now = self.now_ns()
+                closed += self.core.flush(now - grace_ns)
+                static_ready = now - grace_ns - 2 * self.core.window_ns
+            else:
+                static_ready = None
             try:
                 self._publish(closed)
+                if static_ready is not None:
+                    self._emit(self.core.flush_static(static_ready))
             except Exception as e:  # noqa: BLE001 - one bad epoch must not stop fusion
                 self.counters["fusion_errors"] += 1
                 log.exception("fusing %d epoch(s) failed", len(closed))

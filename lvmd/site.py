@@ -117,6 +117,7 @@ class FusionSettings:
     dynamic_accel: float = 1.0    # m/s²: σ of the white-noise acceleration of the tracked target
     dynamic_history_s: float = 0.5   # out-of-order observations accepted this far back
     dynamic_rate_hz: float = 0.0  # points published per target per second (0: one per update)
+    dynamic_gate_alpha: float = 0.001   # innovation gate: false-rejection rate of a good observation
 
     def mode_of(self, target: str | None) -> str:
         return self.targets.get(target, self.mode) if target is not None else "epoch"
@@ -328,7 +329,8 @@ def _fusion_settings(f_t: dict, source: str) -> FusionSettings:
         static_period_s=_num(f_t, "static_period_s", "fusion", source, 1.0, positive=True),
         dynamic_accel=_num(f_t, "dynamic_accel", "fusion", source, 1.0, positive=True),
         dynamic_history_s=_num(f_t, "dynamic_history_s", "fusion", source, 0.5, positive=True),
-        dynamic_rate_hz=_num(f_t, "dynamic_rate_hz", "fusion", source, 0.0, nonneg=True))
+        dynamic_rate_hz=_num(f_t, "dynamic_rate_hz", "fusion", source, 0.0, nonneg=True),
+        dynamic_gate_alpha=_num(f_t, "dynamic_gate_alpha", "fusion", source, 0.001, positive=True))
 
 
 def load_site(path: str | Path) -> Site:

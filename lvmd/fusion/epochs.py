@@ -4,6 +4,7 @@ computed from A and B measured over the same interval (book §3.1.2)."""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 from lvmd.model import Observation
@@ -31,16 +32,18 @@ class EpochBuilder:
     arrives more than two windows after the epoch's start (nothing of that epoch can still come
     in input order), or by `flush`."""
 
-    def __init__(self, site: Site, window_s: float | None = None) -> None:
+    def __init__(self, site: Site, window_s: float | None = None, probes: bool = True,
+                 counter: "itertools.count[int] | None" = None) -> None:
         self.site = site
+        self.probes = probes   # False: every target alone (tracked targets; the tracker makes the tip)
         self.window_ns = int(round((window_s if window_s is not None else site.epoch_window_s) * 1e9))
         self._open: dict[str, list[Epoch]] = {}
-        self._count = 0
+        self._seq = counter if counter is not None else itertools.count()   # shared: one creation order
 
     def group_of(self, target: str | None) -> tuple[str, tuple[str, ...]]:
         if target is None:  # unlabelled camera blobs: matched by epipolar geometry at fusion
             return UNLABELLED, ()
-        probe = self.site.probe_of(target)
+        probe = self.site.probe_of(target) if self.probes else None
         if probe is not None:
             return probe.id, probe.targets
         return target, (target,)
@@ -54,8 +57,7 @@ class EpochBuilder:
                 ep.observations.append(obs)
                 break
         else:
-            eps.append(Epoch(group, targets, obs.t_ns, [obs], seq=self._count))
-            self._count += 1
+            eps.append(Epoch(group, targets, obs.t_ns, [obs], seq=next(self._seq)))
         done = [e for e in eps if obs.t_ns - e.t_first_ns > 2 * self.window_ns]
         if done:
             self._open[group] = [e for e in eps if obs.t_ns - e.t_first_ns <= 2 * self.window_ns]

@@ -6,8 +6,8 @@ from __future__ import annotations
 from typing import IO
 
 from lvmd.errors import WireError
-from lvmd.fusion.engine import METHODS, fuse_epochs
-from lvmd.fusion.epochs import EpochBuilder
+from lvmd.fusion.core import FusionCore
+from lvmd.fusion.engine import METHODS
 from lvmd.model import Observation
 from lvmd.site import Site
 
@@ -16,10 +16,12 @@ BATCH = 4096  # epochs fused per batched solve
 
 def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperative",
                 window_s: float | None = None, errors: IO[str] | None = None) -> int:
-    """Fuse a stream; returns the number of bad lines (each reported on `errors` with its number)."""
+    """Fuse a stream; returns the number of bad lines (each reported on `errors` with its number).
+    Epoch points come out in the order their epochs opened; tracked points (dynamic mode) as they
+    are made; static averages when their period is complete."""
     if method not in METHODS:
         raise ValueError(f"--method {method}: expected one of {METHODS}")
-    builder = EpochBuilder(site, window_s)
+    core = FusionCore(site, method, window_s)
     closed = []
     bad = 0
 
@@ -31,7 +33,7 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
 
     def emit(epochs) -> None:
         epochs.sort(key=lambda e: e.seq)
-        for rep in fuse_epochs(site, epochs, method):
+        for rep in core.fuse(epochs):
             for problem in rep.problems:
                 if errors is not None:
                     print(f"epoch at t_ns={rep.epoch.t_first_ns}: {problem}", file=errors)
@@ -52,12 +54,17 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
         if obs.target is None and obs.kind != "angles":
             report(lineno, "field 'target': null is only meaningful for angular (camera) observations")
             continue
-        closed += builder.add(obs)
+        epochs, tracked = core.add(obs)
+        for p in tracked:
+            dst.write(p.to_json() + "\n")
+        closed += epochs
         if len(closed) >= BATCH:
             # Keep input order: only epochs older than every still-open epoch may go out now.
-            oldest_open = builder.oldest_open_seq()
+            oldest_open = core.oldest_open_seq()
             ready = [e for e in closed if oldest_open is None or e.seq < oldest_open]
             closed = [e for e in closed if not (oldest_open is None or e.seq < oldest_open)]
             emit(ready)
-    emit(closed + builder.flush())
+    emit(closed + core.flush())
+    for p in core.flush_static():
+        dst.write(p.to_json() + "\n")
     return bad

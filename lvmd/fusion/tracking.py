@@ -1,0 +1,221 @@
+"""Dynamic mode (DESIGN.md §11): a constant-velocity extended Kalman filter per target that takes
+every observation at its own time.
+
+State s = (X, Ẋ) in the global frame, m and m/s. Between observations the target moves at
+constant velocity disturbed by white-noise acceleration of power spectral density q = a²
+(a = `[fusion] dynamic_accel`; q in m²/s³):
+    F(Δt) = [[I, Δt·I], [0, I]],   Q(Δt) = q·[[Δt³/3·I, Δt²/2·I], [Δt²/2·I, Δt·I]]
+(Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and Navigation*, §6.2.2).
+
+Each observation is one block of rows of the cooperative GLS (`lvmd.fusion.gls`, seed 000 eqs.
+14–27 with the n1/n2 angular form): its residual r, Jacobian C = ∂h/∂X and covariance R come from
+the same `_System` the epoch solver uses, so both modes see one measurement model. The update is
+the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph form for symmetry.
+
+- Gating: an observation whose innovation has Mahalanobis d² = rᵀ S⁻¹ r above χ²_{1−α_g}(m) is
+  not used, counted, and named in the next point's `gate` check (α_g = `dynamic_gate_alpha`).
+- Out of order: observations up to `dynamic_history_s` older than the newest are put in their
+  place: the filter goes back to the state before them and runs forward again. Older ones are late.
+- Start: a track starts from an accepted fused epoch of the target (the epoch solver localises
+  it from simultaneous observations) with zero velocity and σ_v = `V_MAX` per axis; a track that
+  gates `MAX_GATED` observations in a row, or hears nothing for `MAX_SILENCE_S`, is dropped and
+  starts again the same way.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+
+from lvmd.fusion import gls
+from lvmd.model import Check, FusedPoint, Observation
+from lvmd.site import Site
+
+V_MAX = 1.0            # m/s: prior σ of each velocity component at track start (book robot: ≤ 1 m/s)
+MAX_GATED = 10
+MAX_SILENCE_S = 1.0
+
+
+def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of the continuous white-noise-acceleration model over dt (module docstring)."""
+    F = np.eye(6)
+    F[:3, 3:] = dt * np.eye(3)
+    Q = np.zeros((6, 6))
+    Q[:3, :3] = dt**3 / 3 * np.eye(3)
+    Q[:3, 3:] = Q[3:, :3] = dt**2 / 2 * np.eye(3)
+    Q[3:, 3:] = dt * np.eye(3)
+    return F, q * Q
+
+
+def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(r, C, R) of one observation linearised at X: residual (m,), Jacobian of the predicted
+    rows w.r.t. X (m, 3) and their covariance (m, m), from the GLS's own row model."""
+    from lvmd.fusion.engine import build_batch
+    b = build_batch(site, [[obs]])
+    sysm = gls._System(b)
+    x = X[None]
+    if obs.kind == "distance":
+        diff = X - b.d_pos[0, 0]
+        g = float(np.linalg.norm(diff))
+        return np.array([b.d_val[0, 0] - g]), (diff / g)[None], np.array([[b.d_var[0, 0]]])
+    if obs.kind == "angles":
+        W = sysm.angle_weights(x)[0, 0]
+        C = sysm.aC[0, 0]
+        return sysm.aq[0, 0] - C @ X, C, np.linalg.inv(W)
+    C = sysm.hC[0, 0]
+    return sysm.hq[0, 0] - C @ X, C, np.linalg.inv(sysm.hW[0, 0])
+
+
+@dataclass
+class _Step:
+    obs: Observation
+    t_before: int
+    s_before: np.ndarray
+    P_before: np.ndarray
+
+
+@dataclass
+class Track:
+    target: str
+    t_ns: int
+    s: np.ndarray
+    P: np.ndarray
+    history: list[_Step] = field(default_factory=list)
+    gated_in_a_row: int = 0
+    gated_since_point: list[str] = field(default_factory=list)
+    last_d2: float = 0.0
+    last_dof: int = 0
+    updates: int = 0
+
+    def predicted(self, t_ns: int, q: float) -> tuple[np.ndarray, np.ndarray]:
+        F, Q = transition((t_ns - self.t_ns) / 1e9, q)
+        return F @ self.s, F @ self.P @ F.T + Q
+
+
+class Tracker:
+    """Every dynamic-mode target's track; `update` returns the points to publish."""
+
+    def __init__(self, site: Site) -> None:
+        self.site = site
+        f = site.fusion
+        self.q = f.dynamic_accel**2
+        self.history_ns = int(f.dynamic_history_s * 1e9)
+        self.gate_alpha = f.dynamic_gate_alpha
+        self.min_period_ns = int(1e9 / f.dynamic_rate_hz) if f.dynamic_rate_hz > 0 else 0
+        self.tracks: dict[str, Track] = {}
+        self._last_point: dict[str, int] = {}
+        self.counters = {"updates": 0, "gated": 0, "late": 0, "reordered": 0, "restarts": 0}
+
+    def has_track(self, target: str | None) -> bool:
+        return target in self.tracks
+
+    def start(self, p: FusedPoint) -> None:
+        """A new track from an accepted fused epoch."""
+        P = np.zeros((6, 6))
+        P[:3, :3] = p.cov
+        P[3:, 3:] = V_MAX**2 * np.eye(3)
+        self.tracks[p.target] = Track(p.target, p.t_ns, np.concatenate([p.x, np.zeros(3)]), P)
+
+    def _apply(self, tr: Track, obs: Observation) -> bool:
+        """Predict to the observation's time and update; False when gated."""
+        s, P = tr.predicted(obs.t_ns, self.q) if obs.t_ns > tr.t_ns else (tr.s, tr.P)
+        r, C, R = measurement_rows(self.site, obs, s[:3])
+        H = np.zeros((len(r), 6))
+        H[:, :3] = C
+        S = H @ P @ H.T + R
+        d2 = float(r @ np.linalg.solve(S, r))
+        tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
+        tr.t_ns = max(tr.t_ns, obs.t_ns)
+        if d2 > stats.chi2.ppf(1.0 - self.gate_alpha, len(r)):
+            tr.s, tr.P = s, P
+            tr.gated_in_a_row += 1
+            tr.gated_since_point.append(obs.sensor)
+            self.counters["gated"] += 1
+            return False
+        K = P @ H.T @ np.linalg.inv(S)
+        IKH = np.eye(6) - K @ H
+        tr.s = s + K @ r
+        tr.P = IKH @ P @ IKH.T + K @ R @ K.T
+        tr.gated_in_a_row = 0
+        tr.last_d2, tr.last_dof = d2, len(r)
+        tr.updates += 1
+        self.counters["updates"] += 1
+        return True
+
+    def update(self, obs: Observation) -> list[FusedPoint]:
+        tr = self.tracks[obs.target]
+        if (obs.t_ns - tr.t_ns) > MAX_SILENCE_S * 1e9:
+            del self.tracks[obs.target]          # silent too long: the motion model no longer holds
+            self.counters["restarts"] += 1
+            return []
+        if obs.t_ns < tr.t_ns:
+            if tr.t_ns - obs.t_ns > self.history_ns or not tr.history or obs.t_ns < tr.history[0].t_before:
+                self.counters["late"] += 1
+                return []
+            # back to the state before the first later observation, then forward in time order
+            times = [h.obs.t_ns for h in tr.history]
+            i = bisect.bisect_right(times, obs.t_ns)
+            redo = [obs] + [h.obs for h in tr.history[i:]]
+            h0 = tr.history[i]
+            tr.t_ns, tr.s, tr.P = h0.t_before, h0.s_before, h0.P_before
+            del tr.history[i:]
+            self.counters["reordered"] += 1
+            ok = [self._apply(tr, o) for o in redo][-1]
+        else:
+            ok = self._apply(tr, obs)
+        cutoff = tr.t_ns - self.history_ns
+        while tr.history and tr.history[0].obs.t_ns < cutoff:
+            tr.history.pop(0)
+        if tr.gated_in_a_row >= MAX_GATED:
+            del self.tracks[obs.target]
+            self.counters["restarts"] += 1
+            return []
+        if not ok:
+            return []
+        if self.min_period_ns and tr.t_ns - self._last_point.get(obs.target, -1 << 62) < self.min_period_ns:
+            return []
+        self._last_point[obs.target] = tr.t_ns
+        out = [self.point(tr, obs)]
+        tip = self._tip(obs.target, tr)
+        if tip is not None:
+            out.append(tip)
+        return out
+
+    def point(self, tr: Track, obs: Observation) -> FusedPoint:
+        """The track's position at its latest observation, as `lvm.point/1` (method "tracked")."""
+        m = tr.last_dof
+        gate = Check("gate", tr.last_d2, float(stats.chi2.ppf(1.0 - self.gate_alpha, m)), self.gate_alpha, m, True,
+                     sorted(set(tr.gated_since_point)),
+                     f"{len(tr.gated_since_point)} observation(s) gated since the last point" if tr.gated_since_point
+                     else "")
+        tr.gated_since_point = []
+        speed = float(np.linalg.norm(tr.s[3:]))
+        motion = Check("velocity", speed, None, None, None, True, [],
+                       f"v = [{tr.s[3]:.4f}, {tr.s[4]:.4f}, {tr.s[5]:.4f}] m/s")
+        return FusedPoint(site=self.site.name, target=tr.target, t_ns=tr.t_ns, x=tr.s[:3].copy(),
+                          cov=0.5 * (tr.P[:3, :3] + tr.P[:3, :3].T), method="tracked", sensors=[obs.sensor],
+                          n_obs=1, dof=m, chi2=tr.last_d2, s0=float(np.sqrt(tr.last_d2 / m)) if m else None,
+                          iterations=0, verdict="accepted", checks=[gate, motion])
+
+    def _tip(self, target: str, tr: Track) -> FusedPoint | None:
+        """A probe's tip from its two tracks at the time of the newer one (book eq. 3.6, §8.7.3)."""
+        probe = self.site.probe_of(target)
+        if probe is None:
+            return None
+        other = probe.targets[1] if probe.targets[0] == target else probe.targets[0]
+        if other not in self.tracks:
+            return None
+        so, Po = self.tracks[other].predicted(tr.t_ns, self.q)
+        from lvmd.diagnostics.checks import probe_length_check, propagated_sigma_AB
+        from lvmd.fusion.probe import joint_cov, probe_tip
+        pos = {target: (tr.s[:3], tr.P[:3, :3]), other: (so[:3], Po[:3, :3])}
+        (A, cA), (B, cB) = pos[probe.targets[0]], pos[probe.targets[1]]
+        V, cov_V = probe_tip(A, B, joint_cov(cA, cB), probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB)
+        sigma_AB = probe.sigma_AB or propagated_sigma_AB(A, B, cA, cB, probe.sigma_d_AB)
+        length = probe_length_check(A, B, probe.d_AB, sigma_AB, self.site.diagnostics.alpha, probe.targets)
+        return FusedPoint(site=self.site.name, target=probe.tip, t_ns=tr.t_ns, x=V, cov=cov_V, method="tracked",
+                          sensors=[], n_obs=0, dof=0, chi2=None, s0=None, iterations=0,
+                          verdict="accepted" if length.passed else "rejected", checks=[length])
