@@ -42,7 +42,9 @@ class FusionCore:
         if self.mode_of(obs.target) == "dynamic":
             if self.tracker.has_track(obs.target):
                 return [], self.tracker.update(obs)
-            return self.solo.add(obs), []
+            # until its track starts a dynamic target's epochs are fused at once (not batched):
+            # the first accepted one starts the track
+            return [], [p for rep in self.fuse(self.solo.add(obs)) for p in rep.points]
         return self.builder.add(obs), []
 
     def would_join(self, obs: Observation) -> bool:

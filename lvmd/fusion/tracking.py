@@ -25,6 +25,7 @@ the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph fo
 from __future__ import annotations
 
 import bisect
+from functools import lru_cache
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +38,12 @@ from lvmd.site import Site
 V_MAX = 1.0            # m/s: prior σ of each velocity component at track start (book robot: ≤ 1 m/s)
 MAX_GATED = 10
 MAX_SILENCE_S = 1.0
+
+
+@lru_cache(maxsize=64)
+def gate_threshold(alpha: float, dof: int) -> float:
+    """χ²_{1−α}(dof), cached: scipy's ppf costs ≈ 0.1 ms a call, twice per update otherwise."""
+    return float(stats.chi2.ppf(1.0 - alpha, dof))
 
 
 def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +136,7 @@ class Tracker:
         d2 = float(r @ np.linalg.solve(S, r))
         tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
         tr.t_ns = max(tr.t_ns, obs.t_ns)
-        if d2 > stats.chi2.ppf(1.0 - self.gate_alpha, len(r)):
+        if d2 > gate_threshold(self.gate_alpha, len(r)):
             tr.s, tr.P = s, P
             tr.gated_in_a_row += 1
             tr.gated_since_point.append(obs.sensor)
@@ -187,7 +194,7 @@ class Tracker:
     def point(self, tr: Track, obs: Observation) -> FusedPoint:
         """The track's position at its latest observation, as `lvm.point/1` (method "tracked")."""
         m = tr.last_dof
-        gate = Check("gate", tr.last_d2, float(stats.chi2.ppf(1.0 - self.gate_alpha, m)), self.gate_alpha, m, True,
+        gate = Check("gate", tr.last_d2, gate_threshold(self.gate_alpha, m), self.gate_alpha, m, True,
                      sorted(set(tr.gated_since_point)),
                      f"{len(tr.gated_since_point)} observation(s) gated since the last point" if tr.gated_since_point
                      else "")
