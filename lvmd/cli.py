@@ -58,6 +58,9 @@ def format_point(p, truth=None) -> str:
 def cmd_run(args) -> int:
     from lvmd.daemon import Daemon
     site = load_site(args.site)
+    if args.connect:
+        site.zenoh.connect = [args.connect]
+        site.zenoh.listen = []
     if args.listen:
         site.zenoh.listen = [args.listen]
     stop = threading.Event()
@@ -303,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--print", action="store_true", help="print fused points on stdout")
     r.add_argument("--print-targets", help="with --print: only these targets, e.g. V")
     r.add_argument("--listen", help="override the site's zenoh listen endpoint")
+    r.add_argument("--connect", help="join this zenoh endpoint instead of listening (e.g. a fuse process "
+                                     "next to an acquire process that listens)")
     r.add_argument("--duration", type=float, help="stop after this many seconds")
     r.set_defaults(func=cmd_run)
 

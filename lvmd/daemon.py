@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import threading
 import time
 from collections import Counter
@@ -36,6 +37,11 @@ EPOCH_GRACE_S = 0.25
 NOT_FUSED_PERIOD_S = 5.0
 #: Observations taken off the queue per fusion step.
 MAX_BATCH = 2000
+#: The interpreter's thread switch interval in the daemon. At the default 5 ms a thread that
+#: releases the GIL in a C call (every zenoh put, every socket read) waits up to 5 ms to get it
+#: back while a busy thread computes: with ~20 driver threads the fusion loop then managed ≈ 330
+#: observations/s at full workshop rates. 0.5 ms bounds that wait (measured in benchmarks/pipeline.py).
+SWITCH_INTERVAL_S = 0.0005
 
 
 class DeviceSupervisor:
@@ -65,6 +71,8 @@ class DeviceSupervisor:
     # --- DeviceLink ---------------------------------------------------------------------------
     def observation(self, obs: Observation) -> None:
         self._clock_events(stamp(self.clock, obs, feed=not self._clock_fed_by_driver))
+        if isinstance(obs.raw, dict):
+            obs.raw.setdefault("device", self.device.id)   # whose `seq` this is (gaps are losses)
         self.counters["observations"] += 1
         if self.on_observation is not None:
             self.on_observation(obs)
@@ -161,6 +169,8 @@ class FusionLoop:
         self.on_point = on_point
         self.core = FusionCore(site)
         self.counters: Counter[str] = Counter()
+        #: Seconds spent per activity (in the status sample): where a loaded loop's time goes.
+        self.busy: Counter[str] = Counter()
         self._not_fused: dict[str, float] = {}
         self._late_said = 0.0
         self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
@@ -237,7 +247,10 @@ class FusionLoop:
     def _emit(self, points: list[FusedPoint]) -> None:
         for p in points:
             self.counters[f"points:{p.verdict}"] += 1
-            self.bus.put(self.bus.keys.point(p.target), p.to_json())
+            payload = p.to_json()
+            t = time.perf_counter()
+            self.bus.put(self.bus.keys.point(p.target), payload)
+            self.busy["put_s"] += time.perf_counter() - t
             if self.on_point is not None:
                 try:
                     self.on_point(p)
@@ -254,14 +267,25 @@ class FusionLoop:
 
     def _main(self) -> None:
         grace_ns = int((EPOCH_GRACE_S) * 1e9)
+        next_status = time.monotonic()
         while not self._stop.is_set():
+            if time.monotonic() >= next_status:
+                next_status += STATUS_PERIOD_S
+                self.publish_status()
             closed = []
+            t, t1 = time.perf_counter(), None
             try:
                 item = self._q.get(timeout=0.05)
+                t1 = time.perf_counter()
+                self.busy["wait_s"] += t1 - t
                 closed += self.ingest(*item)
                 for _ in range(MAX_BATCH - 1):      # drain what is waiting: one batched solve for all
                     closed += self.ingest(*self._q.get_nowait())
             except queue.Empty:
+                if t1 is None:
+                    self.busy["wait_s"] += time.perf_counter() - t
+                else:
+                    self.busy["ingest_s"] += time.perf_counter() - t1
                 # caught up: epochs whose window has passed on the wall clock are complete. (While a
                 # backlog is drained, epochs close only by the observations' own times.)
                 now = self.now_ns()
@@ -269,14 +293,30 @@ class FusionLoop:
                 static_ready = now - grace_ns - 2 * self.core.window_ns
             else:
                 static_ready = None
+                self.busy["ingest_s"] += time.perf_counter() - t1
             try:
+                t2 = time.perf_counter()
                 self._publish(closed)
+                self.busy["fuse_s"] += time.perf_counter() - t2
                 if static_ready is not None:
                     self._emit(self.core.flush_static(static_ready))
             except Exception as e:  # noqa: BLE001 - one bad epoch must not stop fusion
                 self.counters["fusion_errors"] += 1
                 log.exception("fusing %d epoch(s) failed", len(closed))
                 self.bus.diag("fusion", "fusion_error", error=repr(e))
+
+    def status(self) -> dict[str, Any]:
+        """The fusion loop's own status sample (on status/fusion every second)."""
+        return {"device": "fusion", "role": "fuse", "queue": self._q.qsize(), "counters": dict(self.counters),
+                "tracker": dict(self.core.tracker.counters), "tracks": sorted(self.core.tracker.tracks),
+                "busy_s": {k: round(v, 3) for k, v in self.busy.items()},
+                "t_ns": time.time_ns()}
+
+    def publish_status(self) -> None:
+        try:
+            self.bus.put_json(self.bus.keys.status("fusion"), self.status())
+        except Exception:  # noqa: BLE001 - status must never stop fusion
+            log.debug("fusion status publish failed", exc_info=True)
 
     def stop(self) -> None:
         self._stop.set()
@@ -301,6 +341,7 @@ class Daemon:
         self._config_q = None
 
     def start(self) -> None:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._config_q = self.bus.serve_config(self.site.to_json_dict())
         if self.fusion is not None:
             self.fusion.start()

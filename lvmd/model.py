@@ -80,14 +80,37 @@ def _as_matrix(v: Any, n: int, name: str) -> np.ndarray:
 
 
 def check_covariance(m: np.ndarray, name: str = "cov", rtol: float = 1e-9) -> None:
-    """Raise WireError unless `m` is symmetric positive definite (book_ch6-8 §5(c) C4, E21)."""
-    scale = max(float(np.max(np.abs(m))), 1e-300)
-    if not np.allclose(m, m.T, rtol=0.0, atol=rtol * scale):
-        raise WireError(name, "not symmetric")
-    try:
-        np.linalg.cholesky(m)
-    except np.linalg.LinAlgError:
-        raise WireError(name, "not positive definite") from None
+    """Raise WireError unless `m` is symmetric positive definite (book_ch6-8 §5(c) C4, E21).
+    Up to 3×3 (every observation) by Sylvester's criterion in plain floats: numpy's allclose and
+    cholesky cost ≈ 20 µs on a 3×3, the fusion loop checks thousands a second."""
+    n = m.shape[0]
+    if n > 3:
+        scale = max(float(np.max(np.abs(m))), 1e-300)
+        if not np.allclose(m, m.T, rtol=0.0, atol=rtol * scale):
+            raise WireError(name, "not symmetric")
+        try:
+            np.linalg.cholesky(m)
+        except np.linalg.LinAlgError:
+            raise WireError(name, "not positive definite") from None
+        return
+    a = m.tolist()
+    scale = max(max(abs(x) for x in row) for row in a) or 1e-300
+    tol = rtol * scale
+    for i in range(n):
+        for j in range(i):
+            if abs(a[i][j] - a[j][i]) > tol:
+                raise WireError(name, "not symmetric")
+    d1 = a[0][0]
+    ok = d1 > 0
+    if ok and n >= 2:
+        d2 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
+        ok = d2 > 0
+        if ok and n == 3:
+            d3 = (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+                  + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
+            ok = d3 > 0
+    if not ok:
+        raise WireError(name, "not positive definite")
 
 
 @dataclass

@@ -105,6 +105,8 @@ class ReplayLink:
     def observation(self, obs: Observation) -> None:
         for ev in stamp(self.clock, obs, feed=not self._fed_by_driver):
             self.diag(f"clock_{ev}")
+        if isinstance(obs.raw, dict):
+            obs.raw.setdefault("device", self.device_id)
         self.counters["observations"] += 1
         self.obs.append(obs)
         if self.bus is not None:

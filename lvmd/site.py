@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -53,8 +54,9 @@ class SensorConfig:
     transport: str | None = None
     params: dict[str, dict[str, Any]] = field(default_factory=dict)
 
-    @property
+    @cached_property
     def R(self) -> np.ndarray:
+        """R(ω, φ, κ), computed once (fusion asks for it for every observation)."""
         return rotation(*self.rotation_angles)
 
     @property

@@ -82,9 +82,10 @@ def build(name: str, directory: str, endpoint: str, seed: int = 7, clean: bool =
         net = default_network(seed=seed, occlusion=0.0 if clean else 0.01)
         sim = RlatSimulator(net, srv, unplug=[(at, dur) for dev, at, dur in unplug if dev == "rlat-1"])
         return Scenario(name, rlat_site(net, srv.url, endpoint), sim, {"rlat-1": srv.url})
-    if name == "workshop":
+    if name in ("workshop", "workshop-full"):
         from sims.workshop import build as build_workshop
-        doc, runner, transports = build_workshop(directory, endpoint, seed=seed, clean=clean)
+        doc, runner, transports = build_workshop(directory, endpoint, seed=seed, clean=clean,
+                                                 rates="full" if name == "workshop-full" else "book")
         return Scenario(name, doc, runner, transports)
     raise KeyError(name)
 

@@ -89,7 +89,14 @@ class WorkshopRunner:
             t.join(3)
 
 
-def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False):
+#: (GeoCOM Hz, emScon Hz, camera Hz): the book's test rates, and the devices' full rates. GeoCOM is
+#: request/response at 115200 Bd (≈ 110 bytes a cycle ≈ 10 ms), so ≈ 100 Hz is its ceiling; an
+#: emScon tracker streams 1 kHz; the PixArt chip does 100 Hz.
+RATES = {"book": (20.0, 20.0, 50.0), "full": (100.0, 1000.0, 100.0)}
+
+
+def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rates: str = "book"):
+    r_geocom, r_emscon, r_camera = RATES[rates]
     world = mscms1_world(seed=seed, clean=clean)
     motion = world.motion
     A = lambda t: motion.pose(t).A  # noqa: E731
@@ -110,7 +117,7 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False):
                                            faults=geocom.Faults() if clean else geocom.Faults.realistic())
             sims.append(geocom.GeoComSimulator(inst, port))
             doc["device"].append({"id": "geocom-1", "driver": "geocom", "transport": port.link_path, "sensor": sid,
-                                  "target": "A", "rate_hz": 20.0, "timeout_s": 0.5, "full": True})
+                                  "target": "A", "rate_hz": r_geocom, "timeout_s": 0.5, "full": True})
         else:
             port = TcpPort()
             port.plug()
@@ -118,7 +125,7 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False):
                                 faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic())
             sims.append(emscon.EmsconSimulator(tr, port))
             doc["device"].append({"id": "emscon-1", "driver": "emscon", "transport": port.url, "sensor": sid,
-                                  "target": "A", "rate_hz": 20.0, "timeout_s": 0.5})
+                                  "target": "A", "rate_hz": r_emscon, "timeout_s": 0.5})
 
     # rotary lasers: four transmitters around the room, photodiodes at A and B
     rng = np.random.default_rng(seed)
@@ -149,7 +156,7 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False):
         R = _look_at(C, [3.0, 2.5, 1.6])
         sid = f"cam-{k + 1:02d}"
         # 50 Hz, unsynchronised, as in the book's MScMS-II tests (book §3.3.4; the chip can do 100 Hz)
-        cam = WiimoteCamera(C, R, model, A, marker_diameter=0.040, rate_hz=50.0, seed=seed + 100 + k)
+        cam = WiimoteCamera(C, R, model, A, marker_diameter=0.040, rate_hz=r_camera, seed=seed + 100 + k)
         driver = "pixart-serial" if k == 11 else "wiimote"
         doc["sensor"].append({"id": sid, "system": "MScMS-II", "kind": "angles", "position": [float(v) for v in C],
                               "rotation": _angles_of(R), "sigma": {"theta": 1e-3, "phi": 1e-3}, "camera": CAMERA,

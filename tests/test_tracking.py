@@ -79,9 +79,9 @@ def test_out_of_order_arrivals_within_the_history_give_the_in_order_track():
     a, b = FusionCore(site), FusionCore(site)
     for o in obs:
         a.add(o)
-    # every 7th observation arrives 40 ms late (after ≈ 7 others)
+    # every 7th observation arrives 20 ms late (after ≈ 3 others: re-run exactly)
     late = {k for k in range(50, len(obs), 7)}
-    delayed = sorted(((o.t_ns + (40_000_000 if k in late else 0), k) for k, o in enumerate(obs)))
+    delayed = sorted(((o.t_ns + (20_000_000 if k in late else 0), k) for k, o in enumerate(obs)))
     for _, k in delayed:
         b.add(obs[k])
     ta, tb = a.tracker.tracks["R"], b.tracker.tracks["R"]
@@ -89,6 +89,52 @@ def test_out_of_order_arrivals_within_the_history_give_the_in_order_track():
     assert ta.t_ns == tb.t_ns
     np.testing.assert_allclose(tb.s, ta.s, rtol=0, atol=1e-9)
     np.testing.assert_allclose(tb.P, ta.P, rtol=1e-6, atol=1e-15)
+
+
+def test_observations_far_out_of_order_are_retrodicted_close_to_the_in_order_track():
+    """Rotary-laser revolutions reported 60 ms late behind a 1 kHz tracker-like stream: too many
+    later observations to re-run, so they update the present state through X − lag·Ẋ. The track
+    stays within its own σ of the in-order one, and no observation is lost."""
+    rng = np.random.default_rng(11)
+    txs = robot.network(rng)
+    X, _ = robot.line_motion(0.3)
+    obs = robot.observe(txs, X, 3.0, rng)
+    # every tx-1 observation arrives 60 ms late, behind ≈ 10 later ones of the other transmitters
+    site = parse_site(robot.site_document(txs, "dynamic"))
+    a, b = FusionCore(site), FusionCore(site)
+    for o in obs:
+        a.add(o)
+    delayed = sorted(((o.t_ns + (60_000_000 if o.sensor == "tx-1" and k > 50 else 0), k) for k, o in enumerate(obs)))
+    for _, k in delayed:
+        b.add(obs[k])
+    ta, tb = a.tracker.tracks["R"], b.tracker.tracks["R"]
+    assert b.tracker.counters["retrodicted"] > 100 and b.tracker.counters["late"] == 0
+    d = tb.s[:3] - ta.s[:3]
+    worst = float(np.sqrt(d @ np.linalg.solve(ta.P[:3, :3], d)))
+    assert worst < 1.0          # within 1 σ of the exact track
+    assert np.trace(tb.P[:3, :3]) < 1.5 * np.trace(ta.P[:3, :3])
+
+
+def test_the_trackers_rows_are_the_batched_solvers_rows():
+    """One measurement model: the tracker's written-out rows equal the GLS's `_System` rows."""
+    from lvmd.fusion.tracking import measurement_rows, measurement_rows_batch
+    site = parse_site({"site": {"name": "lab"}, "sensor": [
+        {"id": "d", "kind": "distance", "position": [0.0, 0.0, 3.0], "sigma": {"d": 0.003}},
+        {"id": "a", "kind": "angles", "position": [5.0, 1.0, 1.0], "rotation": [0.1, -0.2, 2.5],
+         "sigma": {"theta": 1e-4, "phi": 1e-4}},
+        {"id": "h", "kind": "hybrid", "position": [-3.0, 2.0, 1.5], "rotation": [0.0, 0.05, -0.7],
+         "sigma": {"d": 1e-5, "theta": 1e-5, "phi": 1e-5}}]})
+    rng = np.random.default_rng(12)
+    X = np.array([1.0, 1.5, 1.2])
+    cov3 = np.array([[1e-10, 0, 0], [0, 2e-10, 1e-11], [0, 1e-11, 3e-10]])
+    for sid, kind, vals, cov in (("d", "distance", {"d": 2.6}, np.array([[9e-6]])),
+                                 ("a", "angles", {"theta": 0.3, "phi": -0.1}, np.array([[1e-8, 2e-9], [2e-9, 3e-8]])),
+                                 ("h", "hybrid", {"d": 4.2, "theta": 0.4, "phi": 0.2}, cov3)):
+        o = Observation("lab", sid, "A", 1, 1, kind, vals, cov, {})
+        for _ in range(3):
+            Xk = X + rng.normal(0, 0.2, 3)
+            for got, want in zip(measurement_rows(site, o, Xk), measurement_rows_batch(site, o, Xk)):
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-18)
 
 
 def test_a_blunder_is_gated_named_and_does_not_pull_the_track():

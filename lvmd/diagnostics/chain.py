@@ -15,9 +15,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
-from lvmd.diagnostics.checks import energy_check, energy_dof, transmitter_receiver_check
+from lvmd.diagnostics.checks import chi2_quantile, energy_check, energy_dof, transmitter_receiver_check
 from lvmd.fusion.ultrasound import feasible
 from lvmd.model import Check, Observation
 from lvmd.site import DiagnosticsSettings, Site
@@ -108,7 +107,7 @@ def sigma_ratio(chi2: float, n_eq: int, d: DiagnosticsSettings) -> Check | None:
     nu = energy_dof(n_eq, 3, "redundancy")
     if nu < 1:
         return None
-    lo, hi = stats.chi2.ppf(d.alpha / 2, nu), stats.chi2.ppf(1 - d.alpha / 2, nu)
+    lo, hi = chi2_quantile(d.alpha / 2, nu), chi2_quantile(1 - d.alpha / 2, nu)
     s0 = float(np.sqrt(chi2 / nu))
     passed = bool(lo <= chi2 <= hi)
     detail = f"s0 within [{np.sqrt(lo / nu):.3f}, {np.sqrt(hi / nu):.3f}]"

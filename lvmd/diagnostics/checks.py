@@ -9,11 +9,25 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 from scipy import stats
 
 from lvmd.model import Check
+
+
+@lru_cache(maxsize=4096)
+def chi2_quantile(p: float, dof: int) -> float:
+    """χ²_p(dof), cached: scipy's ppf costs ≈ 0.1 ms a call and the live loop asks thousands of
+    times a second for a handful of (p, dof) pairs."""
+    return float(stats.chi2.ppf(p, dof))
+
+
+@lru_cache(maxsize=1024)
+def z_quantile(p: float) -> float:
+    """z_p of the standard normal, cached (see chi2_quantile)."""
+    return float(stats.norm.ppf(p))
 
 
 def energy_dof(n_obs: int, n_unknowns: int, dof_mode: str) -> int:
@@ -29,7 +43,7 @@ def energy_check(chi2: float, n_obs: int, alpha: float, dof_mode: str = "redunda
     dof = energy_dof(n_obs, n_unknowns, dof_mode)
     if dof < 1:
         return Check("energy", float(chi2), None, alpha, dof, True, [], "no redundancy: not testable")
-    threshold = float(stats.chi2.ppf(1.0 - alpha, dof))
+    threshold = chi2_quantile(1.0 - alpha, dof)
     passed = bool(chi2 <= threshold)
     offending: list[str] = []
     if not passed and len(normalised_residuals):
@@ -41,7 +55,7 @@ def probe_length_check(A: np.ndarray, B: np.ndarray, d_AB: float, sigma_AB: floa
                        targets: tuple[str, str] = ("A", "B")) -> Check:
     """D4: |‖B − A‖ − d_AB| ≤ z_{1−α/2}·σ_AB (book eqs. 6.3–6.8, two-sided)."""
     eps = float(np.linalg.norm(np.asarray(B) - np.asarray(A)) - d_AB)
-    threshold = float(stats.norm.ppf(1.0 - alpha / 2.0) * sigma_AB)
+    threshold = z_quantile(1.0 - alpha / 2.0) * sigma_AB
     passed = abs(eps) <= threshold
     return Check("probe_length", eps, threshold, alpha, None, passed, [] if passed else list(targets))
 
@@ -77,7 +91,7 @@ def transmitter_receiver_check(d_T: Sequence[float], d_R: Sequence[float], sigma
     chosen so that the whole epoch's false-alarm rate is α (book_ch6-8 §5(a))."""
     eps = np.asarray(d_T, float) - np.asarray(d_R, float)
     a = sidak_alpha(alpha, len(eps)) if sidak else alpha
-    threshold = float(stats.norm.ppf(1.0 - a / 2.0) * sigma_TR)
+    threshold = z_quantile(1.0 - a / 2.0) * sigma_TR
     bad = np.nonzero(np.abs(eps) > threshold)[0]
     names = list(ids) if len(ids) == len(eps) else [str(i + 1) for i in range(len(eps))]
     worst = float(eps[np.argmax(np.abs(eps))]) if len(eps) else 0.0

@@ -16,8 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
+from lvmd.diagnostics.checks import chi2_quantile
 from lvmd.model import Check, FusedPoint
 from lvmd.site import Site
 
@@ -75,7 +75,7 @@ class StaticAverager:
         dof = 3 * (n - 1)
         checks = [summary]
         if dof:
-            thr = float(stats.chi2.ppf(1.0 - alpha, dof))
+            thr = chi2_quantile(1.0 - alpha, dof)
             spread = float(np.max(np.linalg.norm(r, axis=1)))
             checks.append(Check("stillness", chi2, thr, alpha, dof, chi2 <= thr, [],
                                 f"largest departure from the mean {spread * 1e3:.2f} mm"))

@@ -25,12 +25,11 @@ the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph fo
 from __future__ import annotations
 
 import bisect
-from functools import lru_cache
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
+from lvmd.diagnostics.checks import chi2_quantile
 from lvmd.fusion import gls
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
@@ -38,42 +37,68 @@ from lvmd.site import Site
 V_MAX = 1.0            # m/s: prior σ of each velocity component at track start (book robot: ≤ 1 m/s)
 MAX_GATED = 10
 MAX_SILENCE_S = 1.0
+#: Out-of-order observations re-run exactly when at most this many later ones must be re-run.
+MAX_REDO = 8
 
 
-@lru_cache(maxsize=64)
 def gate_threshold(alpha: float, dof: int) -> float:
-    """χ²_{1−α}(dof), cached: scipy's ppf costs ≈ 0.1 ms a call, twice per update otherwise."""
-    return float(stats.chi2.ppf(1.0 - alpha, dof))
+    return chi2_quantile(1.0 - alpha, dof)
+
+
+_I6 = np.eye(6)
+_E = np.zeros((6, 6))
+_E[:3, 3:] = np.eye(3)
+_QA, _QB, _QC = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6))
+_QA[:3, :3] = np.eye(3)
+_QB[:3, 3:] = _QB[3:, :3] = np.eye(3)
+_QC[3:, 3:] = np.eye(3)
 
 
 def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     """F and Q of the continuous white-noise-acceleration model over dt (module docstring)."""
-    F = np.eye(6)
-    F[:3, 3:] = dt * np.eye(3)
-    Q = np.zeros((6, 6))
-    Q[:3, :3] = dt**3 / 3 * np.eye(3)
-    Q[:3, 3:] = Q[3:, :3] = dt**2 / 2 * np.eye(3)
-    Q[3:, 3:] = dt * np.eye(3)
-    return F, q * Q
+    return _I6 + dt * _E, q * (dt**3 / 3 * _QA + dt**2 / 2 * _QB + dt * _QC)
 
 
-def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(r, C, R) of one observation linearised at X: residual (m,), Jacobian of the predicted
-    rows w.r.t. X (m, 3) and their covariance (m, m), from the GLS's own row model."""
+def measurement_rows_batch(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(r, C, R) of one observation linearised at X through the batched GLS's own `_System`: the
+    reference that `measurement_rows` reproduces (tested), kept for that test."""
     from lvmd.fusion.engine import build_batch
     b = build_batch(site, [[obs]])
     sysm = gls._System(b)
-    x = X[None]
     if obs.kind == "distance":
         diff = X - b.d_pos[0, 0]
         g = float(np.linalg.norm(diff))
         return np.array([b.d_val[0, 0] - g]), (diff / g)[None], np.array([[b.d_var[0, 0]]])
     if obs.kind == "angles":
-        W = sysm.angle_weights(x)[0, 0]
-        C = sysm.aC[0, 0]
-        return sysm.aq[0, 0] - C @ X, C, np.linalg.inv(W)
-    C = sysm.hC[0, 0]
-    return sysm.hq[0, 0] - C @ X, C, np.linalg.inv(sysm.hW[0, 0])
+        return sysm.aq[0, 0] - sysm.aC[0, 0] @ X, sysm.aC[0, 0], np.linalg.inv(sysm.angle_weights(X[None])[0, 0])
+    return sysm.hq[0, 0] - sysm.hC[0, 0] @ X, sysm.hC[0, 0], np.linalg.inv(sysm.hW[0, 0])
+
+
+def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(r, C, R) of one observation linearised at X: residual (m,), Jacobian of the predicted rows
+    w.r.t. X (m, 3) and their covariance (m, m). The rows of the cooperative GLS (`lvmd.fusion.gls`:
+    distance; n1/n2 angular rows with the MLPU covariance; hybrid eq. 25–27 with eq. 35), written
+    out for one observation because the tracker runs once per observation."""
+    s = site.sensors[obs.sensor]
+    v = obs.values
+    if obs.kind == "distance":
+        diff = X - s.position
+        g = float(np.sqrt(diff @ diff))
+        return np.array([v["d"] - g]), (diff / g)[None], obs.cov[:1, :1]
+    R = s.R
+    if obs.kind == "angles":
+        th, ph = v["theta"], v["phi"]
+        st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
+        n = np.array([[st, -ct, 0.0], [ct * sp, st * sp, -cp]])
+        C = n @ R.T
+        lx, ly, lz = (X - s.position) @ R
+        J = np.array([[ct * lx + st * ly, 0.0], [-st * sp * lx + ct * sp * ly, ct * cp * lx + st * cp * ly + sp * lz]])
+        return -(C @ (X - s.position)), C, J @ obs.cov @ J.T + 1e-24 * np.eye(2)
+    d, th, ph = v["d"], v["theta"], v["phi"]
+    Jh = gls.hybrid_jacobian(np.array([d, th, ph]))
+    t = gls.line_of_sight(th, ph) * d
+    C = R.T
+    return C @ s.position + t - C @ X, C, Jh @ obs.cov @ Jh.T
 
 
 @dataclass
@@ -114,7 +139,7 @@ class Tracker:
         self.min_period_ns = int(1e9 / f.dynamic_rate_hz) if f.dynamic_rate_hz > 0 else 0
         self.tracks: dict[str, Track] = {}
         self._last_point: dict[str, int] = {}
-        self.counters = {"updates": 0, "gated": 0, "late": 0, "reordered": 0, "restarts": 0}
+        self.counters = {"updates": 0, "gated": 0, "late": 0, "reordered": 0, "retrodicted": 0, "restarts": 0}
 
     def has_track(self, target: str | None) -> bool:
         return target in self.tracks
@@ -126,26 +151,43 @@ class Tracker:
         P[3:, 3:] = V_MAX**2 * np.eye(3)
         self.tracks[p.target] = Track(p.target, p.t_ns, np.concatenate([p.x, np.zeros(3)]), P)
 
-    def _apply(self, tr: Track, obs: Observation) -> bool:
-        """Predict to the observation's time and update; False when gated."""
-        s, P = tr.predicted(obs.t_ns, self.q) if obs.t_ns > tr.t_ns else (tr.s, tr.P)
-        r, C, R = measurement_rows(self.site, obs, s[:3])
-        H = np.zeros((len(r), 6))
-        H[:, :3] = C
-        S = H @ P @ H.T + R
-        d2 = float(r @ np.linalg.solve(S, r))
-        tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
-        tr.t_ns = max(tr.t_ns, obs.t_ns)
+    def _apply(self, tr: Track, obs: Observation, lag_s: float = 0.0) -> bool:
+        """Predict to the observation's time and update; False when gated. With `lag_s` > 0 the
+        observation is that much older than the state: it is applied to the current state through
+        the retrodicted position X − lag·Ẋ, with the process noise of the lag added to its R
+        (an approximate out-of-sequence update; Bar-Shalom's one-step-lag algorithms are exact
+        only with more bookkeeping)."""
+        if lag_s > 0:
+            s, P = tr.s, tr.P
+            G = np.hstack([np.eye(3), -lag_s * np.eye(3)])
+            r, C, R = measurement_rows(self.site, obs, G @ s)
+            H = C @ G
+            R = R + (self.q * lag_s**3 / 3) * (C @ C.T)
+        else:
+            if obs.t_ns > tr.t_ns:
+                F, Q = transition((obs.t_ns - tr.t_ns) / 1e9, self.q)
+                s, P = F @ tr.s, F @ tr.P @ F.T + Q
+            else:
+                s, P = tr.s, tr.P
+            r, C, R = measurement_rows(self.site, obs, s[:3])
+            H = np.zeros((len(r), 6))
+            H[:, :3] = C
+            tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
+            tr.t_ns = max(tr.t_ns, obs.t_ns)
+        PHt = P @ H.T
+        S = H @ PHt + R
+        Sinv = np.linalg.inv(S)
+        d2 = float(r @ Sinv @ r)
         if d2 > gate_threshold(self.gate_alpha, len(r)):
             tr.s, tr.P = s, P
             tr.gated_in_a_row += 1
             tr.gated_since_point.append(obs.sensor)
             self.counters["gated"] += 1
             return False
-        K = P @ H.T @ np.linalg.inv(S)
-        IKH = np.eye(6) - K @ H
+        K = PHt @ Sinv
         tr.s = s + K @ r
-        tr.P = IKH @ P @ IKH.T + K @ R @ K.T
+        P = P - K @ S @ K.T
+        tr.P = 0.5 * (P + P.T)
         tr.gated_in_a_row = 0
         tr.last_d2, tr.last_dof = d2, len(r)
         tr.updates += 1
@@ -159,23 +201,30 @@ class Tracker:
             self.counters["restarts"] += 1
             return []
         if obs.t_ns < tr.t_ns:
-            if tr.t_ns - obs.t_ns > self.history_ns or not tr.history or obs.t_ns < tr.history[0].t_before:
+            if tr.t_ns - obs.t_ns > self.history_ns:
                 self.counters["late"] += 1
                 return []
-            # back to the state before the first later observation, then forward in time order
             times = [h.obs.t_ns for h in tr.history]
             i = bisect.bisect_right(times, obs.t_ns)
-            redo = [obs] + [h.obs for h in tr.history[i:]]
-            h0 = tr.history[i]
-            tr.t_ns, tr.s, tr.P = h0.t_before, h0.s_before, h0.P_before
-            del tr.history[i:]
-            self.counters["reordered"] += 1
-            ok = [self._apply(tr, o) for o in redo][-1]
+            if i < len(tr.history) and tr.history[i].t_before <= obs.t_ns and len(tr.history) - i <= MAX_REDO:
+                # back to the state before the first later observation, then forward in time order
+                redo = [obs] + [h.obs for h in tr.history[i:]]
+                h0 = tr.history[i]
+                tr.t_ns, tr.s, tr.P = h0.t_before, h0.s_before, h0.P_before
+                del tr.history[i:]
+                self.counters["reordered"] += 1
+                ok = [self._apply(tr, o) for o in redo][-1]
+            else:
+                # many later observations already in (a rotary-laser revolution arrives ≈ 20–40 ms
+                # late, behind ~30 tracker readings at 1 kHz): update the present state instead of
+                # re-running them all; the history cannot take it in, so it starts again
+                self.counters["retrodicted"] += 1
+                ok = self._apply(tr, obs, lag_s=(tr.t_ns - obs.t_ns) / 1e9)
+                tr.history.clear()
         else:
             ok = self._apply(tr, obs)
-        cutoff = tr.t_ns - self.history_ns
-        while tr.history and tr.history[0].obs.t_ns < cutoff:
-            tr.history.pop(0)
+        if len(tr.history) > MAX_REDO + 1:      # only the last few can be re-run exactly
+            del tr.history[:-MAX_REDO - 1]
         if tr.gated_in_a_row >= MAX_GATED:
             del self.tracks[obs.target]
             self.counters["restarts"] += 1

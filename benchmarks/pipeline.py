@@ -1,0 +1,177 @@
+"""Full-rate load of the live pipeline (issue 5 item 7): the workshop scenario at the devices' full
+rates (emScon 1 kHz, GeoCOM 100 Hz, 12 cameras × 100 Hz, 4 rotary lasers × 50 Hz on two
+photodiodes, 16 Cricket beacons, two CAN inclinometers) served by `lvmd sim` in one process, the
+daemon `lvmd run` in another, and a separate subscriber process measuring.
+
+Prints: ingest rate; end-to-end latency p50/p99 (the subscriber's receive time − the point's
+`t_ns`, the site time of the measurement: the device clock mapped, or the host time the bytes
+arrived, so it spans simulator write → driver → bus → fusion → bus → subscriber); lost
+observations (gaps in each device's `seq`, the drivers' own loss counters, the fusion loop's late
+and dropped counts); CPU of each process; peak RSS of the daemon. `--soak 600` runs ten minutes
+and prints the daemon's RSS at the start and the end.
+
+    .venv/bin/python benchmarks/pipeline.py [--seconds 30] [--mode dynamic|epoch] [--soak 600]
+
+Goal (issue 5): p99 < 10 ms, zero lost observations, RSS growth < 5 % over the soak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from lvmd.procs import stop_group  # noqa: E402
+from lvmd.site import dump_site_toml  # noqa: E402
+
+TICK = os.sysconf("SC_CLK_TCK")
+#: Driver counters that count observations the device made and lvmd did not get.
+LOSS_COUNTERS = ("lost_events", "lost_frames", "seq_gaps", "missed_revolutions", "timeouts", "dropped")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / TICK
+
+
+def rss_kb(pid: int, field: str = "VmRSS") -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    return 0
+
+
+def lvmd(*args: str, log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=open(log, "w"),
+                            stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
+
+
+def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2) -> dict:
+    work = Path(tempfile.mkdtemp(prefix="lvmd-pipeline-"))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    site_sim = work / "site.toml"
+    sim = lvmd("sim", "--scenario", scenario, "--site-out", str(site_sim), "--dir", str(work), "--zenoh", ep,
+               log=work / "sim.log")
+    procs = {"sim": sim}
+    try:
+        t_end = time.monotonic() + 30
+        while not site_sim.exists():
+            if sim.poll() is not None or time.monotonic() > t_end:
+                raise SystemExit(f"the simulator did not start: {(work / 'sim.log').read_text()[-2000:]}")
+            time.sleep(0.1)
+        doc = tomllib.loads(site_sim.read_text())
+        doc.setdefault("fusion", {})["mode"] = mode
+        site = work / "site-bench.toml"
+        site.write_text(dump_site_toml(doc, f"benchmarks/pipeline.py: {scenario}, fusion mode {mode}"))
+        if processes == 1:
+            daemon = procs["daemon"] = lvmd("run", "--site", str(site), log=work / "daemon.log")
+        else:   # acquisition and fusion in two processes, each with its own interpreter lock
+            daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--role", "acquire", log=work / "daemon.log")
+            procs["fuse"] = lvmd("run", "--site", str(site), "--role", "fuse", "--connect", ep, log=work / "fuse.log")
+        out = work / "subscriber.json"
+        sub = procs["subscriber"] = subprocess.Popen(
+            [sys.executable, str(ROOT / "benchmarks" / "pipeline_subscriber.py"), "--connect", ep,
+             "--site", doc["site"]["name"], "--duration", str(seconds), "--warmup", str(warmup), "--out", str(out)],
+            start_new_session=True, cwd=ROOT)
+        time.sleep(warmup)
+        c0 = {k: cpu_s(p.pid) for k, p in procs.items()}
+        rss0 = {k: rss_kb(p.pid) for k, p in procs.items() if k in ("daemon", "fuse")}
+        t0 = time.monotonic()
+        rss_samples = []
+        while sub.poll() is None:
+            time.sleep(1.0)
+            if daemon.poll() is not None:
+                raise SystemExit(f"the daemon died: {(work / 'daemon.log').read_text()[-3000:]}")
+            if time.monotonic() - t0 <= seconds:
+                rss_samples.append({k: rss_kb(p.pid) for k, p in procs.items() if k in ("daemon", "fuse")})
+                c1 = {k: cpu_s(p.pid) for k, p in procs.items() if p.poll() is None}
+                t1 = time.monotonic()
+        res = json.loads(out.read_text())
+        res["cpu_percent"] = {k: 100.0 * (c1[k] - c0[k]) / (t1 - t0) for k in c1}
+        res["rss_kb"] = {k: {"start": rss0[k], "end": (rss_samples[-1] if rss_samples else rss0)[k],
+                             "peak": rss_kb(procs[k].pid, "VmHWM")} for k in rss0}
+        res["work"] = str(work)
+        return res
+    finally:
+        for p in procs.values():
+            stop_group(p)
+        if not keep:
+            import shutil
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def report(res: dict, soak: bool) -> None:
+    st = res["status"]
+    fusion = st.get("fusion", {})
+    fc = fusion.get("counters", {})
+    print(f"window: {res['elapsed_s']:.1f} s")
+    print(f"ingest: {res['counts'].get('obs', 0) / res['elapsed_s']:.0f} observations/s on the bus; "
+          f"fusion loop: {fc.get('observations', 0)} observations in total, queue {fusion.get('queue')}")
+    if fusion.get("busy_s"):
+        print("fusion loop time (s, since start): " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(fusion["busy_s"].items()))
+              + f"; tracker {fusion.get('tracker')}")
+    pts = {k: v for k, v in res["counts"].items() if k.startswith("points:")}
+    print(f"points: {pts} ({sum(pts.values()) / res['elapsed_s']:.0f}/s)")
+    for method, l in sorted(res["latency"].items()):
+        print(f"latency {method:<11} n={l['n']:<7} p50 {l['p50_ms']:.2f} ms  p99 {l['p99_ms']:.2f} ms  "
+              f"max {l['max_ms']:.1f} ms")
+    ob = res["obs_bus_latency"]
+    if ob["n"]:
+        print(f"latency obs (host arrival → subscriber) p50 {ob['p50_ms']:.2f} ms  p99 {ob['p99_ms']:.2f} ms")
+    losses = {}
+    for dev, s in st.items():
+        for k, v in (s.get("counters") or {}).items():
+            if k in LOSS_COUNTERS and v:
+                losses[f"{dev}:{k}"] = v
+    gaps = sum(res["seq_gaps"].values())
+    fusion_lost = {k: fc.get(k, 0) for k in ("late_observations", "queue_full", "bad_samples") if fc.get(k)}
+    print(f"lost: {gaps} by sequence gaps {res['seq_gaps'] or ''}; driver counters {losses or 'none'}; "
+          f"fusion {fusion_lost or 'none'}; restarts {res['seq_restarts'] or 'none'}")
+    print("cpu: " + ", ".join(f"{k} {v:.0f} %" for k, v in res["cpu_percent"].items()) + f" (of {os.cpu_count()} cores)")
+    for name, r in res["rss_kb"].items():
+        print(f"{name} RSS: start {r['start'] / 1024:.1f} MiB, end {r['end'] / 1024:.1f} MiB, peak {r['peak'] / 1024:.1f} MiB"
+              + (f", growth {100.0 * (r['end'] - r['start']) / r['start']:+.2f} %" if soak else ""))
+    worst = max((l["p99_ms"] for l in res["latency"].values() if l["n"]), default=float("nan"))
+    print(f"goal p99 < 10 ms: {'met' if worst < 10 else 'NOT met'} ({worst:.2f} ms); "
+          f"zero lost: {'met' if gaps == 0 and not fusion_lost else 'NOT met'}"
+          + (f"; RSS growth < 5 %: {'met' if all(r['end'] < 1.05 * r['start'] for r in res['rss_kb'].values()) else 'NOT met'}"
+             if soak else ""))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=30.0, help="measurement window (default 30 s)")
+    ap.add_argument("--warmup", type=float, default=15.0, help="seconds before measuring (default 15)")
+    ap.add_argument("--mode", choices=["dynamic", "epoch", "static"], default="dynamic",
+                    help="fusion mode of every target (default dynamic: a point per observation)")
+    ap.add_argument("--scenario", default="workshop-full")
+    ap.add_argument("--soak", type=float, metavar="S", help="soak: measure for S seconds (600 for ten minutes)")
+    ap.add_argument("--processes", type=int, choices=[1, 2], default=2,
+                    help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
+    ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
+    ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
+    args = ap.parse_args()
+    res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes)
+    report(res, soak=bool(args.soak))
+    if args.json:
+        print(json.dumps({k: v for k, v in res.items() if k != "status"}))
+
+
+if __name__ == "__main__":
+    main()

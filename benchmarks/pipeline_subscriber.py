@@ -1,0 +1,98 @@
+"""The separate subscriber process of benchmarks/pipeline.py: joins the daemon's zenoh, and for
+`--duration` seconds records every point's latency (receive time − the point's `t_ns`, the site
+time of the measurement), every observation's sequence gaps per device, and the last status
+samples. Writes a JSON summary to `--out`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from collections import Counter, defaultdict
+
+import numpy as np
+
+from lvmd.bus import Bus, client_settings
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--site", required=True)
+    ap.add_argument("--duration", type=float, required=True)
+    ap.add_argument("--warmup", type=float, default=0.0, help="seconds to ignore first")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    bus = Bus(args.site, client_settings(args.connect))
+    lock = threading.Lock()
+    lat: dict[str, list[float]] = defaultdict(list)
+    obs_lat: list[float] = []
+    counts: Counter[str] = Counter()
+    last_seq: dict[str, int] = {}
+    gaps: Counter[str] = Counter()
+    restarts: Counter[str] = Counter()
+    status: dict[str, dict] = {}
+    t_start = time.monotonic() + args.warmup
+    measuring = threading.Event()
+
+    def on_point(key: str, payload: bytes) -> None:
+        now = time.time_ns()
+        if not measuring.is_set():
+            return
+        p = json.loads(payload)
+        with lock:
+            lat[p.get("method", "?")].append((now - p["t_ns"]) / 1e6)
+            counts[f"points:{p.get('verdict')}"] += 1
+
+    def on_obs(key: str, payload: bytes) -> None:
+        now = time.time_ns()
+        o = json.loads(payload)
+        dev = (o.get("raw") or {}).get("device", o["sensor"])
+        with lock:
+            prev = last_seq.get(dev)
+            if prev is not None and measuring.is_set():
+                if o["seq"] > prev + 1:
+                    gaps[dev] += o["seq"] - prev - 1
+                elif o["seq"] <= prev:
+                    restarts[dev] += 1
+            last_seq[dev] = o["seq"]
+            if measuring.is_set():
+                counts["obs"] += 1
+                if o.get("t_host_ns"):
+                    obs_lat.append((now - o["t_host_ns"]) / 1e6)
+
+    def on_status(key: str, payload: bytes) -> None:
+        s = json.loads(payload)
+        with lock:
+            status[key.rsplit("/", 1)[-1]] = s
+
+    subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.obs("*"), on_obs),
+            bus.subscribe(bus.keys.status("*"), on_status)]
+    while time.monotonic() < t_start:
+        time.sleep(0.05)
+    measuring.set()
+    t0 = time.monotonic()
+    time.sleep(args.duration)
+    measuring.clear()
+    elapsed = time.monotonic() - t0
+    time.sleep(1.2)                        # one more status sample after the window
+    for s in subs:
+        s.undeclare()
+    bus.close()
+
+    def pct(v):
+        a = np.asarray(v, float)
+        return {"n": int(len(a)), "p50_ms": float(np.percentile(a, 50)) if len(a) else None,
+                "p99_ms": float(np.percentile(a, 99)) if len(a) else None,
+                "max_ms": float(a.max()) if len(a) else None}
+    with lock:
+        out = {"elapsed_s": elapsed, "counts": dict(counts), "latency": {m: pct(v) for m, v in lat.items()},
+               "obs_bus_latency": pct(obs_lat), "seq_gaps": dict(gaps), "seq_restarts": dict(restarts),
+               "status": status}
+    with open(args.out, "w") as f:
+        json.dump(out, f)
+
+
+if __name__ == "__main__":
+    main()
