@@ -44,15 +44,15 @@ class SimTransmitter:
                 a = psi - gam
                 return math.sin(lam) * s_local[2] - math.cos(lam) * (-math.sin(a) * s_local[0] + math.cos(a) * s_local[1])
             grid = np.linspace(0.0, 2 * math.pi, 25)
-            vals = [f(p) for p in grid]
+            a = grid - gam
+            vals = math.sin(lam) * s_local[2] - math.cos(lam) * (-np.sin(a) * s_local[0] + np.cos(a) * s_local[1])
             hit = None
-            for p0, p1, v0, v1 in zip(grid[:-1], grid[1:], vals[:-1], vals[1:]):
-                if v0 * v1 <= 0 and v0 != v1:
-                    r = brentq(f, p0, p1, xtol=1e-13)
-                    a = r - gam
-                    if math.cos(a) * s_local[0] + math.sin(a) * s_local[1] > 0:   # the emitting half
-                        hit = r
-                        break
+            for i in np.nonzero((vals[:-1] * vals[1:] <= 0) & (vals[:-1] != vals[1:]))[0]:
+                r = brentq(f, grid[i], grid[i + 1], xtol=1e-13)
+                a = r - gam
+                if math.cos(a) * s_local[0] + math.sin(a) * s_local[1] > 0:   # the emitting half
+                    hit = r
+                    break
             out.append(hit)
         return out
 

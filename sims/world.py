@@ -66,8 +66,8 @@ class ProbeMotion:
         return A, axis
 
     def _build(self, until: float) -> None:
-        rng = np.random.default_rng(self.seed)
         if not self._legs:
+            rng = np.random.default_rng(self.seed)
             A, axis = self._random_pose(rng)
             self._legs.append((0.0, A, axis, A, axis, self.hold_s))  # (t0, A0, ax0, A1, ax1, dur)
             self._rng = rng
@@ -89,7 +89,7 @@ class ProbeMotion:
                 A = A0 + (A1 - A0) * f
                 ax = ax0 + (ax1 - ax0) * f
                 ax = ax / np.linalg.norm(ax)
-                moving = not np.allclose(A0, A1)
+                moving = bool(np.any(A0 != A1))      # a hold leg repeats the same array
                 return ProbePose(A=A, B=A - self.d_AB * ax, V=A - self.d_AV * ax, axis=ax, moving=moving)
         raise ValueError("negative time")
 

@@ -23,17 +23,17 @@ def _site(**diag):
 
 
 def _epochs(rng, n, x=(1.2, 1.4, 1.0), twice=(), outlier=None):
-    """n epochs of target A at x; beacons in `twice` measured twice; `outlier` = (beacon, metres)."""
+    """n epochs of target A at x; beacons in `twice` measured both ways; `outlier` = (beacon, metres)."""
     eps = []
     for e in range(n):
         obs = []
         for k, p in enumerate(BEACONS):
-            for _ in range(2 if k in twice else 1):
+            for way in (("T>R", "R>T") if k in twice else ("T>R",)):
                 d = np.linalg.norm(np.subtract(x, p)) + rng.normal(0, SIGMA)
                 if outlier is not None and k == outlier[0]:
                     d += outlier[1]
                 obs.append(Observation("lab", f"b{k}", "A", 1_000 + e, len(obs), "distance", {"d": d},
-                                       np.array([[SIGMA**2]]), {}))
+                                       np.array([[SIGMA**2]]), {"direction": way}))
         eps.append(Epoch("A", ("A",), 1_000 + e, obs))
     return eps
 
@@ -57,6 +57,15 @@ def test_the_checks_come_in_the_books_order_with_thresholds_from_alpha():
     from scipy import stats
     assert energy.dof == 9 - 3 and energy.threshold == pytest.approx(stats.chi2.ppf(0.99, 6))
     assert p.checks[2].threshold == pytest.approx(stats.norm.ppf(0.995))
+
+
+def test_a_link_ranged_twice_the_same_way_is_not_a_two_way_link():
+    eps = _epochs(np.random.default_rng(6), 1)
+    o = eps[0].observations[0]
+    eps[0].observations.append(Observation("lab", o.sensor, "A", o.t_ns, 99, "distance", {"d": o.values["d"] + 0.05},
+                                           o.cov, {"direction": "T>R"}))
+    p = _points(_site(), eps)[0]
+    assert "sensor_physical" not in [c.name for c in p.checks]
 
 
 def test_false_alarm_rates_under_h0_match_alpha():

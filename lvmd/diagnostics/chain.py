@@ -74,23 +74,35 @@ def operating_domain(site: Site, job: Sequence[Observation], x: np.ndarray) -> C
                  "" if not bad else f"{len(bad)} observation(s) outside the operating domain")
 
 
+def _way(o: Observation) -> tuple:
+    """Which way a link was measured: the `raw.direction` a two-way device reports (e.g. "T>R",
+    "R>T"), else the device that reported it."""
+    raw = o.raw if isinstance(o.raw, dict) else {}
+    return (raw.get("direction"), raw.get("device"))
+
+
 def sensor_physical(job: Sequence[Observation], d: DiagnosticsSettings) -> Check | None:
-    """D2 (book §6.6, eqs. 6.28–6.35): a link measured twice in one epoch (the same sensor and
-    target, distance) must agree within z_{1−α/2}·σ_TR, σ_TR the σ of the difference. With
-    `per_link_alpha = "sidak"` the epoch's false-alarm rate is α. None when no link is doubled."""
+    """D2 (book §6.6, eqs. 6.28–6.35): a link measured both ways in one epoch (the same sensor and
+    target, two directions or two devices) must agree: |d_T − d_R| ≤ z_{1−α/2}·σ_TR, σ_TR² the sum
+    of the two variances. A link ranged twice the same way is just redundancy for D3 (and on a
+    moving target would differ by the motion). With `per_link_alpha = "sidak"` the epoch's
+    false-alarm rate is α. None when no link is measured both ways."""
     by_link: dict[str, list[Observation]] = {}
     for o in job:
         if o.kind in ("distance", "hybrid"):
             by_link.setdefault(o.sensor, []).append(o)
-    pairs = [(v[0], v[1]) for v in by_link.values() if len(v) >= 2]
+    pairs = []
+    for v in by_link.values():
+        other = next((b for b in v[1:] if _way(b) != _way(v[0])), None)
+        if other is not None:
+            pairs.append((v[0], other))
     if not pairs:
         return None
     # every link is tested against its own σ: normalise so one threshold fits all
     eps = [(a.values["d"] - b.values["d"]) / np.sqrt(a.cov[0, 0] + b.cov[0, 0]) for a, b in pairs]
     c = transmitter_receiver_check(eps, np.zeros(len(eps)), 1.0, d.alpha, [a.sensor for a, _ in pairs],
                                    sidak=d.per_link_alpha == "sidak")
-    c.detail = (f"{len(pairs)} link(s) measured twice in the epoch (both directions, or repeated); "
-                "statistic and threshold in σ of the difference")
+    c.detail = f"{len(pairs)} link(s) measured both ways; statistic and threshold in σ of the difference"
     return c
 
 

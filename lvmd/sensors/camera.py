@@ -70,6 +70,8 @@ class CameraModel:
     def undistort(self, xd: np.ndarray, yd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Solve distort(x, y) = (x_d, y_d) by Newton's method from (x_d, y_d)."""
         x, y = np.array(xd, float), np.array(yd, float)
+        if not any(self.k):
+            return x, y                       # no distortion: nothing to solve
         for _ in range(self._undistort_iter):
             fx, fy = self.distort(x, y)
             ex, ey = fx - xd, fy - yd
@@ -99,7 +101,8 @@ class CameraModel:
         A = np.empty(np.shape(x) + (2, 2))
         A[..., 0, 0], A[..., 0, 1] = -y / r2, x / r2                     # ∂θ/∂(x, y)
         A[..., 1, 0], A[..., 1, 1] = -x / (r * (1 + r2)), -y / (r * (1 + r2))   # ∂φ/∂(x, y)
-        D = np.linalg.inv(self.distortion_jacobian(x, y))                # ∂(x, y)/∂(x_d, y_d)
+        # ∂(x, y)/∂(x_d, y_d); the identity without distortion
+        D = np.linalg.inv(self.distortion_jacobian(x, y)) if any(self.k) else np.eye(2)
         K = np.zeros(np.shape(x) + (2, 2))                               # ∂(x_d, y_d)/∂(u, v)
         K[..., 0, 0] = 1.0 / self.f[0]
         K[..., 0, 1] = -self.skew / (self.f[0] * self.f[1])

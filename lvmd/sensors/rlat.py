@@ -49,6 +49,29 @@ class Transmitter:
         l1, l2 = self.tilt
         return np.arcsin(np.tan(l1) * np.tan(phi)) - np.arcsin(np.tan(l2) * np.tan(phi))
 
+    def _solve_g(self, target):
+        """φ with g(φ) = target. g is strictly increasing in u = tan φ, so Newton's method in u is
+        kept inside a shrinking bracket (a bisection step whenever Newton would leave it); it
+        converges in ≈ 5 steps where plain bisection took 64 (the driver runs it for every
+        revolution of every transmitter at every photodiode)."""
+        a1, a2 = np.tan(self.tilt[0]), np.tan(self.tilt[1])
+        umax = np.tan(self.max_elevation) * (1 - 1e-12)
+        lo, hi = np.full_like(target, -umax), np.full_like(target, umax)
+        u = np.clip(target / (a1 - a2), -umax, umax)          # g ≈ (a1 − a2)·u near 0
+        for _ in range(60):
+            s1, s2 = np.sqrt(np.maximum(1 - (a1 * u) ** 2, 1e-300)), np.sqrt(np.maximum(1 - (a2 * u) ** 2, 1e-300))
+            f = np.arcsin(a1 * u) - np.arcsin(a2 * u) - target
+            lo, hi = np.where(f < 0, u, lo), np.where(f < 0, hi, u)
+            step = f / (a1 / s1 - a2 / s2)
+            new = u - step
+            out = (new < lo) | (new > hi)
+            new = np.where(out, 0.5 * (lo + hi), new)
+            if np.all((np.abs(new - u) < 1e-14) | (np.abs(f) < 1e-15)):
+                u = new
+                break
+            u = new
+        return np.arctan(u)
+
     def _dg(self, phi):
         sec2 = 1.0 / np.cos(phi) ** 2
         out = 0.0
@@ -76,14 +99,7 @@ class Transmitter:
         dpsi = np.mod(w * (t2 - t1) - (g2 - g1) + np.pi, 2 * np.pi) - np.pi
         gmax = self._g(self.max_elevation * (1 - 1e-12))
         valid = np.abs(dpsi) < gmax
-        target = np.clip(dpsi, -gmax, gmax)
-        lo = np.full_like(target, -self.max_elevation)   # g is monotonic: bisection never fails
-        hi = np.full_like(target, self.max_elevation)
-        for _ in range(64):
-            mid = 0.5 * (lo + hi)
-            up = self._g(mid) < target
-            lo, hi = np.where(up, mid, lo), np.where(up, hi, mid)
-        phi = 0.5 * (lo + hi)
+        phi = self._solve_g(np.clip(dpsi, -gmax, gmax))
         if self.fan_extent is not None:
             valid &= np.abs(phi) <= self.fan_extent
         h1 = np.arcsin(np.tan(self.tilt[0]) * np.tan(phi))
