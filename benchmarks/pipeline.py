@@ -116,7 +116,7 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
             shutil.rmtree(work, ignore_errors=True)
 
 
-def report(res: dict, soak: bool) -> None:
+def report(res: dict, soak: bool, verbose: bool = False) -> None:
     st = res["status"]
     fusion = st.get("fusion", {})
     fc = fusion.get("counters", {})
@@ -134,6 +134,11 @@ def report(res: dict, soak: bool) -> None:
     ob = res["obs_bus_latency"]
     if ob["n"]:
         print(f"latency obs (host arrival → subscriber) p50 {ob['p50_ms']:.2f} ms  p99 {ob['p99_ms']:.2f} ms")
+    if verbose:
+        for dev, l in res.get("obs_latency_by_device", {}).items():
+            a, b = l["since_t_ns"], l["since_host"]
+            print(f"  {dev:<10} obs: measurement → subscriber p50 {a['p50_ms']:8.2f} p99 {a['p99_ms']:8.2f} ms;"
+                  f" host arrival → subscriber p50 {b['p50_ms']:8.2f} p99 {b['p99_ms']:8.2f} ms")
     losses = {}
     for dev, s in st.items():
         for k, v in (s.get("counters") or {}).items():
@@ -147,7 +152,9 @@ def report(res: dict, soak: bool) -> None:
     for name, r in res["rss_kb"].items():
         print(f"{name} RSS: start {r['start'] / 1024:.1f} MiB, end {r['end'] / 1024:.1f} MiB, peak {r['peak'] / 1024:.1f} MiB"
               + (f", growth {100.0 * (r['end'] - r['start']) / r['start']:+.2f} %" if soak else ""))
-    worst = max((l["p99_ms"] for l in res["latency"].values() if l["n"]), default=float("nan"))
+    la = res["latency_all"]
+    print(f"latency all points n={la['n']} p50 {la['p50_ms']:.2f} ms  p99 {la['p99_ms']:.2f} ms")
+    worst = la["p99_ms"] if la["n"] else float("nan")
     print(f"goal p99 < 10 ms: {'met' if worst < 10 else 'NOT met'} ({worst:.2f} ms); "
           f"zero lost: {'met' if gaps == 0 and not fusion_lost else 'NOT met'}"
           + (f"; RSS growth < 5 %: {'met' if all(r['end'] < 1.05 * r['start'] for r in res['rss_kb'].values()) else 'NOT met'}"
@@ -166,9 +173,10 @@ def main() -> None:
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
     ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
+    ap.add_argument("--verbose", action="store_true", help="latency per device")
     args = ap.parse_args()
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes)
-    report(res, soak=bool(args.soak))
+    report(res, soak=bool(args.soak), verbose=args.verbose)
     if args.json:
         print(json.dumps({k: v for k, v in res.items() if k != "status"}))
 

@@ -28,6 +28,7 @@ def main() -> None:
     lock = threading.Lock()
     lat: dict[str, list[float]] = defaultdict(list)
     obs_lat: list[float] = []
+    dev_lat: dict[str, list[tuple[float, float]]] = defaultdict(list)   # (recv − t_ns, recv − t_host_ns)
     counts: Counter[str] = Counter()
     last_seq: dict[str, int] = {}
     gaps: Counter[str] = Counter()
@@ -61,6 +62,7 @@ def main() -> None:
                 counts["obs"] += 1
                 if o.get("t_host_ns"):
                     obs_lat.append((now - o["t_host_ns"]) / 1e6)
+                dev_lat[dev].append(((now - o["t_ns"]) / 1e6, (now - (o.get("t_host_ns") or o["t_ns"])) / 1e6))
 
     def on_status(key: str, payload: bytes) -> None:
         s = json.loads(payload)
@@ -87,8 +89,12 @@ def main() -> None:
                 "p99_ms": float(np.percentile(a, 99)) if len(a) else None,
                 "max_ms": float(a.max()) if len(a) else None}
     with lock:
+        every = [x for v in lat.values() for x in v]
         out = {"elapsed_s": elapsed, "counts": dict(counts), "latency": {m: pct(v) for m, v in lat.items()},
-               "obs_bus_latency": pct(obs_lat), "seq_gaps": dict(gaps), "seq_restarts": dict(restarts),
+               "latency_all": pct(every),
+               "obs_bus_latency": pct(obs_lat),
+               "obs_latency_by_device": {d: {"since_t_ns": pct([a for a, _ in v]), "since_host": pct([b for _, b in v])}
+                                         for d, v in sorted(dev_lat.items())}, "seq_gaps": dict(gaps), "seq_restarts": dict(restarts),
                "status": status}
     with open(args.out, "w") as f:
         json.dump(out, f)
