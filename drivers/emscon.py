@@ -114,13 +114,19 @@ def parse_single_meas(p: Packet) -> SingleMeas:
         raise EmsconError(f"SingleMeasResult of {len(p.data)} bytes, expected {SINGLE_MEAS.size}")
     f = SINGLE_MEAS.unpack(p.data)
     m = SingleMeas(f[2], f[3], f[4], f[5:8], f[8:11], f[11], f[12:15], f[15:18], f[18], f[19:22])
-    if not all(math.isfinite(v) for v in (*m.val, *m.std)):
+    if not all(math.isfinite(v) for v in (*m.val, *m.std, *m.meteo)):
         raise EmsconError("non-finite value")
-    # physical sanity: a packet cut out of garbage may still have a plausible header
+    # physical sanity: emScon packets carry no checksum, and a truncated packet followed by the next
+    # one frames as a full-size result made of two halves (seen at 1 kHz under load: σ = 9e-228,
+    # p = 1.6e40): a tracker's range, σ between 1 nm/nrad and 1 m/rad, air at −40…70 °C,
+    # 500…1200 hPa, 0…100 % RH
     if not (0.0 < m.val[2] < 1e4 and abs(m.val[0]) <= 4 * math.pi and -0.1 <= m.val[1] <= math.pi + 0.1):
         raise EmsconError(f"values out of range: {m.val}")
-    if not all(0.0 < v < 1.0 for v in m.std):
+    if not all(1e-9 <= v < 1.0 for v in m.std):
         raise EmsconError(f"standard deviations out of range: {m.std}")
+    T, P, H = m.meteo
+    if not (-40.0 <= T <= 70.0 and 500.0 <= P <= 1200.0 and 0.0 <= H <= 100.0):
+        raise EmsconError(f"implausible air state: T={T:.6g} P={P:.6g} H={H:.6g}")
     return m
 
 
@@ -169,31 +175,7 @@ class EmsconDriver(Driver):
             self.link.diag("bad_packet", device=self.device.id, error=str(e), type=p.type)
             return "bad", str(e)
 
-    @staticmethod
-    def implausible(m: SingleMeas) -> str | None:
-        """Why a well-framed result cannot be a measurement, or None. emScon packets carry no
-        checksum: a truncated packet followed by the next one frames as a full-size result made of
-        two halves (seen under load: denormal σ, a pressure of 1.6e40). Limits: a tracker's range
-        (≤ 200 m), a zenith in [0, π], σ in [0, 1] (m, rad), air at −40…70 °C, 500…1200 hPa, 0…100 %."""
-        az, zen, d = m.val
-        nums = (*m.val, *m.std, *m.meteo)
-        if not all(math.isfinite(v) for v in nums):
-            return "non-finite value"
-        if not (0.0 < d <= 200.0 and 0.0 <= zen <= math.pi and abs(az) <= 4 * math.pi):
-            return f"position out of range (d={d:.6g}, zenith={zen:.6g})"
-        if not all(s == 0.0 or 1e-9 <= s <= 1.0 for s in m.std):
-            return f"implausible standard deviations {m.std}"
-        T, P, H = m.meteo
-        if not (-40.0 <= T <= 70.0 and 500.0 <= P <= 1200.0 and 0.0 <= H <= 100.0):
-            return f"implausible air state T={T:.6g} P={P:.6g} H={H:.6g}"
-        return None
-
-    def observation(self, m: SingleMeas, t_ns: int) -> Observation | None:
-        why = self.implausible(m)
-        if why is not None:
-            self.link.count("implausible_results")
-            self.link.diag("bad_packet", device=self.device.id, error=f"measurement result dropped: {why}")
-            return None
+    def observation(self, m: SingleMeas, t_ns: int) -> Observation:
         az, zen, d = m.val
         s_az, s_zen, s_d = m.std
         flags = [] if m.status == RS_ALL_OK else [f"status:{m.status}"]
@@ -203,18 +185,10 @@ class EmsconDriver(Driver):
         raw = {"emscon": {"dVal1": az, "dVal2": zen, "dVal3": d, "dStd1": s_az, "dStd2": s_zen, "dStd3": s_d,
                           "measMode": m.meas_mode, "status": m.status, "dTemperature": m.meteo[0],
                           "dPressure": m.meteo[1], "dHumidity": m.meteo[2]}, "device": self.device.id}
-        # a tracker that reports no standard deviation (0) gets the site's a-priori one: a zero
-        # variance would be an observation the fusion must refuse
-        sig = self.sensor.sigma
-        prior = (sig.distance(d), sig.theta, sig.phi)
-        stds = [v if v > 0 else p for v, p in zip((s_d, s_az, s_zen), prior)]
-        if stds != [s_d, s_az, s_zen]:
-            flags.append("apriori_sigma")
-            self.link.count("apriori_sigma")
         # SCC: dVal1 azimuth (counter-clockwise), dVal2 zenith, dVal3 distance; std in the same order
         return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "hybrid",
                            {"d": d, "theta": math.remainder(az, 2 * math.pi), "phi": math.pi / 2 - zen},
-                           np.diag(np.square(stds)), raw, t_host_ns=t_ns, flags=flags)
+                           np.diag([s_d**2, s_az**2, s_zen**2]), raw, t_host_ns=t_ns, flags=flags)
 
     def _await(self, port, framer: PacketFramer, want: str, cmd: int | None = None):
         """Read until a packet of kind `want` (and command `cmd`) arrives; interleaved unsolicited
@@ -298,9 +272,7 @@ class EmsconDriver(Driver):
             else:
                 misses = 0
                 if r[0] == "meas":
-                    obs = self.observation(r[1], t_ns)
-                    if obs is not None:
-                        self.link.observation(obs)
+                    self.link.observation(self.observation(r[1], t_ns))
                 elif r[1][1] == RS_SERVER_BUSY:
                     self.link.count("busy")
             next_t += self.period

@@ -8,7 +8,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from drivers.emscon import (C_INITIALIZE, C_SET_CS_TYPE, C_START_MEASUREMENT, DT_SINGLE_MEAS, SINGLE_MEAS,
@@ -54,28 +53,23 @@ def test_fuzz_framer_resynchronises(garbage, cut):
     assert any(parse_single_meas(p).val == (0.5, 1.4, 5.0) for p in meas)
 
 
-def test_a_result_framed_from_two_halves_is_dropped_and_said_and_a_missing_sigma_is_the_sites():
+def test_a_result_framed_from_two_halves_is_refused_and_said():
     """emScon has no checksum: a truncated packet followed by the next one frames as a full-size
     result of garbage (seen under load: σ = 9e-228, p = 1.6e40 hPa). It must not become an
-    observation; a tracker reporting σ = 0 gets the site's a-priori σ, flagged."""
+    observation (whose covariance the fusion would refuse); it is counted and reported."""
     doc = site_document("socket://127.0.0.1:1", "tcp/127.0.0.1:1")
     doc["device"][0].update(driver="emscon")
     site = parse_site(doc)
     link = RecordingLink()
     drv = EmsconDriver(site.devices["geocom-1"], site, link)
-    good = parse_single_meas(Packet(DT_SINGLE_MEAS, _meas_bytes()))
-    assert drv.observation(good, 1) is not None
-    for std in ((1e-6, 9e-228, 1e-72), (8e-323, 2.4e-322, 1e-5), (1e-6, 1e-6, 3.0)):
-        bad = parse_single_meas(Packet(DT_SINGLE_MEAS, _meas_bytes(std=std)))
-        assert drv.observation(bad, 1) is None
+    assert drv.handle(Packet(DT_SINGLE_MEAS, _meas_bytes()), 1)[0] == "meas"
+    bad = [_meas_bytes(std=(1e-6, 9e-228, 1e-72)), _meas_bytes(std=(8e-323, 2.4e-322, 1e-5)),
+           _meas_bytes(std=(1e-6, 1e-6, 0.0))]
     halves = bytearray(_meas_bytes())
-    halves[-24:-16] = struct.pack("<d", 1.6e40)            # the pressure of another packet's bytes
-    assert drv.observation(parse_single_meas(Packet(DT_SINGLE_MEAS, bytes(halves))), 1) is None
-    assert link.counters["implausible_results"] == 4
-    assert sum(e == "bad_packet" for e, _ in link.diags) == 4
-    zero = drv.observation(parse_single_meas(Packet(DT_SINGLE_MEAS, _meas_bytes(std=(1e-6, 1e-6, 0.0)))), 1)
-    s = site.sensors[zero.sensor].sigma
-    assert "apriori_sigma" in zero.flags and zero.cov[0, 0] == pytest.approx(s.distance(5.0) ** 2)
+    halves[-16:-8] = struct.pack("<d", 1.6e40)            # the pressure of another packet's bytes
+    bad.append(bytes(halves))
+    assert [drv.handle(Packet(DT_SINGLE_MEAS, b), 1)[0] for b in bad] == ["bad"] * 4
+    assert link.counters["parse_errors"] == 4 and sum(e == "bad_packet" for e, _ in link.diags) == 4
 
 
 def _setup(faults, seed, X=np.array([4.0, 3.0, 1.2])):
