@@ -62,7 +62,8 @@ def lvmd(*args: str, log: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
 
 
-def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2) -> dict:
+def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2,
+        rate_hz: float = 0.0) -> dict:
     work = Path(tempfile.mkdtemp(prefix="lvmd-pipeline-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     site_sim = work / "site.toml"
@@ -77,8 +78,10 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
             time.sleep(0.1)
         doc = tomllib.loads(site_sim.read_text())
         doc.setdefault("fusion", {})["mode"] = mode
+        doc["fusion"]["dynamic_rate_hz"] = rate_hz
         site = work / "site-bench.toml"
-        site.write_text(dump_site_toml(doc, f"benchmarks/pipeline.py: {scenario}, fusion mode {mode}"))
+        site.write_text(dump_site_toml(doc, f"benchmarks/pipeline.py: {scenario}, fusion mode {mode}, "
+                                            f"tracked points ≤ {rate_hz or 'every update'} Hz per target"))
         if processes == 1:
             daemon = procs["daemon"] = lvmd("run", "--site", str(site), log=work / "daemon.log")
         else:   # acquisition and fusion in two processes, each with its own interpreter lock
@@ -169,13 +172,15 @@ def main() -> None:
                     help="fusion mode of every target (default dynamic: a point per observation)")
     ap.add_argument("--scenario", default="workshop-full")
     ap.add_argument("--soak", type=float, metavar="S", help="soak: measure for S seconds (600 for ten minutes)")
+    ap.add_argument("--rate-hz", type=float, default=0.0,
+                    help="tracked points per target per second ([fusion] dynamic_rate_hz; default 0: every update)")
     ap.add_argument("--processes", type=int, choices=[1, 2], default=2,
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
     ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
     ap.add_argument("--verbose", action="store_true", help="latency per device")
     args = ap.parse_args()
-    res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes)
+    res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz)
     report(res, soak=bool(args.soak), verbose=args.verbose)
     if args.json:
         print(json.dumps({k: v for k, v in res.items() if k != "status"}))

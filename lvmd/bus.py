@@ -95,7 +95,10 @@ class Bus:
         with self._lock:
             pub = self._pubs.get(key)
             if pub is None:
-                pub = self.session.declare_publisher(key, encoding=JSON)
+                # BLOCK, not zenoh's default DROP for puts: a congested link must slow the
+                # publisher (where the loss, if any, is counted) rather than lose samples unseen
+                pub = self.session.declare_publisher(key, encoding=JSON,
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)
                 self._pubs[key] = pub
             return pub
 
