@@ -278,6 +278,46 @@ def cmd_sigma(args) -> int:
     return 0 if art["sensors"] else 1
 
 
+def cmd_design(args) -> int:
+    from lvmd.design.run import load_spec, parse_requirements, preset, run_study, select
+    if bool(args.spec) == bool(args.preset):
+        print("lvmd design: give exactly one of --spec FILE or --preset NAME", file=sys.stderr)
+        return 2
+    try:
+        study = load_spec(args.spec) if args.spec else preset(args.preset)
+    except (OSError, ValueError) as e:
+        print(f"lvmd design: {e}", file=sys.stderr)
+        return 2
+    for name in ("reps", "points", "min_devices", "seed"):
+        if getattr(args, name) is not None:
+            setattr(study, name, getattr(args, name))
+    only = None
+    if args.only:
+        try:
+            only = {int(x) for x in args.only.split(",") if x.strip()}
+        except ValueError:
+            print(f"lvmd design: --only {args.only!r}: expected configuration numbers, e.g. 1,13,33", file=sys.stderr)
+            return 2
+    try:
+        reqs = parse_requirements(args.require) if args.require else []
+        results = run_study(study, args.out, only=only, workers=args.workers)
+    except ValueError as e:
+        print(f"lvmd design: {e}", file=sys.stderr)
+        return 2
+    print(f"lvmd design: {len(results)} configuration(s); {args.out}/results.csv, results.json", file=sys.stderr)
+    if reqs:
+        best = select(results, reqs)
+        sel = {"require": args.require, "selected": best.to_dict() if best else None}
+        Path(args.out, "selection.json").write_text(json.dumps(sel, indent=1))
+        if best is None:
+            print(f"no configuration meets {args.require}", flush=True)
+            return 1
+        print(f"cheapest configuration meeting {args.require}: no. {best.config}: s = {best.s:g} m "
+              f"(δ = {best.delta:.2f} /m²), pA = {100 * best.pA:.1f} %, {best.cost:.1f} €/m², "
+              f"sigma_d = {best.sigma_d:.2f} mm, Cvg = {best.Cvg:.1f} %", flush=True)
+    return 0
+
+
 def cmd_drivers(args) -> int:
     import drivers
     import sims
@@ -394,6 +434,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="largest time between an observation and its reference, s (default 0.002)")
     sg.add_argument("--out", help="write the artefact here instead of stdout")
     sg.set_defaults(func=cmd_sigma)
+
+    de = sub.add_parser("design", help="network design: seed 001's Monte Carlo of density × mix × cost",
+                        description="Simulate triangulation networks at every (density, mix) configuration "
+                                    "(seed 001 §3.1) with the fusion's batched GLS and write DIR/results.csv "
+                                    "and DIR/results.json (mm, €/m², %). Resumable: finished configurations "
+                                    "are kept in DIR/configs/.")
+    de.add_argument("--spec", help="study file (TOML: [study], two [[type]] tables)")
+    de.add_argument("--preset", help="a built-in study: seed001 (the paper's application, Table 1)")
+    de.add_argument("--out", required=True, help="output directory (created; reused to resume)")
+    de.add_argument("--only", help="configuration numbers, e.g. 1,13,33")
+    de.add_argument("--reps", type=int, help="repositionings R per configuration")
+    de.add_argument("--points", type=int, help="points M per repositioning")
+    de.add_argument("--min-devices", type=int, choices=[2, 3], help="coverage rule: N ≥ 2 (paper) or N ≥ 3")
+    de.add_argument("--seed", type=int)
+    de.add_argument("--workers", type=int, help="processes (default: one per core)")
+    de.add_argument("--require", help='select the cheapest configuration meeting these, e.g. "sigma_d<=5,Cvg>=95"')
+    de.set_defaults(func=cmd_design)
 
     g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")
     g.set_defaults(func=cmd_drivers)

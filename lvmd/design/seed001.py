@@ -1,0 +1,177 @@
+"""Seed 001's network-design Monte Carlo for triangulation networks (Maisano & Mastrogiacomo 2015,
+§3.1, pseudo-code §3.1.4), on the fusion engine's batched GLS (`lvmd.fusion.gls`).
+
+Per configuration (density δ = 1/s², eq. 20; share of type-A devices p_A, eq. 21):
+- R repositionings: type-A and B devices assigned at random to the centres of the square meshes of
+  side s over the floor area, all facing down from the ceiling height; each device's location and
+  orientation distorted by its calibration σ (eqs. 23–24): the solver uses the distorted poses,
+  the angles are measured from the true ones;
+- M points uniform in the measurement volume; a device sees a point inside its range: a cone
+  about its optical axis with elevation ≥ φ_min, and distance ≤ d_max (seed 001 Fig. 6);
+- points seen by at least `min_devices` devices are localised from the devices' angles, distorted
+  by their σ_θ = σ_φ (eqs. 25–26), by the GLS with the angular weights (eq. 18);
+- statistics: coverage Cvg (eq. 29), μ_P, σ_P of the position errors (eqs. 27, 30), μ_d, σ_d of the
+  errors of every distance between two localised points of a repositioning (eqs. 31–32), and the
+  cost per m² (eq. 22).
+Every repositioning's points are solved in one batched call.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from lvmd.fusion import gls
+from lvmd.geometry import cartesian_to_spherical, rotation
+
+
+@dataclass
+class DeviceType:
+    """One device type of seed 001 §3.1.2 (Table 1 for the preset). Angles in degrees, lengths in m."""
+
+    name: str
+    sigma_angle_deg: float          # σ_θ = σ_φ (eq. 26)
+    sigma_location_m: float         # σ_X0 = σ_Y0 = σ_Z0 (eq. 24)
+    sigma_orientation_deg: float    # σ_ω = σ_φ = σ_κ (eq. 24)
+    phi_min_deg: float              # range: elevation ≥ φ_min in the device frame
+    d_max_m: float
+    cost: float                     # € per device
+
+
+@dataclass
+class Study:
+    """The whole design study: volume, device types, levels and Monte Carlo sizes."""
+
+    area_m: tuple[float, float] = (15.0, 15.0)
+    height_m: float = 3.0           # points uniform in [0, height] above the floor
+    mount_height_m: float = 4.5     # ceiling cameras, facing down
+    types: tuple[DeviceType, DeviceType] = ()
+    spacings_m: tuple[float, ...] = ()
+    p_a: tuple[float, ...] = ()     # share of type-A devices (first type)
+    reps: int = 200
+    points: int = 100
+    min_devices: int = 2            # coverage rule: N ≥ 2 (seed 001 §3.1.3); 3 is measured beside it
+    seed: int = 1
+
+    def configurations(self) -> list[tuple[int, float, float]]:
+        """(config no., s, p_A) in seed 001 Table A.1's order: δ descending, then p_A descending."""
+        out, k = [], 1
+        for s in sorted(self.spacings_m):
+            for p in sorted(self.p_a, reverse=True):
+                out.append((k, s, p))
+                k += 1
+        return out
+
+
+def seed001_preset() -> Study:
+    """Seed 001 §3.2.2 and Table 1: type A Hitachi, type B PixArt/Wii Remote on a 4.5 m ceiling over
+    15 × 15 × 3 m; 14 spacings × 10 mixes, R = 200, M = 100."""
+    a = DeviceType("A (Hitachi)", 0.02, 0.08e-3, 0.02, 40.0, 8.0, 350.0)
+    b = DeviceType("B (PixArt/Wii Remote)", 0.3, 1.1e-3, 0.1, 45.0, 6.0, 40.0)
+    return Study(types=(a, b), spacings_m=tuple(0.75 + 0.25 * k for k in range(14)),
+                 p_a=tuple(0.025 * k for k in range(10)))
+
+
+def grid(study: Study, s: float) -> np.ndarray:
+    """Device positions at the centres of square meshes of side s, centred on the floor area."""
+    axes = []
+    for L in study.area_m:
+        n = max(1, int(round(L / s)))
+        axes.append(L / 2 + (np.arange(n) - (n - 1) / 2) * s)
+    X, Y = np.meshgrid(*axes, indexing="ij")
+    return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, study.mount_height_m)])
+
+
+@dataclass
+class Result:
+    config: int
+    delta: float
+    s: float
+    pA: float
+    cost: float                      # € per m², eq. 22
+    Cvg: float                       # with N ≥ min_devices, %
+    Cvg3: float                      # with N ≥ 3, % (seed 001's table may fit this better)
+    mu_d: float                      # mm
+    sigma_d: float
+    mu_P: float
+    sigma_P: float
+    n_points: int
+    n_distances: int
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def cost_per_m2(study: Study, s: float, p_a: float) -> float:
+    """Seed 001 eq. 22: c = [p_A C_A + (1 − p_A) C_B]·δ."""
+    a, b = study.types
+    return (p_a * a.cost + (1 - p_a) * b.cost) / s**2
+
+
+def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Generator) -> Result:
+    """One configuration: R repositionings × M points (see the module docstring)."""
+    pos = grid(study, s)
+    n_dev = len(pos)
+    n_a = int(round(p_a * n_dev))
+    ta, tb = study.types
+    R_down = rotation(math.pi, 0.0, 0.0)            # local z down: the optical axis (DESIGN.md §7)
+    eps_p, eps_d = [], []
+    covered = covered3 = 0
+    for _ in range(study.reps):
+        is_a = np.zeros(n_dev, bool)
+        is_a[rng.choice(n_dev, n_a, replace=False)] = True
+        sig_loc = np.where(is_a, ta.sigma_location_m, tb.sigma_location_m)
+        sig_ori = np.radians(np.where(is_a, ta.sigma_orientation_deg, tb.sigma_orientation_deg))
+        sig_ang = np.radians(np.where(is_a, ta.sigma_angle_deg, tb.sigma_angle_deg))
+        phi_min = np.radians(np.where(is_a, ta.phi_min_deg, tb.phi_min_deg))
+        d_max = np.where(is_a, ta.d_max_m, tb.d_max_m)
+        kappa = rng.uniform(-math.pi, math.pi, n_dev)
+        R_true = np.stack([R_down @ rotation(0.0, 0.0, k) for k in kappa])
+        # eq. 23: the poses the solver believes (calibrated) = truth + calibration errors
+        X0_hat = pos + rng.normal(0, 1, pos.shape) * sig_loc[:, None]
+        d_ang = rng.normal(0, 1, (n_dev, 3)) * sig_ori[:, None]
+        R_hat = np.stack([R_true[i] @ rotation(*d_ang[i]) for i in range(n_dev)])
+        P = rng.uniform([0, 0, 0], [*study.area_m, study.height_m], (study.points, 3))
+        # true angles of every point in every device's true frame (eq. 3)
+        loc = np.einsum("nji,mnj->mni", R_true, P[:, None, :] - pos[None])
+        d, th, ph = cartesian_to_spherical(loc)
+        seen = (d <= d_max) & (ph >= phi_min)
+        n_seen = seen.sum(1)
+        covered3 += int((n_seen >= 3).sum())
+        ok = n_seen >= study.min_devices
+        covered += int(ok.sum())
+        if not ok.any():
+            continue
+        idx = np.nonzero(ok)[0]
+        Na = int(n_seen[idx].max())
+        # each point's visible devices first (stable order), padded to Na and masked
+        cams = np.argsort(~seen[idx], axis=1, kind="stable")[:, :Na]
+        mask = np.arange(Na)[None] < n_seen[idx, None]
+        b = gls.ObsBatch.allocate(len(idx), 0, Na, 0)
+        b.a_pos[:] = X0_hat[cams]
+        b.a_R[:] = R_hat[cams]
+        sa = sig_ang[cams]
+        rows = idx[:, None]
+        b.a_val[..., 0] = th[rows, cams] + rng.normal(0, 1, sa.shape) * sa
+        b.a_val[..., 1] = ph[rows, cams] + rng.normal(0, 1, sa.shape) * sa
+        b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
+        b.a_mask[:] = mask
+        sol = gls.solve(b)
+        good = sol.ok
+        X_est, X_true = sol.x[good], P[idx[good]]
+        eps_p.append(np.linalg.norm(X_est - X_true, axis=1))
+        iu = np.triu_indices(len(X_est), 1)
+        d_est = np.linalg.norm(X_est[:, None] - X_est[None], axis=-1)[iu]
+        d_true = np.linalg.norm(X_true[:, None] - X_true[None], axis=-1)[iu]
+        eps_d.append(d_est - d_true)
+    ep = np.concatenate(eps_p) if eps_p else np.zeros(0)
+    ed = np.concatenate(eps_d) if eps_d else np.zeros(0)
+    total = study.reps * study.points
+    return Result(config, 1 / s**2, s, p_a, cost_per_m2(study, s, p_a), 100.0 * covered / total,
+                  100.0 * covered3 / total, 1e3 * float(ed.mean()) if len(ed) else float("nan"),
+                  1e3 * float(ed.std(ddof=1)) if len(ed) > 1 else float("nan"),
+                  1e3 * float(ep.mean()) if len(ep) else float("nan"),
+                  1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"), int(len(ep)), int(len(ed)))

@@ -1,0 +1,93 @@
+"""Network design (issue 6, first part): seed 001's Monte Carlo on the fusion's batched GLS,
+against the paper's Table A.1; resumable, order-independent runs; requirement selection."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lvmd.design.run import parse_requirements, run_study, select
+from lvmd.design.seed001 import Result, cost_per_m2, grid, seed001_preset
+
+#: seed 001 Table A.1 (config: s [m], p_A, c [€/m²], Cvg [%], σ_d [mm]) for the rows tested here
+TABLE_A1 = {1: (0.75, 0.225, 195.1, 100.0, 1.18), 13: (1.00, 0.175, 94.3, 100.0, 2.21),
+            14: (1.00, 0.150, 86.5, 100.0, 2.46), 33: (1.50, 0.175, 41.9, 97.4, 4.80),
+            10: (0.75, 0.0, 71.1, 100.0, 4.64)}
+
+
+def test_configurations_are_numbered_as_table_a1():
+    st = seed001_preset()
+    cfg = {k: (s, p) for k, s, p in st.configurations()}
+    assert len(cfg) == 140
+    for k, (s, p, c, _, _) in TABLE_A1.items():
+        assert cfg[k] == pytest.approx((s, p))
+        assert cost_per_m2(st, s, p) == pytest.approx(c, abs=0.06)        # eq. 22
+
+
+def test_the_grid_has_the_density_of_its_spacing():
+    st = seed001_preset()
+    for s in (0.75, 1.0, 1.5, 2.5, 3.75):
+        g = grid(st, s)
+        assert len(g) / (15.0 * 15.0) == pytest.approx(1 / s**2, rel=1e-9)
+        assert np.all(g[:, 2] == 4.5) and g[:, :2].min() > 0 and g[:, :2].max() < 15.0
+
+
+def test_sigma_d_matches_table_a1_within_25_percent(tmp_path):
+    """The issue's acceptance: σ_d within ±25 % of Table A.1 for rows with Cvg ≥ 95 % (R = 30 here,
+    the paper's 200 in docs/validation.md)."""
+    st = seed001_preset()
+    st.reps = 30
+    res = {r.config: r for r in run_study(st, str(tmp_path), only=set(TABLE_A1), progress=open("/dev/null", "w"))}
+    for k, (_, _, _, cvg, sigma_d) in TABLE_A1.items():
+        assert res[k].sigma_d == pytest.approx(sigma_d, rel=0.25), (k, res[k])
+        assert res[k].Cvg >= 95.0
+    # more type-A devices, and more devices, give smaller distance errors (seed 001 Figs. 7–8)
+    assert res[1].sigma_d < res[13].sigma_d < res[33].sigma_d and res[13].sigma_d < res[14].sigma_d
+    assert res[1].sigma_d < res[10].sigma_d
+
+
+def test_runs_resume_and_do_not_depend_on_order_or_workers(tmp_path):
+    st = seed001_preset()
+    st.reps, st.points = 4, 40
+    devnull = open("/dev/null", "w")
+    a = run_study(st, str(tmp_path / "a"), only={33}, workers=1, progress=devnull)
+    b = run_study(st, str(tmp_path / "b"), only={32, 33, 34}, workers=2, progress=devnull)
+    assert [r for r in b if r.config == 33][0] == a[0]
+    first = json.loads((tmp_path / "b" / "configs" / "32.json").read_text())
+    log = tmp_path / "log.txt"
+    with open(log, "w") as f:
+        run_study(st, str(tmp_path / "b"), only={32, 33, 34, 35}, progress=f)
+    assert "resuming, 3 of 4" in log.read_text()
+    assert json.loads((tmp_path / "b" / "configs" / "32.json").read_text()) == first
+    st.reps = 5
+    with pytest.raises(ValueError, match="different study"):
+        run_study(st, str(tmp_path / "b"), only={32}, progress=devnull)
+
+
+def test_requirements_select_the_cheapest_configuration():
+    def r(k, cost, sigma_d, cvg):
+        return Result(k, 1.0, 1.0, 0.1, cost, cvg, cvg, 0.0, sigma_d, 0.0, 0.0, 1, 1)
+    rs = [r(1, 100.0, 2.0, 100.0), r(2, 50.0, 4.9, 99.0), r(3, 40.0, 5.2, 99.0), r(4, 30.0, 4.0, 90.0)]
+    assert select(rs, parse_requirements("sigma_d<=5,Cvg>=95")).config == 2
+    assert select(rs, parse_requirements("sigma_d<=2.5,cost<=100")).config == 1
+    assert select(rs, parse_requirements("sigma_d<=1")) is None
+    with pytest.raises(ValueError, match="unknown quantity"):
+        parse_requirements("sigma<=5")
+
+
+def test_cli_writes_results_and_selects(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--preset", "seed001", "--out", str(tmp_path),
+                        "--only", "33,34", "--reps", "3", "--points", "40", "--require", "sigma_d<=20,Cvg>=90"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    head = (tmp_path / "results.csv").read_text().splitlines()[0]
+    assert head == "config,delta,s,pA,cost,Cvg,mu_d,sigma_d,mu_P,sigma_P"
+    assert "cheapest configuration" in r.stdout and "no. 34" in r.stdout     # 34 is cheaper than 33
+    assert json.loads((tmp_path / "results.json").read_text())["results"][0]["config"] == 33
+    bad = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "exactly one of --spec" in bad.stderr
