@@ -305,8 +305,17 @@ def cmd_design(args) -> int:
         print(f"lvmd design: {e}", file=sys.stderr)
         return 2
     print(f"lvmd design: {len(results)} configuration(s); {args.out}/results.csv, results.json", file=sys.stderr)
+    best = select(results, reqs) if reqs else None
+    if not args.no_plots:
+        try:
+            from lvmd.design.plots import plot
+            paths = plot(results, args.out, best)
+            print(f"lvmd design: plots {', '.join(Path(p).name for p in paths)}", file=sys.stderr)
+        except ImportError:
+            print("lvmd design: no plots: matplotlib is not installed (pip install 'lvmd[design]')", file=sys.stderr)
+        except ValueError as e:
+            print(f"lvmd design: no plots: {e}", file=sys.stderr)
     if reqs:
-        best = select(results, reqs)
         sel = {"require": args.require, "selected": best.to_dict() if best else None}
         Path(args.out, "selection.json").write_text(json.dumps(sel, indent=1))
         if best is None:
@@ -449,6 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--min-devices", type=int, choices=[2, 3], help="coverage rule: N ≥ 2 (paper) or N ≥ 3")
     de.add_argument("--seed", type=int)
     de.add_argument("--workers", type=int, help="processes (default: one per core)")
+    de.add_argument("--no-plots", action="store_true", help="do not draw the σ_d and cost maps")
     de.add_argument("--require", help='select the cheapest configuration meeting these, e.g. "sigma_d<=5,Cvg>=95"')
     de.set_defaults(func=cmd_design)
 

@@ -91,3 +91,17 @@ def test_cli_writes_results_and_selects(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "exactly one of --spec" in bad.stderr
+
+
+def test_plots_are_drawn_for_a_grid_of_configurations(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--preset", "seed001", "--out", str(tmp_path),
+                        "--only", "121,122,131,132", "--reps", "2", "--points", "30", "--require", "Cvg>=10"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for name in ("sigma_d.png", "sigma_d.svg", "cost.png", "cost.svg"):
+        data = (tmp_path / name).read_bytes()
+        assert len(data) > 5000 and (data[:4] == b"\x89PNG" or b"<svg" in data[:400])
+    one = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--preset", "seed001", "--out",
+                          str(tmp_path / "one"), "--only", "33", "--reps", "2", "--points", "30"],
+                         capture_output=True, text=True, timeout=120)
+    assert one.returncode == 0 and "no plots: plots need at least two density" in one.stderr
