@@ -288,7 +288,7 @@ def cmd_design(args) -> int:
     except (OSError, ValueError) as e:
         print(f"lvmd design: {e}", file=sys.stderr)
         return 2
-    for name in ("reps", "points", "min_devices", "seed"):
+    for name in ("reps", "points", "min_devices", "seed", "weighting"):
         if getattr(args, name) is not None:
             setattr(study, name, getattr(args, name))
     only = None
@@ -457,6 +457,8 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--points", type=int, help="points M per repositioning")
     de.add_argument("--min-devices", type=int, choices=[2, 3], help="coverage rule: N ≥ 2 (paper) or N ≥ 3")
     de.add_argument("--seed", type=int)
+    de.add_argument("--weighting", choices=["angles", "pose"],
+                    help="GLS weights: angles (the paper's eq. 18) or pose (also the devices' calibration σ)")
     de.add_argument("--workers", type=int, help="processes (default: one per core)")
     de.add_argument("--no-plots", action="store_true", help="do not draw the σ_d and cost maps")
     de.add_argument("--require", help='select the cheapest configuration meeting these, e.g. "sigma_d<=5,Cvg>=95"')

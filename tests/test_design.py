@@ -105,3 +105,20 @@ def test_plots_are_drawn_for_a_grid_of_configurations(tmp_path):
                           str(tmp_path / "one"), "--only", "33", "--reps", "2", "--points", "30"],
                          capture_output=True, text=True, timeout=120)
     assert one.returncode == 0 and "no plots: plots need at least two density" in one.stderr
+
+
+def test_weighting_with_the_pose_uncertainty_is_honest_and_better_than_angles_only():
+    """Seed 001 weights by σ_θ alone (eq. 18) although the solver uses calibrated poses with errors
+    (eq. 23): its covariance is then far too small. Carrying the pose σ into the angles' covariance
+    (issue 6 item 4) makes the covariance honest and σ_d smaller. Bound: 40 independent
+    repositionings; points within one share the pose errors, so a repositioning's mean NEES has
+    SD ≤ √6 and the mean of 40 an SD ≤ 0.39; 4 SDs = 1.5."""
+    from lvmd.design.seed001 import simulate
+    out = {}
+    for w in ("angles", "pose"):
+        st = seed001_preset()
+        st.reps, st.weighting = 40, w
+        out[w] = simulate(st, 13, 1.0, 0.175, np.random.default_rng([1, 13]))
+    assert abs(out["pose"].extra["nees_mean"] - 3.0) < 1.5
+    assert out["angles"].extra["nees_mean"] > 10.0
+    assert out["pose"].sigma_d < 0.9 * out["angles"].sigma_d

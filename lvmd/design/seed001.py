@@ -54,6 +54,9 @@ class Study:
     points: int = 100
     min_devices: int = 2            # coverage rule: N ≥ 2 (seed 001 §3.1.3); 3 is measured beside it
     seed: int = 1
+    #: "angles": the paper's GLS weights from σ_θ only (eq. 18); "pose": the angles' covariance
+    #: also carries the devices' calibration σ (issue 6 item 4, see `pose_angle_cov`)
+    weighting: str = "angles"
 
     def configurations(self) -> list[tuple[int, float, float]]:
         """(config no., s, p_A) in seed 001 Table A.1's order: δ descending, then p_A descending."""
@@ -105,6 +108,21 @@ class Result:
         return asdict(self)
 
 
+def pose_angle_cov(sig_ang: np.ndarray, sig_loc: np.ndarray, sig_ori: np.ndarray, rho: np.ndarray,
+                   phi: np.ndarray) -> np.ndarray:
+    """(…, 2, 2) covariance of (θ, φ) that also carries the device's pose uncertainty, to first
+    order. A location error δX0 moves the line of sight sideways by δX0 (σ_loc² per normal
+    direction), a small rotation δω by δω × x (σ_ori²·ρ² per normal direction); in the GLS's
+    n1/n2 rows (metres, ≈ diag(ρ cos φ, ρ)·(δθ, δφ)) both add (σ_loc² + σ_ori² ρ²)·I, i.e. in angles
+    σ_φ² += σ_ori² + σ_loc²/ρ² and σ_θ² += the same / cos² φ."""
+    extra = sig_ori**2 + (sig_loc / rho) ** 2
+    c = np.maximum(np.cos(phi), 1e-9)
+    out = np.zeros(np.shape(rho) + (2, 2))
+    out[..., 0, 0] = sig_ang**2 + extra / c**2
+    out[..., 1, 1] = sig_ang**2 + extra
+    return out
+
+
 def cost_per_m2(study: Study, s: float, p_a: float) -> float:
     """Seed 001 eq. 22: c = [p_A C_A + (1 − p_A) C_B]·δ."""
     a, b = study.types
@@ -118,7 +136,7 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
     n_a = int(round(p_a * n_dev))
     ta, tb = study.types
     R_down = rotation(math.pi, 0.0, 0.0)            # local z down: the optical axis (DESIGN.md §7)
-    eps_p, eps_d = [], []
+    eps_p, eps_d, nees = [], [], []
     covered = covered3 = 0
     for _ in range(study.reps):
         is_a = np.zeros(n_dev, bool)
@@ -157,12 +175,17 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
         rows = idx[:, None]
         b.a_val[..., 0] = th[rows, cams] + rng.normal(0, 1, sa.shape) * sa
         b.a_val[..., 1] = ph[rows, cams] + rng.normal(0, 1, sa.shape) * sa
-        b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
+        if study.weighting == "pose":
+            b.a_cov[:] = pose_angle_cov(sa, sig_loc[cams], sig_ori[cams], d[rows, cams], ph[rows, cams])
+        else:
+            b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
         b.a_mask[:] = mask
         sol = gls.solve(b)
         good = sol.ok
         X_est, X_true = sol.x[good], P[idx[good]]
         eps_p.append(np.linalg.norm(X_est - X_true, axis=1))
+        e = X_est - X_true
+        nees.append(np.einsum("bi,bij,bj->b", e, np.linalg.inv(sol.cov[good]), e))
         iu = np.triu_indices(len(X_est), 1)
         d_est = np.linalg.norm(X_est[:, None] - X_est[None], axis=-1)[iu]
         d_true = np.linalg.norm(X_true[:, None] - X_true[None], axis=-1)[iu]
@@ -174,4 +197,6 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
                   100.0 * covered3 / total, 1e3 * float(ed.mean()) if len(ed) else float("nan"),
                   1e3 * float(ed.std(ddof=1)) if len(ed) > 1 else float("nan"),
                   1e3 * float(ep.mean()) if len(ep) else float("nan"),
-                  1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"), int(len(ep)), int(len(ed)))
+                  1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"), int(len(ep)), int(len(ed)),
+                  {"nees_mean": float(np.concatenate(nees).mean()) if nees else float("nan"),
+                   "weighting": study.weighting})
