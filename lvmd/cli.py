@@ -288,6 +288,8 @@ def cmd_design(args) -> int:
     except (OSError, ValueError) as e:
         print(f"lvmd design: {e}", file=sys.stderr)
         return 2
+    if args.analytic:
+        study.mode = "analytic"
     for name in ("reps", "points", "min_devices", "seed", "weighting"):
         if getattr(args, name) is not None:
             setattr(study, name, getattr(args, name))
@@ -460,6 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--weighting", choices=["angles", "pose"],
                     help="GLS weights: angles (the paper's eq. 18) or pose (also the devices' calibration σ)")
     de.add_argument("--workers", type=int, help="processes (default: one per core)")
+    de.add_argument("--analytic", action="store_true",
+                    help="predict σ_d by the law of propagation of uncertainty instead of sampling the noise "
+                         "(layouts and points are still drawn; fewer --reps suffice)")
     de.add_argument("--no-plots", action="store_true", help="do not draw the σ_d and cost maps")
     de.add_argument("--require", help='select the cheapest configuration meeting these, e.g. "sigma_d<=5,Cvg>=95"')
     de.set_defaults(func=cmd_design)

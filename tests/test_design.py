@@ -122,3 +122,18 @@ def test_weighting_with_the_pose_uncertainty_is_honest_and_better_than_angles_on
     assert abs(out["pose"].extra["nees_mean"] - 3.0) < 1.5
     assert out["angles"].extra["nees_mean"] > 10.0
     assert out["pose"].sigma_d < 0.9 * out["angles"].sigma_d
+
+
+@pytest.mark.parametrize("weighting", ["angles", "pose"])
+def test_the_analytic_mode_predicts_the_monte_carlo_sigma_d_within_10_percent(weighting):
+    """Issue 6 item 4: σ_d by the law of propagation (no noise drawn) against the Monte Carlo."""
+    from lvmd.design.analytic import predict
+    from lvmd.design.seed001 import simulate
+    for k, s, p in ((13, 1.0, 0.175), (33, 1.5, 0.175), (61, 2.25, 0.225)):
+        st = seed001_preset()
+        st.weighting, st.reps = weighting, 10
+        a = predict(st, k, s, p, np.random.default_rng([2, k]))
+        st.reps = 30
+        m = simulate(st, k, s, p, np.random.default_rng([3, k]))
+        assert a.sigma_d == pytest.approx(m.sigma_d, rel=0.10), (k, a.sigma_d, m.sigma_d)
+        assert a.Cvg == pytest.approx(m.Cvg, abs=3.0)

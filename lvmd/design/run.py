@@ -56,6 +56,9 @@ def study_key(study: Study) -> dict:
 
 def _one(study: Study, config: int, s: float, p_a: float) -> dict:
     rng = np.random.default_rng([study.seed, config])
+    if study.mode == "analytic":
+        from lvmd.design.analytic import predict
+        return predict(study, config, s, p_a, rng).to_dict()
     return simulate(study, config, s, p_a, rng).to_dict()
 
 

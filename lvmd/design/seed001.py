@@ -57,6 +57,8 @@ class Study:
     #: "angles": the paper's GLS weights from σ_θ only (eq. 18); "pose": the angles' covariance
     #: also carries the devices' calibration σ (issue 6 item 4, see `pose_angle_cov`)
     weighting: str = "angles"
+    #: "mc": seed 001's Monte Carlo; "analytic": the law of propagation (`lvmd.design.analytic`)
+    mode: str = "mc"
 
     def configurations(self) -> list[tuple[int, float, float]]:
         """(config no., s, p_A) in seed 001 Table A.1's order: δ descending, then p_A descending."""
