@@ -103,7 +103,10 @@ def cmd_sim(args) -> int:
         return 2
     directory = args.dir or tempfile.mkdtemp(prefix="lvmd-sim-")
     os.makedirs(directory, exist_ok=True)
-    sc = build(args.scenario, directory, args.zenoh, seed=args.seed, clean=args.clean,
+    if args.scenario == "design" and not args.site_in:
+        print("lvmd sim: --scenario design needs --site-in FILE (from `lvmd design --site-out`)", file=sys.stderr)
+        return 2
+    sc = build(args.scenario, directory, args.zenoh, seed=args.seed, clean=args.clean, site_in=args.site_in,
                unplug=_parse_unplug(args.unplug))
     doc = sc.site
     parse_site(doc, "<generated>")  # the simulator never writes a site the daemon would refuse
@@ -326,6 +329,19 @@ def cmd_design(args) -> int:
         print(f"cheapest configuration meeting {args.require}: no. {best.config}: s = {best.s:g} m "
               f"(δ = {best.delta:.2f} /m²), pA = {100 * best.pA:.1f} %, {best.cost:.1f} €/m², "
               f"sigma_d = {best.sigma_d:.2f} mm, Cvg = {best.Cvg:.1f} %", flush=True)
+    if args.site_out:
+        from lvmd.design.seed001 import layout_site
+        chosen = best if reqs else (results[0] if len(results) == 1 else None)
+        if chosen is None:
+            print("lvmd design: --site-out needs one configuration: give --require, or --only with one number",
+                  file=sys.stderr)
+            return 2
+        doc = layout_site(study, chosen, seed=study.seed)
+        Path(args.site_out).write_text(dump_site_toml(doc, f"lvmd design: configuration {chosen.config} "
+                                                           f"(s = {chosen.s:g} m, pA = {100 * chosen.pA:.1f} %); "
+                                                           f"try it: lvmd sim --scenario design --site-in {args.site_out}"))
+        print(f"lvmd design: layout of configuration {chosen.config} ({len(doc['sensor'])} cameras) in {args.site_out}",
+              file=sys.stderr)
     return 0
 
 
@@ -366,6 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "Simulate a site's devices over real OS transports (ptys) and publish ground truth on "
                        "lvm/@v1/<site>/truth/*. Writes the site file that points `lvmd run` at them.")
     s.add_argument("--scenario", default="mscms1", help="scenario name (see `lvmd drivers`); default mscms1")
+    s.add_argument("--site-in", help="with --scenario design: the site file of `lvmd design --site-out`")
     s.add_argument("--site-out", required=True, help="where to write the site file")
     s.add_argument("--dir", help="directory for the device links (default: a new temporary directory)")
     s.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"the daemon's zenoh endpoint (default {DEFAULT_ENDPOINT})")
@@ -466,6 +483,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="predict σ_d by the law of propagation of uncertainty instead of sampling the noise "
                          "(layouts and points are still drawn; fewer --reps suffice)")
     de.add_argument("--no-plots", action="store_true", help="do not draw the σ_d and cost maps")
+    de.add_argument("--site-out", help="write the selected configuration's layout as a site file "
+                                       "(`lvmd sim --scenario design --site-in FILE` simulates it)")
     de.add_argument("--require", help='select the cheapest configuration meeting these, e.g. "sigma_d<=5,Cvg>=95"')
     de.set_defaults(func=cmd_design)
 

@@ -17,6 +17,7 @@ SCENARIOS = {
     "rlat": "4 rotary-laser transmitters and a 2-photodiode V-bar probe on a socketcand CAN receiver node",
     "workshop": "every family around one probe: 16 Cricket beacons, 2 laser trackers (GeoCOM, emScon), "
                 "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
+    "design": "the cameras of a site file from `lvmd design --site-out` (needs --site-in FILE)",
     "workshop-full": "the workshop at the devices' full rates: emScon 1 kHz, GeoCOM 100 Hz, cameras 100 Hz "
                      "(benchmarks/pipeline.py)",
 }

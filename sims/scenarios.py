@@ -16,8 +16,17 @@ class Scenario:
 
 
 def build(name: str, directory: str, endpoint: str, seed: int = 7, clean: bool = False,
-          unplug: list[tuple[str, float, float]] | None = None) -> Scenario:
+          unplug: list[tuple[str, float, float]] | None = None, site_in: str | None = None) -> Scenario:
     unplug = unplug or []
+    if name == "design":
+        import tomllib
+
+        from sims.design import build as build_design
+        with open(site_in, "rb") as f:
+            doc = tomllib.load(f)
+        doc["zenoh"] = {"mode": "peer", "listen": [endpoint], "connect": []}
+        doc, runner, transports = build_design(doc, seed=seed)
+        return Scenario(name, doc, runner, transports)
     if name == "mscms1":
         from sims.cricket import CricketSimulator, mscms1_world, site_document
         world = mscms1_world(seed=seed, clean=clean)

@@ -137,3 +137,50 @@ def test_the_analytic_mode_predicts_the_monte_carlo_sigma_d_within_10_percent(we
         m = simulate(st, k, s, p, np.random.default_rng([3, k]))
         assert a.sigma_d == pytest.approx(m.sigma_d, rel=0.10), (k, a.sigma_d, m.sigma_d)
         assert a.Cvg == pytest.approx(m.Cvg, abs=3.0)
+
+
+def test_a_designed_layout_runs_live_in_the_simulator(tmp_path):
+    """Issue 6 item 6: `lvmd design --site-out` → `lvmd sim --scenario design` → `lvmd run`, separate
+    processes over HID report streams and zenoh: the designed network localises the marker."""
+    import time
+    from pathlib import Path
+
+    from lvmd.bus import Bus, client_settings
+    from lvmd.procs import stop_group
+    from tests.conftest import free_port, start_lvmd
+    spec = Path(__file__).resolve().parent.parent / "docs" / "examples" / "design-6x5.toml"
+    site = tmp_path / "site.toml"
+    r = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--spec", str(spec), "--out", str(tmp_path / "d"),
+                        "--only", "10", "--reps", "3", "--points", "40", "--no-plots", "--site-out", str(site)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and site.exists(), r.stderr
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    live = tmp_path / "live.toml"
+    sim = start_lvmd("sim", "--scenario", "design", "--site-in", str(site), "--site-out", str(live),
+                     "--dir", str(tmp_path), "--zenoh", ep)
+    run = None
+    points, truth = [], []
+    try:
+        t_end = time.monotonic() + 20
+        while not live.exists():
+            assert sim.poll() is None and time.monotonic() < t_end
+            time.sleep(0.1)
+        run = start_lvmd("run", "--site", str(live))
+        time.sleep(2.0)
+        bus = Bus("design", client_settings(ep))
+        subs = [bus.subscribe(bus.keys.point("A"), lambda k, p: points.append(json.loads(p))),
+                bus.subscribe(bus.keys.truth("A"), lambda k, p: truth.append(json.loads(p)))]
+        time.sleep(6.0)
+        for s in subs:
+            s.undeclare()
+        bus.close()
+    finally:
+        if run is not None:
+            stop_group(run)
+        stop_group(sim)
+    ok = [p for p in points if p["verdict"] == "accepted" and p["x"] is not None]
+    assert len(ok) >= 20 and truth, (len(points), len(truth))
+    tt = np.array([t["t_ns"] for t in truth])
+    err = [np.linalg.norm(np.array(p["x"]) - np.array(truth[int(np.argmin(np.abs(tt - p["t_ns"])))]["x"]))
+           for p in ok]
+    assert np.median(err) < 0.02          # metres: ≈ 50 mm/s marker, truth at 10 Hz, σ of a few mm

@@ -202,3 +202,33 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
                   1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"), int(len(ep)), int(len(ed)),
                   {"nees_mean": float(np.concatenate(nees).mean()) if nees else float("nan"),
                    "weighting": study.weighting})
+
+
+def layout_site(study: Study, result: "Result", seed: int = 1, name: str = "design") -> dict:
+    """One repositioning of a configuration as a site document (issue 6 item 6): every device a
+    camera sensor facing down from the ceiling, its σ the type's angular σ, its `camera` table a
+    1024 × 768 pinhole whose horizontal half-FOV is the type's cone half-angle (90° − φ_min) and
+    whose pixel σ is the type's angular σ in pixels. `lvmd sim --scenario design --site-in` serves it."""
+    rng = np.random.default_rng([seed, result.config])
+    pos = grid(study, result.s)
+    n_a = int(round(result.pA * len(pos)))
+    is_a = np.zeros(len(pos), bool)
+    is_a[rng.choice(len(pos), n_a, replace=False)] = True
+    sensors = []
+    for i, (p, a) in enumerate(zip(pos, is_a)):
+        t = study.types[0] if a else study.types[1]
+        half = math.radians(90.0 - t.phi_min_deg)
+        f = 512.0 / math.tan(half)
+        sig = math.radians(t.sigma_angle_deg)
+        sensors.append({"id": f"cam-{i + 1:03d}", "system": "A" if a else "B", "kind": "angles",
+                        "position": [float(v) for v in p],
+                        "rotation": [math.pi, 0.0, float(rng.uniform(-math.pi, math.pi))],
+                        "sigma": {"theta": sig, "phi": sig},
+                        "camera": {"size": [1024, 768], "f": [f, f], "c": [512.0, 384.0], "skew": 0.0,
+                                   "k": [0.0] * 5, "sigma_px": max(sig * f, 0.05)},
+                        "design": {"type": t.name, "phi_min_deg": t.phi_min_deg, "d_max_m": t.d_max_m}})
+    return {"site": {"name": name, "epoch_window_s": 0.02},
+            "design": {"config": result.config, "s_m": result.s, "pA": result.pA, "cost_per_m2": result.cost,
+                       "sigma_d_mm": result.sigma_d, "Cvg": result.Cvg,
+                       "volume_m": [*study.area_m, study.height_m]},
+            "sensor": sensors}
