@@ -184,3 +184,69 @@ def test_a_designed_layout_runs_live_in_the_simulator(tmp_path):
     err = [np.linalg.norm(np.array(p["x"]) - np.array(truth[int(np.argmin(np.abs(tt - p["t_ns"])))]["x"]))
            for p in ok]
     assert np.median(err) < 0.02          # metres: ≈ 50 mm/s marker, truth at 10 Hz, σ of a few mm
+
+
+def _kinds_study(shares, weighting="pose"):
+    from lvmd.design.seed001 import DeviceType, Study
+    cam = DeviceType("B camera", 0.3, 1.1e-3, 0.1, 45.0, 6.0, 40.0)
+    us = DeviceType("US beacon", 0.0, 1.0e-3, 0.1, 50.0, 6.0, 20.0, kind="distance", sigma_distance_m=0.003)
+    lt = DeviceType("hybrid", 0.001, 1e-4, 0.001, 30.0, 10.0, 5000.0, kind="hybrid", sigma_distance_m=2e-5)
+    return Study(area_m=(6.0, 5.0), types=(cam, us, lt), spacings_m=(1.0,), shares=shares, reps=12, points=60,
+                 weighting=weighting, seed=4)
+
+
+def test_any_number_of_types_and_kinds_fuse_cooperatively():
+    """Issue 6 item 4: cameras, ultrasound beacons and hybrid instruments in one study, each point
+    solved by the cooperative GLS of all that see it. Adding ranging beacons to the cameras lowers
+    σ_d; a few hybrid instruments lower it much further; with the pose in the weights the stated
+    covariance stays honest for every mix (bound as in the weighting test: 12 repositionings,
+    4 SDs of √(6/12) ≈ 2.8)."""
+    from lvmd.design.seed001 import simulate
+    mixes = {"cameras": (1.0, 0.0, 0.0), "cameras+US": (0.5, 0.5, 0.0), "cameras+US+hybrid": (0.45, 0.45, 0.1)}
+    st = _kinds_study(tuple(mixes.values()))
+    res = {name: simulate(st, k + 1, 1.0, m, np.random.default_rng([4, k])) for k, (name, m) in enumerate(mixes.items())}
+    assert res["cameras+US"].sigma_d < 0.8 * res["cameras"].sigma_d
+    assert res["cameras+US+hybrid"].sigma_d < 0.5 * res["cameras+US"].sigma_d
+    for r in res.values():
+        assert abs(r.extra["nees_mean"] - 3.0) < 2.8, r
+        assert r.Cvg > 90
+    assert res["cameras+US+hybrid"].cost == pytest.approx(0.45 * 40 + 0.45 * 20 + 0.1 * 5000)
+
+
+def test_a_spec_with_three_kinds_runs_from_the_cli(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text("""
+[study]
+area_m = [6.0, 5.0]
+spacings_m = [1.0, 1.5]
+shares = [[1.0, 0.0], [0.5, 0.5]]
+reps = 3
+points = 40
+[[type]]
+name = "camera"
+sigma_angle_deg = 0.3
+sigma_location_m = 0.0011
+sigma_orientation_deg = 0.1
+phi_min_deg = 45.0
+d_max_m = 6.0
+cost = 40.0
+[[type]]
+name = "US beacon"
+kind = "distance"
+sigma_distance_m = 0.003
+sigma_angle_deg = 0.0
+sigma_location_m = 0.001
+sigma_orientation_deg = 0.1
+phi_min_deg = 50.0
+d_max_m = 6.0
+cost = 20.0
+""")
+    r = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--spec", str(spec), "--out", str(tmp_path / "o"),
+                        "--no-plots"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = (tmp_path / "o" / "results.csv").read_text().splitlines()
+    assert len(rows) == 5
+    spec.write_text(spec.read_text().replace('kind = "distance"', 'kind = "sonar"'))
+    bad = subprocess.run([sys.executable, "-m", "lvmd.cli", "design", "--spec", str(spec), "--out", str(tmp_path / "p")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "kind must be angles, distance or hybrid" in bad.stderr

@@ -35,6 +35,9 @@ def _skew(v: np.ndarray) -> np.ndarray:
 def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Generator) -> Result:
     """Like `seed001.simulate`, with σ_d and the position errors predicted (μ_P reported as the
     mean predicted RMS error √tr Σ_jj)."""
+    if len(study.types) != 2 or any(t.kind != "angles" for t in study.types):
+        raise ValueError("the analytic mode covers two types of angular devices (seed 001's networks); "
+                         "use the Monte Carlo for other mixes")
     pos = grid(study, s)
     n_dev = len(pos)
     n_a = int(round(p_a * n_dev))

@@ -31,21 +31,33 @@ CSV_COLUMNS = ("config", "delta", "s", "pA", "cost", "Cvg", "mu_d", "sigma_d", "
 
 
 def load_spec(path: str) -> Study:
-    """A study from TOML: `[study]` (area_m, height_m, mount_height_m, spacings_m, p_a, reps,
-    points, min_devices, seed) and two `[[type]]` tables (name, sigma_angle_deg, sigma_location_m,
-    sigma_orientation_deg, phi_min_deg, d_max_m, cost); the first type is type A."""
+    """A study from TOML: `[study]` (area_m, height_m, mount_height_m, spacings_m, p_a for two
+    types or shares for any number, reps, points, min_devices, seed, weighting) and `[[type]]`
+    tables (name, kind, sigma_angle_deg, sigma_distance_m, sigma_location_m, sigma_orientation_deg,
+    phi_min_deg, phi_max_deg, d_max_m, cost); with p_a the first type is type A."""
     doc = tomllib.loads(Path(path).read_text())
     st = doc.get("study", {})
     types = doc.get("type", [])
-    if len(types) != 2:
-        raise ValueError(f"{path}: expected two [[type]] tables (A, then B), got {len(types)}")
+    if not types:
+        raise ValueError(f"{path}: no [[type]] tables")
+    if len(types) < 2 and "shares" not in st:
+        raise ValueError(f"{path}: one [[type]] needs [study] shares = [[1.0]]")
     try:
         tt = tuple(DeviceType(**t) for t in types)
-        study = Study(types=tt, **{k: tuple(v) if isinstance(v, list) else v for k, v in st.items()})
+        args = {k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+                for k, v in st.items()}
+        study = Study(types=tt, **args)
     except TypeError as e:
         raise ValueError(f"{path}: {e}") from None
-    if not study.spacings_m or not study.p_a:
-        raise ValueError(f"{path}: [study] needs spacings_m and p_a")
+    for t in tt:
+        if t.kind not in ("angles", "distance", "hybrid"):
+            raise ValueError(f"{path}: type {t.name!r}: kind must be angles, distance or hybrid, got {t.kind!r}")
+        if t.kind != "angles" and t.sigma_distance_m <= 0:
+            raise ValueError(f"{path}: type {t.name!r}: a {t.kind} device needs sigma_distance_m > 0")
+    if not study.spacings_m or not (study.p_a or study.shares):
+        raise ValueError(f"{path}: [study] needs spacings_m and p_a (two types) or shares")
+    for m in study.shares:
+        study.shares_of(m)
     return study
 
 

@@ -38,6 +38,9 @@ class DeviceType:
     phi_min_deg: float              # range: elevation ≥ φ_min in the device frame
     d_max_m: float
     cost: float                     # € per device
+    kind: str = "angles"            # "angles" (cameras, R-LAT), "distance" (ultrasound), "hybrid" (trackers)
+    sigma_distance_m: float = 0.0   # σ_d of distance and hybrid devices
+    phi_max_deg: float = 90.0       # range: elevation ≤ φ_max
 
 
 @dataclass
@@ -49,7 +52,9 @@ class Study:
     mount_height_m: float = 4.5     # ceiling cameras, facing down
     types: tuple[DeviceType, DeviceType] = ()
     spacings_m: tuple[float, ...] = ()
-    p_a: tuple[float, ...] = ()     # share of type-A devices (first type)
+    p_a: tuple[float, ...] = ()     # share of type-A devices (first type), two types
+    #: mix levels for any number of types: each a share per type summing to 1 (instead of p_a)
+    shares: tuple[tuple[float, ...], ...] = ()
     reps: int = 200
     points: int = 100
     min_devices: int = 2            # coverage rule: N ≥ 2 (seed 001 §3.1.3); 3 is measured beside it
@@ -63,11 +68,22 @@ class Study:
     def configurations(self) -> list[tuple[int, float, float]]:
         """(config no., s, p_A) in seed 001 Table A.1's order: δ descending, then p_A descending."""
         out, k = [], 1
+        mixes = [tuple(m) for m in self.shares] if self.shares else sorted(self.p_a, reverse=True)
         for s in sorted(self.spacings_m):
-            for p in sorted(self.p_a, reverse=True):
+            for p in mixes:
                 out.append((k, s, p))
                 k += 1
         return out
+
+    def shares_of(self, mix) -> tuple[float, ...]:
+        """Shares per type of a mix level (p_A for two types, or a tuple)."""
+        if isinstance(mix, (tuple, list)):
+            if len(mix) != len(self.types) or abs(sum(mix) - 1.0) > 1e-9 or min(mix) < 0:
+                raise ValueError(f"mix {mix}: expected {len(self.types)} shares ≥ 0 summing to 1")
+            return tuple(float(x) for x in mix)
+        if len(self.types) != 2:
+            raise ValueError("p_a levels need exactly two device types; give `shares` for more")
+        return (float(mix), 1.0 - float(mix))
 
 
 def seed001_preset() -> Study:
@@ -125,29 +141,47 @@ def pose_angle_cov(sig_ang: np.ndarray, sig_loc: np.ndarray, sig_ori: np.ndarray
     return out
 
 
-def cost_per_m2(study: Study, s: float, p_a: float) -> float:
-    """Seed 001 eq. 22: c = [p_A C_A + (1 − p_A) C_B]·δ."""
-    a, b = study.types
-    return (p_a * a.cost + (1 - p_a) * b.cost) / s**2
+def cost_per_m2(study: Study, s: float, mix) -> float:
+    """Seed 001 eq. 22: c = [p_A C_A + (1 − p_A) C_B]·δ (Σ_k p_k C_k·δ for more types)."""
+    return sum(p * t.cost for p, t in zip(study.shares_of(mix), study.types)) / s**2
 
 
-def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Generator) -> Result:
-    """One configuration: R repositionings × M points (see the module docstring)."""
+def _counts(shares, n: int) -> np.ndarray:
+    """Devices per type: the shares of n rounded so that they sum to n (largest remainder)."""
+    raw = np.asarray(shares) * n
+    c = np.floor(raw).astype(int)
+    c[np.argsort(c - raw)[: n - c.sum()]] += 1
+    return c
+
+
+def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator) -> Result:
+    """One configuration: R repositionings × M points (see the module docstring). Devices of every
+    kind observe what they see (angles, distances, or both) and each point is solved by the
+    cooperative GLS of all of them (seed 000; issue 6 item 4)."""
+    shares = study.shares_of(mix)
     pos = grid(study, s)
     n_dev = len(pos)
-    n_a = int(round(p_a * n_dev))
-    ta, tb = study.types
+    types = study.types
+    col = {f: np.array([getattr(t, f) for t in types], float) for f in
+           ("sigma_location_m", "sigma_orientation_deg", "sigma_angle_deg", "phi_min_deg", "phi_max_deg",
+            "d_max_m", "sigma_distance_m")}
+    kinds = np.array([t.kind for t in types])
     R_down = rotation(math.pi, 0.0, 0.0)            # local z down: the optical axis (DESIGN.md §7)
     eps_p, eps_d, nees = [], [], []
     covered = covered3 = 0
     for _ in range(study.reps):
-        is_a = np.zeros(n_dev, bool)
-        is_a[rng.choice(n_dev, n_a, replace=False)] = True
-        sig_loc = np.where(is_a, ta.sigma_location_m, tb.sigma_location_m)
-        sig_ori = np.radians(np.where(is_a, ta.sigma_orientation_deg, tb.sigma_orientation_deg))
-        sig_ang = np.radians(np.where(is_a, ta.sigma_angle_deg, tb.sigma_angle_deg))
-        phi_min = np.radians(np.where(is_a, ta.phi_min_deg, tb.phi_min_deg))
-        d_max = np.where(is_a, ta.d_max_m, tb.d_max_m)
+        if len(types) == 2:
+            t_idx = np.ones(n_dev, int)
+            t_idx[rng.choice(n_dev, int(round(shares[0] * n_dev)), replace=False)] = 0
+        else:
+            t_idx = rng.permutation(np.repeat(np.arange(len(types)), _counts(shares, n_dev)))
+        sig_loc = col["sigma_location_m"][t_idx]
+        sig_ori = np.radians(col["sigma_orientation_deg"][t_idx])
+        sig_ang = np.radians(col["sigma_angle_deg"][t_idx])
+        sig_dst = col["sigma_distance_m"][t_idx]
+        phi_min, phi_max = np.radians(col["phi_min_deg"][t_idx]), np.radians(col["phi_max_deg"][t_idx])
+        d_max = col["d_max_m"][t_idx]
+        kind = kinds[t_idx]
         kappa = rng.uniform(-math.pi, math.pi, n_dev)
         R_true = np.stack([R_down @ rotation(0.0, 0.0, k) for k in kappa])
         # eq. 23: the poses the solver believes (calibrated) = truth + calibration errors
@@ -158,7 +192,7 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
         # true angles of every point in every device's true frame (eq. 3)
         loc = np.einsum("nji,mnj->mni", R_true, P[:, None, :] - pos[None])
         d, th, ph = cartesian_to_spherical(loc)
-        seen = (d <= d_max) & (ph >= phi_min)
+        seen = (d <= d_max) & (ph >= phi_min) & (ph <= phi_max)
         n_seen = seen.sum(1)
         covered3 += int((n_seen >= 3).sum())
         ok = n_seen >= study.min_devices
@@ -166,22 +200,50 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
         if not ok.any():
             continue
         idx = np.nonzero(ok)[0]
-        Na = int(n_seen[idx].max())
-        # each point's visible devices first (stable order), padded to Na and masked
-        cams = np.argsort(~seen[idx], axis=1, kind="stable")[:, :Na]
-        mask = np.arange(Na)[None] < n_seen[idx, None]
-        b = gls.ObsBatch.allocate(len(idx), 0, Na, 0)
-        b.a_pos[:] = X0_hat[cams]
-        b.a_R[:] = R_hat[cams]
-        sa = sig_ang[cams]
         rows = idx[:, None]
-        b.a_val[..., 0] = th[rows, cams] + rng.normal(0, 1, sa.shape) * sa
-        b.a_val[..., 1] = ph[rows, cams] + rng.normal(0, 1, sa.shape) * sa
-        if study.weighting == "pose":
-            b.a_cov[:] = pose_angle_cov(sa, sig_loc[cams], sig_ori[cams], d[rows, cams], ph[rows, cams])
-        else:
-            b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
-        b.a_mask[:] = mask
+        sel = {k: seen[idx] & (kind == k)[None] for k in ("distance", "angles", "hybrid")}
+        cnt = {k: v.sum(1) for k, v in sel.items()}
+        N = {k: int(v.max()) for k, v in cnt.items()}
+        # each point's visible devices of a kind first (stable order), padded and masked
+        cams = {k: np.argsort(~sel[k], axis=1, kind="stable")[:, :N[k]] for k in sel}
+        mask = {k: np.arange(N[k])[None] < cnt[k][:, None] for k in sel}
+        b = gls.ObsBatch.allocate(len(idx), N["distance"], N["angles"], N["hybrid"])
+        if N["angles"]:
+            c = cams["angles"]
+            b.a_pos[:] = X0_hat[c]
+            b.a_R[:] = R_hat[c]
+            sa = sig_ang[c]
+            b.a_val[..., 0] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
+            b.a_val[..., 1] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
+            if study.weighting == "pose":
+                b.a_cov[:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
+            else:
+                b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
+            b.a_mask[:] = mask["angles"]
+        if N["distance"]:
+            c = cams["distance"]
+            sd = sig_dst[c]
+            b.d_pos[:] = X0_hat[c]
+            b.d_val[:] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
+            b.d_var[:] = sd**2 + (sig_loc[c] ** 2 if study.weighting == "pose" else 0.0)
+            b.d_front[:] = R_hat[c][..., :, 2]
+            b.d_mask[:] = mask["distance"]
+        if N["hybrid"]:
+            c = cams["hybrid"]
+            sd, sa = sig_dst[c], sig_ang[c]
+            b.h_pos[:] = X0_hat[c]
+            b.h_R[:] = R_hat[c]
+            b.h_val[..., 0] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
+            b.h_val[..., 1] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
+            b.h_val[..., 2] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
+            cov = np.zeros(sd.shape + (3, 3))
+            if study.weighting == "pose":
+                cov[..., 1:, 1:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
+                cov[..., 0, 0] = sd**2 + sig_loc[c] ** 2
+            else:
+                cov[..., 0, 0], cov[..., 1, 1], cov[..., 2, 2] = sd**2, sa**2, sa**2
+            b.h_cov[:] = np.where(mask["hybrid"][..., None, None], cov, np.eye(3))
+            b.h_mask[:] = mask["hybrid"]
         sol = gls.solve(b)
         good = sol.ok
         X_est, X_true = sol.x[good], P[idx[good]]
@@ -195,13 +257,13 @@ def simulate(study: Study, config: int, s: float, p_a: float, rng: np.random.Gen
     ep = np.concatenate(eps_p) if eps_p else np.zeros(0)
     ed = np.concatenate(eps_d) if eps_d else np.zeros(0)
     total = study.reps * study.points
-    return Result(config, 1 / s**2, s, p_a, cost_per_m2(study, s, p_a), 100.0 * covered / total,
+    return Result(config, 1 / s**2, s, shares[0], cost_per_m2(study, s, mix), 100.0 * covered / total,
                   100.0 * covered3 / total, 1e3 * float(ed.mean()) if len(ed) else float("nan"),
                   1e3 * float(ed.std(ddof=1)) if len(ed) > 1 else float("nan"),
                   1e3 * float(ep.mean()) if len(ep) else float("nan"),
                   1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"), int(len(ep)), int(len(ed)),
                   {"nees_mean": float(np.concatenate(nees).mean()) if nees else float("nan"),
-                   "weighting": study.weighting})
+                   "weighting": study.weighting, "shares": list(shares)})
 
 
 def layout_site(study: Study, result: "Result", seed: int = 1, name: str = "design") -> dict:
@@ -211,15 +273,23 @@ def layout_site(study: Study, result: "Result", seed: int = 1, name: str = "desi
     whose pixel σ is the type's angular σ in pixels. `lvmd sim --scenario design --site-in` serves it."""
     rng = np.random.default_rng([seed, result.config])
     pos = grid(study, result.s)
-    n_a = int(round(result.pA * len(pos)))
-    is_a = np.zeros(len(pos), bool)
-    is_a[rng.choice(len(pos), n_a, replace=False)] = True
+    shares = result.extra.get("shares") or [result.pA, 1.0 - result.pA]
+    t_idx = rng.permutation(np.repeat(np.arange(len(study.types)), _counts(shares, len(pos))))
     sensors = []
-    for i, (p, a) in enumerate(zip(pos, is_a)):
-        t = study.types[0] if a else study.types[1]
+    for i, (p, k) in enumerate(zip(pos, t_idx)):
+        t = study.types[k]
+        a = k == 0
         half = math.radians(90.0 - t.phi_min_deg)
         f = 512.0 / math.tan(half)
         sig = math.radians(t.sigma_angle_deg)
+        if t.kind != "angles":
+            sd = t.sigma_distance_m
+            sensors.append({"id": f"dev-{i + 1:03d}", "system": t.name, "kind": t.kind,
+                            "position": [float(v) for v in p], "rotation": [math.pi, 0.0, 0.0],
+                            "sigma": {"d": sd, "theta": math.radians(t.sigma_angle_deg) or 1e-6,
+                                      "phi": math.radians(t.sigma_angle_deg) or 1e-6},
+                            "design": {"type": t.name, "phi_min_deg": t.phi_min_deg, "d_max_m": t.d_max_m}})
+            continue
         sensors.append({"id": f"cam-{i + 1:03d}", "system": "A" if a else "B", "kind": "angles",
                         "position": [float(v) for v in p],
                         "rotation": [math.pi, 0.0, float(rng.uniform(-math.pi, math.pi))],
