@@ -11,14 +11,13 @@ measurement volume, its truth published on the bus.
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
 
 from lvmd.geometry import rotation
 from lvmd.sensors.camera import CameraModel
-from sims.transport import publish_truth
+from sims.transport import publish_truth, run_all
 from sims.wiimote import WiimoteCamera, WiimoteSimulator
 
 
@@ -50,14 +49,7 @@ class DesignRunner:
         self.truth.bus = b
 
     def run(self, stop, duration_s=None, site="design") -> None:
-        threads = [threading.Thread(target=s.run, args=(stop,), kwargs={"duration_s": duration_s, "site": site},
-                                    daemon=True) for s in [*self.sims, self.truth]]
-        for t in threads:
-            t.start()
-        for t in threads:
-            while t.is_alive() and not stop.is_set():
-                t.join(0.2)
-        stop.set()
+        run_all([*self.sims, self.truth], stop, duration_s, site)
         self.stats = {f"camera-{k}": s.stats for k, s in enumerate(self.sims)}
 
 

@@ -202,3 +202,19 @@ def _split_lines(buf: bytearray) -> list[str]:
         if cmd:
             cmds.append(cmd)
     return cmds
+
+
+def run_all(sims: list, stop, duration_s: float | None, site: str) -> None:
+    """Run simulators side by side, each `sim.run(stop, duration_s=…, site=…)` in its own thread,
+    until all end or `stop` is set (then `stop` is set for the others)."""
+    import threading
+    threads = [threading.Thread(target=s.run, args=(stop,), kwargs={"duration_s": duration_s, "site": site},
+                                daemon=True, name=type(s).__name__) for s in sims]
+    for t in threads:
+        t.start()
+    for t in threads:
+        while t.is_alive() and not stop.is_set():
+            t.join(0.2)
+    stop.set()
+    for t in threads:
+        t.join(3)

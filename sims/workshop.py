@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 
 import numpy as np
 
@@ -27,7 +26,7 @@ from sims.inclinometers import TiltSimulator
 from sims.pixart_serial import PixartSerialSimulator
 from sims.rlat import RlatNetwork, RlatSimulator, SimTransmitter
 from sims.socketcand import SocketcandServer
-from sims.transport import PtyPort, TcpPort
+from sims.transport import PtyPort, TcpPort, run_all
 from sims.wiimote import WiimoteCamera, WiimoteSimulator
 
 CAMERA = {"size": [1024, 768], "f": [1236.0, 1236.0], "c": [512.0, 384.0], "skew": 0.0,
@@ -77,16 +76,7 @@ class WorkshopRunner:
         return {type(s).__name__ + f"-{i}": getattr(s, "stats", {}) for i, s in enumerate(self.sims)}
 
     def run(self, stop, duration_s=None, site="workshop") -> None:
-        threads = [threading.Thread(target=s.run, args=(stop,), kwargs={"duration_s": duration_s, "site": site},
-                                    daemon=True, name=type(s).__name__) for s in self.sims]
-        for t in threads:
-            t.start()
-        for t in threads:
-            while t.is_alive() and not stop.is_set():
-                t.join(0.2)
-        stop.set()
-        for t in threads:
-            t.join(3)
+        run_all(self.sims, stop, duration_s, site)
 
 
 #: (GeoCOM Hz, emScon Hz, camera Hz): the book's test rates, and the devices' full rates. GeoCOM is

@@ -70,8 +70,10 @@ def test_tracker_covariance_is_honest_nees_near_3():
     assert abs(np.mean(nees) - 3.0) < 4 * np.sqrt(6.0 / n), np.mean(nees)
 
 
-def test_out_of_order_arrivals_within_the_history_give_the_in_order_track():
-    rng = np.random.default_rng(7)
+def _in_order_and_delayed(seed: int, delay_ns):
+    """Two cores fed the same robot observations: in time order, and with `delay_ns(k, obs)` added
+    to each observation's arrival."""
+    rng = np.random.default_rng(seed)
     txs = robot.network(rng)
     X, _ = robot.line_motion(0.3)
     obs = robot.observe(txs, X, 3.0, rng)
@@ -79,11 +81,16 @@ def test_out_of_order_arrivals_within_the_history_give_the_in_order_track():
     a, b = FusionCore(site), FusionCore(site)
     for o in obs:
         a.add(o)
-    # every 7th observation arrives 20 ms late (after ≈ 3 others: re-run exactly)
-    late = {k for k in range(50, len(obs), 7)}
-    delayed = sorted(((o.t_ns + (20_000_000 if k in late else 0), k) for k, o in enumerate(obs)))
-    for _, k in delayed:
+    for _, k in sorted((o.t_ns + delay_ns(k, o), k) for k, o in enumerate(obs)):
         b.add(obs[k])
+    return a, b, obs
+
+
+def test_out_of_order_arrivals_within_the_history_give_the_in_order_track():
+    # every 7th observation arrives 20 ms late (after ≈ 3 others: re-run exactly)
+    late = set(range(50, 10_000, 7))
+    a, b, obs = _in_order_and_delayed(7, lambda k, o: 20_000_000 if k in late else 0)
+    late = {k for k in late if k < len(obs)}
     ta, tb = a.tracker.tracks["R"], b.tracker.tracks["R"]
     assert b.tracker.counters["reordered"] >= len(late) - 2 and b.tracker.counters["late"] == 0
     assert ta.t_ns == tb.t_ns
@@ -95,18 +102,8 @@ def test_observations_far_out_of_order_are_retrodicted_close_to_the_in_order_tra
     """Rotary-laser revolutions reported 60 ms late behind a 1 kHz tracker-like stream: too many
     later observations to re-run, so they update the present state through X − lag·Ẋ. The track
     stays within its own σ of the in-order one, and no observation is lost."""
-    rng = np.random.default_rng(11)
-    txs = robot.network(rng)
-    X, _ = robot.line_motion(0.3)
-    obs = robot.observe(txs, X, 3.0, rng)
     # every tx-1 observation arrives 60 ms late, behind ≈ 10 later ones of the other transmitters
-    site = parse_site(robot.site_document(txs, "dynamic"))
-    a, b = FusionCore(site), FusionCore(site)
-    for o in obs:
-        a.add(o)
-    delayed = sorted(((o.t_ns + (60_000_000 if o.sensor == "tx-1" and k > 50 else 0), k) for k, o in enumerate(obs)))
-    for _, k in delayed:
-        b.add(obs[k])
+    a, b, _ = _in_order_and_delayed(11, lambda k, o: 60_000_000 if o.sensor == "tx-1" and k > 50 else 0)
     ta, tb = a.tracker.tracks["R"], b.tracker.tracks["R"]
     assert b.tracker.counters["retrodicted"] > 100 and b.tracker.counters["late"] == 0
     d = tb.s[:3] - ta.s[:3]
