@@ -73,7 +73,32 @@ def make_config(settings: ZenohSettings | None = None, listen: list[str] | None 
         cfg.insert_json5("listen/endpoints", json.dumps(lst))
     if con:
         cfg.insert_json5("connect/endpoints", json.dumps(con))
+    apply_security(cfg, s)
     return cfg
+
+
+def apply_security(cfg: zenoh.Config, s: ZenohSettings, users_file: str | None = None,
+                   acl: dict | None = None) -> None:
+    """Zenoh's own TLS, user/password authentication and access control (docs/operations.md).
+    The password is read from `password_file` (never kept in a site file)."""
+    t = s.tls
+    if t.get("root_ca"):
+        cfg.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(t["root_ca"]))
+    if t.get("certificate") and t.get("private_key"):
+        for side in ("listen", "connect"):
+            cfg.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(t["certificate"]))
+            cfg.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(t["private_key"]))
+    if t.get("mtls"):
+        cfg.insert_json5("transport/link/tls/enable_mtls", "true")
+    if s.user is not None:
+        with open(s.password_file, encoding="utf-8") as f:
+            password = f.read().strip()
+        cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(s.user))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if users_file:
+        cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(users_file))
+    if acl:
+        cfg.insert_json5("access_control", json.dumps(acl))
 
 
 def client_settings(connect: str | None) -> ZenohSettings:

@@ -70,7 +70,13 @@ def cmd_run(args) -> int:
     def show(p):
         if targets is None or p.target in targets:
             print(format_point(p), flush=True)
-    daemon = Daemon(site, role=args.role, on_point=show if args.print else None)
+    split = lambda v: {x for x in v.split(",") if x} if v else None  # noqa: E731
+    try:
+        daemon = Daemon(site, role=args.role, on_point=show if args.print else None, devices=split(args.devices),
+                        targets=split(args.targets))
+    except ValueError as e:
+        print(f"lvmd run: {e}", file=sys.stderr)
+        return 2
     daemon.start()
     print(f"lvmd run: site {site.name!r}, {len(site.devices)} device(s), zenoh {site.zenoh.listen or site.zenoh.connect}; "
           "Ctrl-C stops", file=sys.stderr, flush=True)
@@ -345,6 +351,57 @@ def cmd_design(args) -> int:
     return 0
 
 
+def cmd_router(args) -> int:
+    import zenoh
+
+    from lvmd.bus import apply_security
+    from lvmd.security import acl_config, load_roles
+    from lvmd.site import ZenohSettings
+    settings = ZenohSettings(mode="router", listen=list(args.listen), connect=list(args.connect or []))
+    if args.tls:
+        d = Path(args.tls)
+        settings.tls = {"root_ca": str(d / "ca.pem"), "certificate": str(d / f"{args.name}.pem"),
+                        "private_key": str(d / f"{args.name}.key"), "mtls": args.mtls}
+        missing = [v for v in settings.tls.values() if isinstance(v, str) and not Path(v).exists()]
+        if missing:
+            print(f"lvmd router: missing {', '.join(missing)} (make them with `lvmd certs --out {args.tls} "
+                  f"--names {args.name},...`)", file=sys.stderr)
+            return 2
+    try:
+        acl = acl_config(load_roles(args.roles), args.site or "*") if args.roles else None
+    except (OSError, ValueError) as e:
+        print(f"lvmd router: {e}", file=sys.stderr)
+        return 2
+    if acl is not None and not args.users:
+        print("lvmd router: --roles needs --users (access control matches authenticated user names)", file=sys.stderr)
+        return 2
+    from lvmd.bus import make_config
+    cfg = make_config(settings)
+    apply_security(cfg, ZenohSettings(tls={}), users_file=args.users, acl=acl)
+    session = zenoh.open(cfg)
+    stop = threading.Event()
+    _stop_on_signals(stop)
+    print(f"lvmd router: listening on {', '.join(args.listen)}"
+          + (", TLS" if args.tls else "") + (", user/password" if args.users else "")
+          + (", access control" if acl else "") + "; Ctrl-C stops", file=sys.stderr, flush=True)
+    try:
+        stop.wait(args.duration)
+    finally:
+        session.close()
+    return 0
+
+
+def cmd_certs(args) -> int:
+    from lvmd.security import make_certs
+    try:
+        made = make_certs(args.out, [n for n in args.names.split(",") if n])
+    except (OSError, subprocess.CalledProcessError) as e:
+        print(f"lvmd certs: {e}", file=sys.stderr)
+        return 2
+    print(f"lvmd certs: CA {args.out}/ca.pem; " + ", ".join(f"{n}.pem/{n}.key" for n in made), file=sys.stderr)
+    return 0
+
+
 def cmd_drivers(args) -> int:
     import drivers
     import sims
@@ -370,6 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--site", required=True, help="site file (TOML, DESIGN.md §7)")
     r.add_argument("--role", choices=["all", "acquire", "fuse"], default="all",
                    help="all (default): drivers and fusion; acquire: drivers only; fuse: fusion only")
+    r.add_argument("--devices", help="with --role acquire: only these devices (ID,...), e.g. the ones on this host")
+    r.add_argument("--targets", help="with --role fuse: only these targets (ID,...; a probe's go together), "
+                                     "so several fusion nodes share a site")
     r.add_argument("--print", action="store_true", help="print fused points on stdout")
     r.add_argument("--print-targets", help="with --print: only these targets, e.g. V")
     r.add_argument("--listen", help="override the site's zenoh listen endpoint")
@@ -487,6 +547,28 @@ def build_parser() -> argparse.ArgumentParser:
                                        "(`lvmd sim --scenario design --site-in FILE` simulates it)")
     de.add_argument("--require", help='select the cheapest configuration meeting these, e.g. "sigma_d<=5,Cvg>=95"')
     de.set_defaults(func=cmd_design)
+
+    ro = sub.add_parser("router", help="run a zenoh router for a multi-host site (TLS, users, access control)",
+                        description="A zenoh session in router mode (zenohd with the same settings works in its "
+                                    "place). --tls DIR uses DIR/ca.pem and DIR/<name>.pem/.key from `lvmd certs`; "
+                                    "--users is zenoh's user:password dictionary; --roles a TOML of user lists "
+                                    "per role (acquire, fuse, observe, sim) turned into a default-deny access "
+                                    "control (docs/operations.md).")
+    ro.add_argument("--listen", action="append", required=True, help="endpoint, e.g. tls/0.0.0.0:7447 (repeatable)")
+    ro.add_argument("--connect", action="append", help="other routers to join (repeatable)")
+    ro.add_argument("--tls", metavar="DIR", help="certificate directory")
+    ro.add_argument("--name", default="router", help="certificate name in --tls DIR (default router)")
+    ro.add_argument("--mtls", action="store_true", help="require client certificates too")
+    ro.add_argument("--users", metavar="FILE", help="user:password lines (zenoh usrpwd dictionary)")
+    ro.add_argument("--roles", metavar="FILE", help="roles TOML → access control (needs --users)")
+    ro.add_argument("--site", help="restrict the access control to this site's keys (default: every site)")
+    ro.add_argument("--duration", type=float, help="stop after this many seconds")
+    ro.set_defaults(func=cmd_router)
+
+    ce = sub.add_parser("certs", help="make a test CA and certificates for TLS links (openssl)")
+    ce.add_argument("--out", required=True, help="directory")
+    ce.add_argument("--names", required=True, help="comma-separated names, e.g. router,acq-1,fus-1")
+    ce.set_defaults(func=cmd_certs)
 
     g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")
     g.set_defaults(func=cmd_drivers)

@@ -161,9 +161,17 @@ class FusionLoop:
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
     def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None,
-                 now_ns: Callable[[], int] = time.time_ns) -> None:
+                 now_ns: Callable[[], int] = time.time_ns, targets: set[str] | None = None) -> None:
         self.site = site
         self.bus = bus
+        #: This node's partition of the targets (None: all); a probe's targets go together.
+        self.targets = None
+        if targets:
+            self.targets = set(targets)
+            for t in list(targets):
+                pr = site.probe_of(t) or next((q for q in site.probes.values() if q.tip == t), None)
+                if pr is not None:
+                    self.targets |= set(pr.targets)
         #: The site time now (a replay at the recorded pace runs on the recording's time).
         self.now_ns = now_ns
         self.on_point = on_point
@@ -196,6 +204,9 @@ class FusionLoop:
         except WireError as e:
             self.counters["bad_samples"] += 1
             self.bus.diag("fusion", "rejected_input", key=key, error=str(e.located(key)))
+            return []
+        if self.targets is not None and obs.target not in self.targets:
+            self.counters["other_partition"] += 1      # another fusion node's target
             return []
         if obs.site != self.site.name:
             self.counters["wrong_site"] += 1
@@ -329,14 +340,18 @@ class Daemon:
     """`lvmd run`: drivers and/or fusion for one site on one zenoh session."""
 
     def __init__(self, site: Site, role: str = "all", on_point: Callable[[FusedPoint], None] | None = None,
-                 bus: Bus | None = None, io_for: Callable[[str], LiveIO] | None = None) -> None:
+                 bus: Bus | None = None, io_for: Callable[[str], LiveIO] | None = None,
+                 devices: set[str] | None = None, targets: set[str] | None = None) -> None:
+        unknown = sorted((devices or set()) - set(site.devices))
+        if unknown:
+            raise ValueError(f"--devices: {', '.join(unknown)} not in {site.source}")
         self.site = site
         self.role = role
         self.bus = bus or Bus(site.name, site.zenoh)
         self.supervisors = [DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None)
-                            for d in site.devices.values()] \
+                            for d in site.devices.values() if not devices or d.id in devices] \
             if role in ("all", "acquire") else []
-        self.fusion = FusionLoop(site, self.bus, on_point) if role in ("all", "fuse") else None
+        self.fusion = FusionLoop(site, self.bus, on_point, targets=targets) if role in ("all", "fuse") else None
         self._stop = threading.Event()
         self._config_q = None
 

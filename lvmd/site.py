@@ -92,6 +92,11 @@ class ZenohSettings:
     mode: str = "peer"
     listen: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
     connect: list[str] = field(default_factory=list)
+    #: TLS (zenoh's own): {"root_ca": PEM, "certificate": PEM, "private_key": PEM, "mtls": bool}
+    tls: dict[str, Any] = field(default_factory=dict)
+    #: user/password authentication: this node's user and the file holding its password
+    user: str | None = None
+    password_file: str | None = None
 
 
 @dataclass
@@ -210,11 +215,20 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
     mode = _get(z_t, "mode", "zenoh", source, (str,), "peer")
     if mode not in ZENOH_MODES:
         raise SiteError(source, "zenoh.mode", f"expected one of {ZENOH_MODES}, got {mode!r}")
+    tls = _get(z_t, "tls", "zenoh", source, (dict,), {})
+    for k in tls:
+        if k not in ("root_ca", "certificate", "private_key", "mtls"):
+            raise SiteError(source, f"zenoh.tls.{k}", "unknown key; expected root_ca, certificate, private_key, mtls")
     zen = ZenohSettings(
         mode=mode,
         listen=_str_list(z_t, "listen", "zenoh", source, [DEFAULT_ENDPOINT] if mode != "client" else []),
         connect=_str_list(z_t, "connect", "zenoh", source, []),
+        tls=dict(tls),
+        user=_get(z_t, "user", "zenoh", source, (str,), None),
+        password_file=_get(z_t, "password_file", "zenoh", source, (str,), None),
     )
+    if (zen.user is None) != (zen.password_file is None):
+        raise SiteError(source, "zenoh.user", "give both user and password_file (the password is never in the site file)")
 
     d_t = _get(doc, "diagnostics", "(root)", source, (dict,), {})
     alpha = _num(d_t, "alpha", "diagnostics", source, 0.05, positive=True)

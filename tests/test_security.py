@@ -1,0 +1,132 @@
+"""Scale-out security (issue 7 item 2, first part): a `lvmd router` process with zenoh's own
+user/password authentication, a default-deny access control built from lvmd's roles, and TLS.
+Loopback only here; the network-namespace topology is not built yet."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from lvmd.bus import Bus
+from lvmd.procs import stop_group
+from lvmd.site import ZenohSettings
+from tests.conftest import free_port, start_lvmd
+
+
+def _wait_listening(port: int, proc, seconds: float = 15.0) -> None:
+    import socket
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        assert proc.poll() is None, proc.stdout.read()
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError("router not listening")
+
+
+def _bus(tmp_path, ep, user=None, password=None, tls=None):
+    pw = None
+    if user:
+        pw = tmp_path / f"{user}-{password}.pw"
+        pw.write_text(password + "\n")
+    return Bus("hall", ZenohSettings(mode="client", listen=[], connect=[ep], user=user,
+                                     password_file=str(pw) if pw else None, tls=tls or {}))
+
+
+@pytest.fixture
+def secured_router(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    (tmp_path / "users.txt").write_text("acq-1:a-secret\nfus-1:f-secret\nviewer:v-secret\n")
+    (tmp_path / "roles.toml").write_text('acquire = ["acq-1"]\nfuse = ["fus-1"]\nobserve = ["viewer"]\n')
+    proc = start_lvmd("router", "--listen", ep, "--users", str(tmp_path / "users.txt"),
+                      "--roles", str(tmp_path / "roles.toml"), "--site", "hall")
+    _wait_listening(port, proc)
+    yield ep
+    stop_group(proc)
+
+
+def test_only_acquisition_nodes_publish_observations_and_only_fusion_publishes_points(tmp_path, secured_router):
+    ep = secured_router
+    got = {"obs": [], "point": []}
+    viewer = _bus(tmp_path, ep, "viewer", "v-secret")
+    subs = [viewer.subscribe(viewer.keys.obs("*"), lambda k, p: got["obs"].append(p)),
+            viewer.subscribe(viewer.keys.point("*"), lambda k, p: got["point"].append(p))]
+    acq = _bus(tmp_path, ep, "acq-1", "a-secret")
+    fus = _bus(tmp_path, ep, "fus-1", "f-secret")
+    intruder = _bus(tmp_path, ep, "viewer", "v-secret")       # authenticated, but not an acquisition node
+    time.sleep(1.0)
+    for _ in range(3):
+        acq.put(acq.keys.obs("us-01"), b'{"from": "acq"}')
+        intruder.put(intruder.keys.obs("us-01"), b'{"from": "intruder"}')
+        fus.put(fus.keys.point("A"), b'{"from": "fus"}')
+        acq.put(acq.keys.point("A"), b'{"from": "acq"}')
+        time.sleep(0.3)
+    time.sleep(0.5)
+    for s in subs:
+        s.undeclare()
+    for b in (viewer, acq, fus, intruder):
+        b.close()
+    assert got["obs"] and all(p == b'{"from": "acq"}' for p in got["obs"])
+    assert got["point"] and all(p == b'{"from": "fus"}' for p in got["point"])
+
+
+def test_a_wrong_password_cannot_connect(tmp_path, secured_router):
+    with pytest.raises(Exception, match="connect"):
+        _bus(tmp_path, secured_router, "acq-1", "guess")
+    with pytest.raises(Exception, match="connect"):
+        _bus(tmp_path, secured_router)                        # no credentials at all
+
+
+def test_tls_links_need_the_sites_ca(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "lvmd.cli", "certs", "--out", str(tmp_path / "pki"),
+                        "--names", "router,client"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    port = free_port()
+    ep = f"tls/localhost:{port}"
+    proc = start_lvmd("router", "--listen", ep, "--tls", str(tmp_path / "pki"))
+    try:
+        _wait_listening(port, proc)
+        got = []
+        ok = _bus(tmp_path, ep, tls={"root_ca": str(tmp_path / "pki" / "ca.pem")})
+        ok2 = _bus(tmp_path, ep, tls={"root_ca": str(tmp_path / "pki" / "ca.pem")})
+        sub = ok.subscribe(ok.keys.obs("*"), lambda k, p: got.append(p))
+        time.sleep(0.5)
+        ok2.put(ok2.keys.obs("s"), b"over tls")
+        time.sleep(0.5)
+        sub.undeclare()
+        ok.close()
+        ok2.close()
+        assert got == [b"over tls"]
+        # another CA: the router's certificate does not verify
+        r2 = subprocess.run([sys.executable, "-m", "lvmd.cli", "certs", "--out", str(tmp_path / "other"),
+                             "--names", "x"], capture_output=True, text=True, timeout=60)
+        assert r2.returncode == 0
+        with pytest.raises(Exception, match="connect"):
+            _bus(tmp_path, ep, tls={"root_ca": str(tmp_path / "other" / "ca.pem")})
+        with pytest.raises(Exception, match="connect"):
+            _bus(tmp_path, f"tcp/127.0.0.1:{port}")          # plain TCP to a TLS port
+    finally:
+        stop_group(proc)
+
+
+def test_fusion_nodes_partition_the_targets_and_acquisition_nodes_the_devices():
+    from lvmd.daemon import Daemon, FusionLoop
+    from lvmd.site import parse_site
+    from sims.cricket import mscms1_world, site_document
+    world = mscms1_world(seed=1)
+    doc = site_document(world, {"cricket-A": "/dev/null", "cricket-B": "/dev/null"}, endpoint="tcp/127.0.0.1:1")
+    site = parse_site(doc)
+
+    class _NoBus:
+        keys = None
+    loop = FusionLoop(site, _NoBus(), targets={"V"})                 # a probe tip: A and B come along
+    assert loop.targets == {"A", "B", "V"}
+    one = Daemon(site, role="acquire", bus=object(), devices={"cricket-A"})
+    assert [s.device.id for s in one.supervisors] == ["cricket-A"] and one.fusion is None
+    with pytest.raises(ValueError, match="ghost"):
+        Daemon(site, role="acquire", bus=object(), devices={"ghost"})
