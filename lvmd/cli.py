@@ -59,6 +59,9 @@ def cmd_run(args) -> int:
     from lvmd.daemon import Daemon
     site = load_site(args.site)
     if args.connect:
+        # a node that joins a router without listening is a zenoh client: as a peer it expects to
+        # reach the other peers directly, which fails across hosts and namespaces (measured)
+        site.zenoh.mode = "client"
         site.zenoh.connect = [args.connect]
         site.zenoh.listen = []
     if args.listen:
