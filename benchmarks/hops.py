@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -18,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from lvmd.procs import stop_group  # noqa: E402
+from lvmd.procs import free_port, stop_group  # noqa: E402
 
 PEER = r"""
 import json, sys, time
@@ -42,11 +41,6 @@ else:
 bus.close()
 """
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pair(sub_cfg, pub_cfg, rate, seconds) -> dict:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,18 +30,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from lvmd.procs import stop_group  # noqa: E402
+from lvmd.procs import free_port, stop_group  # noqa: E402
 from lvmd.site import dump_site_toml  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 #: Driver counters that count observations the device made and lvmd did not get.
 LOSS_COUNTERS = ("lost_events", "lost_frames", "seq_gaps", "missed_revolutions", "timeouts", "dropped")
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_s(pid: int) -> float:

@@ -60,7 +60,8 @@ class Keys:
 
 
 def make_config(settings: ZenohSettings | None = None, listen: list[str] | None = None,
-                connect: list[str] | None = None, mode: str | None = None) -> zenoh.Config:
+                connect: list[str] | None = None, mode: str | None = None, users_file: str | None = None,
+                acl: dict | None = None) -> zenoh.Config:
     """A zenoh config from site settings; explicit arguments override them. Multicast scouting is
     always off: explicit endpoints are what works in CI, containers and across subnets."""
     s = settings or ZenohSettings()
@@ -73,7 +74,7 @@ def make_config(settings: ZenohSettings | None = None, listen: list[str] | None 
         cfg.insert_json5("listen/endpoints", json.dumps(lst))
     if con:
         cfg.insert_json5("connect/endpoints", json.dumps(con))
-    apply_security(cfg, s)
+    apply_security(cfg, s, users_file, acl)
     return cfg
 
 

@@ -46,11 +46,14 @@ def format_point(p, truth=None) -> str:
         return f"{ts}  {p.target:<3} no point            {p.n_obs:2d} obs  {p.verdict.upper()} ({failed})"
     x = p.x * 1000
     U = p.expanded_uncertainty() * 1000
-    failed = [c.name for c in p.checks if not c.passed]
+    failed = [c.name for c in p.checks if not c.passed and "warning only" not in c.detail]
+    warned = [c.name for c in p.checks if not c.passed and "warning only" in c.detail]
     line = (f"{ts}  {p.target:<3} x={x[0]:8.1f} y={x[1]:8.1f} z={x[2]:8.1f} mm  U(k=2)={U:5.1f} mm  "
             f"{len(p.sensors):2d} sensors {p.n_obs:2d} obs  {p.verdict.upper()}")
     if failed:
         line += f" ({', '.join(failed)})"
+    if warned:
+        line += f" [warning: {', '.join(warned)}]"
     return line
 
 
@@ -357,7 +360,7 @@ def cmd_design(args) -> int:
 def cmd_router(args) -> int:
     import zenoh
 
-    from lvmd.bus import apply_security
+    from lvmd.bus import make_config
     from lvmd.security import acl_config, load_roles
     from lvmd.site import ZenohSettings
     settings = ZenohSettings(mode="router", listen=list(args.listen), connect=list(args.connect or []))
@@ -378,10 +381,7 @@ def cmd_router(args) -> int:
     if acl is not None and not args.users:
         print("lvmd router: --roles needs --users (access control matches authenticated user names)", file=sys.stderr)
         return 2
-    from lvmd.bus import make_config
-    cfg = make_config(settings)
-    apply_security(cfg, ZenohSettings(tls={}), users_file=args.users, acl=acl)
-    session = zenoh.open(cfg)
+    session = zenoh.open(make_config(settings, users_file=args.users, acl=acl))
     stop = threading.Event()
     _stop_on_signals(stop)
     print(f"lvmd router: listening on {', '.join(args.listen)}"

@@ -190,3 +190,35 @@ def stamp(clock: DeviceClock | None, obs, feed: bool = True) -> list[str]:
     else:
         obs.t_ns = ns
     return events
+
+
+CLOCK_EVENTS = {"jump": "device clock jumped: re-synchronising (observations keep host time until then)",
+                "stall": "device clock has not advanced for {stall_s} s: not trusted",
+                "resumed": "device clock advancing again: re-synchronising"}
+
+
+class DeviceTime:
+    """What a device's link does to each observation before it leaves: site time from the device
+    clock the driver class declares (`clock_tick_s`, `clock_wrap`, `clock_fed_by_driver`), and the
+    device named in `raw` (whose `seq` it is). One implementation for the daemon's supervisor and a
+    replay, so a replay stamps exactly as the live run did."""
+
+    def __init__(self, driver_cls, device_id: str) -> None:
+        self.device_id = device_id
+        self.clock = DeviceClock(driver_cls.clock_tick_s, driver_cls.clock_wrap) if driver_cls.clock_tick_s else None
+        self.fed_by_driver = bool(driver_cls.clock_fed_by_driver)
+
+    def observation(self, obs) -> list[str]:
+        events = stamp(self.clock, obs, feed=not self.fed_by_driver)
+        if isinstance(obs.raw, dict):
+            obs.raw.setdefault("device", self.device_id)   # whose `seq` this is (gaps are losses)
+        return events
+
+    def sample(self, t_device: float, t_host_ns: int) -> list[str]:
+        return self.clock.sample(t_device, t_host_ns) if self.clock is not None else []
+
+    def why(self, event: str) -> str:
+        return CLOCK_EVENTS[event].format(stall_s=self.clock.stall_s if self.clock else "?")
+
+    def state(self) -> dict | None:
+        return self.clock.state() if self.clock is not None else None

@@ -20,7 +20,7 @@ from typing import Any
 from drivers import driver_class
 from drivers.io import LiveIO
 from lvmd.bus import Bus
-from lvmd.clocks import DeviceClock, stamp
+from lvmd.clocks import DeviceTime
 from lvmd.errors import WireError
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import SUPPORTED_KINDS
@@ -51,9 +51,7 @@ class DeviceSupervisor:
         self.device = device
         #: The driver's transports and clock (drivers.io); a RecordingIO for `lvmd record`.
         self.io = io or LiveIO()
-        cls = driver_class(device.driver)
-        self.clock = DeviceClock(cls.clock_tick_s, cls.clock_wrap) if cls.clock_tick_s else None
-        self._clock_fed_by_driver = cls.clock_fed_by_driver
+        self.time = DeviceTime(driver_class(device.driver), device.id)
         #: Called with every observation after it is stamped (the recorder keeps them).
         self.on_observation: Callable[[Observation], None] | None = None
         self.site = site
@@ -70,9 +68,7 @@ class DeviceSupervisor:
 
     # --- DeviceLink ---------------------------------------------------------------------------
     def observation(self, obs: Observation) -> None:
-        self._clock_events(stamp(self.clock, obs, feed=not self._clock_fed_by_driver))
-        if isinstance(obs.raw, dict):
-            obs.raw.setdefault("device", self.device.id)   # whose `seq` this is (gaps are losses)
+        self._clock_events(self.time.observation(obs))
         self.counters["observations"] += 1
         if self.on_observation is not None:
             self.on_observation(obs)
@@ -80,16 +76,13 @@ class DeviceSupervisor:
         self.bus.put(self.bus.keys.obs(obs.sensor), obs.to_json())
 
     def clock_sample(self, t_device: float, t_host_ns: int) -> None:
-        if self.clock is not None:
-            self._clock_events(self.clock.sample(t_device, t_host_ns))
+        self._clock_events(self.time.sample(t_device, t_host_ns))
 
     def _clock_events(self, events: list[str]) -> None:
         for ev in events:
-            why = {"jump": "device clock jumped: re-synchronising (observations keep host time until then)",
-                   "stall": f"device clock has not advanced for {self.clock.stall_s} s: not trusted",
-                   "resumed": "device clock advancing again: re-synchronising"}[ev]
+            why = self.time.why(ev)
             log.warning("device %s: %s", self.device.id, why)
-            self.diag(f"clock_{ev}", error=why, clock=self.clock.state())
+            self.diag(f"clock_{ev}", error=why, clock=self.time.state())
 
     def diag(self, event: str, **fields: Any) -> None:
         self.counters[f"diag:{event}"] += 1
@@ -122,7 +115,7 @@ class DeviceSupervisor:
         return {"device": self.device.id, "driver": self.device.driver, "transport": self.device.transport,
                 "connected": self.up, "since_ns": self.since_ns, "reason": self.last_reason,
                 "rate_hz": round(len(self._obs_window) / 5.0, 2), "counters": dict(self.counters),
-                "clock": self.clock.state() if self.clock is not None else None,
+                "clock": self.time.state(),
                 "t_ns": time.time_ns()}
 
     def publish_status(self) -> None:

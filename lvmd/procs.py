@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 
 
@@ -18,3 +19,10 @@ def stop_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout_s)
     return proc.returncode
+
+
+def free_port() -> int:
+    """A TCP port free on loopback now (for test and benchmark endpoints; never the default 7447)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

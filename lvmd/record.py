@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import gzip
 import io
-import json
 import logging
 import platform
 import shutil
@@ -31,7 +30,7 @@ from typing import IO, Any
 from drivers import driver_class
 from drivers.io import RecordingIO, RecordWriter, ReplayIO, read_recording
 from lvmd import __version__
-from lvmd.clocks import DeviceClock, stamp
+from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
 from lvmd.site import Site, load_site
 
@@ -92,30 +91,25 @@ class ReplayLink:
     observations kept (and published, when a bus is given)."""
 
     def __init__(self, device_id: str, driver_name: str, io: ReplayIO, bus=None) -> None:
-        cls = driver_class(driver_name)
         self.device_id = device_id
         self.io = io
-        self.clock = DeviceClock(cls.clock_tick_s, cls.clock_wrap) if cls.clock_tick_s else None
-        self._fed_by_driver = cls.clock_fed_by_driver
+        self.time = DeviceTime(driver_class(driver_name), device_id)
         self.bus = bus
         self.obs: list[Observation] = []
         self.diags: list[tuple[str, dict]] = []
         self.counters: Counter[str] = Counter()
 
     def observation(self, obs: Observation) -> None:
-        for ev in stamp(self.clock, obs, feed=not self._fed_by_driver):
-            self.diag(f"clock_{ev}")
-        if isinstance(obs.raw, dict):
-            obs.raw.setdefault("device", self.device_id)
+        for ev in self.time.observation(obs):
+            self.diag(f"clock_{ev}", error=self.time.why(ev))
         self.counters["observations"] += 1
         self.obs.append(obs)
         if self.bus is not None:
             self.bus.put(self.bus.keys.obs(obs.sensor), obs.to_json())
 
     def clock_sample(self, t_device: float, t_host_ns: int) -> None:
-        if self.clock is not None:
-            for ev in self.clock.sample(t_device, t_host_ns):
-                self.diag(f"clock_{ev}")
+        for ev in self.time.sample(t_device, t_host_ns):
+            self.diag(f"clock_{ev}", error=self.time.why(ev))
 
     def diag(self, event: str, **fields: Any) -> None:
         self.counters[f"diag:{event}"] += 1
@@ -213,31 +207,25 @@ def replay(directory: str, pace: str = "fast", points_out: IO[str] | None = None
 
 
 def _fuse(site: Site, merged: list[Observation], points_out, bus, method, errors) -> int:
-    from lvmd.fusion.offline import fuse_stream
+    """Fuse the merged observations with `lvmd fuse`'s code; fusion's remarks are counted by text
+    (a tilt sensor says the same thing every epoch) and printed once each."""
+    from lvmd.fusion.offline import fuse_observations
+    remarks: Counter[str] = Counter()
+    n = 0
 
-    class _Sink(io.StringIO):
-        n = 0
+    def on_point(p) -> None:
+        nonlocal n
+        n += 1
+        text = p.to_json()
+        if points_out is not None:
+            points_out.write(text + "\n")
+        if bus is not None:
+            bus.put(bus.keys.point(p.target), text)
 
-        def write(self, s: str) -> int:
-            if points_out is not None:
-                points_out.write(s)
-            if bus is not None and s.strip():
-                target = json.loads(s)["target"]
-                bus.put(bus.keys.point(target), s.rstrip("\n"))
-            self.n += s.count("\n")
-            return len(s)
-    class _Problems(io.StringIO):
-        """Fusion's remarks, counted by text (a tilt sensor says the same thing every epoch)."""
-        seen: Counter[str] = Counter()
-
-        def write(self, s: str) -> int:
-            for line in filter(None, s.splitlines()):
-                self.seen[line.split(": ", 1)[-1]] += 1
-            return len(s)
-    sink, problems = _Sink(), _Problems()
-    src = io.StringIO("".join(o.to_json() + "\n" for o in merged))
-    fuse_stream(site, src, sink, method=method, errors=problems)
+    fuse_observations(site, enumerate(merged, start=1), on_point,
+                      lambda k, msg: remarks.update([f"observation {k}: {msg}"]),
+                      lambda t_ns, msg: remarks.update([msg]), method)
     if errors is not None:
-        for text, n in sorted(problems.seen.items()):
-            print(f"replay: {n} × {text}", file=errors)
-    return sink.n
+        for text, count in sorted(remarks.items()):
+            print(f"replay: {count} × {text}", file=errors)
+    return n

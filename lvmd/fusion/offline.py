@@ -3,60 +3,51 @@ epoch builder and engine. Points come out in input order (the order epochs were 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from typing import IO
 
 from lvmd.errors import WireError
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import METHODS
-from lvmd.model import Observation
+from lvmd.model import FusedPoint, Observation
 from lvmd.site import Site
 
 BATCH = 4096  # epochs fused per batched solve
 
 
-def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperative",
-                window_s: float | None = None, errors: IO[str] | None = None) -> int:
-    """Fuse a stream; returns the number of bad lines (each reported on `errors` with its number).
-    Epoch points come out in the order their epochs opened; tracked points (dynamic mode) as they
-    are made; static averages when their period is complete."""
+def fuse_observations(site: Site, items: Iterable[tuple[int, Observation | str]],
+                      on_point: Callable[[FusedPoint], None], on_bad: Callable[[int, str], None],
+                      on_problem: Callable[[int, str], None], method: str = "cooperative",
+                      window_s: float | None = None) -> None:
+    """The offline fusion of `lvmd fuse` and `lvmd replay`: `items` are (number, observation) or
+    (number, why it is not one); epoch points come out in the order their epochs opened, tracked
+    points (dynamic mode) as they are made, static averages when their period is complete."""
     if method not in METHODS:
         raise ValueError(f"--method {method}: expected one of {METHODS}")
     core = FusionCore(site, method, window_s)
     closed = []
-    bad = 0
-
-    def report(lineno: int, msg: str) -> None:
-        nonlocal bad
-        bad += 1
-        if errors is not None:
-            print(f"line {lineno}: {msg}", file=errors)
 
     def emit(epochs) -> None:
         epochs.sort(key=lambda e: e.seq)
         for rep in core.fuse(epochs):
             for problem in rep.problems:
-                if errors is not None:
-                    print(f"epoch at t_ns={rep.epoch.t_first_ns}: {problem}", file=errors)
+                on_problem(rep.epoch.t_first_ns, problem)
             for p in rep.points:
-                dst.write(p.to_json() + "\n")
+                on_point(p)
 
-    for lineno, line in enumerate(src, start=1):
-        if not line.strip():
-            continue
-        try:
-            obs = Observation.from_json(line)
-        except WireError as e:
-            report(lineno, str(e))
+    for number, obs in items:
+        if isinstance(obs, str):
+            on_bad(number, obs)
             continue
         if obs.sensor not in site.sensors:
-            report(lineno, f"sensor {obs.sensor!r} is not declared in {site.source}")
+            on_bad(number, f"sensor {obs.sensor!r} is not declared in {site.source}")
             continue
         if obs.target is None and obs.kind != "angles":
-            report(lineno, "field 'target': null is only meaningful for angular (camera) observations")
+            on_bad(number, "field 'target': null is only meaningful for angular (camera) observations")
             continue
         epochs, tracked = core.add(obs)
         for p in tracked:
-            dst.write(p.to_json() + "\n")
+            on_point(p)
         closed += epochs
         if len(closed) >= BATCH:
             # Keep input order: only epochs older than every still-open epoch may go out now.
@@ -66,5 +57,34 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
             emit(ready)
     emit(closed + core.flush())
     for p in core.flush_static():
-        dst.write(p.to_json() + "\n")
+        on_point(p)
+
+
+def _parsed(src: IO[str]):
+    for lineno, line in enumerate(src, start=1):
+        if not line.strip():
+            continue
+        try:
+            yield lineno, Observation.from_json(line)
+        except WireError as e:
+            yield lineno, str(e)
+
+
+def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperative",
+                window_s: float | None = None, errors: IO[str] | None = None) -> int:
+    """`lvmd fuse`: fuse a JSONL stream; returns the number of bad lines (each reported on `errors`
+    with its number)."""
+    bad = 0
+
+    def on_bad(lineno: int, msg: str) -> None:
+        nonlocal bad
+        bad += 1
+        if errors is not None:
+            print(f"line {lineno}: {msg}", file=errors)
+
+    def on_problem(t_ns: int, msg: str) -> None:
+        if errors is not None:
+            print(f"epoch at t_ns={t_ns}: {msg}", file=errors)
+    fuse_observations(site, _parsed(src), lambda p: dst.write(p.to_json() + "\n"), on_bad, on_problem,
+                      method, window_s)
     return bad
