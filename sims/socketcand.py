@@ -13,7 +13,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from sims.transport import listen
+from sims.transport import Listening
 
 
 @dataclass
@@ -25,7 +25,7 @@ class _Client:
 
 
 @dataclass
-class SocketcandServer:
+class SocketcandServer(Listening):
     host: str = "127.0.0.1"
     port: int = 0
     bus: str = "can0"
@@ -38,13 +38,7 @@ class SocketcandServer:
     def url(self) -> str:
         return f"socketcand://{self.host}:{self.port}/{self.bus}"
 
-    @property
-    def plugged(self) -> bool:
-        return self.server is not None
-
-    def plug(self) -> None:
-        self.server = listen(self.host, self.port, backlog=8)
-        self.port = self.server.getsockname()[1]
+    backlog = 8
 
     def drop_clients(self) -> None:
         for c in self.clients:

@@ -93,7 +93,27 @@ def publish_truth(bus, site: str, target: str, x, t_ns: int, **extra) -> None:
         **extra})
 
 
-class TcpPort:
+class Listening:
+    """The listening half of a simulated network device: `host`, `port` (0: any free one, fixed at
+    `plug`), `server`; subclasses say their URL scheme and listen backlog."""
+
+    scheme = "tcp"
+    backlog = 1
+
+    @property
+    def url(self) -> str:
+        return f"{self.scheme}://{self.host}:{self.port}"
+
+    @property
+    def plugged(self) -> bool:
+        return self.server is not None
+
+    def plug(self) -> None:
+        self.server = listen(self.host, self.port, backlog=self.backlog)
+        self.port = self.server.getsockname()[1]
+
+
+class TcpPort(Listening):
     """A TCP server for one client at a time (like an instrument's network interface), with the
     PtyPort interface: `write`, `read_commands`, `plug`/`unplug` (close and reopen the listener)."""
 
@@ -104,17 +124,7 @@ class TcpPort:
         self.dropped_bytes = 0
         self._rx = bytearray()
 
-    @property
-    def url(self) -> str:
-        return f"socket://{self.host}:{self.port}"
-
-    @property
-    def plugged(self) -> bool:
-        return self.server is not None
-
-    def plug(self) -> None:
-        self.server = listen(self.host, self.port)
-        self.port = self.server.getsockname()[1]
+    scheme = "socket"
 
     def _accept(self) -> None:
         if self.server is None or self.client is not None:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lvmd.sensors.camera import CameraModel
-from sims.transport import listen
+from sims.transport import Listening
 
 RANGE = {0.016: (0.05, 3.5), 0.040: (0.3, 6.0)}
 
@@ -109,7 +109,7 @@ class WiimoteCamera:
         return [bytes([0x3E]) + buttons + accel[:1] + full[:18], bytes([0x3F]) + buttons + accel[1:2] + full[18:]]
 
 
-class WiimoteSimulator:
+class WiimoteSimulator(Listening):
     """One camera on a TCP report stream; `refuse_acks` simulates a remote whose IR never comes up."""
 
     def __init__(self, cam: WiimoteCamera, host: str = "127.0.0.1", port: int = 0, refuse_acks: bool = False) -> None:
@@ -122,17 +122,7 @@ class WiimoteSimulator:
         self._rx = bytearray()
         self._mode = None
 
-    @property
-    def url(self) -> str:
-        return f"hidstream://{self.host}:{self.port}"
-
-    @property
-    def plugged(self) -> bool:
-        return self.server is not None
-
-    def plug(self) -> None:
-        self.server = listen(self.host, self.port)
-        self.port = self.server.getsockname()[1]
+    scheme = "hidstream"
 
     def unplug(self) -> None:
         for s in (self.client, self.server):
