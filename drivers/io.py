@@ -25,6 +25,9 @@ from typing import IO, Any
 
 import can
 
+from lvmd.errors import WireError
+from lvmd.model import parse_json
+
 REC_FORMAT = "lvm.rec/1"
 
 
@@ -188,6 +191,30 @@ class ReplayEnded(OSError):
     """The recording has no more input: the replay of this device is over."""
 
 
+#: Longest line of a recording (a read of up to 64 KiB of device bytes, hex-encoded, and its fields).
+MAX_RECORD_LINE = 256 * 1024
+
+
+def _hex(v: Any) -> bool:
+    if not isinstance(v, str):
+        return False
+    try:
+        bytes.fromhex(v)
+    except ValueError:
+        return False
+    return True
+
+
+def _valid_bytes(ev: dict[str, Any]) -> bool:
+    """An rx/tx event carries `data` (hex) or `can` {id: int, ext: bool, data: hex, ts: number}."""
+    if "can" in ev:
+        c = ev["can"]
+        return (isinstance(c, dict) and isinstance(c.get("id"), int) and not isinstance(c.get("id"), bool)
+                and 0 <= c["id"] < 2**29 and isinstance(c.get("ext"), bool) and _hex(c.get("data"))
+                and len(c["data"]) <= 128 and isinstance(c.get("ts"), (int, float)))
+    return _hex(ev.get("data"))
+
+
 def read_recording(path: str, stream: IO[str] | None = None) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The header and the events of a `lvm.rec/1` file (or of `stream`, named `path` in errors),
     checked line by line."""
@@ -198,9 +225,9 @@ def read_recording(path: str, stream: IO[str] | None = None) -> tuple[dict[str, 
             if not line.strip():
                 continue
             try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise RecordingError(f"{path}:{lineno}: not JSON: {e}") from None
+                obj = parse_json(line, MAX_RECORD_LINE)
+            except WireError as e:
+                raise RecordingError(f"{path}:{lineno}: {e.message}") from None
             if not isinstance(obj, dict):
                 raise RecordingError(f"{path}:{lineno}: expected a JSON object")
             if header is None:
@@ -211,6 +238,8 @@ def read_recording(path: str, stream: IO[str] | None = None) -> tuple[dict[str, 
             if not isinstance(obj.get("t"), int) or obj.get("ev") not in (
                     "open", "open_failed", "rx", "tx", "error", "close"):
                 raise RecordingError(f"{path}:{lineno}: expected {{\"t\": int, \"ev\": ...}}, got {line[:80]!r}")
+            if obj["ev"] in ("rx", "tx") and not _valid_bytes(obj):
+                raise RecordingError(f"{path}:{lineno}: {obj['ev']} event without hex \"data\" or a CAN frame")
             events.append(obj)
     if header is None:
         raise RecordingError(f"{path}: empty file")

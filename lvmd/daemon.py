@@ -25,6 +25,7 @@ from lvmd.errors import WireError
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import SUPPORTED_KINDS
 from lvmd.model import FusedPoint, Observation
+from lvmd.sequence import GapTracker, SeqStamper
 from lvmd.site import DeviceConfig, Site
 
 log = logging.getLogger("lvmd.daemon")
@@ -65,10 +66,12 @@ class DeviceSupervisor:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._main, name=f"dev-{device.id}", daemon=True)
         self._obs_window: list[float] = []
+        self.seq = SeqStamper()
 
     # --- DeviceLink ---------------------------------------------------------------------------
     def observation(self, obs: Observation) -> None:
         self._clock_events(self.time.observation(obs))
+        self.seq.stamp(obs)
         self.counters["observations"] += 1
         if self.on_observation is not None:
             self.on_observation(obs)
@@ -170,6 +173,8 @@ class FusionLoop:
         self.on_point = on_point
         self.core = FusionCore(site)
         self.counters: Counter[str] = Counter()
+        #: Sequence gaps per sensor on the bus (lvmd.sequence): lost observations are reported.
+        self.gaps = GapTracker(self._gap_report)
         #: Seconds spent per activity (in the status sample): where a loaded loop's time goes.
         self.busy: Counter[str] = Counter()
         self._not_fused: dict[str, float] = {}
@@ -198,6 +203,12 @@ class FusionLoop:
             self.counters["bad_samples"] += 1
             self.bus.diag("fusion", "rejected_input", key=key, error=str(e.located(key)))
             return []
+        except Exception as e:  # noqa: BLE001 - no sample may stop fusion; a parser bug is reported
+            self.counters["bad_samples"] += 1
+            log.exception("an observation on %s could not be read", key)
+            self.bus.diag("fusion", "rejected_input", key=key, error=f"unreadable: {e!r}")
+            return []
+        self.gaps.see(obs.sensor, obs.seq)
         if self.targets is not None and obs.target not in self.targets:
             self.counters["other_partition"] += 1      # another fusion node's target
             return []
@@ -248,6 +259,11 @@ class FusionLoop:
         self._emit(tracked)
         return epochs
 
+    def _gap_report(self, event: str, fields: dict[str, Any]) -> None:
+        self.counters[event] += 1
+        (log.info if event == "seq_reset" else log.warning)("%s", fields["error"])
+        self.bus.diag("fusion", event, **fields)
+
     def _emit(self, points: list[FusedPoint]) -> None:
         for p in points:
             self.counters[f"points:{p.verdict}"] += 1
@@ -275,6 +291,7 @@ class FusionLoop:
         while not self._stop.is_set():
             if time.monotonic() >= next_status:
                 next_status += STATUS_PERIOD_S
+                self.gaps.flush()
                 self.publish_status()
             closed = []
             t, t1 = time.perf_counter(), None
@@ -313,6 +330,7 @@ class FusionLoop:
         """The fusion loop's own status sample (on status/fusion every second)."""
         return {"device": "fusion", "role": "fuse", "queue": self._q.qsize(), "counters": dict(self.counters),
                 "tracker": dict(self.core.tracker.counters), "tracks": sorted(self.core.tracker.tracks),
+                "sequence": self.gaps.summary(),
                 "busy_s": {k: round(v, 3) for k, v in self.busy.items()},
                 "t_ns": time.time_ns()}
 

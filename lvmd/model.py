@@ -32,6 +32,7 @@ VERDICTS = ("accepted", "rejected", "degraded")
 #: Size limits for anything read from the bus or a file (hardening: no unbounded input).
 MAX_SAMPLE_BYTES = 64 * 1024
 MAX_ID_LEN = 128
+INT64 = 2**63
 
 
 def _require(d: dict, name: str) -> Any:
@@ -51,10 +52,13 @@ def _as_str(v: Any, name: str, allow_none: bool = False) -> str | None:
 
 
 def _as_int(v: Any, name: str, allow_none: bool = False) -> int | None:
+    """An integer that fits numpy's int64 (time stamps and counters are int64 in fusion)."""
     if v is None and allow_none:
         return None
     if isinstance(v, bool) or not isinstance(v, int):
         raise WireError(name, f"expected an integer, got {v!r}")
+    if not -INT64 <= v < INT64:
+        raise WireError(name, f"outside the 64-bit integer range: {v}")
     return v
 
 
@@ -168,7 +172,7 @@ class Observation:
         if schema != OBS_SCHEMA:
             raise WireError("schema", f"expected {OBS_SCHEMA!r}, got {schema!r}")
         kind = _require(d, "kind")
-        if kind not in KIND_COMPONENTS:
+        if not isinstance(kind, str) or kind not in KIND_COMPONENTS:
             raise WireError("kind", f"expected one of {sorted(KIND_COMPONENTS)}, got {kind!r}")
         comps = KIND_COMPONENTS[kind]
         values = {c: _as_float(_require(d, c), c) for c in comps}
@@ -185,8 +189,9 @@ class Observation:
         if not isinstance(flags, list) or not all(isinstance(f, str) for f in flags):
             raise WireError("flags", "expected a list of strings")
         t_device = d.get("t_device")
-        if t_device is not None and (isinstance(t_device, bool) or not isinstance(t_device, (int, float))):
-            raise WireError("t_device", f"expected a number or null, got {t_device!r}")
+        if t_device is not None and (isinstance(t_device, bool) or not isinstance(t_device, (int, float))
+                                     or not math.isfinite(t_device) or abs(t_device) >= INT64):
+            raise WireError("t_device", f"expected a finite number or null, got {t_device!r}")
         t_ns = _as_int(_require(d, "t_ns"), "t_ns")
         if t_ns < 0:
             raise WireError("t_ns", "negative timestamp")
@@ -210,14 +215,24 @@ class Observation:
         return cls.from_dict(parse_json(text))
 
 
-def parse_json(text: str | bytes) -> Any:
-    """JSON with a size limit; raises WireError instead of leaking decoder exceptions."""
-    if len(text) > MAX_SAMPLE_BYTES:
-        raise WireError("(root)", f"larger than {MAX_SAMPLE_BYTES} bytes")
+def _no_constant(name: str) -> Any:
+    raise WireError("(root)", f"not valid JSON: {name} is not a JSON number")
+
+
+def parse_json(text: str | bytes, max_bytes: int = MAX_SAMPLE_BYTES) -> Any:
+    """JSON with a size limit; raises WireError instead of leaking decoder exceptions. NaN and
+    Infinity (which Python's decoder accepts) are refused, and so is nesting deep enough to exhaust
+    the decoder's recursion (a 64 KiB sample of brackets)."""
+    if not isinstance(text, (str, bytes, bytearray)):
+        raise WireError("(root)", f"expected JSON text, got {type(text).__name__}")
+    if len(text) > max_bytes:
+        raise WireError("(root)", f"larger than {max_bytes} bytes")
     try:
-        return json.loads(text)
+        return json.loads(text, parse_constant=_no_constant)
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise WireError("(root)", f"not valid JSON: {e}") from None
+    except RecursionError:
+        raise WireError("(root)", "not valid JSON: nested too deeply") from None
 
 
 @dataclass

@@ -32,6 +32,7 @@ from drivers.io import RecordingIO, RecordWriter, ReplayIO, read_recording
 from lvmd import __version__
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
+from lvmd.sequence import SeqStamper
 from lvmd.site import Site, load_site
 
 log = logging.getLogger("lvmd.record")
@@ -98,10 +99,12 @@ class ReplayLink:
         self.obs: list[Observation] = []
         self.diags: list[tuple[str, dict]] = []
         self.counters: Counter[str] = Counter()
+        self.seq = SeqStamper()
 
     def observation(self, obs: Observation) -> None:
         for ev in self.time.observation(obs):
             self.diag(f"clock_{ev}", error=self.time.why(ev))
+        self.seq.stamp(obs)
         self.counters["observations"] += 1
         self.obs.append(obs)
         if self.bus is not None:

@@ -203,15 +203,8 @@ def _str_list(table: dict, key: str, where: str, source: str, default: Any = ...
     return list(v)
 
 
-def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
-    """Build a validated Site from a parsed TOML document (DESIGN.md §7)."""
-    site_t = _get(doc, "site", "(root)", source, (dict,))
-    name = _get(site_t, "name", "site", source, (str,))
-    if not name or "/" in name or any(c in name for c in "*$?#@ "):
-        raise SiteError(source, "site.name", f"must be one zenoh key chunk without */$?#@ or spaces: {name!r}")
-    window = _num(site_t, "epoch_window_s", "site", source, 0.005, positive=True)
-
-    z_t = _get(doc, "zenoh", "(root)", source, (dict,), {})
+def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
+    """The `[zenoh]` table of a site file (or of a node file given with --zenoh)."""
     mode = _get(z_t, "mode", "zenoh", source, (str,), "peer")
     if mode not in ZENOH_MODES:
         raise SiteError(source, "zenoh.mode", f"expected one of {ZENOH_MODES}, got {mode!r}")
@@ -229,6 +222,18 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
     )
     if (zen.user is None) != (zen.password_file is None):
         raise SiteError(source, "zenoh.user", "give both user and password_file (the password is never in the site file)")
+    return zen
+
+
+def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
+    """Build a validated Site from a parsed TOML document (DESIGN.md §7)."""
+    site_t = _get(doc, "site", "(root)", source, (dict,))
+    name = _get(site_t, "name", "site", source, (str,))
+    if not name or "/" in name or any(c in name for c in "*$?#@ "):
+        raise SiteError(source, "site.name", f"must be one zenoh key chunk without */$?#@ or spaces: {name!r}")
+    window = _num(site_t, "epoch_window_s", "site", source, 0.005, positive=True)
+
+    zen = parse_zenoh(_get(doc, "zenoh", "(root)", source, (dict,), {}), source)
 
     d_t = _get(doc, "diagnostics", "(root)", source, (dict,), {})
     alpha = _num(d_t, "alpha", "diagnostics", source, 0.05, positive=True)
@@ -349,8 +354,7 @@ def _fusion_settings(f_t: dict, source: str) -> FusionSettings:
         dynamic_gate_alpha=_num(f_t, "dynamic_gate_alpha", "fusion", source, 0.001, positive=True))
 
 
-def load_site(path: str | Path) -> Site:
-    """Read and validate a site file; every problem is a SiteError naming the file and key."""
+def _read_toml(path: str | Path) -> tuple[dict[str, Any], str]:
     p = Path(path)
     source = str(p)
     try:
@@ -365,6 +369,26 @@ def load_site(path: str | Path) -> Site:
         raise SiteError(source, "(file)", "not UTF-8 text") from None
     except tomllib.TOMLDecodeError as e:
         raise SiteError(source, "(toml)", str(e)) from None
+    return doc, source
+
+
+def load_site(path: str | Path) -> Site:
+    """Read and validate a site file; every problem is a SiteError naming the file and key."""
+    doc, source = _read_toml(path)
+    return parse_site(doc, source)
+
+
+def load_zenoh_file(path: str | Path) -> ZenohSettings:
+    """The `[zenoh]` table of a TOML file (a node file, or any site file): how this node joins the
+    bus when its site comes from the config queryable (`lvmd run --site-from-bus`)."""
+    doc, source = _read_toml(path)
+    return parse_zenoh(_get(doc, "zenoh", "(root)", source, (dict,)), source)
+
+
+def site_from_document(doc: Any, source: str) -> Site:
+    """A site from the config queryable's JSON (the site file's TOML document), size-checked."""
+    if not isinstance(doc, dict):
+        raise SiteError(source, "(document)", f"expected a JSON object, got {type(doc).__name__}")
     return parse_site(doc, source)
 
 

@@ -1,0 +1,115 @@
+"""Per-sensor sequence numbers: stamped by the publisher, checked by every subscriber (issue 7).
+
+`seq` of `lvm.obs/1` (DESIGN.md §5) counts the observations one publishing process has put on
+`obs/<sensor>`, from 1, per sensor. Zenoh delivers one publisher's samples in order, so a
+subscriber that sees seq jump forward lost samples (a router restart, a congested link, a
+subscriber that fell behind), and one that sees it go back saw the publisher restart.
+Drivers number their own messages; the link that publishes re-stamps them per sensor, because a
+driver can serve several sensors (a CAN bus of rotary-laser nodes, a camera's four blobs) and
+restarts with its device.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+#: At most one `seq_gap` report per sensor per this many seconds (the rest are added up in it).
+REPORT_PERIOD_S = 1.0
+
+
+class SeqStamper:
+    """The publisher's side: the next seq for a sensor."""
+
+    def __init__(self) -> None:
+        self._next: dict[str, itertools.count] = {}
+
+    def stamp(self, obs) -> None:
+        counter = self._next.get(obs.sensor)
+        if counter is None:
+            counter = self._next[obs.sensor] = itertools.count(1)
+        obs.seq = next(counter)
+
+
+@dataclass
+class SensorSeq:
+    last: int
+    received: int = 1
+    missing: int = 0
+    resets: int = 0
+    duplicates: int = 0
+    unreported: int = 0
+    reported_at: float = -1e9
+
+
+class GapTracker:
+    """The subscriber's side: per sensor, samples received, missing (gaps), publisher restarts and
+    duplicates; `report(event, fields)` is called for each gap (rate-limited per sensor) and restart."""
+
+    def __init__(self, report: Callable[[str, dict[str, Any]], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.sensors: dict[str, SensorSeq] = {}
+        self.report = report
+        self.clock = clock
+        self.totals: Counter[str] = Counter()
+
+    def see(self, sensor: str, seq: int) -> int:
+        """Account one sample; returns the number of samples found missing just before it."""
+        s = self.sensors.get(sensor)
+        if s is None:
+            self.sensors[sensor] = SensorSeq(last=seq)
+            return 0
+        s.received += 1
+        if seq == s.last + 1:
+            s.last = seq
+            self._maybe_report(sensor, s)
+            return 0
+        if seq > s.last + 1:
+            gap = seq - s.last - 1
+            s.missing += gap
+            s.unreported += gap
+            self.totals["missing"] += gap
+            first_missing = s.last + 1
+            s.last = seq
+            self._maybe_report(sensor, s, first_missing=first_missing, last_missing=seq - 1)
+            return gap
+        if seq == s.last:
+            s.duplicates += 1
+            self.totals["duplicates"] += 1
+            return 0
+        # backwards: the publishing process restarted (its count starts at 1 again)
+        s.resets += 1
+        self.totals["resets"] += 1
+        previous, s.last = s.last, seq
+        if self.report is not None:
+            self.report("seq_reset", {"sensor": sensor, "previous": previous, "seq": seq,
+                                      "error": f"sensor {sensor}: seq went back from {previous} to {seq} "
+                                               "(its publisher restarted)"})
+        return 0
+
+    def _maybe_report(self, sensor: str, s: SensorSeq, **where: int) -> None:
+        if not s.unreported or self.report is None:
+            return
+        now = self.clock()
+        if now - s.reported_at < REPORT_PERIOD_S:
+            return
+        s.reported_at = now
+        n, s.unreported = s.unreported, 0
+        self.report("seq_gap", {"sensor": sensor, "missing": n, "missing_total": s.missing,
+                                "received_total": s.received, **where,
+                                "error": f"sensor {sensor}: {n} observation(s) missing on the bus"})
+
+    def flush(self) -> None:
+        """Report gaps still held back by the rate limit (at shutdown, at a status period)."""
+        for sensor, s in self.sensors.items():
+            if s.unreported and self.report is not None:
+                s.reported_at = -1e9
+                self._maybe_report(sensor, s)
+
+    def summary(self) -> dict[str, dict[str, int]]:
+        return {k: {"received": s.received, "missing": s.missing, "resets": s.resets,
+                    "duplicates": s.duplicates, "last": s.last} for k, s in sorted(self.sensors.items())}
