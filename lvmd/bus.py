@@ -21,12 +21,15 @@ from typing import Any
 
 import zenoh
 
+from lvmd.errors import WireError
+from lvmd.model import MAX_SAMPLE_BYTES, parse_json
 from lvmd.site import DEFAULT_ENDPOINT, ZenohSettings
 
 log = logging.getLogger("lvmd.bus")
 
 PREFIX = "lvm/@v1"
 JSON = zenoh.Encoding.APPLICATION_JSON
+MAX_PASSWORD_BYTES = 1024
 
 
 class Keys:
@@ -59,13 +62,35 @@ class Keys:
         return f"{self.base}/config"
 
 
-def make_config(settings: ZenohSettings | None = None, listen: list[str] | None = None,
-                connect: list[str] | None = None, mode: str | None = None, users_file: str | None = None,
-                acl: dict | None = None) -> zenoh.Config:
-    """A zenoh config from site settings; explicit arguments override them. Multicast scouting is
-    always off: explicit endpoints are what works in CI, containers and across subnets."""
+class ConfigDocument:
+    """A zenoh configuration built key by key (the `insert_json5` of zenoh.Config), kept as a plain
+    document: the same text configures a zenoh session here and zenoh's own `zenohd -c FILE`."""
+
+    def __init__(self) -> None:
+        self.doc: dict[str, Any] = {}
+
+    def insert_json5(self, path: str, value: str) -> None:
+        node = self.doc
+        *parents, leaf = path.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = json.loads(value)
+
+    def text(self) -> str:
+        return json.dumps(self.doc, indent=2)
+
+    def zenoh(self) -> zenoh.Config:
+        return zenoh.Config.from_json5(self.text())
+
+
+def config_document(settings: ZenohSettings | None = None, listen: list[str] | None = None,
+                    connect: list[str] | None = None, mode: str | None = None, users_file: str | None = None,
+                    acl: dict | str | None = None) -> ConfigDocument:
+    """The zenoh configuration of a session from site settings; explicit arguments override them.
+    Multicast scouting is always off: explicit endpoints are what works in CI, containers and
+    across subnets."""
     s = settings or ZenohSettings()
-    cfg = zenoh.Config()
+    cfg = ConfigDocument()
     cfg.insert_json5("mode", json.dumps(mode or s.mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     lst = s.listen if listen is None else listen
@@ -78,7 +103,12 @@ def make_config(settings: ZenohSettings | None = None, listen: list[str] | None 
     return cfg
 
 
-def apply_security(cfg: zenoh.Config, s: ZenohSettings, users_file: str | None = None,
+def make_config(*args: Any, **kwargs: Any) -> zenoh.Config:
+    """`config_document(...)` as a zenoh.Config."""
+    return config_document(*args, **kwargs).zenoh()
+
+
+def apply_security(cfg: ConfigDocument, s: ZenohSettings, users_file: str | None = None,
                    acl: dict | None = None) -> None:
     """Zenoh's own TLS, user/password authentication and access control (docs/operations.md).
     The password is read from `password_file` (never kept in a site file)."""
@@ -93,7 +123,9 @@ def apply_security(cfg: zenoh.Config, s: ZenohSettings, users_file: str | None =
         cfg.insert_json5("transport/link/tls/enable_mtls", "true")
     if s.user is not None:
         with open(s.password_file, encoding="utf-8") as f:
-            password = f.read().strip()
+            password = f.read(MAX_PASSWORD_BYTES + 1).strip()
+        if not password or len(password) > MAX_PASSWORD_BYTES:
+            raise ValueError(f"{s.password_file}: expected one password of 1..{MAX_PASSWORD_BYTES} bytes")
         cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(s.user))
         cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     if users_file:
@@ -170,11 +202,42 @@ class Bus:
             query.reply(self.keys.config, payload, encoding=JSON)
         return self.session.declare_queryable(self.keys.config, handler)
 
-    def get_json(self, key: str, timeout_s: float = 2.0) -> list[Any]:
+    def serve(self, key: str, replies: Callable[[], list[tuple[str, str | bytes]]]) -> Any:
+        """A queryable on `key` answering with `replies()` ((key, payload) pairs, each a reply);
+        an exception in it is logged and the query gets no reply."""
+        def handler(query: zenoh.Query) -> None:
+            try:
+                for k, payload in replies():
+                    query.reply(k, payload, encoding=JSON)
+            except Exception:  # noqa: BLE001 - a failing reply must never kill zenoh's thread
+                log.exception("answering a query on %s failed", key)
+        return self.session.declare_queryable(key, handler)
+
+    def get(self, key: str, timeout_s: float = 2.0, max_bytes: int = MAX_SAMPLE_BYTES,
+            every_reply: bool = False) -> list[tuple[str, bytes]]:
+        """(key, payload) of the replies to a query; replies over `max_bytes` are dropped and logged.
+        `every_reply`: keep all replies (zenoh's default consolidation keeps the latest per key)."""
         out = []
-        for reply in self.session.get(key, timeout=timeout_s):
-            if reply.ok is not None:
-                out.append(json.loads(reply.ok.payload.to_bytes()))
+        kw = {"consolidation": zenoh.ConsolidationMode.NONE} if every_reply else {}
+        for reply in self.session.get(key, timeout=timeout_s, **kw):
+            if reply.ok is None:
+                continue
+            payload = reply.ok.payload.to_bytes()
+            if len(payload) > max_bytes:
+                log.warning("a reply on %s of %d bytes is over the %d-byte limit: ignored",
+                            reply.ok.key_expr, len(payload), max_bytes)
+                continue
+            out.append((str(reply.ok.key_expr), payload))
+        return out
+
+    def get_json(self, key: str, timeout_s: float = 2.0, max_bytes: int = MAX_SAMPLE_BYTES) -> list[Any]:
+        """The JSON replies to a query (size-checked; unreadable replies are logged and skipped)."""
+        out = []
+        for k, payload in self.get(key, timeout_s, max_bytes):
+            try:
+                out.append(parse_json(payload, max_bytes))
+            except WireError as e:
+                log.warning("a reply on %s is not usable: %s", k, e)
         return out
 
     def close(self) -> None:

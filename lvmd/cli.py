@@ -16,7 +16,7 @@ from datetime import datetime
 from pathlib import Path
 
 from lvmd import __version__
-from lvmd.errors import LvmdError, WireError
+from lvmd.errors import LvmdError, SiteError, WireError
 from lvmd.procs import stop_group
 from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml, load_site
 
@@ -58,10 +58,59 @@ def format_point(p, truth=None) -> str:
 
 
 # --- run ----------------------------------------------------------------------------------------
+def _node_settings(args):
+    """This node's zenoh settings from --zenoh-config FILE (a [zenoh] table), or None."""
+    from lvmd.site import load_zenoh_file
+    return load_zenoh_file(args.zenoh_config) if getattr(args, "zenoh_config", None) else None
+
+
+def _site_from_bus(args):
+    """`--site-from-bus NAME`: the site served on the config queryable, joined with this node's
+    own [zenoh] settings (from --zenoh-config FILE and --connect); retried until --wait-config runs out."""
+    from lvmd.bus import Bus
+    from lvmd.site import MAX_SITE_BYTES, ZenohSettings, site_from_document
+    zen = _node_settings(args) or ZenohSettings(mode="client", listen=[], connect=[])
+    if args.connect:
+        zen.mode, zen.connect, zen.listen = "client", [args.connect], []
+    bus = Bus(args.site_from_bus, zen)
+    deadline = time.monotonic() + args.wait_config
+    while True:
+        docs = bus.get_json(bus.keys.config, timeout_s=2.0, max_bytes=MAX_SITE_BYTES)
+        if docs or time.monotonic() > deadline:
+            break
+        log.info("waiting for the site config on %s (%s)", bus.keys.config, zen.connect or zen.listen)
+        time.sleep(0.5)
+    if not docs:
+        bus.close()
+        raise SiteError(f"bus:{args.site_from_bus}", "(config)",
+                        f"no node answered {bus.keys.config} within {args.wait_config:g} s")
+    if any(d != docs[0] for d in docs[1:]):
+        log.warning("%d nodes answered %s with different site documents; using the first",
+                    len(docs), bus.keys.config)
+    site = site_from_document(docs[0], f"bus:{bus.keys.config}")
+    site.zenoh = zen
+    log.info("site %s from %s: %d sensor(s), %d device(s)", site.name, bus.keys.config, len(site.sensors),
+             len(site.devices))
+    return site, bus
+
+
 def cmd_run(args) -> int:
     from lvmd.daemon import Daemon
-    site = load_site(args.site)
-    if args.connect:
+    bus = None
+    if args.site_from_bus:
+        if args.site:
+            print("lvmd run: give --site FILE or --site-from-bus NAME, not both", file=sys.stderr)
+            return 2
+        site, bus = _site_from_bus(args)
+    elif not args.site:
+        print("lvmd run: --site FILE (or --site-from-bus NAME) is required", file=sys.stderr)
+        return 2
+    else:
+        site = load_site(args.site)
+        node = _node_settings(args)
+        if node is not None:
+            site.zenoh = node
+    if args.connect and bus is None:
         # a node that joins a router without listening is a zenoh client: as a peer it expects to
         # reach the other peers directly, which fails across hosts and namespaces (measured)
         site.zenoh.mode = "client"
@@ -79,12 +128,13 @@ def cmd_run(args) -> int:
     split = lambda v: {x for x in v.split(",") if x} if v else None  # noqa: E731
     try:
         daemon = Daemon(site, role=args.role, on_point=show if args.print else None, devices=split(args.devices),
-                        targets=split(args.targets))
+                        targets=split(args.targets), bus=bus)
     except ValueError as e:
         print(f"lvmd run: {e}", file=sys.stderr)
         return 2
     daemon.start()
-    print(f"lvmd run: site {site.name!r}, {len(site.devices)} device(s), zenoh {site.zenoh.listen or site.zenoh.connect}; "
+    print(f"lvmd run: site {site.name!r}, role {args.role}, {len(daemon.supervisors)} of {len(site.devices)} "
+          f"device(s) here, fusion {'on' if daemon.fusion else 'off'}, zenoh {site.zenoh.listen or site.zenoh.connect}; "
           "Ctrl-C stops", file=sys.stderr, flush=True)
     try:
         stop.wait(args.duration)
@@ -175,34 +225,64 @@ def cmd_demo(args) -> int:
 
 
 # --- watch / devices ----------------------------------------------------------------------------
-def cmd_watch(args) -> int:
+def _client_bus(args, site: str):
+    """A tool's session: --zenoh-config FILE (credentials, TLS) and/or --connect EP."""
     from lvmd.bus import Bus, client_settings
-    from lvmd.model import FusedPoint
-    bus = Bus(args.site or "*", client_settings(args.connect))
+    zen = _node_settings(args)
+    if zen is None:
+        zen = client_settings(args.connect)
+    elif args.connect:
+        zen.mode, zen.connect, zen.listen = "client", [args.connect], []
+    return Bus(site, zen)
+
+
+def cmd_watch(args) -> int:
+    from lvmd.model import FusedPoint, Observation
+    from lvmd.sequence import GapTracker, stream_of
+    bus = _client_bus(args, args.site or "*")
     stop = threading.Event()
     _stop_on_signals(stop)
     key = {"points": "point", "obs": "obs", "diag": "diag", "status": "status", "truth": "truth"}[args.what]
     expr = f"lvm/@v1/{args.site or '*'}/{key}/" + ("**" if key == "diag" else "*")
+    lock = threading.Lock()
+
+    def gap(event: str, fields: dict) -> None:
+        print(f"lvmd watch: {event}: {fields['error']}", file=sys.stderr, flush=True)
+    gaps = GapTracker(gap)
 
     def show(k: str, payload: bytes) -> None:
-        if args.json or key != "point":
-            print(payload.decode("utf-8", "replace"), flush=True)
-            return
-        try:
-            print(format_point(FusedPoint.from_json(payload)), flush=True)
-        except WireError as e:
-            print(f"{k}: {e}", file=sys.stderr, flush=True)
+        with lock:
+            if key == "obs":
+                try:
+                    o = Observation.from_json(payload)
+                    gaps.see(f"{o.site}/{stream_of(o)}", o.seq)
+                except WireError as e:
+                    print(f"{k}: {e}", file=sys.stderr, flush=True)
+            if args.json or key != "point":
+                print(payload.decode("utf-8", "replace"), flush=True)
+                return
+            try:
+                print(format_point(FusedPoint.from_json(payload)), flush=True)
+            except WireError as e:
+                print(f"{k}: {e}", file=sys.stderr, flush=True)
     sub = bus.subscribe(expr, show)
+    if args.last and key == "point":
+        for k, payload in bus.get(expr, timeout_s=1.0):    # the fusion nodes' newest point per target
+            show(k, payload)
     print(f"lvmd watch: {expr} on {args.connect or DEFAULT_ENDPOINT}; Ctrl-C stops", file=sys.stderr, flush=True)
     stop.wait(args.duration)
     sub.undeclare()
     bus.close()
+    if key == "obs":
+        gaps.flush()
+        lost = {s: v["missing"] for s, v in gaps.summary().items() if v["missing"]}
+        print(f"lvmd watch: {sum(v['received'] for v in gaps.summary().values())} observation(s); "
+              f"missing per sensor: {lost or 'none'}", file=sys.stderr, flush=True)
     return 0
 
 
 def cmd_devices(args) -> int:
-    from lvmd.bus import Bus, client_settings
-    bus = Bus(args.site, client_settings(args.connect))
+    bus = _client_bus(args, args.site)
     status: dict[str, dict] = {}
     sub = bus.subscribe(bus.keys.status("*"), lambda k, p: status.__setitem__(k.rsplit("/", 1)[-1], json.loads(p)))
     time.sleep(args.wait)
@@ -357,15 +437,35 @@ def cmd_design(args) -> int:
     return 0
 
 
+def _router_acl(args, site: str) -> dict | None:
+    """--roles/--acl FILE: lvmd roles (TOML) made into zenoh access control, or zenoh's own
+    `access_control` block (JSON5, read by zenoh's parser) used as it is."""
+    import json
+
+    import zenoh
+
+    from lvmd.security import acl_config, load_roles
+    path = args.acl or args.roles
+    if path is None:
+        return None
+    if path.endswith(".toml"):
+        return acl_config(load_roles(path), site)
+    text = Path(path).read_text(encoding="utf-8")
+    try:
+        cfg = zenoh.Config.from_json5('{"access_control": ' + text + "}")
+    except Exception as e:  # noqa: BLE001 - zenoh's parser error is the message
+        raise ValueError(f"{path}: not a zenoh access_control block: {e}") from None
+    return json.loads(cfg.get_json("access_control"))
+
+
 def cmd_router(args) -> int:
     import zenoh
 
-    from lvmd.bus import make_config
-    from lvmd.security import acl_config, load_roles
+    from lvmd.bus import config_document
     from lvmd.site import ZenohSettings
     settings = ZenohSettings(mode="router", listen=list(args.listen), connect=list(args.connect or []))
     if args.tls:
-        d = Path(args.tls)
+        d = Path(args.tls).resolve()       # absolute: the printed config must work from anywhere
         settings.tls = {"root_ca": str(d / "ca.pem"), "certificate": str(d / f"{args.name}.pem"),
                         "private_key": str(d / f"{args.name}.key"), "mtls": args.mtls}
         missing = [v for v in settings.tls.values() if isinstance(v, str) and not Path(v).exists()]
@@ -373,17 +473,30 @@ def cmd_router(args) -> int:
             print(f"lvmd router: missing {', '.join(missing)} (make them with `lvmd certs --out {args.tls} "
                   f"--names {args.name},...`)", file=sys.stderr)
             return 2
+    if args.acl and args.roles:
+        print("lvmd router: give --acl or --roles, not both", file=sys.stderr)
+        return 2
     try:
-        acl = acl_config(load_roles(args.roles), args.site or "*") if args.roles else None
+        acl = _router_acl(args, args.site or "*")
     except (OSError, ValueError) as e:
         print(f"lvmd router: {e}", file=sys.stderr)
         return 2
     if acl is not None and not args.users:
-        print("lvmd router: --roles needs --users (access control matches authenticated user names)", file=sys.stderr)
+        print("lvmd router: access control needs --users (its rules match authenticated user names)", file=sys.stderr)
         return 2
-    session = zenoh.open(make_config(settings, users_file=args.users, acl=acl))
+    users = str(Path(args.users).resolve()) if args.users else None
+    if users and not Path(users).is_file():
+        print(f"lvmd router: --users {args.users}: no such file", file=sys.stderr)
+        return 2
+    doc = config_document(settings, users_file=users, acl=acl)
+    if args.print_config:
+        print(doc.text())          # for `zenohd -c FILE`: the same settings, zenoh's own router
+        return 0
+    session = zenoh.open(doc.zenoh())
     stop = threading.Event()
     _stop_on_signals(stop)
+    log.info("router: listening on %s%s%s%s", ", ".join(args.listen), ", TLS" if args.tls else "",
+             ", user/password" if args.users else "", ", access control" if acl else "")
     print(f"lvmd router: listening on {', '.join(args.listen)}"
           + (", TLS" if args.tls else "") + (", user/password" if args.users else "")
           + (", access control" if acl else "") + "; Ctrl-C stops", file=sys.stderr, flush=True)
@@ -397,8 +510,9 @@ def cmd_router(args) -> int:
 def cmd_certs(args) -> int:
     from lvmd.security import make_certs
     try:
-        made = make_certs(args.out, [n for n in args.names.split(",") if n])
-    except (OSError, subprocess.CalledProcessError) as e:
+        made = make_certs(args.out, [n for n in args.names.split(",") if n],
+                          extra_san=[x for x in (args.san or "").split(",") if x])
+    except (OSError, ValueError, subprocess.CalledProcessError) as e:
         print(f"lvmd certs: {e}", file=sys.stderr)
         return 2
     print(f"lvmd certs: CA {args.out}/ca.pem; " + ", ".join(f"{n}.pem/{n}.key" for n in made), file=sys.stderr)
@@ -427,7 +541,14 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run drivers and fusion for a site", description=
                        "Run the daemon: one driver per device of the site file, the fusion loop, status and "
                        "liveliness on zenoh.")
-    r.add_argument("--site", required=True, help="site file (TOML, DESIGN.md §7)")
+    r.add_argument("--site", help="site file (TOML, DESIGN.md §7)")
+    r.add_argument("--site-from-bus", metavar="NAME",
+                   help="instead of --site: take site NAME from the config queryable (a node joining late)")
+    r.add_argument("--wait-config", type=float, default=30.0, metavar="S",
+                   help="with --site-from-bus: wait this long for an answer (default 30 s)")
+    r.add_argument("--zenoh-config", metavar="FILE",
+                   help="this node's own [zenoh] table (TOML: endpoints, tls, user, password_file), "
+                        "replacing the site's")
     r.add_argument("--role", choices=["all", "acquire", "fuse"], default="all",
                    help="all (default): drivers and fusion; acquire: drivers only; fuse: fusion only")
     r.add_argument("--devices", help="with --role acquire: only these devices (ID,...), e.g. the ones on this host")
@@ -470,6 +591,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--connect", help=f"zenoh endpoint to join (default {DEFAULT_ENDPOINT})")
     w.add_argument("--what", choices=["points", "obs", "diag", "status", "truth"], default="points")
     w.add_argument("--json", action="store_true", help="print the raw JSON samples")
+    w.add_argument("--last", action="store_true", help="with points: first print each target's newest point")
+    w.add_argument("--zenoh-config", metavar="FILE", help="a [zenoh] table (TLS, user, password_file) to join with")
     w.add_argument("--duration", type=float, help="stop after this many seconds")
     w.set_defaults(func=cmd_watch)
 
@@ -479,6 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--connect", help=f"zenoh endpoint (default {DEFAULT_ENDPOINT})")
     v.add_argument("--wait", type=float, default=1.5, help="seconds to collect status samples (default 1.5)")
     v.add_argument("--json", action="store_true")
+    v.add_argument("--zenoh-config", metavar="FILE", help="a [zenoh] table (TLS, user, password_file) to join with")
     v.set_defaults(func=cmd_devices)
 
     f = sub.add_parser("fuse", help="offline fusion: lvm.obs/1 JSONL on stdin -> lvm.point/1 JSONL on stdout",
@@ -564,6 +688,10 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--mtls", action="store_true", help="require client certificates too")
     ro.add_argument("--users", metavar="FILE", help="user:password lines (zenoh usrpwd dictionary)")
     ro.add_argument("--roles", metavar="FILE", help="roles TOML → access control (needs --users)")
+    ro.add_argument("--acl", metavar="FILE", help="access control: a roles TOML (as --roles) or zenoh's own "
+                                                 "access_control block (JSON5)")
+    ro.add_argument("--print-config", action="store_true",
+                    help="print the zenoh configuration (JSON) and exit: `zenohd -c FILE` runs the same router")
     ro.add_argument("--site", help="restrict the access control to this site's keys (default: every site)")
     ro.add_argument("--duration", type=float, help="stop after this many seconds")
     ro.set_defaults(func=cmd_router)
@@ -571,6 +699,8 @@ def build_parser() -> argparse.ArgumentParser:
     ce = sub.add_parser("certs", help="make a test CA and certificates for TLS links (openssl)")
     ce.add_argument("--out", required=True, help="directory")
     ce.add_argument("--names", required=True, help="comma-separated names, e.g. router,acq-1,fus-1")
+    ce.add_argument("--san", help="more subject alternative names for every certificate, e.g. "
+                                  "DNS:router.hall,IP:10.0.0.5 (a node verifies the name or address it connects to)")
     ce.set_defaults(func=cmd_certs)
 
     g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")

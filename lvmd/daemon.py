@@ -25,7 +25,8 @@ from lvmd.errors import WireError
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import SUPPORTED_KINDS
 from lvmd.model import FusedPoint, Observation
-from lvmd.sequence import GapTracker, SeqStamper
+from lvmd.recent import RecentObservations, keep_s_for
+from lvmd.sequence import GapTracker, SeqStamper, stream_of
 from lvmd.site import DeviceConfig, Site
 
 log = logging.getLogger("lvmd.daemon")
@@ -36,6 +37,8 @@ RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
 #: rotary-laser revolution is reported after it ends; a loaded host delays some drivers).
 EPOCH_GRACE_S = 0.25
 NOT_FUSED_PERIOD_S = 5.0
+#: How long a starting fusion node waits for the acquisition nodes' recent observations.
+WARM_UP_TIMEOUT_S = 1.0
 #: Observations taken off the queue per fusion step.
 MAX_BATCH = 2000
 #: The interpreter's thread switch interval in the daemon. At the default 5 ms a thread that
@@ -48,8 +51,11 @@ SWITCH_INTERVAL_S = 0.0005
 class DeviceSupervisor:
     """Runs one driver in a thread; implements the driver's `DeviceLink`."""
 
-    def __init__(self, device: DeviceConfig, site: Site, bus: Bus, io: LiveIO | None = None) -> None:
+    def __init__(self, device: DeviceConfig, site: Site, bus: Bus, io: LiveIO | None = None,
+                 recent: RecentObservations | None = None) -> None:
         self.device = device
+        #: The node's recent observations, for a fusion node that joins late (lvmd.recent).
+        self.recent = recent
         #: The driver's transports and clock (drivers.io); a RecordingIO for `lvmd record`.
         self.io = io or LiveIO()
         self.time = DeviceTime(driver_class(device.driver), device.id)
@@ -76,7 +82,10 @@ class DeviceSupervisor:
         if self.on_observation is not None:
             self.on_observation(obs)
         self._obs_window.append(time.monotonic())
-        self.bus.put(self.bus.keys.obs(obs.sensor), obs.to_json())
+        key, payload = self.bus.keys.obs(obs.sensor), obs.to_json()
+        self.bus.put(key, payload)
+        if self.recent is not None:
+            self.recent.add(key, obs.t_ns, payload)
 
     def clock_sample(self, t_device: float, t_host_ns: int) -> None:
         self._clock_events(self.time.sample(t_device, t_host_ns))
@@ -157,7 +166,8 @@ class FusionLoop:
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
     def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None,
-                 now_ns: Callable[[], int] = time.time_ns, targets: set[str] | None = None) -> None:
+                 now_ns: Callable[[], int] = time.time_ns, targets: set[str] | None = None,
+                 warm_up: bool = True) -> None:
         self.site = site
         self.bus = bus
         #: This node's partition of the targets (None: all); a probe's targets go together.
@@ -181,12 +191,45 @@ class FusionLoop:
         self._late_said = 0.0
         self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
         self._sub = None
+        self._point_q = None
+        #: The newest point of each target (answered on a query of point/*: a late subscriber's state).
+        self.latest: dict[str, str] = {}
+        #: (sensor, seq, t_ns) of the observations the warm-up took from the acquisition nodes'
+        #: recent buffers: the same ones arriving live meanwhile are not fused twice.
+        self._warm: set[tuple[str, int, int]] = set()
+        #: Query the acquisition nodes' recent observations at start (lvmd.recent).
+        self.warm_up = warm_up
         self._thread = threading.Thread(target=self._main, name="fusion", daemon=True)
         self._stop = threading.Event()
 
     def start(self) -> None:
         self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample)
+        self._point_q = self.bus.serve(self.bus.keys.point("*"), lambda: list(self.latest.items()))
         self._thread.start()
+
+    def _warm_up_from_bus(self) -> None:
+        """Fuse the last seconds the acquisition nodes kept (lvmd.recent): run once at start, after
+        the live subscription is up, so nothing falls between the two."""
+        try:
+            replies = self.bus.get(self.bus.keys.obs("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
+        except Exception:  # noqa: BLE001 - no warm-up is a slower start, not a failure
+            log.warning("querying recent observations failed", exc_info=True)
+            return
+        parsed = []
+        for key, payload in replies:
+            try:
+                parsed.append((Observation.from_json(payload), key, payload))
+            except WireError:
+                pass                                     # ingest below counts and reports it
+        parsed.sort(key=lambda x: x[0].t_ns)
+        closed = []
+        for obs, key, payload in parsed:
+            self._warm.add((obs.sensor, obs.seq, obs.t_ns))
+            closed += self.ingest(key, payload, warm=True)
+        self.counters["warm_up_observations"] += len(parsed)
+        self._publish(closed)
+        if parsed:
+            log.info("warm-up: %d recent observation(s) from the acquisition nodes", len(parsed))
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         try:
@@ -195,8 +238,9 @@ class FusionLoop:
             self.counters["queue_full"] += 1
             self.bus.diag("fusion", "overload", error="fusion queue full; observation dropped", key=key)
 
-    def ingest(self, key: str, payload: bytes) -> list:
-        """Validate one sample and place it; returns epochs it closed. Bad samples are reported."""
+    def ingest(self, key: str, payload: bytes, warm: bool = False) -> list:
+        """Validate one sample and place it; returns epochs it closed. Bad samples are reported.
+        `warm`: a recent observation from the warm-up query (not late, however old)."""
         try:
             obs = Observation.from_json(payload)
         except WireError as e:
@@ -208,7 +252,10 @@ class FusionLoop:
             log.exception("an observation on %s could not be read", key)
             self.bus.diag("fusion", "rejected_input", key=key, error=f"unreadable: {e!r}")
             return []
-        self.gaps.see(obs.sensor, obs.seq)
+        if self._warm and not warm and (obs.sensor, obs.seq, obs.t_ns) in self._warm:
+            self.counters["warm_up_duplicates"] += 1     # had it from the warm-up already
+            return []
+        self.gaps.see(stream_of(obs), obs.seq)
         if self.targets is not None and obs.target not in self.targets:
             self.counters["other_partition"] += 1      # another fusion node's target
             return []
@@ -239,7 +286,7 @@ class FusionLoop:
             return []
         now = self.now_ns()
         late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
-        if now - obs.t_ns > late_ns and not self.core.would_join(obs):
+        if not warm and now - obs.t_ns > late_ns and not self.core.would_join(obs):
             # its epoch was fused already: counted and reported (every 5 s), not fused alone
             self.counters["late_observations"] += 1
             if now / 1e9 - self._late_said >= NOT_FUSED_PERIOD_S:
@@ -268,6 +315,7 @@ class FusionLoop:
         for p in points:
             self.counters[f"points:{p.verdict}"] += 1
             payload = p.to_json()
+            self.latest[self.bus.keys.point(p.target)] = payload
             t = time.perf_counter()
             self.bus.put(self.bus.keys.point(p.target), payload)
             self.busy["put_s"] += time.perf_counter() - t
@@ -288,6 +336,8 @@ class FusionLoop:
     def _main(self) -> None:
         grace_ns = int((EPOCH_GRACE_S) * 1e9)
         next_status = time.monotonic()
+        if self.warm_up:
+            self._warm_up_from_bus()
         while not self._stop.is_set():
             if time.monotonic() >= next_status:
                 next_status += STATUS_PERIOD_S
@@ -303,6 +353,7 @@ class FusionLoop:
                 for _ in range(MAX_BATCH - 1):      # drain what is waiting: one batched solve for all
                     closed += self.ingest(*self._q.get_nowait())
             except queue.Empty:
+                self._warm.clear()                       # the samples queued during the warm-up are in
                 if t1 is None:
                     self.busy["wait_s"] += time.perf_counter() - t
                 else:
@@ -343,8 +394,9 @@ class FusionLoop:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
-        if self._sub is not None:
-            self._sub.undeclare()
+        for q in (self._sub, self._point_q):
+            if q is not None:
+                q.undeclare()
 
 
 class Daemon:
@@ -359,16 +411,22 @@ class Daemon:
         self.site = site
         self.role = role
         self.bus = bus or Bus(site.name, site.zenoh)
-        self.supervisors = [DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None)
+        acquire = role in ("all", "acquire")
+        self.recent = RecentObservations(keep_s_for(site.fusion.static_period_s)) if acquire else None
+        self.supervisors = [DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent)
                             for d in site.devices.values() if not devices or d.id in devices] \
-            if role in ("all", "acquire") else []
-        self.fusion = FusionLoop(site, self.bus, on_point, targets=targets) if role in ("all", "fuse") else None
+            if acquire else []
+        # alone with its devices a node has nobody to warm up from (its own buffer is empty)
+        self.fusion = FusionLoop(site, self.bus, on_point, targets=targets, warm_up=role == "fuse") \
+            if role in ("all", "fuse") else None
         self._stop = threading.Event()
-        self._config_q = None
+        self._queryables: list = []
 
     def start(self) -> None:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-        self._config_q = self.bus.serve_config(self.site.to_json_dict())
+        self._queryables.append(self.bus.serve_config(self.site.to_json_dict()))
+        if self.recent is not None:
+            self._queryables.append(self.bus.serve(self.bus.keys.obs("*"), self.recent.replies))
         if self.fusion is not None:
             self.fusion.start()
         for s in self.supervisors:
@@ -397,4 +455,9 @@ class Daemon:
             s.join(2.0)
         if self.fusion is not None:
             self.fusion.stop()
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:  # noqa: BLE001
+                log.debug("undeclaring a queryable failed", exc_info=True)
         self.bus.close()

@@ -3,8 +3,10 @@ certificates (openssl), and the access-control block a router enforces for lvmd'
 
 Roles (a TOML file: `acquire = ["acq-1"]`, `fuse = ["fus-1"]`, `observe = ["viewer"]`, `sim = [...]`):
 - everyone authenticated may subscribe to and query the site's keys, and hold liveliness;
-- only `acquire` users may publish `obs`, `status`, `alive`, and `diag/device/*`;
-- only `fuse` users may publish `point`, `diag/fusion` and answer the `config` query;
+- only `acquire` users may publish `obs`, `status`, `alive`, and `diag/device/*`, and answer
+  queries of `obs/*` (their recent observations) and `config`;
+- only `fuse` users may publish `point`, `diag/fusion`, answer queries of `point/*` (the newest
+  point per target) and `config`;
 - `sim` users (simulators) may publish `truth`.
 The ACL is default-deny: a message no rule allows is dropped by the router. Key expressions name
 the `@v1` chunk literally (zenoh's `*` does not match a chunk that starts with `@`).
@@ -43,6 +45,8 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule("deliver", ["put", "delete", "reply", "liveliness_token"], [f"{base}/**"], ("egress",)),
         rule("acquire", ["put", "delete", "liveliness_token"],
              [f"{base}/obs/**", f"{base}/status/**", f"{base}/alive/**", f"{base}/diag/device/**"]),
+        # an acquisition node answers for its recent observations and the site config (late joiners)
+        rule("acquire-serve", ["declare_queryable", "reply"], [f"{base}/obs/**", f"{base}/config"]),
         rule("fuse", ["put", "delete", "declare_queryable", "reply"],
              [f"{base}/point/**", f"{base}/diag/fusion", f"{base}/status/fusion", f"{base}/config"]),
         rule("sim", ["put", "delete"], [f"{base}/truth/**", f"{base}/diag/sim"]),
@@ -54,17 +58,27 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
     for role in ("acquire", "fuse", "sim"):
         if roles.get(role):
             subjects.append({"id": f"role-{role}", "usernames": roles[role]})
-            policies.append({"rules": [role], "subjects": [f"role-{role}"]})
+            policies.append({"rules": [role] + (["acquire-serve"] if role == "acquire" else []),
+                             "subjects": [f"role-{role}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
 
-def make_certs(out_dir: str, names: list[str], days: int = 365) -> dict[str, dict[str, str]]:
+def make_certs(out_dir: str, names: list[str], days: int = 365,
+               extra_san: list[str] | None = None) -> dict[str, dict[str, str]]:
     """A test CA (ca.pem, ca.key) and, per name, a key and a certificate signed by it with the name,
     `localhost` and 127.0.0.1 as subject alternative names. For tests and first setups: a site
     should use its own PKI."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+
+    for san in extra_san or []:
+        kind, _, value = san.partition(":")
+        if kind not in ("DNS", "IP") or not value or any(c in value for c in ",\n"):
+            raise ValueError(f"subject alternative name {san!r}: expected DNS:name or IP:address")
+    for n in names:
+        if not n or any(c in n for c in "/\\\n,=") or n.startswith("."):
+            raise ValueError(f"certificate name {n!r}: expected a plain name such as router or acq-1")
 
     def run(*args):
         subprocess.run(["openssl", *args], check=True, capture_output=True)
@@ -72,10 +86,12 @@ def make_certs(out_dir: str, names: list[str], days: int = 365) -> dict[str, dic
     if not ca.exists():
         run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(ca_key), "-out", str(ca),
             "-days", str(days), "-subj", "/CN=lvmd test CA")
+        ca_key.chmod(0o600)
     made = {}
     for n in names:
+        sans = ",".join([f"DNS:{n}", "DNS:localhost", "IP:127.0.0.1", *(extra_san or [])])
         key, csr, crt, ext = out / f"{n}.key", out / f"{n}.csr", out / f"{n}.pem", out / f"{n}.ext"
-        ext.write_text(f"subjectAltName=DNS:{n},DNS:localhost,IP:127.0.0.1\n"
+        ext.write_text(f"subjectAltName={sans}\n"
                        "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
                        "extendedKeyUsage=serverAuth,clientAuth\n")
         run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={n}")
@@ -83,5 +99,6 @@ def make_certs(out_dir: str, names: list[str], days: int = 365) -> dict[str, dic
             "-out", str(crt), "-days", str(days), "-extfile", str(ext))
         csr.unlink()
         ext.unlink()
+        key.chmod(0o600)
         made[n] = {"certificate": str(crt), "private_key": str(key), "root_ca": str(ca)}
     return made

@@ -1,10 +1,13 @@
-"""Per-sensor sequence numbers: stamped by the publisher, checked by every subscriber (issue 7).
+"""Sequence numbers per stream: stamped by the publisher, checked by every subscriber (issue 7).
 
-`seq` of `lvm.obs/1` (DESIGN.md §5) counts the observations one publishing process has put on
-`obs/<sensor>`, from 1, per sensor. Zenoh delivers one publisher's samples in order, so a
-subscriber that sees seq jump forward lost samples (a router restart, a congested link, a
-subscriber that fell behind), and one that sees it go back saw the publisher restart.
-Drivers number their own messages; the link that publishes re-stamps them per sensor, because a
+`seq` of `lvm.obs/1` (DESIGN.md §5) counts the observations one publishing process has put for one
+stream, from 1. A stream is a (sensor, target) pair, written `sensor:target` (`sensor` alone when
+the target is null): the observations of one sensor on one target come from one device, while
+one sensor's key can carry several devices' streams (every Cricket listener hears beacon us-01).
+Zenoh delivers one publisher's samples in order, so a subscriber that sees a stream's seq jump
+forward lost samples (a router restart, a congested link, a subscriber that fell behind), and one
+that sees it go back saw the publisher restart.
+Drivers number their own messages; the link that publishes re-stamps them per stream, because a
 driver can serve several sensors (a CAN bus of rotary-laser nodes, a camera's four blobs) and
 restarts with its device.
 """
@@ -18,20 +21,26 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-#: At most one `seq_gap` report per sensor per this many seconds (the rest are added up in it).
+#: At most one `seq_gap` report per stream per this many seconds (the rest are added up in it).
 REPORT_PERIOD_S = 1.0
 
 
+def stream_of(obs) -> str:
+    """The stream an observation belongs to: `sensor:target`, or `sensor` for a null target."""
+    return obs.sensor if obs.target is None else f"{obs.sensor}:{obs.target}"
+
+
 class SeqStamper:
-    """The publisher's side: the next seq for a sensor."""
+    """The publisher's side: the next seq of an observation's stream."""
 
     def __init__(self) -> None:
-        self._next: dict[str, itertools.count] = {}
+        self._next: dict[tuple[str, str | None], itertools.count] = {}
 
     def stamp(self, obs) -> None:
-        counter = self._next.get(obs.sensor)
+        key = (obs.sensor, obs.target)
+        counter = self._next.get(key)
         if counter is None:
-            counter = self._next[obs.sensor] = itertools.count(1)
+            counter = self._next[key] = itertools.count(1)
         obs.seq = next(counter)
 
 
@@ -47,8 +56,9 @@ class SensorSeq:
 
 
 class GapTracker:
-    """The subscriber's side: per sensor, samples received, missing (gaps), publisher restarts and
-    duplicates; `report(event, fields)` is called for each gap (rate-limited per sensor) and restart."""
+    """The subscriber's side: per stream, samples received, missing (gaps), publisher restarts and
+    duplicates; `report(event, fields)` is called for each gap (rate-limited per stream) and restart.
+    The `sensor` of a report names the stream (`sensor:target`)."""
 
     def __init__(self, report: Callable[[str, dict[str, Any]], None] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:

@@ -67,6 +67,8 @@ def session(tmp_path_factory):
     config = bus.get_json(bus.keys.config)
     devices = subprocess.run([sys.executable, "-m", "lvmd.cli", "devices", "--connect", endpoint, "--site", "mscms1"],
                              capture_output=True, text=True, timeout=30)
+    last = subprocess.run([sys.executable, "-m", "lvmd.cli", "watch", "--connect", endpoint, "--site", "mscms1",
+                           "--last", "--duration", "0"], capture_output=True, text=True, timeout=30)
     time.sleep(12.0)
     for s in subs:
         s.undeclare()
@@ -75,7 +77,7 @@ def session(tmp_path_factory):
     run_out = _stop(run)
     sim_out = _stop(sim)
     yield {"rec": rec, "live": live_midway, "config": config, "devices": devices, "run_out": run_out,
-           "sim_out": sim_out, "run_rc": run.returncode, "watch_out": watch_out}
+           "sim_out": sim_out, "run_rc": run.returncode, "watch_out": watch_out, "last": last}
 
 
 def test_tip_points_agree_with_truth_within_uncertainty(session):
@@ -151,3 +153,22 @@ def test_bad_bus_samples_are_reported(session):
     assert any("not valid JSON" in p["error"] and p["key"].endswith("/obs/us-01") for p in diag)
     assert any(p.get("sensor") == "ghost" for p in diag)
     assert session["run_rc"] in (0, -15)  # the daemon is still alive and stopped cleanly
+
+
+def test_watch_last_prints_each_targets_newest_point_at_once(session):
+    """--duration 0: nothing live, only the fusion node's answer to the point query."""
+    out = session["last"].stdout
+    targets = {line.split()[1] for line in out.splitlines() if " mm " in line or "no point" in line}
+    assert {"A", "B", "V"} <= targets, out + session["last"].stderr
+
+
+def test_no_observation_is_lost_on_loopback(session):
+    """Sequence numbers per stream have no gap at the fusion node (publishers block, never drop;
+    the unplugged listener's streams pause and go on: its supervisor keeps counting)."""
+    status = [p for _, k, p in session["rec"]["status"] if k.endswith("/status/fusion")]
+    seq = status[-1]["sequence"]
+    streams = {k: v for k, v in seq.items() if not k.startswith("ghost")}
+    assert len(streams) >= 8 and all(v["missing"] == 0 and v["resets"] == 0 and v["duplicates"] == 0
+                                     for v in streams.values()), streams
+    assert sum(v["received"] for v in streams.values()) > 200
+    assert not [p for _, _, p in session["rec"]["diag"] if p.get("event") == "seq_gap"]

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from lvmd.errors import SiteError, WireError
 from lvmd.model import FusedPoint, Observation
-from lvmd.sequence import GapTracker, SeqStamper
+from lvmd.sequence import GapTracker, SeqStamper, stream_of
 from lvmd.site import parse_site
 from tests.test_wire import DESIGN_EXAMPLE
 
@@ -105,18 +105,18 @@ def test_fusion_survives_a_sample_its_parser_cannot_read(monkeypatch):
 
 
 class _Obs:
-    def __init__(self, sensor):
-        self.sensor, self.seq = sensor, 0
+    def __init__(self, sensor, target):
+        self.sensor, self.target, self.seq = sensor, target, 0
 
 
-def test_seq_stamps_count_per_sensor():
+def test_seq_stamps_count_per_stream():
     st_ = SeqStamper()
     seen = []
-    for s in ["a", "b", "a", "a", "b"]:
-        o = _Obs(s)
+    for s, t in [("a", "A"), ("b", "A"), ("a", "A"), ("a", "B"), ("b", "A"), ("c", None)]:
+        o = _Obs(s, t)
         st_.stamp(o)
-        seen.append((s, o.seq))
-    assert seen == [("a", 1), ("b", 1), ("a", 2), ("a", 3), ("b", 2)]
+        seen.append((stream_of(o), o.seq))
+    assert seen == [("a:A", 1), ("b:A", 1), ("a:A", 2), ("a:B", 1), ("b:A", 2), ("c", 1)]
 
 
 def test_gap_tracker_reports_gaps_resets_and_duplicates():

@@ -109,3 +109,150 @@ def test_points_cross_two_hops_and_survive_a_router_restart(namespaces, tmp_path
     finally:
         for p in procs:
             stop_group(p)
+
+
+# --- the secured hall: TLS, users, access control, a late fusion node ---------------------------
+VIEWER = """
+import json, sys, time
+sys.path.insert(0, {root!r})
+from lvmd.bus import Bus
+from lvmd.site import load_zenoh_file
+bus = Bus("mscms1", load_zenoh_file({node!r}))
+out = open({out!r}, "a", buffering=1)
+def keep(k, p):
+    out.write(json.dumps({{"t": time.time(), "k": k, "p": p.decode("utf-8", "replace")}}) + "\\n")
+subs = [bus.subscribe(bus.keys.base + "/" + w, keep) for w in ("point/*", "obs/*", "diag/**", "status/fusion")]
+time.sleep({dur})
+"""
+
+INTRUDER = """
+import json, sys, time
+sys.path.insert(0, {root!r})
+from lvmd.bus import Bus
+from lvmd.site import load_zenoh_file
+bus = Bus("mscms1", load_zenoh_file({node!r}))      # a valid observer's credentials
+obs = {{"schema": "lvm.obs/1", "site": "mscms1", "sensor": "{sensor}", "target": "V1", "t_ns": time.time_ns(),
+       "seq": 1, "kind": "distance", "d": 1.0, "cov": [[1e-6]], "raw": {{"forged": True}}}}
+for i in range({n}):
+    obs["t_ns"], obs["seq"] = time.time_ns(), i + 1
+    bus.put(bus.keys.obs("{sensor}"), json.dumps(obs))
+    time.sleep(0.02)
+print("intruder: sent", {n}, flush=True)
+bus.close()
+"""
+
+NO_ENTRY = """
+import sys
+sys.path.insert(0, {root!r})
+from lvmd.bus import Bus
+from lvmd.site import ZenohSettings
+for name, s in [("plain tcp", ZenohSettings(mode="client", listen=[], connect=["tcp/{ip}:{port}"])),
+                ("other CA", ZenohSettings(mode="client", listen=[], connect=["tls/{ip}:{port}"], tls={{"root_ca": {other_ca!r}}})),
+                ("no password", ZenohSettings(mode="client", listen=[], connect=["tls/{ip}:{port}"], tls={{"root_ca": {ca!r}}}))]:
+    try:
+        Bus("mscms1", s).close()
+        print(name, "CONNECTED", flush=True)
+    except Exception as e:
+        print(name, "refused:", str(e)[:80], flush=True)
+"""
+
+
+def _node_file(path, ip, port, user, pki):
+    (path.parent / f"{user}.pw").write_text(f"{user}-secret\n")
+    path.write_text(f'[zenoh]\nmode = "client"\nconnect = ["tls/{ip}:{port}"]\n'
+                    f'tls = {{ root_ca = "{pki}/ca.pem" }}\nuser = "{user}"\n'
+                    f'password_file = "{path.parent / (user + ".pw")}"\n')
+    return str(path)
+
+
+def _samples(path) -> list[dict]:
+    import json
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def _wait_for(what: str, cond, seconds: float) -> None:
+    t_end = time.monotonic() + seconds
+    while not cond():
+        assert time.monotonic() < t_end, what + ": " + " | ".join(open(f).read()[-500:] for f in LOGS[-6:])
+        time.sleep(0.5)
+
+
+def test_secured_hall_tls_users_acl_and_a_late_fusion_node(namespaces, tmp_path):
+    import json
+
+    from lvmd.procs import stop_group
+    from lvmd.security import make_certs
+    ns, py, port = namespaces, sys.executable, 17447
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    lvmd = [py, "-m", "lvmd.cli"]
+    pki = tmp_path / "pki"
+    make_certs(str(pki), ["router"], extra_san=["IP:10.77.1.2", "IP:10.77.2.1"])
+    make_certs(str(tmp_path / "other"), ["x"])                 # a CA the router's certificate is not from
+    (tmp_path / "users.txt").write_text("".join(f"{u}:{u}-secret\n" for u in ("acq-1", "fus-1", "viewer")))
+    (tmp_path / "roles.toml").write_text('acquire = ["acq-1"]\nfuse = ["fus-1"]\nobserve = ["viewer"]\n')
+    acq_node = _node_file(tmp_path / "acq.toml", "10.77.1.2", port, "acq-1", pki)
+    fus_node = _node_file(tmp_path / "fus.toml", "10.77.2.1", port, "fus-1", pki)
+    viewer_node = _node_file(tmp_path / "viewer.toml", "10.77.2.1", port, "viewer", pki)
+    router_cmd = [*lvmd, "router", "--listen", f"tls/0.0.0.0:{port}", "--tls", str(pki), "--users",
+                  str(tmp_path / "users.txt"), "--acl", str(tmp_path / "roles.toml"), "--site", "mscms1"]
+    fuse_cmd = [*lvmd, "-vv", "run", "--site-from-bus", "mscms1", "--role", "fuse", "--zenoh-config", fus_node]
+    site, seen = tmp_path / "site.toml", tmp_path / "seen.jsonl"
+    procs = []
+    try:
+        router = _in(ns["rtr"], *router_cmd)
+        procs.append(router)
+        procs.append(_in(ns["acq"], *lvmd, "sim", "--scenario", "mscms1", "--clean", "--site-out", str(site),
+                         "--dir", str(tmp_path), "--zenoh", "tcp/127.0.0.1:9"))      # no truth here
+        _wait_for("simulator did not start", site.exists, 20)
+        procs.append(_in(ns["acq"], *lvmd, "run", "--site", str(site), "--role", "acquire", "--zenoh-config", acq_node))
+        procs.append(_in(ns["fus"], py, "-c", VIEWER.format(root=root, node=viewer_node, out=str(seen), dur=120)))
+        _wait_for("no observations crossed the router",
+                  lambda: sum("/obs/" in s["k"] for s in _samples(seen)) > 20, 25)
+        time.sleep(2.0)                  # the acquisition node's recent buffer fills
+        fusion = _in(ns["fus"], *fuse_cmd)          # the fusion node starts late, with no site file
+        fusion_log = LOGS[-1]
+        procs.append(fusion)
+        points = lambda: [s for s in _samples(seen) if "/point/" in s["k"]]  # noqa: E731
+        _wait_for("no fused points", lambda: len(points()) >= 5, 30)
+        assert "site mscms1 from lvm/@v1/mscms1/config" in open(fusion_log).read()
+        warm = [int(line.split("warm-up: ")[1].split()[0]) for line in open(fusion_log) if "warm-up: " in line]
+        # more than one per sensor (16): every reply, not zenoh's default latest-per-key consolidation
+        assert warm and warm[0] > 16, f"the late fusion node got {warm} recent observations"
+
+        # an authenticated observer cannot inject observations; nobody without credentials connects
+        out = subprocess.run(["ip", "netns", "exec", ns["fus"], py, "-c",
+                              INTRUDER.format(root=root, node=viewer_node, sensor="intruder-1", n=50)],
+                             capture_output=True, text=True, timeout=60)
+        assert "sent 50" in out.stdout, out.stderr[-800:]
+        out = subprocess.run(["ip", "netns", "exec", ns["fus"], py, "-c", NO_ENTRY.format(
+            root=root, ip="10.77.2.1", port=port, ca=str(pki / "ca.pem"), other_ca=str(tmp_path / "other/ca.pem"))],
+            capture_output=True, text=True, timeout=120)
+        lines = out.stdout.splitlines()
+        assert len(lines) == 3 and all("refused" in x for x in lines), out.stdout + out.stderr[-800:]
+        time.sleep(1.5)                  # a status/fusion sample after the intrusion
+        got = _samples(seen)
+        assert not any('"forged"' in s["p"] for s in got), "a forged observation was delivered"
+        status = [json.loads(s["p"]) for s in got if s["k"].endswith("/status/fusion")]
+        assert status and status[-1]["counters"].get("unknown_sensor", 0) == 0
+        assert not any(k.startswith("intruder-1") for k in status[-1]["sequence"])
+
+        # the router restarts: the flow resumes, and the observations lost meanwhile are reported
+        stop_group(router)
+        time.sleep(2.0)
+        before = len(points())
+        router = _in(ns["rtr"], *router_cmd)
+        procs.append(router)
+        _wait_for(f"points did not resume after the router restart ({before} before)",
+                  lambda: len(points()) >= before + 5, 30)
+        _wait_for("no seq_gap reported after the router restart",
+                  lambda: any('"seq_gap"' in s["p"] for s in _samples(seen) if "/diag/fusion" in s["k"]), 10)
+
+        # the fusion node restarts: it takes the site from the bus again and resumes
+        stop_group(fusion)
+        time.sleep(1.0)
+        before = len(points())
+        procs.append(_in(ns["fus"], *fuse_cmd))
+        _wait_for("points did not resume after the fusion node restarted", lambda: len(points()) >= before + 5, 30)
+    finally:
+        for p in procs:
+            stop_group(p)

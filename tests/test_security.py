@@ -51,7 +51,10 @@ def secured_router(tmp_path):
 
 
 def test_only_acquisition_nodes_publish_observations_and_only_fusion_publishes_points(tmp_path, secured_router):
-    ep = secured_router
+    _check_roles(tmp_path, secured_router)
+
+
+def _check_roles(tmp_path, ep):
     got = {"obs": [], "point": []}
     viewer = _bus(tmp_path, ep, "viewer", "v-secret")
     subs = [viewer.subscribe(viewer.keys.obs("*"), lambda k, p: got["obs"].append(p)),
@@ -130,3 +133,42 @@ def test_fusion_nodes_partition_the_targets_and_acquisition_nodes_the_devices():
     assert [s.device.id for s in one.supervisors] == ["cricket-A"] and one.fusion is None
     with pytest.raises(ValueError, match="ghost"):
         Daemon(site, role="acquire", bus=object(), devices={"ghost"})
+
+
+def test_the_printed_config_runs_the_same_router_as_zenohd_would(tmp_path):
+    """`lvmd router --print-config` is a complete zenoh configuration: loaded by zenoh's own
+    Config.from_file (what `zenohd -c FILE` does) it enforces the same users and roles. Here with
+    the access control given as zenoh's JSON5 block (with a comment) through --acl."""
+    import json
+
+    from lvmd.security import acl_config, load_roles
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    (tmp_path / "users.txt").write_text("acq-1:a-secret\nfus-1:f-secret\nviewer:v-secret\n")
+    (tmp_path / "roles.toml").write_text('acquire = ["acq-1"]\nfuse = ["fus-1"]\nobserve = ["viewer"]\n')
+    block = json.dumps(acl_config(load_roles(str(tmp_path / "roles.toml")), "hall"), indent=1)
+    (tmp_path / "acl.json5").write_text("// written by hand, JSON5\n" + block)
+    out = subprocess.run([sys.executable, "-m", "lvmd.cli", "router", "--listen", ep, "--users",
+                          str(tmp_path / "users.txt"), "--acl", str(tmp_path / "acl.json5"), "--print-config"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    (tmp_path / "zenohd.json5").write_text(out.stdout)
+    proc = subprocess.Popen([sys.executable, "-c", "import sys, time, zenoh; "
+                             "s = zenoh.open(zenoh.Config.from_file(sys.argv[1])); time.sleep(60)",
+                             str(tmp_path / "zenohd.json5")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    try:
+        _wait_listening(port, proc)
+        _check_roles(tmp_path, ep)
+        with pytest.raises(Exception, match="connect"):
+            _bus(tmp_path, ep, "acq-1", "guess")
+    finally:
+        stop_group(proc)
+
+
+def test_router_refuses_a_bad_acl_file(tmp_path):
+    (tmp_path / "acl.json5").write_text("{ rules: [ }")
+    out = subprocess.run([sys.executable, "-m", "lvmd.cli", "router", "--listen", "tcp/127.0.0.1:1", "--users",
+                          str(tmp_path / "acl.json5"), "--acl", str(tmp_path / "acl.json5"), "--print-config"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "not a zenoh access_control block" in out.stderr
