@@ -61,6 +61,8 @@ class RecordWriter:
 
     def _write(self, obj: dict[str, Any]) -> None:
         with self._lock:
+            if self._f.closed:            # a driver thread still reading after the stop
+                return
             self._f.write(json.dumps(obj, separators=(",", ":")) + "\n")
             self._f.flush()
             self.events += 1

@@ -23,10 +23,15 @@ from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml, load_site
 log = logging.getLogger("lvmd")
 
 
-def _setup_logging(verbose: int) -> None:
-    level = logging.WARNING - 10 * verbose
-    logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+def _setup_logging(verbose: int, target: str = "auto") -> None:
+    """stderr, or journald with structured fields (lvmd.service) under systemd or with --log journal."""
+    from lvmd import service
+    level = max(logging.WARNING - 10 * verbose, logging.DEBUG)
+    if service.journal_wanted(target):
+        logging.basicConfig(level=level, handlers=[service.JournalHandler(os.environ.get("SYSLOG_IDENTIFIER", "lvmd"))])
+    else:
+        logging.basicConfig(level=level, stream=sys.stderr,
+                            format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
     # python-can's socketcand client warns on every frame split across two TCP reads (normal)
     logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
@@ -96,6 +101,9 @@ def _site_from_bus(args):
 
 def cmd_run(args) -> int:
     from lvmd.daemon import Daemon
+    from lvmd.record import Recorder
+    stop = threading.Event()
+    _stop_on_signals(stop)                       # SIGTERM (systemd's stop) ends as cleanly as Ctrl-C
     bus = None
     if args.site_from_bus:
         if args.site:
@@ -118,20 +126,33 @@ def cmd_run(args) -> int:
         site.zenoh.listen = []
     if args.listen:
         site.zenoh.listen = [args.listen]
-    stop = threading.Event()
-    _stop_on_signals(stop)
+    _journal_fields(site=site.name, role=args.role)
+    if args.record and args.role == "fuse":
+        print("lvmd run: --record records this node's devices; a --role fuse node has none", file=sys.stderr)
+        return 2
     targets = set(args.print_targets.split(",")) if args.print_targets else None
 
     def show(p):
         if targets is None or p.target in targets:
             print(format_point(p), flush=True)
     split = lambda v: {x for x in v.split(",") if x} if v else None  # noqa: E731
+    devices = split(args.devices)
+    rec = None
     try:
-        daemon = Daemon(site, role=args.role, on_point=show if args.print else None, devices=split(args.devices),
-                        targets=split(args.targets), bus=bus)
-    except ValueError as e:
+        if args.record:
+            unknown = sorted((devices or set()) - set(site.devices))
+            if unknown:
+                raise ValueError(f"--devices: {', '.join(unknown)} not in {site.source}")
+            rec = Recorder(site, args.site, args.record, compress=args.gzip, devices=devices)
+        daemon = Daemon(site, role=args.role, on_point=show if args.print else None, devices=devices,
+                        targets=split(args.targets), bus=bus, io_for=rec.io_for if rec else None)
+    except (OSError, ValueError) as e:
+        if rec is not None:
+            rec.close()
         print(f"lvmd run: {e}", file=sys.stderr)
         return 2
+    if rec is not None:
+        rec.attach(daemon)
     daemon.start()
     print(f"lvmd run: site {site.name!r}, role {args.role}, {len(daemon.supervisors)} of {len(site.devices)} "
           f"device(s) here, fusion {'on' if daemon.fusion else 'off'}, zenoh {site.zenoh.listen or site.zenoh.connect}; "
@@ -140,7 +161,19 @@ def cmd_run(args) -> int:
         stop.wait(args.duration)
     finally:
         daemon.stop()
+        if rec is not None:
+            counts = rec.close()
+            print(f"lvmd run: recording {args.record} closed; events per device: {json.dumps(counts)}",
+                  file=sys.stderr, flush=True)
     return 0
+
+
+def _journal_fields(**fields: str) -> None:
+    """Add fields (LVMD_SITE, LVMD_ROLE) to every journald entry from now on."""
+    from lvmd.service import JournalHandler
+    for h in logging.getLogger().handlers:
+        if isinstance(h, JournalHandler):
+            h.set_fields(**fields)
 
 
 # --- sim ----------------------------------------------------------------------------------------
@@ -492,9 +525,12 @@ def cmd_router(args) -> int:
     if args.print_config:
         print(doc.text())          # for `zenohd -c FILE`: the same settings, zenoh's own router
         return 0
-    session = zenoh.open(doc.zenoh())
+    from lvmd import service
     stop = threading.Event()
     _stop_on_signals(stop)
+    _journal_fields(site=args.site or "", role="router")
+    session = zenoh.open(doc.zenoh())
+    service.notify("READY=1", f"STATUS=listening on {', '.join(args.listen)}")
     log.info("router: listening on %s%s%s%s", ", ".join(args.listen), ", TLS" if args.tls else "",
              ", user/password" if args.users else "", ", access control" if acl else "")
     print(f"lvmd router: listening on {', '.join(args.listen)}"
@@ -503,6 +539,7 @@ def cmd_router(args) -> int:
     try:
         stop.wait(args.duration)
     finally:
+        service.notify("STOPPING=1")
         session.close()
     return 0
 
@@ -536,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lvmd", description="Distributed Large-Volume Metrology daemon and tools.")
     p.add_argument("--version", action="version", version=f"lvmd {__version__}")
     p.add_argument("-v", "--verbose", action="count", default=1, help="more log output (-vv for debug)")
+    p.add_argument("--log", choices=["auto", "stderr", "journal"], default="auto",
+                   help="where logs go: journald (structured fields LVMD_SITE, LVMD_DEVICE, ...) or stderr; "
+                        "auto (default): journald when systemd runs lvmd, else stderr")
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     r = sub.add_parser("run", help="run drivers and fusion for a site", description=
@@ -560,6 +600,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--connect", help="join this zenoh endpoint instead of listening (e.g. a fuse process "
                                      "next to an acquire process that listens)")
     r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.add_argument("--record", metavar="DIR", help="also record this node's devices (as `lvmd record`) into DIR; "
+                                                   "SIGTERM and Ctrl-C close every file whole")
+    r.add_argument("--gzip", action="store_true", help="with --record: compress the device recordings")
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("sim", help="serve simulated devices and write their site file", description=
@@ -710,7 +753,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    _setup_logging(args.verbose)
+    _setup_logging(args.verbose, args.log)
     try:
         return args.func(args)
     except LvmdError as e:

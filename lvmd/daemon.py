@@ -19,6 +19,7 @@ from typing import Any
 
 from drivers import driver_class
 from drivers.io import LiveIO
+from lvmd import service
 from lvmd.bus import Bus
 from lvmd.clocks import DeviceTime
 from lvmd.errors import WireError
@@ -39,6 +40,8 @@ EPOCH_GRACE_S = 0.25
 NOT_FUSED_PERIOD_S = 5.0
 #: How long a starting fusion node waits for the acquisition nodes' recent observations.
 WARM_UP_TIMEOUT_S = 1.0
+#: A fusion loop that has not gone round for this long is stalled: the watchdog is not fed.
+WATCHDOG_STALE_S = 5.0
 #: Observations taken off the queue per fusion step.
 MAX_BATCH = 2000
 #: The interpreter's thread switch interval in the daemon. At the default 5 ms a thread that
@@ -93,7 +96,7 @@ class DeviceSupervisor:
     def _clock_events(self, events: list[str]) -> None:
         for ev in events:
             why = self.time.why(ev)
-            log.warning("device %s: %s", self.device.id, why)
+            log.warning("device %s: %s", self.device.id, why, extra={"device": self.device.id, "event": f"clock_{ev}"})
             self.diag(f"clock_{ev}", error=why, clock=self.time.state())
 
     def diag(self, event: str, **fields: Any) -> None:
@@ -110,13 +113,15 @@ class DeviceSupervisor:
             self.up, self.since_ns, self.last_reason = up, time.time_ns(), reason
             if up:
                 self._token = self.bus.alive_token(self.device.id)
-                log.info("device %s connected on %s", self.device.id, self.device.transport)
+                log.info("device %s connected on %s", self.device.id, self.device.transport,
+                         extra={"device": self.device.id, "event": "connected"})
             else:
                 if self._token is not None:
                     self._token.undeclare()
                     self._token = None
                 (log.info if reason == "stopped" else log.warning)(
-                    "device %s disconnected: %s", self.device.id, reason)
+                    "device %s disconnected: %s", self.device.id, reason,
+                    extra={"device": self.device.id, "event": "disconnected"})
         self.diag("connected" if up else "disconnected", reason=reason, transport=self.device.transport)
         self.publish_status()
 
@@ -156,7 +161,8 @@ class DeviceSupervisor:
                 failures += 1
                 delay = RESTART_BACKOFF_S[min(failures - 1, len(RESTART_BACKOFF_S) - 1)]
                 log.exception("driver %s of device %s failed; restarting in %.1f s",
-                              self.device.driver, self.device.id, delay)
+                              self.device.driver, self.device.id, delay,
+                              extra={"device": self.device.id, "event": "driver_error"})
                 self.connected(False, f"driver error: {e}")
                 self.diag("driver_error", error=repr(e), restart_in_s=delay)
                 self._stop.wait(delay)
@@ -201,6 +207,8 @@ class FusionLoop:
         self.warm_up = warm_up
         self._thread = threading.Thread(target=self._main, name="fusion", daemon=True)
         self._stop = threading.Event()
+        #: monotonic time the loop last went round (the systemd watchdog's health check)
+        self.heartbeat = time.monotonic()
 
     def start(self) -> None:
         self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample)
@@ -300,7 +308,8 @@ class FusionLoop:
             epochs, tracked = self.core.add(obs)
         except Exception as e:  # noqa: BLE001 - one observation must not stop fusion
             self.counters["fusion_errors"] += 1
-            log.exception("placing an observation of %s failed", obs.sensor)
+            log.exception("placing an observation of %s failed", obs.sensor,
+                          extra={"sensor": obs.sensor, "event": "fusion_error"})
             self.bus.diag("fusion", "fusion_error", sensor=obs.sensor, error=repr(e))
             return []
         self._emit(tracked)
@@ -308,7 +317,8 @@ class FusionLoop:
 
     def _gap_report(self, event: str, fields: dict[str, Any]) -> None:
         self.counters[event] += 1
-        (log.info if event == "seq_reset" else log.warning)("%s", fields["error"])
+        (log.info if event == "seq_reset" else log.warning)("%s", fields["error"],
+                                                            extra={"sensor": fields["sensor"], "event": event})
         self.bus.diag("fusion", event, **fields)
 
     def _emit(self, points: list[FusedPoint]) -> None:
@@ -339,6 +349,7 @@ class FusionLoop:
         if self.warm_up:
             self._warm_up_from_bus()
         while not self._stop.is_set():
+            self.heartbeat = time.monotonic()
             if time.monotonic() >= next_status:
                 next_status += STATUS_PERIOD_S
                 self.gaps.flush()
@@ -434,20 +445,34 @@ class Daemon:
         threading.Thread(target=self._status_loop, name="status", daemon=True).start()
         log.info("site %s: %d device(s), fusion %s, zenoh %s listen=%s connect=%s", self.site.name,
                  len(self.supervisors), "on" if self.fusion else "off", self.site.zenoh.mode,
-                 self.site.zenoh.listen, self.site.zenoh.connect)
+                 self.site.zenoh.listen, self.site.zenoh.connect, extra={"event": "started"})
+        service.notify("READY=1", f"STATUS=site {self.site.name}: {len(self.supervisors)} device(s), "
+                                  f"fusion {'on' if self.fusion else 'off'}")
+
+    def healthy(self) -> bool:
+        """What the systemd watchdog is told: the fusion loop (if any) went round in the last 5 s."""
+        return self.fusion is None or time.monotonic() - self.fusion.heartbeat < WATCHDOG_STALE_S
 
     def _status_loop(self) -> None:
-        while not self._stop.wait(STATUS_PERIOD_S):
+        watchdog = service.watchdog_interval_s()
+        while not self._stop.wait(STATUS_PERIOD_S if watchdog is None else min(STATUS_PERIOD_S, watchdog)):
             for s in self.supervisors:
                 try:
                     s.publish_status()
                 except Exception:  # noqa: BLE001
                     log.debug("status publish failed", exc_info=True)
+            if watchdog is not None:
+                if self.healthy():
+                    service.notify("WATCHDOG=1")
+                else:
+                    log.error("fusion loop stalled for %.0f s: not feeding the watchdog",
+                              time.monotonic() - self.fusion.heartbeat, extra={"event": "stalled"})
 
     def wait(self, duration_s: float | None = None) -> None:
         self._stop.wait(duration_s)
 
     def stop(self) -> None:
+        service.notify("STOPPING=1")
         self._stop.set()
         for s in self.supervisors:
             s.stop()

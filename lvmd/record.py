@@ -33,7 +33,7 @@ from lvmd import __version__
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
 from lvmd.sequence import SeqStamper
-from lvmd.site import Site, load_site
+from lvmd.site import Site, dump_site_toml, load_site
 
 log = logging.getLogger("lvmd.record")
 
@@ -55,36 +55,68 @@ def header_for(site: Site, device_id: str) -> dict[str, Any]:
             "lvmd": __version__, "host": platform.node(), "python": platform.python_version()}
 
 
+class Recorder:
+    """A recording directory being written: the site file, one `lvm.rec/1` file per device of this
+    node and the observations they gave (`lvmd record`, `lvmd run --record`). `close()` (on
+    SIGTERM as on a normal stop) ends every file whole: each line is flushed as it is written."""
+
+    def __init__(self, site: Site, site_path: str | Path | None, out_dir: str | Path, compress: bool = False,
+                 devices: set[str] | None = None) -> None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        if site_path is not None:
+            shutil.copyfile(site_path, out / SITE_FILE)
+        else:                                   # a site from the config queryable
+            (out / SITE_FILE).write_text(dump_site_toml(site.document, f"site {site.name} from {site.source}"),
+                                         encoding="utf-8")
+        suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
+        self.out = out
+        self.writers = {d: RecordWriter(_open_text(out / f"{d}{suffix}", "w"), header_for(site, d))
+                        for d in site.devices if not devices or d in devices}
+        self._obs_file = open(out / OBS_FILE, "w", encoding="utf-8")
+        self._obs_lock = threading.Lock()
+        self.observations = 0
+
+    def io_for(self, device_id: str) -> RecordingIO:
+        return RecordingIO(self.writers[device_id])
+
+    def keep(self, obs: Observation) -> None:
+        with self._obs_lock:
+            if not self._obs_file.closed:
+                self._obs_file.write(obs.to_json() + "\n")
+                self._obs_file.flush()
+                self.observations += 1
+
+    def attach(self, daemon) -> None:
+        for s in daemon.supervisors:
+            s.on_observation = self.keep
+
+    def close(self) -> dict[str, int]:
+        for w in self.writers.values():
+            w.close()
+        with self._obs_lock:
+            self._obs_file.close()
+        log.info("recording %s closed: %d observation(s), events per device %s", self.out, self.observations,
+                 {d: w.events for d, w in self.writers.items()})
+        return {d: w.events for d, w in self.writers.items()}
+
+
 def record(site_path: str, out_dir: str, duration_s: float | None, stop: threading.Event,
            compress: bool = False, on_point=None) -> dict[str, int]:
     """`lvmd record`: run the site's devices (and fusion) with every transport tapped; returns the
     number of events written per device."""
     from lvmd.daemon import Daemon
     site = load_site(site_path)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(site_path, out / SITE_FILE)
-    suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
-    writers = {d: RecordWriter(_open_text(out / f"{d}{suffix}", "w"), header_for(site, d)) for d in site.devices}
-    obs_file = open(out / OBS_FILE, "w", encoding="utf-8")
-    obs_lock = threading.Lock()
-
-    def keep(obs: Observation) -> None:
-        with obs_lock:
-            obs_file.write(obs.to_json() + "\n")
-
-    daemon = Daemon(site, on_point=on_point, io_for=lambda dev: RecordingIO(writers[dev]))
-    for s in daemon.supervisors:
-        s.on_observation = keep
+    rec = Recorder(site, site_path, out_dir, compress)
+    daemon = Daemon(site, on_point=on_point, io_for=rec.io_for)
+    rec.attach(daemon)
     daemon.start()
     try:
         stop.wait(duration_s)
     finally:
         daemon.stop()
-        for w in writers.values():
-            w.close()
-        obs_file.close()
-    return {d: w.events for d, w in writers.items()}
+        counts = rec.close()
+    return counts
 
 
 class ReplayLink:

@@ -270,10 +270,11 @@ class CricketSimulator:
                 break
             for dev, at, dur in [e for e in events if e[1] <= t]:
                 events.remove((dev, at, dur))
+                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
                 self.ports[dev].unplug()
                 replug.append((t + dur, dev))
                 if self.bus:
-                    self.bus.diag("sim", "unplugged", device=dev, t_ns=_time.time_ns())
+                    self.bus.diag("sim", "unplugged", device=dev, t_ns=t_ns)
             for when, dev in [r for r in replug if r[0] <= t]:
                 replug.remove((when, dev))
                 self.ports[dev].plug()

@@ -155,10 +155,11 @@ class GeoComSimulator:
                 break
             if self.unplug and t >= self.unplug[0][0] and replug_at is None:
                 _, dur = self.unplug.pop(0)
+                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
                 self.port.unplug()
                 replug_at = t + dur
                 if self.bus:
-                    self.bus.diag("sim", "unplugged", device="geocom", t_ns=_time.time_ns())
+                    self.bus.diag("sim", "unplugged", device="geocom", t_ns=t_ns)
             if replug_at is not None and t >= replug_at:
                 self.port.plug()
                 replug_at = None

@@ -114,10 +114,11 @@ class TiltSimulator:
                 break
             if self.unplug and replug_at is None and t >= self.unplug[0][0]:
                 replug_at = t + self.unplug.pop(0)[1]
+                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
                 self.server.unplug()
                 self.cia.state = 0x7F              # a power cycle: the node boots again
                 if self.bus:
-                    self.bus.diag("sim", "unplugged", device="can", t_ns=_time.time_ns())
+                    self.bus.diag("sim", "unplugged", device="can", t_ns=t_ns)
             if replug_at is not None and t >= replug_at:
                 self.server.plug()
                 replug_at = None

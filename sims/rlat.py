@@ -154,9 +154,10 @@ class RlatSimulator:
                 break
             if self.unplug and replug_at is None and t >= self.unplug[0][0]:
                 replug_at = t + self.unplug.pop(0)[1]
+                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
                 self.server.unplug()
                 if self.bus:
-                    self.bus.diag("sim", "unplugged", device="rlat-1", t_ns=_time.time_ns())
+                    self.bus.diag("sim", "unplugged", device="rlat-1", t_ns=t_ns)
             if replug_at is not None and t >= replug_at:
                 self.server.plug()
                 replug_at = None
