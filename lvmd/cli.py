@@ -317,7 +317,13 @@ def cmd_watch(args) -> int:
 def cmd_devices(args) -> int:
     bus = _client_bus(args, args.site)
     status: dict[str, dict] = {}
-    sub = bus.subscribe(bus.keys.status("*"), lambda k, p: status.__setitem__(k.rsplit("/", 1)[-1], json.loads(p)))
+    from lvmd.model import parse_json
+
+    def keep(k: str, p: bytes) -> None:
+        doc = parse_json(p)                      # size- and type-checked; a bad sample is logged
+        if isinstance(doc, dict):
+            status[k.rsplit("/", 1)[-1]] = doc
+    sub = bus.subscribe(bus.keys.status("*"), keep)
     time.sleep(args.wait)
     live = bus.live_devices()
     sub.undeclare()

@@ -215,6 +215,25 @@ class Observation:
         return cls.from_dict(parse_json(text))
 
 
+def bounded_lines(stream, max_bytes: int = MAX_SAMPLE_BYTES):
+    """(line number, line) of a text stream, never holding more than `max_bytes` of one line: a
+    longer line is yielded as None (its rest skipped), so a file without newlines cannot fill memory."""
+    lineno = 0
+    while True:
+        line = stream.readline(max_bytes + 1)
+        if not line:
+            return
+        lineno += 1
+        if len(line) > max_bytes and not line.endswith("\n"):
+            while True:                          # skip to the end of this line
+                rest = stream.readline(max_bytes + 1)
+                if not rest or rest.endswith("\n"):
+                    break
+            yield lineno, None
+            continue
+        yield lineno, line
+
+
 def _no_constant(name: str) -> Any:
     raise WireError("(root)", f"not valid JSON: {name} is not a JSON number")
 

@@ -150,3 +150,36 @@ def test_gap_tracker_flush_reports_what_was_held_back():
     g.see("a", 5)                    # held back by the rate limit
     g.flush()
     assert [e["missing"] for e in events] == [1, 1]
+
+
+def test_bounded_lines_never_hold_an_overlong_line():
+    import io
+
+    from lvmd.model import bounded_lines
+    text = "a\n" + "x" * 1000 + "\n" + "y" * 50 + "\nlast"
+    got = list(bounded_lines(io.StringIO(text), max_bytes=100))
+    assert got == [(1, "a\n"), (2, None), (3, "y" * 50 + "\n"), (4, "last")]
+
+
+def test_fuse_reports_an_overlong_line_and_goes_on(tmp_path):
+    import io
+
+    from lvmd.fusion.offline import fuse_stream
+    site = parse_site(copy.deepcopy(SITE))
+    src = io.StringIO("[" * 70_000 + "\n" + "{}\n")
+    out, err = io.StringIO(), io.StringIO()
+    bad = fuse_stream(site, src, out, errors=err)
+    assert bad == 2 and "line 1: line longer than" in err.getvalue() and "line 2:" in err.getvalue()
+
+
+def test_sigma_reference_lines_are_checked():
+    import io
+
+    from lvmd.diagnostics.sigma_estimate import estimate
+    site = parse_site(copy.deepcopy(SITE))
+    refs = io.StringIO('{"target": "A", "t_ns": 1, "x": [NaN, 0, 0]}\n' + "[" * 50_000 + "\n"
+                       '{"target": ["A"], "t_ns": 1, "x": [0, 0, 0]}\n')
+    err = io.StringIO()
+    estimate(site, io.StringIO(""), refs, errors=err)
+    assert [line.split(":")[0] for line in err.getvalue().splitlines()] == \
+        ["reference line 1", "reference line 2", "reference line 3"]

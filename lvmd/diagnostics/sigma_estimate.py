@@ -13,7 +13,6 @@ its provenance, plus the `sigma = {…}` table to paste into the site file.
 from __future__ import annotations
 
 import bisect
-import json
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import IO, Any
@@ -23,7 +22,7 @@ from scipy import stats
 
 from lvmd.errors import WireError
 from lvmd.geometry import cartesian_to_spherical, to_local
-from lvmd.model import Observation
+from lvmd.model import Observation, bounded_lines, parse_json
 from lvmd.site import Site
 
 ARTEFACT = "lvm.sigma/1"
@@ -112,22 +111,29 @@ def estimate(site: Site, obs_lines: IO[str], ref_lines: IO[str], max_dt_s: float
              errors: IO[str] | None = None) -> dict[str, Any]:
     """The `lvm.sigma/1` artefact: per sensor and component, the statistics above."""
     refs = References(max_dt_s)
-    for lineno, line in enumerate(ref_lines, 1):
-        if not line.strip():
+    for lineno, line in bounded_lines(ref_lines):
+        if line is not None and not line.strip():
             continue
         try:
-            p = json.loads(line)
-            refs.add(p["target"], int(p["t_ns"]), np.asarray(p["x"], float).reshape(3))
-        except (ValueError, KeyError, TypeError) as e:
+            if line is None:
+                raise ValueError("line too long")
+            p = parse_json(line)
+            x = np.asarray(p["x"], float).reshape(3)
+            if not isinstance(p["target"], str) or not np.all(np.isfinite(x)):
+                raise ValueError("expected {target: str, t_ns: int, x: [3 finite numbers]}")
+            refs.add(p["target"], int(p["t_ns"]), x)
+        except (ValueError, KeyError, TypeError, OverflowError) as e:
             if errors:
                 print(f"reference line {lineno}: {e}", file=errors)
     refs.finish()
     eps: dict[str, dict[str, list[float]]] = {}
     skipped = {"bad": 0, "unknown_sensor": 0, "no_reference": 0, "tilt": 0}
-    for lineno, line in enumerate(obs_lines, 1):
-        if not line.strip():
+    for lineno, line in bounded_lines(obs_lines):
+        if line is not None and not line.strip():
             continue
         try:
+            if line is None:
+                raise WireError("(root)", "line too long")
             o = Observation.from_json(line)
         except WireError as e:
             skipped["bad"] += 1

@@ -9,7 +9,7 @@ from typing import IO
 from lvmd.errors import WireError
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import METHODS
-from lvmd.model import FusedPoint, Observation
+from lvmd.model import MAX_SAMPLE_BYTES, FusedPoint, Observation, bounded_lines
 from lvmd.site import Site
 
 BATCH = 4096  # epochs fused per batched solve
@@ -61,7 +61,10 @@ def fuse_observations(site: Site, items: Iterable[tuple[int, Observation | str]]
 
 
 def _parsed(src: IO[str]):
-    for lineno, line in enumerate(src, start=1):
+    for lineno, line in bounded_lines(src):
+        if line is None:
+            yield lineno, f"line longer than {MAX_SAMPLE_BYTES} bytes"
+            continue
         if not line.strip():
             continue
         try:
