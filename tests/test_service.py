@@ -212,7 +212,8 @@ def test_installed_units_verify(tmp_path):
     complaints = [x for x in (v.stdout + v.stderr).splitlines() if x.strip()]
     assert v.returncode == 0 and not complaints, complaints
     text = (units / "lvmd@hall.service").read_text()
-    assert f"ExecStart={lvmd} run --site /etc/lvmd/%i.toml $LVMD_RUN_ARGS" in text and "User=lvmd" in text
+    assert f"ExecStart={lvmd} run $LVMD_SITE_ARGS $LVMD_RUN_ARGS" in text and "User=lvmd" in text
+    assert 'Environment="LVMD_SITE_ARGS=--site /etc/lvmd/%i.toml"' in text
 
 
 UDEV_KEYS = {"SUBSYSTEM", "KERNEL", "KERNELS", "ATTR", "ATTRS", "ENV", "GROUP", "MODE", "SYMLINK", "DRIVERS"}
