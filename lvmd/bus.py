@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-from lvmd.errors import WireError
+from lvmd.errors import BusError, WireError
 from lvmd.model import MAX_SAMPLE_BYTES, parse_json
 from lvmd.site import DEFAULT_ENDPOINT, ZenohSettings
 
@@ -144,7 +144,12 @@ class Bus:
 
     def __init__(self, site: str, settings: ZenohSettings | None = None, **overrides: Any) -> None:
         self.keys = Keys(site)
-        self.session = zenoh.open(make_config(settings, **overrides))
+        s = settings or ZenohSettings()
+        try:
+            self.session = zenoh.open(make_config(settings, **overrides))
+        except zenoh.ZError as e:
+            where = overrides.get("connect") or s.connect or overrides.get("listen") or s.listen
+            raise BusError(f"cannot open the zenoh session ({s.mode}, {where}): {str(e).split(' at ')[0]}") from None
         self._pubs: dict[str, Any] = {}
         self._lock = threading.Lock()
         self._closed = False

@@ -69,7 +69,7 @@ def _node_settings(args):
     return load_zenoh_file(args.zenoh_config) if getattr(args, "zenoh_config", None) else None
 
 
-def _site_from_bus(args):
+def _site_from_bus(args, stop: threading.Event):
     """`--site-from-bus NAME`: the site served on the config queryable, joined with this node's
     own [zenoh] settings (from --zenoh-config FILE and --connect); retried until --wait-config runs out."""
     from lvmd.bus import Bus
@@ -81,10 +81,10 @@ def _site_from_bus(args):
     deadline = time.monotonic() + args.wait_config
     while True:
         docs = bus.get_json(bus.keys.config, timeout_s=2.0, max_bytes=MAX_SITE_BYTES)
-        if docs or time.monotonic() > deadline:
+        if docs or time.monotonic() > deadline or stop.is_set():
             break
         log.info("waiting for the site config on %s (%s)", bus.keys.config, zen.connect or zen.listen)
-        time.sleep(0.5)
+        stop.wait(0.5)
     if not docs:
         bus.close()
         raise SiteError(f"bus:{args.site_from_bus}", "(config)",
@@ -109,7 +109,7 @@ def cmd_run(args) -> int:
         if args.site:
             print("lvmd run: give --site FILE or --site-from-bus NAME, not both", file=sys.stderr)
             return 2
-        site, bus = _site_from_bus(args)
+        site, bus = _site_from_bus(args, stop)
     elif not args.site:
         print("lvmd run: --site FILE (or --site-from-bus NAME) is required", file=sys.stderr)
         return 2

@@ -32,3 +32,7 @@ class SiteError(LvmdError, ValueError):
         self.source = source
         self.key = key
         super().__init__(f"{source}: {key}: {message}")
+
+
+class BusError(LvmdError, RuntimeError):
+    """The zenoh session cannot be opened (no router at the endpoint, refused credentials, TLS)."""
