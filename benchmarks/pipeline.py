@@ -6,7 +6,7 @@ daemon `lvmd run` in another, and a separate subscriber process measuring.
 Prints: ingest rate; end-to-end latency p50/p99 (the subscriber's receive time − the point's
 `t_ns`, the site time of the measurement: the device clock mapped, or the host time the bytes
 arrived, so it spans simulator write → driver → bus → fusion → bus → subscriber); lost
-observations (gaps in each device's `seq`, the drivers' own loss counters, the fusion loop's late
+observations (gaps in each stream's `seq`, the drivers' own loss counters, the fusion loop's late
 and dropped counts); CPU of each process; peak RSS of the daemon. `--soak 600` runs ten minutes
 and prints the daemon's RSS at the start and the end.
 

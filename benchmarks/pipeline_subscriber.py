@@ -1,6 +1,6 @@
 """The separate subscriber process of benchmarks/pipeline.py: joins the daemon's zenoh, and for
 `--duration` seconds records every point's latency (receive time − the point's `t_ns`, the site
-time of the measurement), every observation's sequence gaps per device, and the last status
+time of the measurement), every observation's sequence gaps per stream (sensor, target; summed per device), and the last status
 samples. Writes a JSON summary to `--out`."""
 
 from __future__ import annotations
@@ -50,14 +50,15 @@ def main() -> None:
         now = time.time_ns()
         o = json.loads(payload)
         dev = (o.get("raw") or {}).get("device", o["sensor"])
+        stream = o["sensor"] if o.get("target") is None else f'{o["sensor"]}:{o["target"]}'   # lvmd.sequence
         with lock:
-            prev = last_seq.get(dev)
+            prev = last_seq.get(stream)
             if prev is not None and measuring.is_set():
                 if o["seq"] > prev + 1:
                     gaps[dev] += o["seq"] - prev - 1
                 elif o["seq"] <= prev:
                     restarts[dev] += 1
-            last_seq[dev] = o["seq"]
+            last_seq[stream] = o["seq"]
             if measuring.is_set():
                 counts["obs"] += 1
                 if o.get("t_host_ns"):

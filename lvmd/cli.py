@@ -69,6 +69,28 @@ def _node_settings(args):
     return load_zenoh_file(args.zenoh_config) if getattr(args, "zenoh_config", None) else None
 
 
+def _open_bus(site: str, zen, stop: threading.Event):
+    """The node's zenoh session. A client whose router is not up yet (or restarting) waits for it,
+    retrying every second, instead of exiting: nodes may start in any order. None if stopped."""
+    from lvmd.bus import Bus
+    from lvmd.errors import BusError
+    said = False
+    while True:
+        try:
+            return Bus(site, zen)
+        except BusError as e:
+            if zen.mode != "client":
+                raise
+            if not said:
+                log.warning("%s; retrying every %.0f s", e, BUS_RETRY_S)
+                said = True
+        if stop.wait(BUS_RETRY_S):
+            return None
+
+
+BUS_RETRY_S = 1.0
+
+
 def _site_from_bus(args, stop: threading.Event):
     """`--site-from-bus NAME`: the site served on the config queryable, joined with this node's
     own [zenoh] settings (from --zenoh-config FILE and --connect); retried until --wait-config runs out."""
@@ -77,7 +99,9 @@ def _site_from_bus(args, stop: threading.Event):
     zen = _node_settings(args) or ZenohSettings(mode="client", listen=[], connect=[])
     if args.connect:
         zen.mode, zen.connect, zen.listen = "client", [args.connect], []
-    bus = Bus(args.site_from_bus, zen)
+    bus = _open_bus(args.site_from_bus, zen, stop)
+    if bus is None:
+        return None, None                       # stopped (SIGTERM) before the bus could be joined
     deadline = time.monotonic() + args.wait_config
     while True:
         docs = bus.get_json(bus.keys.config, timeout_s=2.0, max_bytes=MAX_SITE_BYTES)
@@ -85,6 +109,9 @@ def _site_from_bus(args, stop: threading.Event):
             break
         log.info("waiting for the site config on %s (%s)", bus.keys.config, zen.connect or zen.listen)
         stop.wait(0.5)
+    if not docs and stop.is_set():
+        bus.close()
+        return None, None
     if not docs:
         bus.close()
         raise SiteError(f"bus:{args.site_from_bus}", "(config)",
@@ -110,6 +137,8 @@ def cmd_run(args) -> int:
             print("lvmd run: give --site FILE or --site-from-bus NAME, not both", file=sys.stderr)
             return 2
         site, bus = _site_from_bus(args, stop)
+        if site is None:
+            return 0
     elif not args.site:
         print("lvmd run: --site FILE (or --site-from-bus NAME) is required", file=sys.stderr)
         return 2
@@ -130,6 +159,10 @@ def cmd_run(args) -> int:
     if args.record and args.role == "fuse":
         print("lvmd run: --record records this node's devices; a --role fuse node has none", file=sys.stderr)
         return 2
+    if bus is None:
+        bus = _open_bus(site.name, site.zenoh, stop)
+        if bus is None:
+            return 0
     targets = set(args.print_targets.split(",")) if args.print_targets else None
 
     def show(p):
@@ -149,6 +182,7 @@ def cmd_run(args) -> int:
     except (OSError, ValueError) as e:
         if rec is not None:
             rec.close()
+        bus.close()
         print(f"lvmd run: {e}", file=sys.stderr)
         return 2
     if rec is not None:

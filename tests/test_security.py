@@ -172,3 +172,32 @@ def test_router_refuses_a_bad_acl_file(tmp_path):
                           str(tmp_path / "acl.json5"), "--acl", str(tmp_path / "acl.json5"), "--print-config"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "not a zenoh access_control block" in out.stderr
+
+
+def test_a_node_started_before_its_router_joins_when_the_router_comes_up(tmp_path):
+    """Nodes may start in any order: a client whose router is not there yet retries every second."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    (tmp_path / "site.toml").write_text(
+        '[site]\nname = "hall"\n[[sensor]]\nid = "s1"\nsystem = "s1"\nkind = "distance"\n'
+        'position = [0.0, 0.0, 3.0]\nsigma = { d = 0.01 }\n')
+    node = start_lvmd("run", "--site", str(tmp_path / "site.toml"), "--role", "fuse", "--connect", ep)
+    router = None
+    try:
+        time.sleep(3.0)
+        assert node.poll() is None, node.stdout.read()
+        router = start_lvmd("router", "--listen", ep)
+        _wait_listening(port, router)
+        bus = Bus("hall", ZenohSettings(mode="client", listen=[], connect=[ep]))
+        try:
+            t_end, docs = time.monotonic() + 15, []
+            while not docs and time.monotonic() < t_end:
+                docs = bus.get_json(bus.keys.config, timeout_s=1.0)
+        finally:
+            bus.close()
+        assert docs and docs[0]["site"]["name"] == "hall"
+    finally:
+        stop_group(node)
+        if router is not None:
+            stop_group(router)
+    assert "retrying every 1 s" in node.stdout.read()
