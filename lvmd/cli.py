@@ -94,7 +94,6 @@ BUS_RETRY_S = 1.0
 def _site_from_bus(args, stop: threading.Event):
     """`--site-from-bus NAME`: the site served on the config queryable, joined with this node's
     own [zenoh] settings (from --zenoh-config FILE and --connect); retried until --wait-config runs out."""
-    from lvmd.bus import Bus
     from lvmd.site import MAX_SITE_BYTES, ZenohSettings, site_from_document
     zen = _node_settings(args) or ZenohSettings(mode="client", listen=[], connect=[])
     if args.connect:
