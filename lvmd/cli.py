@@ -242,7 +242,9 @@ def cmd_sim(args) -> int:
     Path(tmp).write_text(dump_site_toml(doc, f"Site written by `lvmd sim --scenario {args.scenario}`"
                                              f" (seed {args.seed}) at {datetime.now().isoformat(timespec='seconds')}"))
     os.replace(tmp, args.site_out)
-    bus = Bus(doc["site"]["name"], client_settings(args.zenoh))
+    # ground truth goes to the daemon's endpoint; --zenoh-config gives a secured site's `sim` user
+    zen = _node_settings(args) or client_settings(args.zenoh)
+    bus = Bus(doc["site"]["name"], zen)
     sc.runner.bus = bus
     stop = threading.Event()
     _stop_on_signals(stop)
@@ -653,6 +655,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dir", help="directory for the device links (default: a new temporary directory)")
     s.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"the daemon's zenoh endpoint (default {DEFAULT_ENDPOINT})")
     s.add_argument("--seed", type=int, default=7, help="random seed of the world (default 7)")
+    s.add_argument("--zenoh-config", metavar="FILE",
+                   help="a [zenoh] table for publishing ground truth (a secured site's `sim` user); "
+                        "the site file written still names --zenoh")
     s.add_argument("--clean", action="store_true", help="no late-cycle errors and no reflection outliers")
     s.add_argument("--duration", type=float, help="stop after this many seconds")
     s.add_argument("--unplug", action="append", default=[], metavar="DEV:AT:FOR",

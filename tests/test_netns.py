@@ -121,7 +121,7 @@ bus = Bus("mscms1", load_zenoh_file({node!r}))
 out = open({out!r}, "a", buffering=1)
 def keep(k, p):
     out.write(json.dumps({{"t": time.time(), "k": k, "p": p.decode("utf-8", "replace")}}) + "\\n")
-subs = [bus.subscribe(bus.keys.base + "/" + w, keep) for w in ("point/*", "obs/*", "diag/**", "status/fusion")]
+subs = [bus.subscribe(bus.keys.base + "/" + w, keep) for w in ("point/*", "obs/*", "diag/**", "status/fusion", "truth/*")]
 time.sleep({dur})
 """
 
@@ -166,8 +166,11 @@ def _node_file(path, ip, port, user, pki):
 
 
 def _samples(path) -> list[dict]:
+    """The subscriber's lines so far; the last one may still be being written (no newline yet)."""
     import json
-    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines(keepends=True) if line.endswith("\n")]
 
 
 def _wait_for(what: str, cond, seconds: float) -> None:
@@ -188,11 +191,12 @@ def test_secured_hall_tls_users_acl_and_a_late_fusion_node(namespaces, tmp_path)
     pki = tmp_path / "pki"
     make_certs(str(pki), ["router"], extra_san=["IP:10.77.1.2", "IP:10.77.2.1"])
     make_certs(str(tmp_path / "other"), ["x"])                 # a CA the router's certificate is not from
-    (tmp_path / "users.txt").write_text("".join(f"{u}:{u}-secret\n" for u in ("acq-1", "fus-1", "viewer")))
-    (tmp_path / "roles.toml").write_text('acquire = ["acq-1"]\nfuse = ["fus-1"]\nobserve = ["viewer"]\n')
+    (tmp_path / "users.txt").write_text("".join(f"{u}:{u}-secret\n" for u in ("acq-1", "fus-1", "viewer", "sim-1")))
+    (tmp_path / "roles.toml").write_text('acquire = ["acq-1"]\nfuse = ["fus-1"]\nobserve = ["viewer"]\nsim = ["sim-1"]\n')
     acq_node = _node_file(tmp_path / "acq.toml", "10.77.1.2", port, "acq-1", pki)
     fus_node = _node_file(tmp_path / "fus.toml", "10.77.2.1", port, "fus-1", pki)
     viewer_node = _node_file(tmp_path / "viewer.toml", "10.77.2.1", port, "viewer", pki)
+    sim_node = _node_file(tmp_path / "sim.toml", "10.77.1.2", port, "sim-1", pki)
     router_cmd = [*lvmd, "router", "--listen", f"tls/0.0.0.0:{port}", "--tls", str(pki), "--users",
                   str(tmp_path / "users.txt"), "--acl", str(tmp_path / "roles.toml"), "--site", "mscms1"]
     fuse_cmd = [*lvmd, "-vv", "run", "--site-from-bus", "mscms1", "--role", "fuse", "--zenoh-config", fus_node]
@@ -202,7 +206,7 @@ def test_secured_hall_tls_users_acl_and_a_late_fusion_node(namespaces, tmp_path)
         router = _in(ns["rtr"], *router_cmd)
         procs.append(router)
         procs.append(_in(ns["acq"], *lvmd, "sim", "--scenario", "mscms1", "--clean", "--site-out", str(site),
-                         "--dir", str(tmp_path), "--zenoh", "tcp/127.0.0.1:9"))      # no truth here
+                         "--dir", str(tmp_path), "--zenoh", "tcp/127.0.0.1:9", "--zenoh-config", sim_node))
         _wait_for("simulator did not start", site.exists, 20)
         procs.append(_in(ns["acq"], *lvmd, "run", "--site", str(site), "--role", "acquire", "--zenoh-config", acq_node))
         procs.append(_in(ns["fus"], py, "-c", VIEWER.format(root=root, node=viewer_node, out=str(seen), dur=120)))
@@ -232,6 +236,7 @@ def test_secured_hall_tls_users_acl_and_a_late_fusion_node(namespaces, tmp_path)
         time.sleep(1.5)                  # a status/fusion sample after the intrusion
         got = _samples(seen)
         assert not any('"forged"' in s["p"] for s in got), "a forged observation was delivered"
+        assert any("/truth/" in s["k"] for s in got), "the simulator's `sim` user could not publish truth"
         status = [json.loads(s["p"]) for s in got if s["k"].endswith("/status/fusion")]
         assert status and status[-1]["counters"].get("unknown_sensor", 0) == 0
         assert not any(k.startswith("intruder-1") for k in status[-1]["sequence"])
