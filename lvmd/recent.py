@@ -34,11 +34,19 @@ class RecentObservations:
     def add(self, key: str, t_ns: int, payload: str) -> None:
         with self._lock:
             self._items.append((key, t_ns, payload))
+            self._prune(t_ns - self.keep_ns)     # amortised O(1): memory stays at keep_s of data
+
+    def _prune(self, oldest: int) -> None:
+        items = self._items
+        while items and items[0][1] < oldest:
+            items.popleft()
+
+    def __len__(self) -> int:
+        return len(self._items)
 
     def replies(self) -> list[tuple[str, str]]:
         """What a query gets: the observations of the last `keep_s`, oldest first."""
         oldest = self.now_ns() - self.keep_ns
         with self._lock:
-            while self._items and self._items[0][1] < oldest:
-                self._items.popleft()
+            self._prune(oldest)
             return [(k, p) for k, t, p in self._items if t >= oldest]

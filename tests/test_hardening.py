@@ -183,3 +183,18 @@ def test_sigma_reference_lines_are_checked():
     estimate(site, io.StringIO(""), refs, errors=err)
     assert [line.split(":")[0] for line in err.getvalue().splitlines()] == \
         ["reference line 1", "reference line 2", "reference line 3"]
+
+
+def test_recent_observations_keep_only_their_window():
+    """Memory stays at keep_s of observations (pruned as they come, not only when queried)."""
+    from lvmd.recent import RecentObservations
+    now = [0]
+    r = RecentObservations(keep_s=2.0, now_ns=lambda: now[0])
+    for i in range(10_000):                       # 1 kHz for 10 s
+        r.add(f"k/{i % 7}", i * 1_000_000, f"p{i}")
+    assert 2000 <= len(r) <= 2001
+    now[0] = 9_999_000_000
+    got = r.replies()
+    assert got[0][1] == "p7999" and got[-1][1] == "p9999"
+    now[0] = 20_000_000_000
+    assert r.replies() == [] and len(r) == 0
