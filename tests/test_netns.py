@@ -223,6 +223,13 @@ def test_secured_hall_tls_users_acl_and_a_late_fusion_node(namespaces, tmp_path)
         # more than one per sensor (16): every reply, not zenoh's default latest-per-key consolidation
         assert warm and warm[0] > 16, f"the late fusion node got {warm} recent observations"
 
+        # the operator's tools join with a viewer's credentials
+        tools = [subprocess.run(["ip", "netns", "exec", ns["fus"], *lvmd, *args, "--zenoh-config", viewer_node],
+                                capture_output=True, text=True, timeout=60)
+                 for args in (["devices", "--site", "mscms1"], ["watch", "--site", "mscms1", "--last", "--duration", "0"])]
+        assert tools[0].returncode == 0 and "cricket-A" in tools[0].stdout and "alive" in tools[0].stdout, tools[0]
+        assert " mm " in tools[1].stdout or "no point" in tools[1].stdout, tools[1].stdout + tools[1].stderr
+
         # an authenticated observer cannot inject observations; nobody without credentials connects
         out = subprocess.run(["ip", "netns", "exec", ns["fus"], py, "-c",
                               INTRUDER.format(root=root, node=viewer_node, sensor="intruder-1", n=50)],
