@@ -222,7 +222,7 @@ def _parse_unplug(specs: list[str]) -> list[tuple[str, float, float]]:
 
 
 def cmd_sim(args) -> int:
-    from lvmd.bus import Bus, client_settings
+    from lvmd.bus import client_settings
     from lvmd.site import parse_site
     from sims import SCENARIOS
     from sims.scenarios import build
@@ -244,10 +244,12 @@ def cmd_sim(args) -> int:
     os.replace(tmp, args.site_out)
     # ground truth goes to the daemon's endpoint; --zenoh-config gives a secured site's `sim` user
     zen = _node_settings(args) or client_settings(args.zenoh)
-    bus = Bus(doc["site"]["name"], zen)
-    sc.runner.bus = bus
     stop = threading.Event()
     _stop_on_signals(stop)
+    bus = _open_bus(doc["site"]["name"], zen, stop)   # a client waits for its router, like lvmd run
+    if bus is None:
+        return 0
+    sc.runner.bus = bus
     print(f"lvmd sim: scenario {args.scenario}, devices at {', '.join(sc.transports.values())}; "
           f"site file {args.site_out}", file=sys.stderr, flush=True)
     try:
