@@ -117,6 +117,29 @@ def test_tls_links_need_the_sites_ca(tmp_path):
         stop_group(proc)
 
 
+def test_mtls_needs_a_client_certificate_from_the_sites_ca(tmp_path):
+    from lvmd.security import make_certs
+    pki = tmp_path / "pki"
+    made = make_certs(str(pki), ["router", "acq-1"])
+    other = make_certs(str(tmp_path / "other"), ["acq-1"])       # same name, another CA
+    port = free_port()
+    ep = f"tls/localhost:{port}"
+    proc = start_lvmd("router", "--listen", ep, "--tls", str(pki), "--mtls")
+    try:
+        _wait_listening(port, proc)
+        ca = str(pki / "ca.pem")
+        good = _bus(tmp_path, ep, tls={"root_ca": ca, "certificate": made["acq-1"]["certificate"],
+                                       "private_key": made["acq-1"]["private_key"], "mtls": True})
+        good.close()
+        for tls in ({"root_ca": ca},                              # no client certificate
+                    {"root_ca": ca, "certificate": other["acq-1"]["certificate"],
+                     "private_key": other["acq-1"]["private_key"], "mtls": True}):
+            with pytest.raises(Exception, match="connect"):
+                _bus(tmp_path, ep, tls=tls)
+    finally:
+        stop_group(proc)
+
+
 def test_fusion_nodes_partition_the_targets_and_acquisition_nodes_the_devices():
     from lvmd.daemon import Daemon, FusionLoop
     from lvmd.site import parse_site
