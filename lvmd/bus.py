@@ -85,7 +85,7 @@ class ConfigDocument:
 
 def config_document(settings: ZenohSettings | None = None, listen: list[str] | None = None,
                     connect: list[str] | None = None, mode: str | None = None, users_file: str | None = None,
-                    acl: dict | str | None = None) -> ConfigDocument:
+                    acl: dict | None = None) -> ConfigDocument:
     """The zenoh configuration of a session from site settings; explicit arguments override them.
     Multicast scouting is always off: explicit endpoints are what works in CI, containers and
     across subnets."""

@@ -69,6 +69,15 @@ def _node_settings(args):
     return load_zenoh_file(args.zenoh_config) if getattr(args, "zenoh_config", None) else None
 
 
+def _as_client(zen, endpoint: str) -> None:
+    """Join `endpoint` as a zenoh client instead of listening: as a peer a node expects to reach the
+    other peers directly, which fails across hosts and namespaces (measured in tests/test_netns.py)."""
+    zen.mode, zen.connect, zen.listen = "client", [endpoint], []
+
+
+BUS_RETRY_S = 1.0
+
+
 def _open_bus(site: str, zen, stop: threading.Event):
     """The node's zenoh session. A client whose router is not up yet (or restarting) waits for it,
     retrying every second, instead of exiting: nodes may start in any order. None if stopped."""
@@ -88,16 +97,13 @@ def _open_bus(site: str, zen, stop: threading.Event):
             return None
 
 
-BUS_RETRY_S = 1.0
-
-
 def _site_from_bus(args, stop: threading.Event):
     """`--site-from-bus NAME`: the site served on the config queryable, joined with this node's
     own [zenoh] settings (from --zenoh-config FILE and --connect); retried until --wait-config runs out."""
     from lvmd.site import MAX_SITE_BYTES, ZenohSettings, site_from_document
     zen = _node_settings(args) or ZenohSettings(mode="client", listen=[], connect=[])
     if args.connect:
-        zen.mode, zen.connect, zen.listen = "client", [args.connect], []
+        _as_client(zen, args.connect)
     bus = _open_bus(args.site_from_bus, zen, stop)
     if bus is None:
         return None, None                       # stopped (SIGTERM) before the bus could be joined
@@ -147,11 +153,7 @@ def cmd_run(args) -> int:
         if node is not None:
             site.zenoh = node
     if args.connect and bus is None:
-        # a node that joins a router without listening is a zenoh client: as a peer it expects to
-        # reach the other peers directly, which fails across hosts and namespaces (measured)
-        site.zenoh.mode = "client"
-        site.zenoh.connect = [args.connect]
-        site.zenoh.listen = []
+        _as_client(site.zenoh, args.connect)
     if args.listen:
         site.zenoh.listen = [args.listen]
     _journal_fields(site=site.name, role=args.role)
@@ -172,10 +174,7 @@ def cmd_run(args) -> int:
     rec = None
     try:
         if args.record:
-            unknown = sorted((devices or set()) - set(site.devices))
-            if unknown:
-                raise ValueError(f"--devices: {', '.join(unknown)} not in {site.source}")
-            rec = Recorder(site, args.site, args.record, compress=args.gzip, devices=devices)
+            rec = Recorder(site, args.site, args.record, compress=args.gzip)
         daemon = Daemon(site, role=args.role, on_point=show if args.print else None, devices=devices,
                         targets=split(args.targets), bus=bus, io_for=rec.io_for if rec else None)
     except (OSError, ValueError) as e:
@@ -302,7 +301,7 @@ def _client_bus(args, site: str):
     if zen is None:
         zen = client_settings(args.connect)
     elif args.connect:
-        zen.mode, zen.connect, zen.listen = "client", [args.connect], []
+        _as_client(zen, args.connect)
     return Bus(site, zen)
 
 
@@ -347,14 +346,14 @@ def cmd_watch(args) -> int:
         gaps.flush()
         lost = {s: v["missing"] for s, v in gaps.summary().items() if v["missing"]}
         print(f"lvmd watch: {sum(v['received'] for v in gaps.summary().values())} observation(s); "
-              f"missing per sensor: {lost or 'none'}", file=sys.stderr, flush=True)
+              f"missing per stream: {lost or 'none'}", file=sys.stderr, flush=True)
     return 0
 
 
 def cmd_devices(args) -> int:
+    from lvmd.model import parse_json
     bus = _client_bus(args, args.site)
     status: dict[str, dict] = {}
-    from lvmd.model import parse_json
 
     def keep(k: str, p: bytes) -> None:
         doc = parse_json(p)                      # size- and type-checked; a bad sample is logged
@@ -516,8 +515,6 @@ def cmd_design(args) -> int:
 def _router_acl(args, site: str) -> dict | None:
     """--roles/--acl FILE: lvmd roles (TOML) made into zenoh access control, or zenoh's own
     `access_control` block (JSON5, read by zenoh's parser) used as it is."""
-    import json
-
     import zenoh
 
     from lvmd.security import acl_config, load_roles
@@ -574,8 +571,6 @@ def cmd_router(args) -> int:
     _journal_fields(site=args.site or "", role="router")
     session = zenoh.open(doc.zenoh())
     service.notify("READY=1", f"STATUS=listening on {', '.join(args.listen)}")
-    log.info("router: listening on %s%s%s%s", ", ".join(args.listen), ", TLS" if args.tls else "",
-             ", user/password" if args.users else "", ", access control" if acl else "")
     print(f"lvmd router: listening on {', '.join(args.listen)}"
           + (", TLS" if args.tls else "") + (", user/password" if args.users else "")
           + (", access control" if acl else "") + "; Ctrl-C stops", file=sys.stderr, flush=True)

@@ -223,17 +223,12 @@ class FusionLoop:
         except Exception:  # noqa: BLE001 - no warm-up is a slower start, not a failure
             log.warning("querying recent observations failed", exc_info=True)
             return
-        parsed = []
-        for key, payload in replies:
-            try:
-                parsed.append((Observation.from_json(payload), key, payload))
-            except WireError:
-                pass                                     # ingest below counts and reports it
+        parsed = [(obs, key) for key, payload in replies if (obs := self._read(key, payload)) is not None]
         parsed.sort(key=lambda x: x[0].t_ns)
         closed = []
-        for obs, key, payload in parsed:
+        for obs, key in parsed:
             self._warm.add((obs.sensor, obs.seq, obs.t_ns))
-            closed += self.ingest(key, payload, warm=True)
+            closed += self.place(obs, key, warm=True)
         self.counters["warm_up_observations"] += len(parsed)
         self._publish(closed)
         if parsed:
@@ -246,20 +241,27 @@ class FusionLoop:
             self.counters["queue_full"] += 1
             self.bus.diag("fusion", "overload", error="fusion queue full; observation dropped", key=key)
 
-    def ingest(self, key: str, payload: bytes, warm: bool = False) -> list:
-        """Validate one sample and place it; returns epochs it closed. Bad samples are reported.
-        `warm`: a recent observation from the warm-up query (not late, however old)."""
+    def ingest(self, key: str, payload: bytes) -> list:
+        """Validate one sample and place it; returns epochs it closed. Bad samples are reported."""
+        obs = self._read(key, payload)
+        return [] if obs is None else self.place(obs, key)
+
+    def _read(self, key: str, payload: bytes) -> Observation | None:
+        """The observation of a sample, or None after counting and reporting why not."""
         try:
-            obs = Observation.from_json(payload)
+            return Observation.from_json(payload)
         except WireError as e:
             self.counters["bad_samples"] += 1
             self.bus.diag("fusion", "rejected_input", key=key, error=str(e.located(key)))
-            return []
         except Exception as e:  # noqa: BLE001 - no sample may stop fusion; a parser bug is reported
             self.counters["bad_samples"] += 1
             log.exception("an observation on %s could not be read", key)
             self.bus.diag("fusion", "rejected_input", key=key, error=f"unreadable: {e!r}")
-            return []
+        return None
+
+    def place(self, obs: Observation, key: str, warm: bool = False) -> list:
+        """Check an observation against this node's site and partition and hand it to fusion;
+        returns the epochs it closed. `warm`: from the warm-up query (not late, however old)."""
         if self._warm and not warm and (obs.sensor, obs.seq, obs.t_ns) in self._warm:
             self.counters["warm_up_duplicates"] += 1     # had it from the warm-up already
             return []
@@ -324,10 +326,10 @@ class FusionLoop:
     def _emit(self, points: list[FusedPoint]) -> None:
         for p in points:
             self.counters[f"points:{p.verdict}"] += 1
-            payload = p.to_json()
-            self.latest[self.bus.keys.point(p.target)] = payload
+            key, payload = self.bus.keys.point(p.target), p.to_json()
+            self.latest[key] = payload
             t = time.perf_counter()
-            self.bus.put(self.bus.keys.point(p.target), payload)
+            self.bus.put(key, payload)
             self.busy["put_s"] += time.perf_counter() - t
             if self.on_point is not None:
                 try:

@@ -60,8 +60,7 @@ class Recorder:
     node and the observations they gave (`lvmd record`, `lvmd run --record`). `close()` (on
     SIGTERM as on a normal stop) ends every file whole: each line is flushed as it is written."""
 
-    def __init__(self, site: Site, site_path: str | Path | None, out_dir: str | Path, compress: bool = False,
-                 devices: set[str] | None = None) -> None:
+    def __init__(self, site: Site, site_path: str | Path | None, out_dir: str | Path, compress: bool = False) -> None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         if site_path is not None:
@@ -69,16 +68,19 @@ class Recorder:
         else:                                   # a site from the config queryable
             (out / SITE_FILE).write_text(dump_site_toml(site.document, f"site {site.name} from {site.source}"),
                                          encoding="utf-8")
-        suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
+        self.site = site
         self.out = out
-        self.writers = {d: RecordWriter(_open_text(out / f"{d}{suffix}", "w"), header_for(site, d))
-                        for d in site.devices if not devices or d in devices}
+        self.suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
+        #: One writer per device this node runs, made when the daemon asks for its transports.
+        self.writers: dict[str, RecordWriter] = {}
         self._obs_file = open(out / OBS_FILE, "w", encoding="utf-8")
         self._obs_lock = threading.Lock()
         self.observations = 0
 
     def io_for(self, device_id: str) -> RecordingIO:
-        return RecordingIO(self.writers[device_id])
+        w = self.writers[device_id] = RecordWriter(_open_text(self.out / f"{device_id}{self.suffix}", "w"),
+                                                   header_for(self.site, device_id))
+        return RecordingIO(w)
 
     def keep(self, obs: Observation) -> None:
         with self._obs_lock:

@@ -55,11 +55,10 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
     if everyone:
         subjects.append({"id": "authenticated", "usernames": everyone})
         policies.append({"rules": ["subscribe", "deliver"], "subjects": ["authenticated"]})
-    for role in ("acquire", "fuse", "sim"):
+    for role, role_rules in (("acquire", ["acquire", "acquire-serve"]), ("fuse", ["fuse"]), ("sim", ["sim"])):
         if roles.get(role):
             subjects.append({"id": f"role-{role}", "usernames": roles[role]})
-            policies.append({"rules": [role] + (["acquire-serve"] if role == "acquire" else []),
-                             "subjects": [f"role-{role}"]})
+            policies.append({"rules": role_rules, "subjects": [f"role-{role}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

@@ -204,7 +204,7 @@ def _str_list(table: dict, key: str, where: str, source: str, default: Any = ...
 
 
 def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
-    """The `[zenoh]` table of a site file (or of a node file given with --zenoh)."""
+    """The `[zenoh]` table of a site file (or of a node file given with --zenoh-config)."""
     mode = _get(z_t, "mode", "zenoh", source, (str,), "peer")
     if mode not in ZENOH_MODES:
         raise SiteError(source, "zenoh.mode", f"expected one of {ZENOH_MODES}, got {mode!r}")
