@@ -12,10 +12,15 @@ from abc import ABC, abstractmethod
 from typing import Any, Protocol
 
 from drivers.io import LiveIO
+from drivers.options import REQUIRED, Option, OptionError, resolve
 from lvmd.model import Observation
 from lvmd.site import DeviceConfig, Site
 
 LIVE_IO = LiveIO()
+
+#: Options several drivers share (drivers.options).
+SENSOR = Option("sensor", str, REQUIRED, "the site sensor this device measures as (default: the device id)")
+OPTIONAL_TARGET = Option("target", str, None, "the target id its observations are of")
 
 
 class DeviceLink(Protocol):
@@ -47,29 +52,26 @@ class Driver(ABC):
     clock_tick_s: float | None = None
     clock_wrap: int | None = None
     clock_fed_by_driver: bool = False
+    #: The `[[device]]` options this driver reads (drivers.options), checked at site load.
+    declared_options: tuple[Option, ...] = ()
 
     def __init__(self, device: DeviceConfig, site: Site, link: DeviceLink) -> None:
         self.device = device
         self.site = site
         self.link = link
+        #: The device's options, typed and with their defaults (raises OptionError).
+        self.opt = resolve(self.declared_options, device.options, {"sensor": device.id})
         #: Transports and the clock: live, recording, or replaying (drivers.io).
         self.io = getattr(link, "io", None) or LIVE_IO
 
     # --- options every driver reads the same way ------------------------------------------
     def sensor_option(self):
         """The site sensor named by the device's `sensor` option (default: the device id)."""
-        sid = self.device.options.get("sensor", self.device.id)
+        sid = self.opt["sensor"]
         sensor = self.site.sensors.get(sid)
         if sensor is None:
-            raise ValueError(f"device {self.device.id!r}: sensor {sid!r} is not in the site")
+            raise OptionError("sensor", f"{sid!r} is not a sensor of the site")
         return sensor
-
-    def target_option(self, what: str = "target") -> str:
-        """The device's required `target` option."""
-        target = self.device.options.get("target")
-        if not isinstance(target, str):
-            raise ValueError(f"device {self.device.id!r}: a {self.name} device needs target = \"<{what} id>\"")
-        return target
 
     def clock_sample(self, t_device: float, t_host_ns: int) -> None:
         """A (device time, host arrival) pair for the device clock model (`clock_fed_by_driver`)."""

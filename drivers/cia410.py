@@ -21,7 +21,9 @@ import struct
 import can
 import numpy as np
 
+from drivers.base import OPTIONAL_TARGET, SENSOR
 from drivers.can_base import CanDriver
+from drivers.options import Option, in_range
 from lvmd.model import Observation
 
 NMT_STATES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
@@ -38,21 +40,22 @@ def decode_tpdo1(data: bytes, resolution_deg: float) -> tuple[float, float]:
 
 class CiA410Driver(CanDriver):
     name = "cia410"
+    declared_options = (
+        Option("node_id", int, 0x10, "CANopen node id of the inclinometer", in_range(1, 127)),
+        SENSOR, OPTIONAL_TARGET)
     clock_tick_s = 1.0           # t_device: the CAN interface's frame time stamp, s
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        o = device.options
-        self.node = int(o.get("node_id", 0x10))
-        if not 1 <= self.node <= 127:
-            raise ValueError(f"device {device.id!r}: node_id {self.node} outside 1…127")
+        o = self.opt
+        self.node = o["node_id"]
         self.sensor = self.sensor_option()
         p = self.sensor.params.get("inclinometer", {})
         self.resolution = float(p.get("resolution_deg", 0.01))
         # the sensor's noise plus the quantisation of a 16-bit slope (resolution²/12)
         self.sigma = math.sqrt(float(p.get("sigma_rad", math.radians(0.01))) ** 2
                                + math.radians(self.resolution) ** 2 / 12.0)
-        self.target = o.get("target")
+        self.target = o["target"]
         self.state = None
         self.seq = 0
         self.bus = None

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import Driver
+from drivers.options import REQUIRED, Option, in_range
 from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
@@ -217,7 +218,7 @@ class CricketConverter:
         self.site = site
         self.device = device
         self.target = device.options.get("target")
-        if not isinstance(self.target, str):
+        if not isinstance(self.target, str):   # checked at site load (CricketDriver.declared_options)
             raise ValueError(f"device {device.id!r}: a Cricket listener needs target = \"<id>\" in the site file")
         self.beacons: dict[str, Any] = {}
         for s in site.sensors.values():
@@ -258,6 +259,10 @@ class CricketDriver(Driver):
     observation. Disconnects are reported and the port is reopened every `retry_interval_s`."""
 
     name = "cricket"
+    declared_options = (
+        Option("target", str, REQUIRED, "the target (probe listener) id this listener is"),
+        Option("T_C", float, None, "air temperature, °C, when neither the listener nor the beacon reports it",
+               in_range(-40.0, 80.0)))
     clock_tick_s = 1e-3          # TS: the listener's system time in ms (32-bit)
     clock_wrap = 1 << 32
 

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import Driver
+from drivers.base import SENSOR, Driver
+from drivers.options import REQUIRED, Option, positive
 from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
@@ -145,16 +146,21 @@ class EmsconDriver(Driver):
     `timeout_s` (1.0)."""
 
     name = "emscon"
+    declared_options = (
+        SENSOR, Option("target", str, REQUIRED, "the reflector's target id"),
+        Option("rate_hz", float, 10.0, "measurement rate asked of the tracker", positive),
+        Option("timeout_s", float, 1.0, "reply timeout", positive),
+        Option("status_every_s", float, 5.0, "period of the tracker status query", positive))
     MAX_TIMEOUTS = 3
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        o = device.options
+        o = self.opt
         self.sensor = self.sensor_option()
-        self.target = self.target_option("reflector")
-        self.period = 1.0 / float(o.get("rate_hz", 10.0))
-        self.timeout = float(o.get("timeout_s", 1.0))
-        self.status_every_s = float(o.get("status_every_s", 5.0))
+        self.target = o["target"]
+        self.period = 1.0 / o["rate_hz"]
+        self.timeout = o["timeout_s"]
+        self.status_every_s = o["status_every_s"]
         self.seq = 0
         self._status = None
 

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import Driver
+from drivers.base import SENSOR, Driver
+from drivers.options import REQUIRED, Option, in_range, positive
 from drivers.cricket import LineFramer
 from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
@@ -128,23 +129,32 @@ class GeoComDriver(Driver):
     `crc` (false), `program` (TMC_MEASURE_PRG, 1 DISTANCE), `full` (use 2167), `baudrate`."""
 
     name = "geocom"
+    declared_options = (
+        SENSOR, Option("target", str, REQUIRED, "the reflector's target id"),
+        Option("rate_hz", float, 10.0, "measurement rate", positive),
+        Option("timeout_s", float, 1.0, "reply timeout", positive),
+        Option("crc", bool, False, "append and check the CRC-16 of each request and reply"),
+        Option("program", int, 1, "TMC measurement program (1: TMC_DEF_DIST)", in_range(0, 10)),
+        Option("full", bool, False, "use TMC_GetFullMeas (angles, distance and their accuracies)"),
+        Option("baudrate", int, 115200, "serial speed", positive),
+        Option("coordinates_every", int, 10, "cycles between TMC_GetCoordinate cross-checks", positive))
     MAX_TIMEOUTS = 3
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        o = device.options
+        o = self.opt
         self.sensor = self.sensor_option()
-        self.target = self.target_option("reflector")
-        self.period = 1.0 / float(o.get("rate_hz", 10.0))
-        self.timeout = float(o.get("timeout_s", 1.0))
-        self.crc = bool(o.get("crc", False))
-        self.program = int(o.get("program", 1))
-        self.full = bool(o.get("full", False))
-        self.baudrate = int(o.get("baudrate", 115200))
+        self.target = o["target"]
+        self.period = 1.0 / o["rate_hz"]
+        self.timeout = o["timeout_s"]
+        self.crc = o["crc"]
+        self.program = o["program"]
+        self.full = o["full"]
+        self.baudrate = o["baudrate"]
         self._trid = 0
         self.seq = 0
         self.cycle = 0
-        self.coords_every = int(o.get("coordinates_every", 10))
+        self.coords_every = o["coordinates_every"]
         self._coords: list[float] | None = None
 
     # --- transactions -----------------------------------------------------------------------

@@ -25,7 +25,7 @@ from typing import IO, Any
 
 import can
 
-from lvmd.errors import WireError
+from lvmd.errors import LvmdError, WireError
 from lvmd.model import parse_json
 
 REC_FORMAT = "lvm.rec/1"
@@ -185,7 +185,7 @@ class RecordingIO(LiveIO):
 
 # --- replay ---------------------------------------------------------------------------------------
 
-class RecordingError(ValueError):
+class RecordingError(LvmdError, ValueError):
     """A recording file that cannot be replayed (says the file and line)."""
 
 
@@ -217,9 +217,14 @@ def _valid_bytes(ev: dict[str, Any]) -> bool:
     return _hex(ev.get("data"))
 
 
-def read_recording(path: str, stream: IO[str] | None = None) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+#: What a cut recording's error suggests.
+SALVAGE_HINT = "the recording was cut short (its writer killed?); --salvage replays the events before the cut"
+
+
+def read_recording(path: str, stream: IO[str] | None = None, salvage: bool = False
+                   ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The header and the events of a `lvm.rec/1` file (or of `stream`, named `path` in errors),
-    checked line by line."""
+    checked line by line. A last line cut in the middle is an error, or with `salvage` dropped."""
     events: list[dict[str, Any]] = []
     with (stream if stream is not None else open(path, encoding="utf-8")) as f:
         header = None
@@ -229,6 +234,10 @@ def read_recording(path: str, stream: IO[str] | None = None) -> tuple[dict[str, 
             try:
                 obj = parse_json(line, MAX_RECORD_LINE)
             except WireError as e:
+                if not line.endswith("\n"):          # the last line, without its newline: a cut
+                    if salvage and header is not None:
+                        break
+                    raise RecordingError(f"{path}:{lineno}: ends in the middle of a line: {SALVAGE_HINT}") from None
                 raise RecordingError(f"{path}:{lineno}: {e.message}") from None
             if not isinstance(obj, dict):
                 raise RecordingError(f"{path}:{lineno}: expected a JSON object")

@@ -21,6 +21,7 @@ import math
 import can
 import numpy as np
 
+from drivers.base import OPTIONAL_TARGET, SENSOR
 from drivers.can_base import CanDriver
 from lvmd.model import Observation
 
@@ -54,16 +55,17 @@ def tilt_from_gravity(a: np.ndarray, sigma_g: float) -> tuple[float, float, np.n
 
 class MM7Driver(CanDriver):
     name = "mm7"
+    declared_options = (SENSOR, OPTIONAL_TARGET)
     clock_tick_s = 1.0           # t_device: the CAN interface's frame time stamp, s
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        o = device.options
+        o = self.opt
         self.sensor = self.sensor_option()
         p = self.sensor.params.get("imu", {})
         self.sigma_g = float(p.get("sigma_g", 0.002))
         self.still_dps = float(p.get("still_dps", 2.0))
-        self.target = o.get("target")
+        self.target = o["target"]
         self._frames: dict[int, dict] = {}
         self.seq = 0
 

@@ -15,6 +15,7 @@ import can
 import numpy as np
 
 from drivers.can_base import CanDriver
+from drivers.options import REQUIRED, Option, in_range, non_empty, positive
 from lvmd.model import Observation
 from lvmd.sensors.rlat import Transmitter
 
@@ -65,23 +66,29 @@ class RlatCanDriver(CanDriver):
     0.1° per revolution, 5°/s, as seen from a transmitter), `max_elevation_deg` (40)."""
 
     name = "rlat-can"
+    declared_options = (
+        Option("node_id", int, 1, "CAN node id of the receiver", in_range(1, 127)),
+        Option("targets", list, REQUIRED, "target id of each photodiode, in diode order", non_empty),
+        Option("sigma_t_s", float, 30e-9, "σ of one edge time, s", positive),
+        Option("period_tol_s", float, 20e-6, "tolerance when identifying a transmitter by its period", positive),
+        Option("lock_deg", float, 0.5, "angle tolerance for locking onto a transmitter", positive),
+        Option("track_deg", float, 0.1, "angle tolerance while tracking", positive),
+        Option("max_elevation_deg", float, 40.0, "largest elevation the fan geometry accepts", in_range(0.0, 90.0)))
     clock_tick_s = 1.0           # t_device: the node clock in seconds, unwrapped by the driver
     clock_fed_by_driver = True   # fed at each pulse frame: an observation comes a revolution later
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        o = device.options
-        self.node = int(o.get("node_id", 1))
-        self.targets = list(o.get("targets", []))
-        if not self.targets:
-            raise ValueError(f"device {device.id!r}: targets = [\"<photodiode 0 target>\", …] is required")
+        o = self.opt
+        self.node = o["node_id"]
+        self.targets = list(o["targets"])
         # per-edge timing σ: the receiver's jitter plus the 24 MHz timestamp quantisation (tick²/12)
-        self.sigma_t = math.sqrt(float(o.get("sigma_t_s", 30e-9)) ** 2 + TICK_S**2 / 12.0)
-        self.tol = float(o.get("period_tol_s", 20e-6))
+        self.sigma_t = math.sqrt(o["sigma_t_s"] ** 2 + TICK_S**2 / 12.0)
+        self.tol = o["period_tol_s"]
         self.track_tol = max(20 * self.sigma_t, 0.5e-6)
-        self.lock_rad = math.radians(float(o.get("lock_deg", 0.5)))
-        self.track_rad = math.radians(float(o.get("track_deg", 0.1)))
-        self.max_el = math.radians(float(o.get("max_elevation_deg", 40.0)))
+        self.lock_rad = math.radians(o["lock_deg"])
+        self.track_rad = math.radians(o["track_deg"])
+        self.max_el = math.radians(o["max_elevation_deg"])
         self.tx = {s.id: Transmitter.from_params(s.params["rlat"]) for s in site.sensors.values() if "rlat" in s.params}
         if not self.tx:
             raise ValueError(f"site {site.name!r}: no sensor with an `rlat` table for device {device.id!r}")

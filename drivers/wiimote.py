@@ -28,7 +28,8 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from drivers.base import Driver
+from drivers.base import OPTIONAL_TARGET, SENSOR, Driver
+from drivers.options import Option, one_of
 from drivers.pixart import decode_basic, decode_extended, decode_full
 from lvmd.model import Observation
 from lvmd.sensors.camera import CameraModel
@@ -149,21 +150,21 @@ def ir_blobs(report: bytes, half: dict) -> list | None:
 
 class WiimoteDriver(Driver):
     name = "wiimote"
+    declared_options = (
+        SENSOR, Option("ir_mode", str, "extended", "IR camera report mode", one_of(*MODES)), OPTIONAL_TARGET)
     open_failed_event = "not_found"
     ACK_TIMEOUT_S = 0.5
     IR_TIMEOUT_S = 2.0
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        o = device.options
+        o = self.opt
         self.sensor = self.sensor_option()
         if "camera" not in self.sensor.params:
             raise ValueError(f"sensor {self.sensor.id!r}: a camera needs a `camera = {{…}}` table")
         self.camera = CameraModel.from_params(self.sensor.params["camera"])
-        self.mode = o.get("ir_mode", "extended")
-        if self.mode not in MODES:
-            raise ValueError(f"device {device.id!r}: ir_mode must be one of {sorted(MODES)}")
-        self.target = o.get("target")
+        self.mode = o["ir_mode"]
+        self.target = o["target"]
         self.seq = 0
 
     def _write_acked(self, t, report: bytes, what: str, tries: int = 3) -> bool:

@@ -12,15 +12,71 @@ import sys
 import tempfile
 import threading
 import time
+import tomllib
 from datetime import datetime
 from pathlib import Path
 
 from lvmd import __version__
-from lvmd.errors import LvmdError, SiteError, WireError
+from lvmd.errors import BusError, LvmdError, SiteError, UsageError, WireError
 from lvmd.procs import stop_group
-from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml, load_site
+from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml
+from lvmd.siteload import load_site
 
 log = logging.getLogger("lvmd")
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (durations, windows, waits)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer ≥ 1 (repetitions, counts, processes)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer ≥ 1")
+    return v
+
+
+def out_dir(path: str, flag: str) -> str:
+    """A directory to write into, made if missing; a file in its place is a UsageError."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{flag} {path}: exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{flag} {path}: cannot create the directory: {e.strerror}") from None
+    return path
+
+
+def out_file(path: str, flag: str) -> str:
+    """A file to write: its directory must exist and it must not be a directory."""
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{flag} {path}: is a directory")
+    if not p.parent.is_dir():
+        raise UsageError(f"{flag} {path}: directory {str(p.parent)!r} does not exist")
+    return path
+
+
+def in_file(path: str, flag: str) -> str:
+    """A file to read: it must exist and be a regular file."""
+    p = Path(path)
+    if not p.exists():
+        raise UsageError(f"{flag} {path}: no such file")
+    if p.is_dir():
+        raise UsageError(f"{flag} {path}: is a directory, not a file")
+    return path
 
 
 def _setup_logging(verbose: int, target: str = "auto") -> None:
@@ -100,7 +156,8 @@ def _open_bus(site: str, zen, stop: threading.Event):
 def _site_from_bus(args, stop: threading.Event):
     """`--site-from-bus NAME`: the site served on the config queryable, joined with this node's
     own [zenoh] settings (from --zenoh-config FILE and --connect); retried until --wait-config runs out."""
-    from lvmd.site import MAX_SITE_BYTES, ZenohSettings, site_from_document
+    from lvmd.site import MAX_SITE_BYTES, ZenohSettings
+    from lvmd.siteload import site_from_document
     zen = _node_settings(args) or ZenohSettings(mode="client", listen=[], connect=[])
     if args.connect:
         _as_client(zen, args.connect)
@@ -160,6 +217,8 @@ def cmd_run(args) -> int:
     if args.record and args.role == "fuse":
         print("lvmd run: --record records this node's devices; a --role fuse node has none", file=sys.stderr)
         return 2
+    if args.record:
+        out_dir(args.record, "--record")
     if bus is None:
         bus = _open_bus(site.name, site.zenoh, stop)
         if bus is None:
@@ -216,19 +275,21 @@ def _parse_unplug(specs: list[str]) -> list[tuple[str, float, float]]:
             dev, at, dur = s.split(":")
             out.append((dev, float(at), float(dur)))
         except ValueError:
-            raise SystemExit(f"lvmd sim: --unplug {s!r}: expected DEVICE:AT_S:FOR_S, e.g. cricket-A:5:2") from None
+            raise UsageError(f"--unplug {s!r}: expected DEVICE:AT_S:FOR_S, e.g. cricket-A:5:2") from None
     return out
 
 
 def cmd_sim(args) -> int:
     from lvmd.bus import client_settings
     from lvmd.site import parse_site
+    from lvmd.siteload import check_devices
     from sims import SCENARIOS
     from sims.scenarios import build
     if args.scenario not in SCENARIOS:
         print(f"lvmd sim: unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}", file=sys.stderr)
         return 2
-    directory = args.dir or tempfile.mkdtemp(prefix="lvmd-sim-")
+    out_file(args.site_out, "--site-out")
+    directory = out_dir(args.dir, "--dir") if args.dir else tempfile.mkdtemp(prefix="lvmd-sim-")
     os.makedirs(directory, exist_ok=True)
     if args.scenario == "design" and not args.site_in:
         print("lvmd sim: --scenario design needs --site-in FILE (from `lvmd design --site-out`)", file=sys.stderr)
@@ -236,7 +297,7 @@ def cmd_sim(args) -> int:
     sc = build(args.scenario, directory, args.zenoh, seed=args.seed, clean=args.clean, site_in=args.site_in,
                unplug=_parse_unplug(args.unplug))
     doc = sc.site
-    parse_site(doc, "<generated>")  # the simulator never writes a site the daemon would refuse
+    check_devices(parse_site(doc, "<generated>"))  # the simulator never writes a site the daemon would refuse
     tmp = args.site_out + ".tmp"
     Path(tmp).write_text(dump_site_toml(doc, f"Site written by `lvmd sim --scenario {args.scenario}`"
                                              f" (seed {args.seed}) at {datetime.now().isoformat(timespec='seconds')}"))
@@ -262,6 +323,9 @@ def cmd_sim(args) -> int:
 # --- demo ---------------------------------------------------------------------------------------
 def cmd_demo(args) -> int:
     from lvmd.daemon import Daemon
+    from sims import SCENARIOS
+    if args.scenario not in SCENARIOS:
+        raise UsageError(f"unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}")
     directory = tempfile.mkdtemp(prefix="lvmd-demo-")
     site_path = os.path.join(directory, "site.toml")
     sim_cmd = [sys.executable, "-m", "lvmd.cli", "sim", "--scenario", args.scenario, "--site-out", site_path,
@@ -393,6 +457,8 @@ def cmd_fuse(args) -> int:
 # --- record / replay ----------------------------------------------------------------------------
 def cmd_record(args) -> int:
     from lvmd.record import record
+    load_site(args.site)                   # every site error before the directory is made
+    out_dir(args.out, "--out")
     stop = threading.Event()
     _stop_on_signals(stop)
     print(f"lvmd record: {args.site} -> {args.out}; "
@@ -405,8 +471,12 @@ def cmd_record(args) -> int:
 def cmd_replay(args) -> int:
     from lvmd.bus import Bus
     from lvmd.record import SITE_FILE, replay
-    from lvmd.site import load_site as _load
+    from lvmd.siteload import load_site as _load
     bus = None
+    if not Path(args.dir).is_dir():
+        raise UsageError(f"{args.dir}: not a recording directory (no such directory)")
+    if args.points_out:
+        out_file(args.points_out, "--points-out")
     if not args.no_publish:
         site = _load(os.path.join(args.dir, SITE_FILE))
         if args.listen:
@@ -414,7 +484,8 @@ def cmd_replay(args) -> int:
         bus = Bus(site.name, site.zenoh)
     out = open(args.points_out, "w", encoding="utf-8") if args.points_out else None
     try:
-        summary = replay(args.dir, pace=args.pace, points_out=out, bus=bus, method=args.method, errors=sys.stderr)
+        summary = replay(args.dir, pace=args.pace, points_out=out, bus=bus, method=args.method, errors=sys.stderr,
+                         salvage=args.salvage)
     except (OSError, ValueError) as e:
         print(f"lvmd replay: {e}", file=sys.stderr)
         return 2
@@ -431,6 +502,9 @@ def cmd_replay(args) -> int:
 def cmd_sigma(args) -> int:
     from lvmd.diagnostics.sigma_estimate import estimate
     site = load_site(args.site)
+    in_file(args.reference, "--reference")
+    if args.out:
+        out_file(args.out, "--out")
     with open(args.reference, encoding="utf-8") as ref:
         art = estimate(site, sys.stdin, ref, max_dt_s=args.max_dt, errors=sys.stderr)
     art["provenance"] = {"reference": os.path.abspath(args.reference), "site_file": os.path.abspath(args.site)}
@@ -453,8 +527,13 @@ def cmd_design(args) -> int:
     if bool(args.spec) == bool(args.preset):
         print("lvmd design: give exactly one of --spec FILE or --preset NAME", file=sys.stderr)
         return 2
+    if args.spec:
+        in_file(args.spec, "--spec")
+    out_dir(args.out, "--out")
     try:
         study = load_spec(args.spec) if args.spec else preset(args.preset)
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"--spec {args.spec}: not valid TOML: {e}") from None
     except (OSError, ValueError) as e:
         print(f"lvmd design: {e}", file=sys.stderr)
         return 2
@@ -522,7 +601,10 @@ def _router_acl(args, site: str) -> dict | None:
     if path is None:
         return None
     if path.endswith(".toml"):
-        return acl_config(load_roles(path), site)
+        try:
+            return acl_config(load_roles(path), site)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{path}: not valid TOML: {e}") from None
     text = Path(path).read_text(encoding="utf-8")
     try:
         cfg = zenoh.Config.from_json5('{"access_control": ' + text + "}")
@@ -569,7 +651,10 @@ def cmd_router(args) -> int:
     stop = threading.Event()
     _stop_on_signals(stop)
     _journal_fields(site=args.site or "", role="router")
-    session = zenoh.open(doc.zenoh())
+    try:
+        session = zenoh.open(doc.zenoh())
+    except Exception as e:  # noqa: BLE001 - zenoh raises ZError for endpoints, ports, TLS files
+        raise BusError(f"cannot start the router on {', '.join(args.listen)}: {str(e).split(' at /')[0]}") from None
     service.notify("READY=1", f"STATUS=listening on {', '.join(args.listen)}")
     print(f"lvmd router: listening on {', '.join(args.listen)}"
           + (", TLS" if args.tls else "") + (", user/password" if args.users else "")
@@ -584,6 +669,9 @@ def cmd_router(args) -> int:
 
 def cmd_certs(args) -> int:
     from lvmd.security import make_certs
+    if not [n for n in args.names.split(",") if n.strip()]:
+        raise UsageError("--names: expected at least one certificate name, e.g. router,acq-1")
+    out_dir(args.out, "--out")
     try:
         made = make_certs(args.out, [n for n in args.names.split(",") if n],
                           extra_san=[x for x in (args.san or "").split(",") if x])
@@ -622,7 +710,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--site", help="site file (TOML, DESIGN.md §7)")
     r.add_argument("--site-from-bus", metavar="NAME",
                    help="instead of --site: take site NAME from the config queryable (a node joining late)")
-    r.add_argument("--wait-config", type=float, default=30.0, metavar="S",
+    r.add_argument("--wait-config", type=positive_float, default=30.0, metavar="S",
                    help="with --site-from-bus: wait this long for an answer (default 30 s)")
     r.add_argument("--zenoh-config", metavar="FILE",
                    help="this node's own [zenoh] table (TOML: endpoints, tls, user, password_file), "
@@ -637,7 +725,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--listen", help="override the site's zenoh listen endpoint")
     r.add_argument("--connect", help="join this zenoh endpoint instead of listening (e.g. a fuse process "
                                      "next to an acquire process that listens)")
-    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     r.add_argument("--record", metavar="DIR", help="also record this node's devices (as `lvmd record`) into DIR; "
                                                    "SIGTERM and Ctrl-C close every file whole")
     r.add_argument("--gzip", action="store_true", help="with --record: compress the device recordings")
@@ -656,7 +744,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a [zenoh] table for publishing ground truth (a secured site's `sim` user); "
                         "the site file written still names --zenoh")
     s.add_argument("--clean", action="store_true", help="no late-cycle errors and no reflection outliers")
-    s.add_argument("--duration", type=float, help="stop after this many seconds")
+    s.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     s.add_argument("--unplug", action="append", default=[], metavar="DEV:AT:FOR",
                    help="pull device DEV at AT s for FOR s (repeatable), e.g. cricket-A:5:2")
     s.set_defaults(func=cmd_sim)
@@ -666,7 +754,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scenario", default="mscms1", help="scenario (default mscms1)")
     d.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"daemon endpoint (default {DEFAULT_ENDPOINT})")
     d.add_argument("--seed", type=int, default=7)
-    d.add_argument("--duration", type=float, help="stop after this many seconds")
+    d.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     d.set_defaults(func=cmd_demo)
 
     w = sub.add_parser("watch", help="print points (or obs, diag, status, truth) from the bus",
@@ -677,14 +765,14 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--json", action="store_true", help="print the raw JSON samples")
     w.add_argument("--last", action="store_true", help="with points: first print each target's newest point")
     w.add_argument("--zenoh-config", metavar="FILE", help="a [zenoh] table (TLS, user, password_file) to join with")
-    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     w.set_defaults(func=cmd_watch)
 
     v = sub.add_parser("devices", help="list live devices of a site (liveliness + status)",
                        description="List the devices whose liveliness token is up, with their last status.")
     v.add_argument("--site", default="mscms1", help="site name (default mscms1)")
     v.add_argument("--connect", help=f"zenoh endpoint (default {DEFAULT_ENDPOINT})")
-    v.add_argument("--wait", type=float, default=1.5, help="seconds to collect status samples (default 1.5)")
+    v.add_argument("--wait", type=positive_float, default=1.5, help="seconds to collect status samples (default 1.5)")
     v.add_argument("--json", action="store_true")
     v.add_argument("--zenoh-config", metavar="FILE", help="a [zenoh] table (TLS, user, password_file) to join with")
     v.set_defaults(func=cmd_devices)
@@ -695,7 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and skipped; the exit status is 1 if any line was bad.")
     f.add_argument("--site", required=True, help="site file")
     f.add_argument("--method", choices=["cooperative", "competitive"], default="cooperative")
-    f.add_argument("--window", type=float, help="epoch window in s (default: the site's epoch_window_s)")
+    f.add_argument("--window", type=positive_float, help="epoch window in s (default: the site's epoch_window_s)")
     f.set_defaults(func=cmd_fuse)
 
     rc = sub.add_parser("record", help="run a site and record every device's bytes and observations",
@@ -704,7 +792,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "docs/recording.md), plus observations.jsonl and the site file, into DIR.")
     rc.add_argument("--site", required=True, help="site file")
     rc.add_argument("--out", required=True, help="recording directory (created)")
-    rc.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    rc.add_argument("--duration", type=positive_float, help="stop after this many seconds (default: until Ctrl-C)")
     rc.add_argument("--gzip", action="store_true", help="compress the device recordings (.rec.jsonl.gz)")
     rc.set_defaults(func=cmd_record)
 
@@ -719,6 +807,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--method", choices=["cooperative", "competitive"], default="cooperative")
     rp.add_argument("--listen", help="override the recorded site's zenoh listen endpoint")
     rp.add_argument("--no-publish", action="store_true", help="do not open zenoh; only write --points-out")
+    rp.add_argument("--salvage", action="store_true",
+                    help="replay a recording that was cut short (a killed writer) up to the cut, instead of refusing it")
     rp.set_defaults(func=cmd_replay)
 
     sg = sub.add_parser("sigma", help="estimate each sensor's σ̂ from observations of reference positions",
@@ -729,7 +819,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "SD, χ² normality test) and a table on stderr.")
     sg.add_argument("--site", required=True, help="site file")
     sg.add_argument("--reference", required=True, help="JSONL of reference positions (target, t_ns, x)")
-    sg.add_argument("--max-dt", type=float, default=0.002,
+    sg.add_argument("--max-dt", type=positive_float, default=0.002,
                     help="largest time between an observation and its reference, s (default 0.002)")
     sg.add_argument("--out", help="write the artefact here instead of stdout")
     sg.set_defaults(func=cmd_sigma)
@@ -743,13 +833,13 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--preset", help="a built-in study: seed001 (the paper's application, Table 1)")
     de.add_argument("--out", required=True, help="output directory (created; reused to resume)")
     de.add_argument("--only", help="configuration numbers, e.g. 1,13,33")
-    de.add_argument("--reps", type=int, help="repositionings R per configuration")
-    de.add_argument("--points", type=int, help="points M per repositioning")
+    de.add_argument("--reps", type=positive_int, help="repositionings R per configuration")
+    de.add_argument("--points", type=positive_int, help="points M per repositioning")
     de.add_argument("--min-devices", type=int, choices=[2, 3], help="coverage rule: N ≥ 2 (paper) or N ≥ 3")
     de.add_argument("--seed", type=int)
     de.add_argument("--weighting", choices=["angles", "pose"],
                     help="GLS weights: angles (the paper's eq. 18) or pose (also the devices' calibration σ)")
-    de.add_argument("--workers", type=int, help="processes (default: one per core)")
+    de.add_argument("--workers", type=positive_int, help="processes (default: one per core)")
     de.add_argument("--analytic", action="store_true",
                     help="predict σ_d by the law of propagation of uncertainty instead of sampling the noise "
                          "(layouts and points are still drawn; fewer --reps suffice)")
@@ -777,7 +867,7 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--print-config", action="store_true",
                     help="print the zenoh configuration (JSON) and exit: `zenohd -c FILE` runs the same router")
     ro.add_argument("--site", help="restrict the access control to this site's keys (default: every site)")
-    ro.add_argument("--duration", type=float, help="stop after this many seconds")
+    ro.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     ro.set_defaults(func=cmd_router)
 
     ce = sub.add_parser("certs", help="make a test CA and certificates for TLS links (openssl)")
@@ -804,6 +894,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:  # output piped into `head` and the like
         return 0
+    except OSError as e:     # a file or directory that cannot be made, read or written
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"lvmd {args.verb}: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 - a bug still ends in one line; -vv shows where
+        log.debug("internal error", exc_info=True)
+        print(f"lvmd {args.verb}: internal error, please report it: {type(e).__name__}: {e} "
+              "(run with -vv for the traceback)", file=sys.stderr)
+        return 70
 
 
 if __name__ == "__main__":

@@ -30,6 +30,9 @@ class ClockModel:
     _block_start: float | None = None
     _fit: tuple[float, float, float, np.ndarray] | None = None   # t0, drift, rms, cov of (t0, drift)
     _last_dev: float | None = None
+    #: Host time (ns) of the first reading: host times are kept as seconds after it, so a double
+    #: holds them to well under a nanosecond (1.7·10⁹ s since 1970 would keep only ~240 ns).
+    _base_ns: int | None = None
     jumps: int = 0
     #: Blocks before the line is trusted enough to call a departure from it a jump.
     warmup_blocks: int = 5
@@ -40,7 +43,9 @@ class ClockModel:
 
     def add(self, t_dev: float, t_host_ns: int) -> str | None:
         """Feed one reading; returns "jump" when the clock jumped (the model restarts)."""
-        host = t_host_ns / 1e9
+        if self._base_ns is None:
+            self._base_ns = int(t_host_ns)
+        host = (int(t_host_ns) - self._base_ns) / 1e9
         event = None
         if self._last_dev is not None and t_dev < self._last_dev:
             event = "jump"
@@ -99,6 +104,7 @@ class ClockModel:
         return self._fit[1] if self._fit else 0.0
 
     def predict_s(self, t_dev: float) -> float:
+        """Host time of device time `t_dev`, in seconds after the first reading's host time."""
         if self._fit is None:
             raise ValueError("clock model has no estimate yet")
         t0, drift, _, _ = self._fit
@@ -110,7 +116,7 @@ class ClockModel:
         tm = getattr(self, "_tm", 0.0)
         g = np.array([1.0, t_dev - tm])
         u = float(np.sqrt(g @ cov @ g + rms**2))
-        return int(round(self.predict_s(t_dev) * 1e9)), u
+        return self._base_ns + int(round(self.predict_s(t_dev) * 1e9)), u
 
 
 class DeviceClock:

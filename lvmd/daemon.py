@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from drivers import driver_class
+from lvmd.siteload import check_devices
 from drivers.io import LiveIO
 from lvmd import service
 from lvmd.bus import Bus
@@ -423,8 +424,10 @@ class Daemon:
             raise ValueError(f"--devices: {', '.join(unknown)} not in {site.source}")
         self.site = site
         self.role = role
-        self.bus = bus or Bus(site.name, site.zenoh)
         acquire = role in ("all", "acquire")
+        if acquire:
+            check_devices(site)      # an unknown driver or a bad option is a SiteError, not a restart loop
+        self.bus = bus or Bus(site.name, site.zenoh)
         self.recent = RecentObservations(keep_s_for(site.fusion.static_period_s)) if acquire else None
         self.supervisors = [DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent)
                             for d in site.devices.values() if not devices or d.id in devices] \

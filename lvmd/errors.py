@@ -36,3 +36,7 @@ class SiteError(LvmdError, ValueError):
 
 class BusError(LvmdError, RuntimeError):
     """The zenoh session cannot be opened (no router at the endpoint, refused credentials, TLS)."""
+
+
+class UsageError(LvmdError, ValueError):
+    """A command-line value that cannot be used (an unknown scenario, a file where a directory is needed)."""

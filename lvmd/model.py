@@ -35,6 +35,17 @@ MAX_ID_LEN = 128
 INT64 = 2**63
 
 
+def mean_ns(stamps) -> int:
+    """The mean of integer nanosecond time stamps in integer arithmetic, rounded down: ⌊Σtᵢ / n⌋.
+
+    A point's `t_ns` is this mean of its observations' `t_ns` (docs/wire-format.md). Never through
+    floating point: at 1.7·10¹⁸ ns a double keeps only multiples of 256 ns."""
+    stamps = [int(t) for t in stamps]
+    if not stamps:
+        raise ValueError("mean_ns of no time stamps")
+    return sum(stamps) // len(stamps)
+
+
 def _require(d: dict, name: str) -> Any:
     if name not in d:
         raise WireError(name, "missing")
@@ -390,12 +401,3 @@ class FusedPoint:
     @classmethod
     def from_json(cls, text: str | bytes) -> "FusedPoint":
         return cls.from_dict(parse_json(text))
-
-
-
-def __getattr__(name: str):
-    """The site types are part of the same contract (DESIGN.md §7); they live in `lvmd.site`."""
-    if name in ("Site", "SensorConfig", "DeviceConfig", "ProbeConfig", "load_site", "parse_site"):
-        from lvmd import site
-        return getattr(site, name)
-    raise AttributeError(name)

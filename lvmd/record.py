@@ -22,18 +22,20 @@ import platform
 import shutil
 import threading
 import time
+import zlib
 from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import IO, Any
 
 from drivers import driver_class
-from drivers.io import RecordingIO, RecordWriter, ReplayIO, read_recording
+from drivers.io import SALVAGE_HINT, RecordingError, RecordingIO, RecordWriter, ReplayIO, read_recording
 from lvmd import __version__
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
 from lvmd.sequence import SeqStamper
-from lvmd.site import Site, dump_site_toml, load_site
+from lvmd.site import Site, dump_site_toml
+from lvmd.siteload import load_site
 
 log = logging.getLogger("lvmd.record")
 
@@ -171,20 +173,32 @@ def recordings(directory: str | Path) -> dict[str, Path]:
     return out
 
 
-def _load(directory: str | Path) -> tuple[Site, dict[str, tuple[dict, list]]]:
+def _read_text(path: Path, salvage: bool) -> str:
+    """A recording's text; a gzip stream that ends early is a RecordingError, or with `salvage`
+    what could be decompressed before the cut."""
+    parts: list[str] = []
+    try:
+        with _open_text(path, "r") as f:
+            while chunk := f.read(1 << 16):
+                parts.append(chunk)
+    except (EOFError, gzip.BadGzipFile, zlib.error, UnicodeDecodeError) as e:
+        if not salvage:
+            raise RecordingError(f"{path}: {e}: {SALVAGE_HINT}") from None
+    return "".join(parts)
+
+
+def _load(directory: str | Path, salvage: bool = False) -> tuple[Site, dict[str, tuple[dict, list]]]:
     d = Path(directory)
     if not (d / SITE_FILE).is_file():
-        raise FileNotFoundError(f"{d}: not a recording (no {SITE_FILE})")
+        raise RecordingError(f"{d}: not a recording (no {SITE_FILE})")
     site = load_site(d / SITE_FILE)
     recs = {}
     for dev, path in recordings(d).items():
         if dev not in site.devices:
-            raise ValueError(f"{path}: device {dev!r} is not in {d / SITE_FILE}")
-        with _open_text(path, "r") as f:
-            text = f.read()
-        recs[dev] = read_recording(path, io.StringIO(text))
+            raise RecordingError(f"{path}: device {dev!r} is not in {d / SITE_FILE}")
+        recs[dev] = read_recording(str(path), io.StringIO(_read_text(path, salvage)), salvage)
     if not recs:
-        raise FileNotFoundError(f"{d}: no *.rec.jsonl files")
+        raise RecordingError(f"{d}: no *.rec.jsonl files")
     return site, recs
 
 
@@ -200,9 +214,9 @@ def replay_device(site: Site, device_id: str, events: list, pace: str = "fast", 
 
 
 def replay(directory: str, pace: str = "fast", points_out: IO[str] | None = None, bus=None,
-           method: str = "cooperative", errors: IO[str] | None = None) -> dict[str, Any]:
+           method: str = "cooperative", errors: IO[str] | None = None, salvage: bool = False) -> dict[str, Any]:
     """`lvmd replay`: returns a summary (observations and diag events per device, points)."""
-    site, recs = _load(directory)
+    site, recs = _load(directory, salvage)
     summary: dict[str, Any] = {"devices": {}, "points": 0}
     if pace == "fast":
         links = {dev: replay_device(site, dev, events, "fast", bus) for dev, (_, events) in recs.items()}

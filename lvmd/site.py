@@ -71,6 +71,7 @@ class DeviceConfig:
     driver: str
     transport: str
     options: dict[str, Any] = field(default_factory=dict)
+    where: str = ""   # its table in the site file, for errors: "device[2] (id='lt-1')"
 
 
 @dataclass
@@ -292,7 +293,7 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
         )
         sensors[sid] = sensor
         if sensor.driver and sensor.transport:
-            devices[sid] = DeviceConfig(sid, sensor.driver, sensor.transport, {"sensor": sid})
+            devices[sid] = DeviceConfig(sid, sensor.driver, sensor.transport, {"sensor": sid}, where)
 
     for i, dv in enumerate(_get(doc, "device", "(root)", source, (list,), [])):
         where = f"device[{i}]"
@@ -308,6 +309,7 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
             driver=_get(dv, "driver", where, source, (str,)),
             transport=_get(dv, "transport", where, source, (str,)),
             options=opts,
+            where=where,
         )
 
     probes: dict[str, ProbeConfig] = {}

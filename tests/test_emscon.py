@@ -53,12 +53,20 @@ def test_fuzz_framer_resynchronises(garbage, cut):
     assert any(parse_single_meas(p).val == (0.5, 1.4, 5.0) for p in meas)
 
 
+def _as_emscon(doc: dict, **options) -> None:
+    """A GeoCom site document's device made an emScon one (the GeoCom-only options are refused)."""
+    dev = doc["device"][0]
+    for geocom_only in ("crc", "program", "full", "baudrate", "coordinates_every"):
+        dev.pop(geocom_only, None)
+    dev.update(driver="emscon", **options)
+
+
 def test_a_result_framed_from_two_halves_is_refused_and_said():
     """emScon has no checksum: a truncated packet followed by the next one frames as a full-size
     result of garbage (seen under load: σ = 9e-228, p = 1.6e40 hPa). It must not become an
     observation (whose covariance the fusion would refuse); it is counted and reported."""
     doc = site_document("socket://127.0.0.1:1", "tcp/127.0.0.1:1")
-    doc["device"][0].update(driver="emscon")
+    _as_emscon(doc)
     site = parse_site(doc)
     link = RecordingLink()
     drv = EmsconDriver(site.devices["geocom-1"], site, link)
@@ -81,7 +89,7 @@ def _setup(faults, seed, X=np.array([4.0, 3.0, 1.2])):
     th = threading.Thread(target=sim.run, args=(stop,), daemon=True)
     th.start()
     doc = site_document(port.url, "tcp/127.0.0.1:1")
-    doc["device"][0].update(driver="emscon", rate_hz=40.0, timeout_s=0.3)
+    _as_emscon(doc, rate_hz=40.0, timeout_s=0.3)
     site = parse_site(doc)
     link = RecordingLink()
     drv = EmsconDriver(site.devices["geocom-1"], site, link)

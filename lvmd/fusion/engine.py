@@ -20,7 +20,7 @@ from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
 from lvmd.fusion import gls
 from lvmd.fusion.probe import joint_cov, probe_tip
-from lvmd.model import Check, FusedPoint, Observation
+from lvmd.model import Check, FusedPoint, Observation, mean_ns
 from lvmd.site import Site
 
 SUPPORTED_KINDS = ("distance", "angles", "hybrid")
@@ -263,7 +263,7 @@ def _unlabelled(site: Site, ep: Epoch, problems: list[str]) -> list[FusedPoint]:
 
 
 def _mean_t(job: list[Observation], default: int) -> int:
-    return int(np.mean([o.t_ns for o in job])) if job else default
+    return mean_ns(o.t_ns for o in job) if job else default
 
 
 def _tip_point(site: Site, probe, pa: FusedPoint, pb: FusedPoint, method: str) -> FusedPoint:

@@ -8,9 +8,10 @@ linearised starting point and the network frame used for the mirror choice.
 
 Starting point: the linearised difference system (each sphere equation minus their weighted mean).
 When the sensors are (nearly) coplanar, as on a ceiling, that system has rank 2 and the point and
-its mirror image through the sensors' plane fit the distances equally well (book_ch1-3 §4.2.3,
-book_ch6-8 §3.5). The side is then taken from the sensors' boresights: targets lie in front of the
-sensors that hear them. A solution that ends behind the network is reflected and re-solved.
+its mirror image through the sensors' plane fit the distances (nearly) equally well (book_ch1-3
+§4.2.3, book_ch6-8 §3.5). The start is lifted to the side the sensors' boresights face; the GLS
+(`gls.solve`) then also solves from the mirror side and keeps the lower χ², the boresights deciding
+only between sides that fit equally well.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def gauss_newton_step(anchors: np.ndarray, d: np.ndarray, P: np.ndarray, x0: np.
             "s0": s0, "cov": s0**2 * Ninv, "Ninv": Ninv}
 
 
-def _network_frame(batch: DistanceBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def network_frame(batch: DistanceBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Weighted centroid, unit plane normal (pointing to the front side) and planarity ratio."""
     m = batch.mask.astype(float)
     cnt = np.maximum(m.sum(axis=1), 1.0)
@@ -109,10 +110,10 @@ def _network_frame(batch: DistanceBatch) -> tuple[np.ndarray, np.ndarray, np.nda
 def initial_guess(batch: DistanceBatch, frame: tuple | None = None) -> np.ndarray:
     """Starting points from the linearised difference system, the front side for planar networks.
 
-    `frame` is `_network_frame(batch)` when the caller already has it."""
+    `frame` is `network_frame(batch)` when the caller already has it."""
     w = batch.weights
     wsum = np.maximum(w.sum(axis=1), 1e-300)
-    centroid, normal, ratio = frame if frame is not None else _network_frame(batch)
+    centroid, normal, ratio = frame if frame is not None else network_frame(batch)
     a = batch.anchors - centroid[:, None, :]
     a2 = np.sum(a * a, axis=-1)
     d2 = batch.d**2

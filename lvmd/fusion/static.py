@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lvmd.diagnostics.checks import chi2_quantile
-from lvmd.model import Check, FusedPoint
+from lvmd.model import Check, FusedPoint, mean_ns
 from lvmd.site import Site
 
 
@@ -79,7 +79,7 @@ class StaticAverager:
             spread = float(np.max(np.linalg.norm(r, axis=1)))
             checks.append(Check("stillness", chi2, thr, alpha, dof, chi2 <= thr, [],
                                 f"largest departure from the mean {spread * 1e3:.2f} mm"))
-        return FusedPoint(site=self.site.name, target=target, t_ns=int(np.mean([p.t_ns for p in per.points])),
+        return FusedPoint(site=self.site.name, target=target, t_ns=mean_ns(p.t_ns for p in per.points),
                           x=xbar, cov=0.5 * (cov + cov.T), method=per.points[0].method,
                           sensors=sorted({s for p in per.points for s in p.sensors}),
                           n_obs=sum(p.n_obs for p in per.points), dof=dof, chi2=chi2 if dof else None,
