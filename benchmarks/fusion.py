@@ -2,7 +2,12 @@
 the same epochs, measured in the same run (issue 3's goal: ≥ 50× and ≥ 20,000 epochs/s at 10
 mixed sensors on one core). Run with OPENBLAS_NUM_THREADS=1 for the one-core figure.
 
-    python benchmarks/fusion.py [--epochs 20000] [--baseline-epochs 500]
+Then the cost of choosing the minimum the data prefer (issue 16 §1): distance-only epochs solved
+with the mirror-side start and the multi-start, against the same solve with both switched off, on
+three kinds of network: a ceiling (MScMS-I: 8 coplanar beacons facing down), random non-planar
+networks with random boresights, and near-planar ones (σ 5 cm off a plane).
+
+    python benchmarks/fusion.py [--epochs 20000] [--baseline-epochs 500] [--candidate-epochs 20000]
 """
 
 from __future__ import annotations
@@ -16,7 +21,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from lvmd.fusion import gls  # noqa: E402
 from lvmd.fusion.gls import solve  # noqa: E402
+from lvmd.fusion.multilateration import DistanceBatch, solve_distances  # noqa: E402
 from tests.netsim import observe, random_sensors  # noqa: E402
 
 
@@ -59,6 +66,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--epochs", type=int, default=20000)
     ap.add_argument("--baseline-epochs", type=int, default=500)
+    ap.add_argument("--candidate-epochs", type=int, default=20000)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     print(f"{'sensors':>7} {'batched ep/s':>13} {'scipy ep/s':>11} {'ratio':>7} {'max |dx| m':>11}")
@@ -77,6 +85,49 @@ def main() -> None:
         t_r = time.perf_counter() - t
         rb, rr = args.epochs / t_b, nb / t_r
         print(f"{n:7d} {rb:13.0f} {rr:11.0f} {rb / rr:7.1f} {np.max(np.abs(sol.x[:nb] - ref)):11.1e}")
+    candidates(args.candidate_epochs)
+
+
+def distance_networks(rng, B: int, kind: str) -> DistanceBatch:
+    """B epochs of 4–8 distances (σ 0.2 mm; 8 at 3 mm on the ceiling), one network per epoch."""
+    N = 8
+    anchors, mask, front = np.zeros((B, N, 3)), np.zeros((B, N), bool), np.zeros((B, N, 3))
+    n = np.full(B, N) if kind == "ceiling" else rng.integers(4, N + 1, B)
+    mask[:] = np.arange(N)[None] < n[:, None]
+    anchors[..., :2] = rng.uniform(0, 10, (B, N, 2))
+    if kind == "ceiling":
+        anchors[..., 2], front[:] = 3.0, [0.0, 0.0, -1.0]
+        X = np.column_stack([rng.uniform(0, 10, B), rng.uniform(0, 10, B), rng.uniform(0.2, 2.5, B)])
+        sig = 3e-3
+    else:
+        anchors[..., 2] = rng.uniform(0.3, 4.0, (B, N)) if kind == "random" else 2.0 + rng.normal(0, 0.05, (B, N))
+        f = rng.normal(size=(B, N, 3))
+        front[:] = f / np.linalg.norm(f, axis=-1, keepdims=True)
+        X = rng.uniform([0, 0, 0], [10, 10, 3], (B, 3))
+        sig = 2e-4
+    d = np.linalg.norm(anchors - X[:, None], axis=-1) + rng.normal(0, sig, (B, N))
+    return DistanceBatch(anchors, d, np.full((B, N), sig), mask, front)
+
+
+def candidates(epochs: int) -> None:
+    rng = np.random.default_rng(1)
+    mirror, multi = gls._mirror_candidates, gls._multistart_candidates
+    print(f"\n{'network':>12} {'epochs/s':>10} {'first start only':>17} {'cost':>6} {'changed':>8}")
+    for kind in ("ceiling", "random", "near-planar"):
+        b = distance_networks(rng, epochs, kind)
+        solve_distances(DistanceBatch(*(getattr(b, f)[:100] for f in ("anchors", "d", "sigma", "mask", "front"))))
+        t = time.perf_counter()
+        full = solve_distances(b)
+        t_full = time.perf_counter() - t
+        gls._mirror_candidates = gls._multistart_candidates = lambda *a, **k: None
+        try:
+            t = time.perf_counter()
+            first = solve_distances(b)
+            t_first = time.perf_counter() - t
+        finally:
+            gls._mirror_candidates, gls._multistart_candidates = mirror, multi
+        changed = np.mean(np.linalg.norm(full.x - first.x, axis=1) > 1e-6)
+        print(f"{kind:>12} {epochs / t_full:10.0f} {epochs / t_first:17.0f} {t_full / t_first:6.2f}× {changed:8.1%}")
 
 
 if __name__ == "__main__":

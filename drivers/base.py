@@ -12,14 +12,14 @@ from abc import ABC, abstractmethod
 from typing import Any, Protocol
 
 from drivers.io import LiveIO
-from drivers.options import REQUIRED, Option, OptionError, resolve
+from drivers.options import DEVICE_ID, Option, OptionError, resolve
 from lvmd.model import Observation
 from lvmd.site import DeviceConfig, Site
 
 LIVE_IO = LiveIO()
 
 #: Options several drivers share (drivers.options).
-SENSOR = Option("sensor", str, REQUIRED, "the site sensor this device measures as (default: the device id)")
+SENSOR = Option("sensor", str, DEVICE_ID, "the site sensor this device measures as")
 OPTIONAL_TARGET = Option("target", str, None, "the target id its observations are of")
 
 
@@ -60,7 +60,7 @@ class Driver(ABC):
         self.site = site
         self.link = link
         #: The device's options, typed and with their defaults (raises OptionError).
-        self.opt = resolve(self.declared_options, device.options, {"sensor": device.id})
+        self.opt = resolve(self.declared_options, device.options, device.id)
         #: Transports and the clock: live, recording, or replaying (drivers.io).
         self.io = getattr(link, "io", None) or LIVE_IO
 

@@ -211,6 +211,10 @@ class ListenerState:
         return None
 
 
+#: A listener's `G CF` dump has about twenty settings; more distinct names than this are garbage.
+MAX_CONFIG_KEYS = 64
+
+
 class CricketConverter:
     """Reading → `lvm.obs/1` distance observation, using the site's beacon table."""
 
@@ -283,7 +287,10 @@ class CricketDriver(Driver):
                 self.link.diag("bad_line", device=self.device.id, error=str(e), line=line[:120].decode("ascii", "replace"))
                 continue
             if isinstance(item, ConfigLine):
-                self.state.config[item.name] = item.value
+                if item.name in self.state.config or len(self.state.config) < MAX_CONFIG_KEYS:
+                    self.state.config[item.name] = item.value
+                else:            # garbage that parses as config lines must not grow the state
+                    self.link.count("config_overflow")
             elif isinstance(item, CricketReading):
                 obs = self.converter.convert(item, self.state, t_host_ns)
                 if obs is None:

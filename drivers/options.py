@@ -16,6 +16,8 @@ from typing import Any
 
 #: `Option.default` of an option that must be given.
 REQUIRED: Any = type("Required", (), {"__repr__": lambda self: "required"})()
+#: `Option.default` that stands for the device's own id (e.g. the `sensor` it measures as).
+DEVICE_ID: Any = type("DeviceId", (), {"__repr__": lambda self: "the device id"})()
 #: Keys of a device table that are the device's own, not options.
 DEVICE_KEYS = ("id", "driver", "transport")
 
@@ -61,7 +63,8 @@ class Option:
         return value
 
     def describe(self) -> str:
-        default = "required" if self.default is REQUIRED else f"default {self.default!r}"
+        default = "required" if self.default is REQUIRED else \
+            "optional" if self.default is None else f"default {self.default!r}"
         return f"{self.name} ({_TYPE_NAMES[self.type]}, {default}): {self.help}"
 
 
@@ -85,10 +88,9 @@ def non_empty(v: list) -> str | None:
     return None if v else "must name at least one"
 
 
-def resolve(declared: tuple[Option, ...], table: Mapping[str, Any], defaults: Mapping[str, Any] | None = None
-            ) -> dict[str, Any]:
+def resolve(declared: tuple[Option, ...], table: Mapping[str, Any], device_id: str) -> dict[str, Any]:
     """The typed options of one device table: every declared option (its value or its default),
-    unknown keys refused. `defaults` overrides declared defaults (e.g. `sensor` = the device id)."""
+    unknown keys refused."""
     known = {o.name: o for o in declared}
     for key in table:
         if key not in known and key not in DEVICE_KEYS:
@@ -96,7 +98,7 @@ def resolve(declared: tuple[Option, ...], table: Mapping[str, Any], defaults: Ma
             raise OptionError(key, f"unknown option for this driver (its options: {names})")
     out: dict[str, Any] = {}
     for o in declared:
-        default = (defaults or {}).get(o.name, o.default)
+        default = device_id if o.default is DEVICE_ID else o.default
         if o.name in table:
             out[o.name] = o.coerce(table[o.name])
         elif default is REQUIRED:

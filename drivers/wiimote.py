@@ -129,7 +129,10 @@ def write_register(address: int, data: bytes) -> bytes:
 
 
 def ir_blobs(report: bytes, half: dict) -> list | None:
-    """Blobs of an IR input report (None for other reports); `half` holds a full-mode 0x3E half."""
+    """Blobs of an IR input report (None for other reports, and for an empty read); `half` holds a
+    full-mode 0x3E half."""
+    if not report:
+        return None
     rid = report[0]
     if rid == 0x33 and len(report) >= 18:
         return decode_extended(report[6:18])

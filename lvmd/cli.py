@@ -36,6 +36,17 @@ def positive_float(text: str) -> float:
     return v
 
 
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number ≥ 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (0 <= v < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number ≥ 0")
+    return v
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer ≥ 1 (repetitions, counts, processes)."""
     try:
@@ -689,6 +700,9 @@ def cmd_drivers(args) -> int:
         print(f"{group}:")
         for name, spec in sorted(table.items()):
             print(f"  {name:<14} {spec}")
+            if group == "drivers" and args.options:
+                for o in drivers.driver_class(name).declared_options:
+                    print(f"      {o.describe()}")
     print("scenarios:")
     for name, text in sims.SCENARIOS.items():
         print(f"  {name:<14} {text}")
@@ -765,7 +779,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--json", action="store_true", help="print the raw JSON samples")
     w.add_argument("--last", action="store_true", help="with points: first print each target's newest point")
     w.add_argument("--zenoh-config", metavar="FILE", help="a [zenoh] table (TLS, user, password_file) to join with")
-    w.add_argument("--duration", type=positive_float, help="stop after this many seconds")
+    w.add_argument("--duration", type=non_negative_float,
+                   help="stop after this many seconds (0: with --last, print the newest points and exit)")
     w.set_defaults(func=cmd_watch)
 
     v = sub.add_parser("devices", help="list live devices of a site (liveliness + status)",
@@ -878,6 +893,7 @@ def build_parser() -> argparse.ArgumentParser:
     ce.set_defaults(func=cmd_certs)
 
     g = sub.add_parser("drivers", help="list registered drivers, simulators and scenarios")
+    g.add_argument("--options", action="store_true", help="also each driver's [[device]] options (name, type, default)")
     g.set_defaults(func=cmd_drivers)
     return p
 

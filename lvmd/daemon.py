@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from drivers import driver_class
+from lvmd.intake import DiagAggregator, Shedder
 from lvmd.siteload import check_devices
 from drivers.io import LiveIO
 from lvmd import service
@@ -45,6 +46,8 @@ WARM_UP_TIMEOUT_S = 1.0
 WATCHDOG_STALE_S = 5.0
 #: Observations taken off the queue per fusion step.
 MAX_BATCH = 2000
+#: How often the fusion loop publishes its aggregated input reports (lvmd.intake).
+REPORT_FLUSH_S = 0.05
 #: The interpreter's thread switch interval in the daemon. At the default 5 ms a thread that
 #: releases the GIL in a C call (every zenoh put, every socket read) waits up to 5 ms to get it
 #: back while a busy thread computes: with ~20 driver threads the fusion loop then managed ≈ 330
@@ -197,6 +200,11 @@ class FusionLoop:
         self._not_fused: dict[str, float] = {}
         self._late_said = 0.0
         self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
+        #: Rejected input is reported aggregated (first sample of each key and second, then a count),
+        #: and bad samples are shed in the receive thread (lvmd.intake).
+        self.reports = DiagAggregator(lambda event, fields: self.bus.diag("fusion", event, **fields))
+        self.shedder = Shedder(self.reports)
+        self._next_flush = 0.0
         self._sub = None
         self._point_q = None
         #: The newest point of each target (answered on a query of point/*: a late subscriber's state).
@@ -236,11 +244,13 @@ class FusionLoop:
             log.info("warm-up: %d recent observation(s) from the acquisition nodes", len(parsed))
 
     def _on_sample(self, key: str, payload: bytes) -> None:
+        if not self.shedder.admit(key, payload):
+            return
         try:
             self._q.put_nowait((key, payload))
         except queue.Full:
             self.counters["queue_full"] += 1
-            self.bus.diag("fusion", "overload", error="fusion queue full; observation dropped", key=key)
+            self.reports.note("overload", key, error="fusion queue full; observation dropped")
 
     def ingest(self, key: str, payload: bytes) -> list:
         """Validate one sample and place it; returns epochs it closed. Bad samples are reported."""
@@ -253,11 +263,13 @@ class FusionLoop:
             return Observation.from_json(payload)
         except WireError as e:
             self.counters["bad_samples"] += 1
-            self.bus.diag("fusion", "rejected_input", key=key, error=str(e.located(key)))
+            self.shedder.bad(key)
+            self.reports.note("rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
         except Exception as e:  # noqa: BLE001 - no sample may stop fusion; a parser bug is reported
             self.counters["bad_samples"] += 1
+            self.shedder.bad(key)
             log.exception("an observation on %s could not be read", key)
-            self.bus.diag("fusion", "rejected_input", key=key, error=f"unreadable: {e!r}")
+            self.reports.note("rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
         return None
 
     def place(self, obs: Observation, key: str, warm: bool = False) -> list:
@@ -272,12 +284,14 @@ class FusionLoop:
             return []
         if obs.site != self.site.name:
             self.counters["wrong_site"] += 1
-            self.bus.diag("fusion", "rejected_input", key=key, error=f"site {obs.site!r} is not {self.site.name!r}")
+            self.shedder.bad(key)
+            self.reports.note("rejected_input", key, error=f"site {obs.site!r} is not {self.site.name!r}")
             return []
         if obs.sensor not in self.site.sensors:
             self.counters["unknown_sensor"] += 1
-            self.bus.diag("fusion", "unknown_sensor", key=key, sensor=obs.sensor,
-                          error=f"sensor {obs.sensor!r} is not declared in {self.site.source}")
+            self.shedder.bad(key)
+            self.reports.note("unknown_sensor", key, sensor=obs.sensor,
+                              error=f"sensor {obs.sensor!r} is not declared in {self.site.source}")
             return []
         if obs.kind not in SUPPORTED_KINDS:
             # published for every subscriber; fusion does not use this kind yet: said per sensor at
@@ -292,8 +306,9 @@ class FusionLoop:
             return []
         if obs.target is None and obs.kind != "angles":
             self.counters["no_target"] += 1
-            self.bus.diag("fusion", "rejected_input", key=key,
-                          error="target null is only meaningful for angular (camera) observations")
+            self.shedder.bad(key)
+            self.reports.note("rejected_input", key,
+                              error="target null is only meaningful for angular (camera) observations")
             return []
         now = self.now_ns()
         late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
@@ -353,6 +368,10 @@ class FusionLoop:
             self._warm_up_from_bus()
         while not self._stop.is_set():
             self.heartbeat = time.monotonic()
+            if self.heartbeat >= self._next_flush:      # aggregated reports out, quiet keys trusted again
+                self._next_flush = self.heartbeat + REPORT_FLUSH_S
+                self.reports.flush()
+                self.shedder.release_quiet()
             if time.monotonic() >= next_status:
                 next_status += STATUS_PERIOD_S
                 self.gaps.flush()
@@ -393,7 +412,9 @@ class FusionLoop:
 
     def status(self) -> dict[str, Any]:
         """The fusion loop's own status sample (on status/fusion every second)."""
-        return {"device": "fusion", "role": "fuse", "queue": self._q.qsize(), "counters": dict(self.counters),
+        return {"device": "fusion", "role": "fuse", "queue": self._q.qsize(),
+                "counters": {**self.counters, **{k: v for k, v in self.shedder.counters.items() if v}},
+                "quarantined": self.shedder.quarantined,
                 "tracker": dict(self.core.tracker.counters), "tracks": sorted(self.core.tracker.tracks),
                 "sequence": self.gaps.summary(),
                 "busy_s": {k: round(v, 3) for k, v in self.busy.items()},

@@ -75,11 +75,27 @@ def _as_int(v: Any, name: str, allow_none: bool = False) -> int | None:
 
 def _as_float(v: Any, name: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise WireError(name, f"expected a number, got {v!r}")
-    f = float(v)
+        raise WireError(name, f"expected a number, got {v!r:.40}")
+    try:
+        f = float(v)
+    except OverflowError:       # an integer beyond a double's range
+        raise WireError(name, f"not finite: {v!r:.40}") from None
     if not math.isfinite(f):
         raise WireError(name, f"not finite: {v!r}")
     return f
+
+
+def _opt_str(v: Any, name: str) -> str:
+    """A string that may be empty (a point's `method`)."""
+    if not isinstance(v, str) or len(v) > MAX_ID_LEN:
+        raise WireError(name, f"expected a string of at most {MAX_ID_LEN} characters, got {v!r:.40}")
+    return v
+
+
+def _str_list(v: Any, name: str) -> list[str]:
+    if not isinstance(v, list):
+        raise WireError(name, f"expected a list of strings, got {v!r:.80}")
+    return [_as_str(x, name) for x in v]
 
 
 def _as_matrix(v: Any, n: int, name: str) -> np.ndarray:
@@ -201,8 +217,8 @@ class Observation:
             raise WireError("flags", "expected a list of strings")
         t_device = d.get("t_device")
         if t_device is not None and (isinstance(t_device, bool) or not isinstance(t_device, (int, float))
-                                     or not math.isfinite(t_device) or abs(t_device) >= INT64):
-            raise WireError("t_device", f"expected a finite number or null, got {t_device!r}")
+                                     or abs(t_device) >= INT64 or not math.isfinite(t_device)):
+            raise WireError("t_device", f"expected a finite number or null, got {t_device!r:.40}")
         t_ns = _as_int(_require(d, "t_ns"), "t_ns")
         if t_ns < 0:
             raise WireError("t_ns", "negative timestamp")
@@ -293,16 +309,25 @@ class Check:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Check":
+    def from_dict(cls, d: Any) -> "Check":
+        if not isinstance(d, dict):
+            raise WireError("checks", f"expected an object per check, got {d!r:.80}")
+        opt = lambda k: None if d.get(k) is None else _as_float(d[k], f"checks.{k}")  # noqa: E731
+        passed = d.get("passed")
+        if not isinstance(passed, bool):
+            raise WireError("checks.passed", f"expected true or false, got {passed!r:.40}")
+        detail = d.get("detail", "")
+        if not isinstance(detail, str):
+            raise WireError("checks.detail", f"expected a string, got {detail!r:.40}")
         return cls(
-            name=d["name"],
-            statistic=d.get("statistic"),
-            threshold=d.get("threshold"),
-            alpha=d.get("alpha"),
-            dof=d.get("dof"),
-            passed=bool(d["passed"]),
-            offending=list(d.get("offending", [])),
-            detail=d.get("detail", ""),
+            name=_as_str(d.get("name"), "checks.name"),
+            statistic=opt("statistic"),
+            threshold=opt("threshold"),
+            alpha=opt("alpha"),
+            dof=None if d.get("dof") is None else _as_int(d["dof"], "checks.dof"),
+            passed=passed,
+            offending=_str_list(d.get("offending", []), "checks.offending"),
+            detail=detail,
         )
 
 
@@ -368,32 +393,32 @@ class FusedPoint:
             raise WireError("schema", f"expected {POINT_SCHEMA!r}, got {d.get('schema')!r}")
         x = d.get("x")
         if x is not None:
-            x = np.asarray(x, dtype=float)
-            if x.shape != (3,):
-                raise WireError("x", f"expected 3 numbers, got shape {x.shape}")
+            if not isinstance(x, list) or len(x) != 3:
+                raise WireError("x", f"expected 3 numbers, got {x!r:.80}")
+            x = np.array([_as_float(v, "x") for v in x])
         cov = d.get("cov")
         if cov is not None:
             cov = _as_matrix(cov, 3, "cov")
         verdict = d.get("verdict")
         if verdict not in VERDICTS:
             raise WireError("verdict", f"expected one of {VERDICTS}, got {verdict!r}")
-        try:
-            checks = [Check.from_dict(c) for c in d.get("checks", [])]
-        except (KeyError, TypeError) as e:
-            raise WireError("checks", f"malformed check: {e}") from None
+        checks = d.get("checks", [])
+        if not isinstance(checks, list):
+            raise WireError("checks", f"expected a list, got {checks!r:.80}")
+        checks = [Check.from_dict(c) for c in checks]
         return cls(
             site=_as_str(_require(d, "site"), "site"),
             target=_as_str(_require(d, "target"), "target"),
             t_ns=_as_int(_require(d, "t_ns"), "t_ns"),
             x=x,
             cov=cov,
-            method=str(d.get("method", "")),
-            sensors=list(d.get("sensors", [])),
-            n_obs=int(d.get("n_obs", 0)),
-            dof=int(d.get("dof", 0)),
-            chi2=d.get("chi2"),
-            s0=d.get("s0"),
-            iterations=int(d.get("iterations", 0)),
+            method=_opt_str(d.get("method", ""), "method"),
+            sensors=_str_list(d.get("sensors", []), "sensors"),
+            n_obs=_as_int(d.get("n_obs", 0), "n_obs"),
+            dof=_as_int(d.get("dof", 0), "dof"),
+            chi2=None if d.get("chi2") is None else _as_float(d["chi2"], "chi2"),
+            s0=None if d.get("s0") is None else _as_float(d["s0"], "s0"),
+            iterations=_as_int(d.get("iterations", 0), "iterations"),
             verdict=verdict,
             checks=checks,
         )

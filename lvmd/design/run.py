@@ -23,7 +23,8 @@ from typing import IO
 
 import numpy as np
 
-from lvmd.design.seed001 import DeviceType, Result, Study, seed001_preset, simulate
+from lvmd.design.seed001 import DeviceType, Result, Study, grid, seed001_preset, simulate
+from lvmd.progress import WorkEstimate
 
 log = logging.getLogger("lvmd.design")
 
@@ -66,12 +67,20 @@ def study_key(study: Study) -> dict:
     return json.loads(json.dumps(asdict(study)))
 
 
-def _one(study: Study, config: int, s: float, p_a: float) -> dict:
+def _one(study: Study, config: int, s: float, p_a: float) -> tuple[dict, float]:
+    """One configuration's result and the seconds its worker spent on it."""
+    t0 = time.perf_counter()
     rng = np.random.default_rng([study.seed, config])
     if study.mode == "analytic":
         from lvmd.design.analytic import predict
-        return predict(study, config, s, p_a, rng).to_dict()
-    return simulate(study, config, s, p_a, rng).to_dict()
+        return predict(study, config, s, p_a, rng).to_dict(), time.perf_counter() - t0
+    return simulate(study, config, s, p_a, rng).to_dict(), time.perf_counter() - t0
+
+
+def work_size(study: Study, s: float) -> float:
+    """What a configuration costs, up to a constant: repositionings × points × devices (every
+    repositioning places every device and tests every point against it)."""
+    return float(study.reps * study.points * len(grid(study, s)))
 
 
 def run_study(study: Study, out_dir: str, only: set[int] | None = None, workers: int | None = None,
@@ -95,17 +104,18 @@ def run_study(study: Study, out_dir: str, only: set[int] | None = None, workers:
               file=progress, flush=True)
     t0 = time.monotonic()
     workers = workers or min(len(pending), os.cpu_count() or 1) or 1
+    estimate = WorkEstimate({k: work_size(study, s) for k, s, _ in pending}, workers)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futs = {pool.submit(_one, study, k, s, p): k for k, s, p in pending}
-        for n, fut in enumerate(as_completed(futs), start=1):
-            r = fut.result()
+        for fut in as_completed(futs):
+            r, took_s = fut.result()
             (out / "configs" / f"{r['config']}.json").write_text(json.dumps(r))
             done[r["config"]] = r
             el = time.monotonic() - t0
-            left = el / n * (len(pending) - n)
+            estimate.done(r["config"], took_s, el)
             print(f"lvmd design: {len(done)}/{len(todo)} configurations; config {r['config']} "
                   f"(s {r['s']} m, pA {100 * r['pA']:.1f} %): sigma_d {r['sigma_d']:.2f} mm, Cvg {r['Cvg']:.1f} %; "
-                  f"{el:.0f} s elapsed, ≈ {left:.0f} s left", file=progress, flush=True)
+                  f"{el:.0f} s elapsed, ≈ {estimate.seconds_left(el):.0f} s left", file=progress, flush=True)
     results = [Result(**done[k]) for k, _, _ in todo]
     write_results(out, results)
     return results

@@ -233,7 +233,11 @@ class _System:
         return H, gv, cost, (cost_d, cost_a, cost_h)
 
 
-def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _distance_batch(b: ObsBatch, idx) -> ml.DistanceBatch:
+    return ml.DistanceBatch(b.d_pos[idx], b.d_val[idx], np.sqrt(b.d_var[idx]), b.d_mask[idx], b.d_front[idx])
+
+
+def initial_guess(b: ObsBatch, frame: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Starting points without user input, a flag for epochs that have none, and a flag for
     epochs with two equally good starting points (a ray and a sphere cutting twice in front).
 
@@ -242,6 +246,7 @@ def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     (3) distances only → linearised multilateration (`multilateration.initial_guess`);
     (4) one angular sensor and a distance → the camera ray cut by the distance sphere (the root in
     front of the sensor, nearest the sphere centre's projection).
+    `frame` is `multilateration.network_frame` of the batch's distance rows when the caller has it.
     """
     B = b.B
     x = np.zeros((B, 3))
@@ -271,8 +276,7 @@ def initial_guess(b: ObsBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # (3) distances only
     sel = ~have & (na == 0) & (nd >= 4)
     if sel.any():
-        db = ml.DistanceBatch(b.d_pos[sel], b.d_val[sel], np.sqrt(b.d_var[sel]), b.d_mask[sel], b.d_front[sel])
-        x[sel] = ml.initial_guess(db)
+        x[sel] = ml.initial_guess(_distance_batch(b, sel), None if frame is None else tuple(f[sel] for f in frame))
         have[sel] = True
     # (4) one ray and a sphere
     sel = ~have & (na >= 1) & (nd >= 1)
@@ -311,8 +315,9 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
     sysm = _System(b)
     n_eq = b.n_equations()
     status = np.full(B, STATUS_OK, dtype=object)
+    frame = ml.network_frame(_distance_batch(b, slice(None))) if b.d_mask.shape[1] >= 3 else None
     if x0 is None:
-        x, have, ambiguous = initial_guess(b)
+        x, have, ambiguous = initial_guess(b, frame)
     else:
         x, have, ambiguous = np.array(x0, float), np.ones(B, bool), np.zeros(B, bool)
     status[~have] = STATUS_UNOBSERVABLE
@@ -320,7 +325,7 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
     active = have & (n_eq >= 3)
     x, iters, conv = _lm(sysm, x, active, max_iter, tol_m)
     cands = _Candidates(x, sysm.cost(x, sysm.angle_weights(x)), conv, iters)
-    _mirror_candidates(b, cands, active, max_iter, tol_m)
+    _mirror_candidates(b, cands, active, frame, max_iter, tol_m)
     _multistart_candidates(b, cands, active & (n_eq > 3), max_iter, tol_m)
     x, conv, iters, tie = _choose(b, cands)
     ambiguous |= tie
@@ -348,6 +353,8 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
 #: Networks whose out-of-plane spread is below this fraction of their largest spread are solved
 #: from both sides of their plane (book_ch1-3 §4.2.3: the mirror point fits nearly as well).
 NEAR_PLANAR_RATIO = 0.2
+#: Below this planarity ratio the sensors lie in one plane to rounding: the mirror is exact.
+EXACT_PLANE_RATIO = 1e-9
 #: Two minima "fit equally well" when their χ² differ by less than χ²₁(0.95): the likelihood-ratio
 #: test of one binary choice (which side) cannot tell them apart. Only then does a preference for
 #: the side the sensors face decide (`_choose`).
@@ -399,22 +406,31 @@ def _distance_only(b: ObsBatch) -> np.ndarray:
     return (b.a_mask.sum(1) == 0) & (b.h_mask.sum(1) == 0) & (b.d_mask.sum(1) >= 3)
 
 
-def _mirror_candidates(b: ObsBatch, cands: _Candidates, active: np.ndarray, max_iter: int, tol_m: float) -> None:
+def _mirror_candidates(b: ObsBatch, cands: _Candidates, active: np.ndarray, frame: tuple | None, max_iter: int,
+                       tol_m: float) -> None:
     """Distance-only epochs on near-planar networks: LM again from the first solution's mirror
     image through the sensors' best-fit plane (the other side of book_ch1-3 §4.2.3)."""
     idx = np.nonzero(active & _distance_only(b))[0]
-    if not len(idx):
+    if not len(idx) or frame is None:
         return
-    db = ml.DistanceBatch(b.d_pos[idx], b.d_val[idx], np.sqrt(b.d_var[idx]), b.d_mask[idx], b.d_front[idx])
-    centroid, normal, ratio = ml.network_frame(db)
+    centroid, normal, ratio = (f[idx] for f in frame)
     near = ratio < NEAR_PLANAR_RATIO
     if not near.any():
         return
-    idx, centroid, normal = idx[near], centroid[near], normal[near]
+    idx, centroid, normal, ratio = idx[near], centroid[near], normal[near], ratio[near]
     x = cands.x[idx, 0]
     h = np.sum((x - centroid) * normal, axis=1)
     mirror = x - 2.0 * h[:, None] * normal
-    cands.add(idx, *_solve_from(b, idx, mirror[:, None, :], max_iter, tol_m))
+    # an exactly planar network (a ceiling at one height): the mirror image of a minimum is a
+    # minimum with the same χ², by symmetry; only its cost is evaluated, no second LM
+    flat = ratio < EXACT_PLANE_RATIO
+    if flat.any():
+        j = idx[flat]
+        sub = _System(b.take(j))
+        cost = sub.cost(mirror[flat], sub.angle_weights(mirror[flat]))
+        cands.add(j, mirror[flat][:, None], cost[:, None], cands.conv[j, :1], cands.iters[j, :1])
+    if (~flat).any():
+        cands.add(idx[~flat], *_solve_from(b, idx[~flat], mirror[~flat][:, None, :], max_iter, tol_m))
 
 
 def _starts(b: ObsBatch, idx: np.ndarray) -> np.ndarray:
