@@ -21,9 +21,10 @@ import numpy as np
 from scipy.optimize import least_squares
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from lvmd.fusion import gls  # noqa: E402
+from lvmd.fusion import candidates  # noqa: E402
 from lvmd.fusion.gls import solve  # noqa: E402
-from lvmd.fusion.multilateration import DistanceBatch, solve_distances  # noqa: E402
+from lvmd.fusion.distances import solve_distances  # noqa: E402
+from lvmd.fusion.multilateration import DistanceBatch  # noqa: E402
 from tests.netsim import observe, random_sensors  # noqa: E402
 
 
@@ -111,7 +112,7 @@ def distance_networks(rng, B: int, kind: str) -> DistanceBatch:
 
 def candidates(epochs: int) -> None:
     rng = np.random.default_rng(1)
-    mirror, multi = gls._mirror_candidates, gls._multistart_candidates
+    mirror, multi = candidates.mirror_candidates, candidates.multistart_candidates
     print(f"\n{'network':>12} {'epochs/s':>10} {'first start only':>17} {'cost':>6} {'changed':>8}")
     for kind in ("ceiling", "random", "near-planar"):
         b = distance_networks(rng, epochs, kind)
@@ -119,13 +120,13 @@ def candidates(epochs: int) -> None:
         t = time.perf_counter()
         full = solve_distances(b)
         t_full = time.perf_counter() - t
-        gls._mirror_candidates = gls._multistart_candidates = lambda *a, **k: None
+        candidates.mirror_candidates = candidates.multistart_candidates = lambda *a, **k: None
         try:
             t = time.perf_counter()
             first = solve_distances(b)
             t_first = time.perf_counter() - t
         finally:
-            gls._mirror_candidates, gls._multistart_candidates = mirror, multi
+            candidates.mirror_candidates, candidates.multistart_candidates = mirror, multi
         changed = np.mean(np.linalg.norm(full.x - first.x, axis=1) > 1e-6)
         print(f"{kind:>12} {epochs / t_full:10.0f} {epochs / t_first:17.0f} {t_full / t_first:6.2f}× {changed:8.1%}")
 

@@ -12,7 +12,8 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
-from lvmd.fusion.multilateration import DistanceBatch, solve_distances
+from lvmd.fusion.distances import solve_distances
+from lvmd.fusion.multilateration import DistanceBatch
 
 
 def make(epochs: int, n: int, seed: int = 0) -> tuple[DistanceBatch, np.ndarray]:

@@ -35,8 +35,10 @@ def cheap_reject(payload: bytes) -> str | None:
     if len(payload) > MAX_SAMPLE_BYTES:
         return f"larger than {MAX_SAMPLE_BYTES} bytes"
     body = payload.strip(_WS)
-    if body[:1] != b"{" or body[-1:] != b"}":
-        return "not a JSON object (truncated or not JSON)"
+    if body[:1] != b"{":
+        return "not a JSON object (an lvm.obs/1 sample starts with '{')"
+    if body[-1:] != b"}":
+        return "not valid JSON: truncated or unterminated (no closing '}')"
     if _SCHEMA_BYTES not in body:
         return f"no {OBS_SCHEMA!r} schema"
     return None

@@ -101,6 +101,7 @@ def test_fusion_survives_a_sample_its_parser_cannot_read(monkeypatch):
         raise KeyError("bug")
     monkeypatch.setattr(Observation, "from_json", staticmethod(broken))
     assert loop.ingest("lvm/@v1/lab/obs/s1", b"{}") == []
+    loop.reports.flush()                       # reports go out aggregated, at the loop's next flush
     assert loop.counters["bad_samples"] == 1 and said[0][0] == "rejected_input"
 
 

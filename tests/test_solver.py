@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lvmd.diagnostics.checks import energy_check, probe_length_check, sigma_hat_zero_mean
-from lvmd.fusion.multilateration import DistanceBatch, gauss_newton_step, solve_distances
+from lvmd.fusion.distances import solve_distances
+from lvmd.fusion.multilateration import DistanceBatch, gauss_newton_step
 from lvmd.fusion.probe import probe_tip, tip_jacobian
 
 # book Table 8.2: six distances from a Cricket to six ceiling devices (z = 2.5 m)

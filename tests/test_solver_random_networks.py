@@ -13,8 +13,9 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.stats import binom, chi2
 
-from lvmd.fusion import gls
-from lvmd.fusion.multilateration import DistanceBatch, network_frame, solve_distances
+from lvmd.fusion.candidates import EQUAL_FIT_DCHI2
+from lvmd.fusion.distances import solve_distances
+from lvmd.fusion.multilateration import DistanceBatch, network_frame
 
 SIGMA = 2e-4
 
@@ -57,7 +58,7 @@ def test_random_networks_reach_the_minimum_the_data_prefer():
     sol = solve_distances(batch)
     ref = reference_chi2(batch, X)
     ok = sol.status == "ok"
-    worse = ok & (sol.chi2 > ref + gls.EQUAL_FIT_DCHI2)
+    worse = ok & (sol.chi2 > ref + EQUAL_FIT_DCHI2)
     assert worse.sum() == 0, f"{worse.sum()} epochs in a worse minimum, e.g. χ² {sol.chi2[worse][:5]} vs {ref[worse][:5]}"
     # With every epoch at its ML minimum, the energy test fails at its nominal rate α = 5 %:
     # the count is binomial(n, 0.05); the bounds are its 0.1 % / 99.9 % quantiles.
@@ -80,7 +81,7 @@ def test_near_planar_networks_take_the_side_the_data_say():
     sol = solve_distances(batch)
     ref = reference_chi2(batch, X)
     ok = sol.status == "ok"
-    assert (ok & (sol.chi2 > ref + gls.EQUAL_FIT_DCHI2)).sum() == 0
+    assert (ok & (sol.chi2 > ref + EQUAL_FIT_DCHI2)).sum() == 0
     # Where the mirror fits as well, the verdict is "ambiguous" rather than a coin toss.
     amb = sol.status == "ambiguous"
     assert amb.any() and (~ok & ~amb).sum() <= 0.01 * len(X)
@@ -110,4 +111,35 @@ def test_multistart_escapes_a_wrong_basin(seed):
     x0 = 2 * centroid - X + np.array([0.0, 0.0, 5.0])    # far away, on the other side
     sol = solve_distances(batch, x0=x0)
     ref = reference_chi2(batch, X)
-    assert ((sol.status == "ok") & (sol.chi2 > ref + gls.EQUAL_FIT_DCHI2)).sum() == 0
+    assert ((sol.status == "ok") & (sol.chi2 > ref + EQUAL_FIT_DCHI2)).sum() == 0
+
+
+def test_a_point_the_data_put_behind_the_sensors_is_kept_and_reported_by_D1():
+    """A ceiling a few cm uneven and a target above it: the data prefer the side behind the
+    downward-facing beacons by far; the solver keeps it (no worse fit in front instead) and the
+    operating-domain check (D1) reports every beacon."""
+    import copy
+
+    from lvmd.fusion.engine import fuse_epochs
+    from lvmd.fusion.epochs import Epoch
+    from lvmd.model import Observation
+    from lvmd.site import parse_site
+    from sims.cricket import mscms1_world, site_document
+
+    world = mscms1_world(seed=1, clean=True)
+    doc = copy.deepcopy(site_document(world, {l.device_id: "loop://" for l in world.listeners}))
+    rng = np.random.default_rng(4)
+    for s in doc["sensor"]:
+        s["position"][2] += float(rng.uniform(-0.08, 0.08))
+    site = parse_site(doc)
+    X = np.array([3.0, 3.0, 4.2])                # 1.2 m above the ceiling
+    obs = []
+    for k, s in enumerate(list(site.sensors.values())[:8]):
+        d = float(np.linalg.norm(X - s.position)) + float(rng.normal(0, 1e-4))
+        obs.append(Observation(site.name, s.id, "X", 1_000_000_000, k + 1, "distance", {"d": d},
+                               np.array([[1e-8]])))
+    rep = fuse_epochs(site, [Epoch("X", ("X",), 1_000_000_000, obs)])[0]
+    p = rep.points[0]
+    assert np.linalg.norm(p.x - X) < 0.01, p.x
+    d1 = next(c for c in p.checks if c.name == "operating_domain")
+    assert not d1.passed and len(d1.offending) == 8

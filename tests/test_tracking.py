@@ -113,7 +113,7 @@ def test_observations_far_out_of_order_are_retrodicted_close_to_the_in_order_tra
 
 
 def test_the_trackers_rows_are_the_batched_solvers_rows():
-    """One measurement model: the tracker's written-out rows equal the GLS's `_System` rows."""
+    """One measurement model: the tracker's written-out rows equal the GLS's `System` rows."""
     from lvmd.fusion.tracking import measurement_rows, measurement_rows_batch
     site = parse_site({"site": {"name": "lab"}, "sensor": [
         {"id": "d", "kind": "distance", "position": [0.0, 0.0, 3.0], "sigma": {"d": 0.003}},

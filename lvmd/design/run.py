@@ -77,6 +77,10 @@ def _one(study: Study, config: int, s: float, p_a: float) -> tuple[dict, float]:
     return simulate(study, config, s, p_a, rng).to_dict(), time.perf_counter() - t0
 
 
+def _seconds(s: float) -> str:
+    return f"{s:.1f}" if s < 10 else f"{s:.0f}"
+
+
 def work_size(study: Study, s: float) -> float:
     """What a configuration costs, up to a constant: repositionings × points × devices (every
     repositioning places every device and tests every point against it)."""
@@ -115,7 +119,7 @@ def run_study(study: Study, out_dir: str, only: set[int] | None = None, workers:
             estimate.done(r["config"], took_s, el)
             print(f"lvmd design: {len(done)}/{len(todo)} configurations; config {r['config']} "
                   f"(s {r['s']} m, pA {100 * r['pA']:.1f} %): sigma_d {r['sigma_d']:.2f} mm, Cvg {r['Cvg']:.1f} %; "
-                  f"{el:.0f} s elapsed, ≈ {estimate.seconds_left(el):.0f} s left", file=progress, flush=True)
+                  f"{el:.0f} s elapsed, ≈ {_seconds(estimate.seconds_left(el))} s left", file=progress, flush=True)
     results = [Result(**done[k]) for k, _, _ in todo]
     write_results(out, results)
     return results

@@ -22,7 +22,8 @@ import numpy as np
 from scipy import stats
 from scipy.optimize import linear_sum_assignment
 
-from lvmd.fusion.gls import ObsBatch, _System, line_of_sight, solve
+from lvmd.fusion.equations import ObsBatch, System, line_of_sight
+from lvmd.fusion.gls import solve
 
 
 def skew(b: np.ndarray) -> np.ndarray:
@@ -172,7 +173,7 @@ def _miss(v: View, X: np.ndarray, X_cov: np.ndarray) -> np.ndarray:
     b.a_val[:, 0] = np.tile(v.angles, (n, 1))
     b.a_cov[:, 0] = np.tile(v.cov, (n, 1, 1))
     b.a_mask[:] = True
-    sysm = _System(b)
+    sysm = System(b)
     x = np.repeat(np.nan_to_num(X), nb, axis=0)
     Sx = np.repeat(np.nan_to_num(X_cov), nb, axis=0)
     C = sysm.aC[:, 0]                                                  # (n·nb, 2, 3)

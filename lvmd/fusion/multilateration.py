@@ -1,10 +1,9 @@
 """Batched multilateration: target positions from distances to known sensor positions.
 
 Model (book eq. 3.9 / 8.46, seed 000 eq. 14): d_i = ‖x − a_i‖ + ε_i, ε_i ~ N(0, σ_i²).
-Solver: the cooperative GLS engine (`lvmd.fusion.gls`) with distance rows only: weighted
-Gauss–Newton with Levenberg–Marquardt damping (book eqs. 8.37–8.45 with P = diag(σ_i⁻²)),
-vectorised over epochs. This module keeps the book's single step (`gauss_newton_step`), the
-linearised starting point and the network frame used for the mirror choice.
+Pure distance geometry, no solver: the book's single Gauss–Newton step (`gauss_newton_step`),
+the linearised starting point and the network frame used for the mirror choice. Distances are
+fused by the cooperative GLS with distance rows only (`lvmd.fusion.distances.solve_distances`).
 
 Starting point: the linearised difference system (each sphere equation minus their weighted mean).
 When the sensors are (nearly) coplanar, as on a ceiling, that system has rank 2 and the point and
@@ -23,8 +22,6 @@ import numpy as np
 #: Relative out-of-plane spread below which a network counts as coplanar.
 COPLANAR_RATIO = 1e-2
 
-STATUS_OK = "ok"
-STATUS_UNOBSERVABLE = "unobservable"  # too few distances
 
 
 @dataclass
@@ -42,22 +39,6 @@ class DistanceBatch:
         w = np.zeros_like(self.d)
         np.divide(1.0, self.sigma**2, out=w, where=self.mask & (self.sigma > 0))
         return w
-
-
-@dataclass
-class BatchSolution:
-    x: np.ndarray           # (B, 3)
-    cov: np.ndarray         # (B, 3, 3) (Jᵀ W J)⁻¹ at the solution, m²
-    chi2: np.ndarray        # (B,) Σ w_i r_i²
-    dof: np.ndarray         # (B,) n − 3
-    n_obs: np.ndarray       # (B,)
-    iterations: np.ndarray  # (B,)
-    residuals: np.ndarray   # (B, N) measured − computed, m (0 on padding)
-    status: np.ndarray      # (B,) of STATUS_* strings
-
-    @property
-    def ok(self) -> np.ndarray:
-        return self.status == STATUS_OK
 
 
 def _predicted(x: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,22 +128,3 @@ def initial_guess(batch: DistanceBatch, frame: tuple | None = None) -> np.ndarra
 def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched minimum-norm least squares via the pseudo-inverse."""
     return np.einsum("bij,bj->bi", np.linalg.pinv(A), b)
-
-
-def solve_distances(batch: DistanceBatch, x0: np.ndarray | None = None, max_iter: int = 50,
-                    tol_m: float = 1e-9, min_obs: int = 4) -> BatchSolution:
-    """Fuse every epoch of `batch` (book eqs. 3.9–3.10; covariance eq. 8.42) with the cooperative
-    GLS engine (`lvmd.fusion.gls`, distance rows only), and require `min_obs` distances."""
-    from lvmd.fusion import gls
-    B, N = batch.d.shape
-    ob = gls.ObsBatch.allocate(B, N, 0, 0)
-    ob.d_pos[:], ob.d_val[:], ob.d_var[:], ob.d_mask[:] = batch.anchors, batch.d, batch.sigma**2, batch.mask
-    ob.d_front[:] = batch.front if batch.front is not None else np.array([0.0, 0.0, -1.0])
-    sol = gls.solve(ob, x0=x0, max_iter=max_iter, tol_m=tol_m)
-    n_obs = batch.mask.sum(axis=1)
-    status = sol.status.copy()
-    status[n_obs < min_obs] = STATUS_UNOBSERVABLE
-    g = np.linalg.norm(sol.x[:, None, :] - batch.anchors, axis=-1)
-    return BatchSolution(x=sol.x, cov=sol.cov, chi2=sol.chi2, dof=n_obs - 3, n_obs=n_obs,
-                         iterations=sol.iterations, residuals=np.where(batch.mask, batch.d - g, 0.0),
-                         status=status)

@@ -9,7 +9,7 @@ constant velocity disturbed by white-noise acceleration of power spectral densit
 
 Each observation is one block of rows of the cooperative GLS (`lvmd.fusion.gls`, seed 000 eqs.
 14–27 with the n1/n2 angular form): its residual r, Jacobian C = ∂h/∂X and covariance R come from
-the same `_System` the epoch solver uses, so both modes see one measurement model. The update is
+the same `System` the epoch solver uses, so both modes see one measurement model. The update is
 the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph form for symmetry.
 
 - Gating: an observation whose innovation has Mahalanobis d² = rᵀ S⁻¹ r above χ²_{1−α_g}(m) is
@@ -31,6 +31,7 @@ import numpy as np
 
 from lvmd.diagnostics.checks import chi2_quantile
 from lvmd.fusion import gls
+from lvmd.fusion.equations import System
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
 
@@ -60,11 +61,11 @@ def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def measurement_rows_batch(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(r, C, R) of one observation linearised at X through the batched GLS's own `_System`: the
+    """(r, C, R) of one observation linearised at X through the batched GLS's own `System`: the
     reference that `measurement_rows` reproduces (tested), kept for that test."""
     from lvmd.fusion.engine import build_batch
     b = build_batch(site, [[obs]])
-    sysm = gls._System(b)
+    sysm = System(b)
     if obs.kind == "distance":
         diff = X - b.d_pos[0, 0]
         g = float(np.linalg.norm(diff))

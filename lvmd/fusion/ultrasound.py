@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lvmd.fusion.multilateration import DistanceBatch, solve_distances
+from lvmd.fusion.distances import solve_distances
+from lvmd.fusion.multilateration import DistanceBatch
 
 K_FULL = (84.6410, 0.0206548, 0.0314441, 0.00033568)   # book Fig. 7.16
 DOMAIN_D_MM = (500.0, 4000.0)
