@@ -5,11 +5,16 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 
 #: Drivers shipped with lvmd, so a source checkout works without installed entry points.
-BUILTIN = {"cricket": "drivers.cricket:CricketDriver", "geocom": "drivers.geocom:GeoComDriver",
-           "emscon": "drivers.emscon:EmsconDriver",
-           "cia410": "drivers.cia410:CiA410Driver", "mm7": "drivers.mm7:MM7Driver",
-           "rlat-can": "drivers.rlat_can:RlatCanDriver",
-           "wiimote": "drivers.wiimote:WiimoteDriver", "pixart-serial": "drivers.pixart_serial:PixartSerialDriver"}
+BUILTIN = {
+    "cricket": "drivers.cricket:CricketDriver",
+    "geocom": "drivers.geocom:GeoComDriver",
+    "emscon": "drivers.emscon:EmsconDriver",
+    "cia410": "drivers.cia410:CiA410Driver",
+    "mm7": "drivers.mm7:MM7Driver",
+    "rlat-can": "drivers.rlat_can:RlatCanDriver",
+    "wiimote": "drivers.wiimote:WiimoteDriver",
+    "pixart-serial": "drivers.pixart_serial:PixartSerialDriver",
+}
 
 
 def _load(spec: str):

@@ -7,6 +7,7 @@ bad byte, line or disconnect is counted and reported through the link.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from abc import ABC, abstractmethod
 from typing import Any, Protocol
@@ -30,6 +31,7 @@ class DeviceLink(Protocol):
     def diag(self, event: str, **fields: Any) -> None: ...
     def connected(self, up: bool, reason: str = "") -> None: ...
     def count(self, counter: str, n: int = 1) -> None: ...
+
     # optional: `io` (drivers.io.LiveIO, RecordingIO or ReplayIO); the live one when absent
 
 
@@ -98,11 +100,12 @@ class Driver(ABC):
             try:
                 handle = self.open()
             except self.open_errors as e:
-                if stop.is_set():   # a replay that ran out, or a stop while opening
+                if stop.is_set():  # a replay that ran out, or a stop while opening
                     break
                 if str(e) != last_error:
-                    self.link.diag(self.open_failed_event, device=self.device.id, transport=self.device.transport,
-                                   error=str(e))
+                    self.link.diag(
+                        self.open_failed_event, device=self.device.id, transport=self.device.transport, error=str(e)
+                    )
                     last_error = str(e)
                 self.io.wait(stop, self.retry_interval_s)
                 continue
@@ -113,10 +116,8 @@ class Driver(ABC):
             except self.lost_errors as e:
                 reason = f"device lost: {e}"
             finally:
-                try:
+                with contextlib.suppress(Exception):
                     self.close(handle)
-                except Exception:  # noqa: BLE001 - closing a dead device may fail in many ways
-                    pass
             self.link.connected(False, reason)
             if not stop.is_set():
                 self.io.wait(stop, self.retry_interval_s)

@@ -48,6 +48,11 @@ class CanDriver(Driver):
                 self.handle(msg, self.io.now_ns())
             except (ValueError, IndexError, OverflowError) as e:
                 self.link.count("bad_frames")
-                self.link.diag("bad_frame", device=self.device.id, can_id=msg.arbitration_id,
-                               data=bytes(msg.data).hex(), error=str(e))
+                self.link.diag(
+                    "bad_frame",
+                    device=self.device.id,
+                    can_id=msg.arbitration_id,
+                    data=bytes(msg.data).hex(),
+                    error=str(e),
+                )
         return "stopped"

@@ -42,8 +42,10 @@ class CiA410Driver(CanDriver):
     name = "cia410"
     declared_options = (
         Option("node_id", int, 0x10, "CANopen node id of the inclinometer", in_range(1, 127)),
-        SENSOR, OPTIONAL_TARGET)
-    clock_tick_s = 1.0           # t_device: the CAN interface's frame time stamp, s
+        SENSOR,
+        OPTIONAL_TARGET,
+    )
+    clock_tick_s = 1.0  # t_device: the CAN interface's frame time stamp, s
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -53,8 +55,9 @@ class CiA410Driver(CanDriver):
         p = self.sensor.params.get("inclinometer", {})
         self.resolution = float(p.get("resolution_deg", 0.01))
         # the sensor's noise plus the quantisation of a 16-bit slope (resolution²/12)
-        self.sigma = math.sqrt(float(p.get("sigma_rad", math.radians(0.01))) ** 2
-                               + math.radians(self.resolution) ** 2 / 12.0)
+        self.sigma = math.sqrt(
+            float(p.get("sigma_rad", math.radians(0.01))) ** 2 + math.radians(self.resolution) ** 2 / 12.0
+        )
         self.target = o["target"]
         self.state = None
         self.seq = 0
@@ -68,19 +71,35 @@ class CiA410Driver(CanDriver):
         if cid == 0x180 + self.node:
             lon, lat = decode_tpdo1(data, self.resolution)
             self.seq += 1
-            self.link.observation(Observation(
-                self.site.name, self.sensor.id, self.target, t_ns, self.seq, "tilt",
-                {"roll": lat, "pitch": lon}, np.eye(2) * self.sigma**2,
-                {"slope_long16": struct.unpack_from("<h", data)[0], "slope_lat16": struct.unpack_from("<h", data, 2)[0],
-                 "resolution_deg": self.resolution, "node_id": self.node, "device": self.device.id},
-                t_device=msg.timestamp, t_host_ns=t_ns))
+            self.link.observation(
+                Observation(
+                    self.site.name,
+                    self.sensor.id,
+                    self.target,
+                    t_ns,
+                    self.seq,
+                    "tilt",
+                    {"roll": lat, "pitch": lon},
+                    np.eye(2) * self.sigma**2,
+                    {
+                        "slope_long16": struct.unpack_from("<h", data)[0],
+                        "slope_lat16": struct.unpack_from("<h", data, 2)[0],
+                        "resolution_deg": self.resolution,
+                        "node_id": self.node,
+                        "device": self.device.id,
+                    },
+                    t_device=msg.timestamp,
+                    t_host_ns=t_ns,
+                )
+            )
         elif cid == 0x700 + self.node:
             if len(data) < 1:
                 raise ValueError("empty heartbeat")
             state = data[0] & 0x7F
             if state != self.state:
-                self.link.diag("nmt_state", device=self.device.id, node=self.node,
-                               state=NMT_STATES.get(state, f"0x{state:02x}"))
+                self.link.diag(
+                    "nmt_state", device=self.device.id, node=self.node, state=NMT_STATES.get(state, f"0x{state:02x}")
+                )
                 self.state = state
             if state in (0x00, 0x7F) and self.bus is not None:
                 self.bus.send(can.Message(arbitration_id=0x000, data=[0x01, self.node], is_extended_id=False))
@@ -89,5 +108,6 @@ class CiA410Driver(CanDriver):
                 raise ValueError("short EMCY")
             code, reg = struct.unpack_from("<HB", data)
             self.link.count("emcy")
-            self.link.diag("emcy", device=self.device.id, node=self.node, error_code=f"0x{code:04x}",
-                           error_register=reg)
+            self.link.diag(
+                "emcy", device=self.device.id, node=self.node, error_code=f"0x{code:04x}", error_register=reg
+            )

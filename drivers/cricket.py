@@ -30,9 +30,9 @@ from drivers.options import REQUIRED, Option, in_range
 from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
-SERIAL_SETTINGS = dict(baudrate=115200, bytesize=8, parity="N", stopbits=1, xonxoff=True)
-MAX_LINE = 256          # longest line accepted; longer runs are garbage (format 3 lines are < 90 B)
-MAX_TOF_US = 100_000    # 34 m of flight: anything longer is not an ultrasound range
+SERIAL_SETTINGS = {"baudrate": 115200, "bytesize": 8, "parity": "N", "stopbits": 1, "xonxoff": True}
+MAX_LINE = 256  # longest line accepted; longer runs are garbage (format 3 lines are < 90 B)
+MAX_TOF_US = 100_000  # 34 m of flight: anything longer is not an ultrasound range
 DEFAULT_T_C = 20.0
 
 
@@ -157,19 +157,30 @@ def parse_line(raw: bytes) -> CricketReading | ConfigLine | None:
         if not _ID_RE.match(beacon):
             raise CricketParseError(f"bad beacon ID {beacon!r}")
         reading = CricketReading(
-            beacon_id=beacon.lower(), tof_us=_int_field(fields, "DR", line),
-            db=_int_field(fields, "DB", line, False), space=fields.get("SP"), version=fields.get("VR"),
-            tm=_int_field(fields, "TM", line, False), ts=_int_field(fields, "TS", line, False), fmt=3)
+            beacon_id=beacon.lower(),
+            tof_us=_int_field(fields, "DR", line),
+            db=_int_field(fields, "DB", line, False),
+            space=fields.get("SP"),
+            version=fields.get("VR"),
+            tm=_int_field(fields, "TM", line, False),
+            ts=_int_field(fields, "TS", line, False),
+            fmt=3,
+        )
     elif line.startswith("$Cricket2,"):
-        fields = _kv(line[len("$Cricket2,"):], ",", "=")
+        fields = _kv(line[len("$Cricket2,") :], ",", "=")
         ident = fields.get("id", "")
         if not ident.isdigit():
             raise CricketParseError(f"bad legacy id {ident!r}")
         fmt = 2 if "space" in fields else 1
         reading = CricketReading(
-            beacon_id=ident, tof_us=_int_field(fields, "duration", line),
-            db=_int_field(fields, "dist", line, False), space=fields.get("space"),
-            version=fields.get("ver"), ts=_int_field(fields, "time", line, False), fmt=fmt)
+            beacon_id=ident,
+            tof_us=_int_field(fields, "duration", line),
+            db=_int_field(fields, "dist", line, False),
+            space=fields.get("space"),
+            version=fields.get("ver"),
+            ts=_int_field(fields, "time", line, False),
+            fmt=fmt,
+        )
     elif ":" in line and not line.startswith(("G ", "P ")):
         name, _, value = line.partition(":")
         if not value.strip():
@@ -222,8 +233,8 @@ class CricketConverter:
         self.site = site
         self.device = device
         self.target = device.options.get("target")
-        if not isinstance(self.target, str):   # checked at site load (CricketDriver.declared_options)
-            raise ValueError(f"device {device.id!r}: a Cricket listener needs target = \"<id>\" in the site file")
+        if not isinstance(self.target, str):  # checked at site load (CricketDriver.declared_options)
+            raise ValueError(f'device {device.id!r}: a Cricket listener needs target = "<id>" in the site file')
         self.beacons: dict[str, Any] = {}
         for s in site.sensors.values():
             us = s.params.get("ultrasound", {})
@@ -250,12 +261,30 @@ class CricketConverter:
         sigma = float(sensor.sigma.distance(d))
         self.seq += 1
         return Observation(
-            site=self.site.name, sensor=sensor.id, target=self.target, t_ns=t_host_ns, seq=self.seq,
-            kind="distance", values={"d": d}, cov=np.array([[sigma * sigma]]),
-            raw={"tof_us": r.tof_us, "T_C": float(T), "c_m_s": c, "offset_us": offset,
-                 "beacon_id": r.beacon_id, "db": r.db, "space": r.space, "tm": r.tm, "format": r.fmt,
-                 "listener": self.device.id},
-            t_device=r.ts, t_host_ns=t_host_ns, flags=flags)
+            site=self.site.name,
+            sensor=sensor.id,
+            target=self.target,
+            t_ns=t_host_ns,
+            seq=self.seq,
+            kind="distance",
+            values={"d": d},
+            cov=np.array([[sigma * sigma]]),
+            raw={
+                "tof_us": r.tof_us,
+                "T_C": float(T),
+                "c_m_s": c,
+                "offset_us": offset,
+                "beacon_id": r.beacon_id,
+                "db": r.db,
+                "space": r.space,
+                "tm": r.tm,
+                "format": r.fmt,
+                "listener": self.device.id,
+            },
+            t_device=r.ts,
+            t_host_ns=t_host_ns,
+            flags=flags,
+        )
 
 
 class CricketDriver(Driver):
@@ -265,9 +294,15 @@ class CricketDriver(Driver):
     name = "cricket"
     declared_options = (
         Option("target", str, REQUIRED, "the target (probe listener) id this listener is"),
-        Option("T_C", float, None, "air temperature, °C, when neither the listener nor the beacon reports it",
-               in_range(-40.0, 80.0)))
-    clock_tick_s = 1e-3          # TS: the listener's system time in ms (32-bit)
+        Option(
+            "T_C",
+            float,
+            None,
+            "air temperature, °C, when neither the listener nor the beacon reports it",
+            in_range(-40.0, 80.0),
+        ),
+    )
+    clock_tick_s = 1e-3  # TS: the listener's system time in ms (32-bit)
     clock_wrap = 1 << 32
 
     def __init__(self, device, site, link) -> None:
@@ -284,19 +319,25 @@ class CricketDriver(Driver):
                 item = parse_line(line)
             except CricketParseError as e:
                 self.link.count("parse_errors")
-                self.link.diag("bad_line", device=self.device.id, error=str(e), line=line[:120].decode("ascii", "replace"))
+                self.link.diag(
+                    "bad_line", device=self.device.id, error=str(e), line=line[:120].decode("ascii", "replace")
+                )
                 continue
             if isinstance(item, ConfigLine):
                 if item.name in self.state.config or len(self.state.config) < MAX_CONFIG_KEYS:
                     self.state.config[item.name] = item.value
-                else:            # garbage that parses as config lines must not grow the state
+                else:  # garbage that parses as config lines must not grow the state
                     self.link.count("config_overflow")
             elif isinstance(item, CricketReading):
                 obs = self.converter.convert(item, self.state, t_host_ns)
                 if obs is None:
                     self.link.count("unknown_beacon")
-                    self.link.diag("unknown_sensor", device=self.device.id, beacon_id=item.beacon_id,
-                                   error=f"beacon {item.beacon_id} is not a sensor of site {self.site.name!r}")
+                    self.link.diag(
+                        "unknown_sensor",
+                        device=self.device.id,
+                        beacon_id=item.beacon_id,
+                        error=f"beacon {item.beacon_id} is not a sensor of site {self.site.name!r}",
+                    )
                 else:
                     self.link.observation(obs)
         if framer.overlong > before:

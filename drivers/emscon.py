@@ -36,14 +36,14 @@ CS_SCC = 7
 RS_ALL_OK, RS_SERVER_BUSY = 0, 1
 
 HEADER = struct.Struct("<iI")
-COMMAND = struct.Struct("<iII")                 # header + command
-COMMAND_RESULT = struct.Struct("<iIII")         # header + command + status
-SET_UNITS = struct.Struct("<iII5I")             # + len, ang, temp, press, hum unit types
-SET_CS = struct.Struct("<iIII")                 # + coordinate system type
-SYSTEM_STATUS = struct.Struct("<iIII4Ii")       # + processor, laser, adm, weather status, serial
+COMMAND = struct.Struct("<iII")  # header + command
+COMMAND_RESULT = struct.Struct("<iIII")  # header + command + status
+SET_UNITS = struct.Struct("<iII5I")  # + len, ang, temp, press, hum unit types
+SET_CS = struct.Struct("<iIII")  # + coordinate system type
+SYSTEM_STATUS = struct.Struct("<iIII4Ii")  # + processor, laser, adm, weather status, serial
 SINGLE_MEAS = struct.Struct("<iIIIi3d3dd3d3dd3d")
 STATUS_CHANGE = struct.Struct("<iII")
-ERROR = struct.Struct("<iIII")                  # header + command + status
+ERROR = struct.Struct("<iIII")  # header + command + status
 MAX_PACKET = 4096
 KNOWN_TYPES = {DT_COMMAND, DT_ERROR, DT_SINGLE_MEAS, DT_STATUS_CHANGE}
 
@@ -147,10 +147,12 @@ class EmsconDriver(Driver):
 
     name = "emscon"
     declared_options = (
-        SENSOR, Option("target", str, REQUIRED, "the reflector's target id"),
+        SENSOR,
+        Option("target", str, REQUIRED, "the reflector's target id"),
         Option("rate_hz", float, 10.0, "measurement rate asked of the tracker", positive),
         Option("timeout_s", float, 1.0, "reply timeout", positive),
-        Option("status_every_s", float, 5.0, "period of the tracker status query", positive))
+        Option("status_every_s", float, 5.0, "period of the tracker status query", positive),
+    )
     MAX_TIMEOUTS = 3
 
     def __init__(self, device, site, link) -> None:
@@ -188,13 +190,36 @@ class EmsconDriver(Driver):
         if m.try_mode:
             flags.append("try_mode")
         self.seq += 1
-        raw = {"emscon": {"dVal1": az, "dVal2": zen, "dVal3": d, "dStd1": s_az, "dStd2": s_zen, "dStd3": s_d,
-                          "measMode": m.meas_mode, "status": m.status, "dTemperature": m.meteo[0],
-                          "dPressure": m.meteo[1], "dHumidity": m.meteo[2]}, "device": self.device.id}
+        raw = {
+            "emscon": {
+                "dVal1": az,
+                "dVal2": zen,
+                "dVal3": d,
+                "dStd1": s_az,
+                "dStd2": s_zen,
+                "dStd3": s_d,
+                "measMode": m.meas_mode,
+                "status": m.status,
+                "dTemperature": m.meteo[0],
+                "dPressure": m.meteo[1],
+                "dHumidity": m.meteo[2],
+            },
+            "device": self.device.id,
+        }
         # SCC: dVal1 azimuth (counter-clockwise), dVal2 zenith, dVal3 distance; std in the same order
-        return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "hybrid",
-                           {"d": d, "theta": math.remainder(az, 2 * math.pi), "phi": math.pi / 2 - zen},
-                           np.diag([s_d**2, s_az**2, s_zen**2]), raw, t_host_ns=t_ns, flags=flags)
+        return Observation(
+            self.site.name,
+            self.sensor.id,
+            self.target,
+            t_ns,
+            self.seq,
+            "hybrid",
+            {"d": d, "theta": math.remainder(az, 2 * math.pi), "phi": math.pi / 2 - zen},
+            np.diag([s_d**2, s_az**2, s_zen**2]),
+            raw,
+            t_host_ns=t_ns,
+            flags=flags,
+        )
 
     def _await(self, port, framer: PacketFramer, want: str, cmd: int | None = None):
         """Read until a packet of kind `want` (and command `cmd`) arrives; interleaved unsolicited
@@ -235,8 +260,14 @@ class EmsconDriver(Driver):
             for p in framer.feed(data) if data else []:
                 if p.type == DT_COMMAND and len(p.data) == SYSTEM_STATUS.size:
                     f = SYSTEM_STATUS.unpack(p.data)
-                    status = {"result": f[3], "processor": f[4], "laser": f[5], "adm": f[6], "weather": f[7],
-                              "serial": f[8]}
+                    status = {
+                        "result": f[3],
+                        "processor": f[4],
+                        "laser": f[5],
+                        "adm": f[6],
+                        "weather": f[7],
+                        "serial": f[8],
+                    }
                     if status != self._status:
                         self._status = status
                         self.link.diag("tracker_system_status", device=self.device.id, **status)
@@ -246,8 +277,11 @@ class EmsconDriver(Driver):
 
     def initialise(self, port, framer) -> str | None:
         """None when the tracker is ready, else the reason."""
-        for pkt, cmd in ((command(C_INITIALIZE), C_INITIALIZE), (command(C_SET_UNITS, 0, 0, 0, 0, 0), C_SET_UNITS),
-                         (command(C_SET_CS_TYPE, CS_SCC), C_SET_CS_TYPE)):
+        for pkt, cmd in (
+            (command(C_INITIALIZE), C_INITIALIZE),
+            (command(C_SET_UNITS, 0, 0, 0, 0, 0), C_SET_UNITS),
+            (command(C_SET_CS_TYPE, CS_SCC), C_SET_CS_TYPE),
+        ):
             status = self._command(port, framer, pkt, cmd)
             if status != RS_ALL_OK:
                 return f"command {cmd} answered {status}"

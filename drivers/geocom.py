@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.base import SENSOR, Driver
-from drivers.options import REQUIRED, Option, in_range, positive
 from drivers.cricket import LineFramer
+from drivers.options import REQUIRED, Option, in_range, positive
 from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
 
@@ -111,7 +111,7 @@ def parse_reply(line: bytes) -> Reply:
     values = [v.strip().strip('"') for v in rest.split(",")] if rest else []
     if crc is not None:
         head = f"%R1P,{com_rc},{trid}"
-        body = text[text.index(":") + 1:]
+        body = text[text.index(":") + 1 :]
         if crc16_arc((head + ":" + body).encode("ascii")) != int(crc):
             raise GeoComError("CRC mismatch")
     return Reply(int(com_rc), int(trid), int(rc), values, int(crc) if crc else None)
@@ -130,14 +130,16 @@ class GeoComDriver(Driver):
 
     name = "geocom"
     declared_options = (
-        SENSOR, Option("target", str, REQUIRED, "the reflector's target id"),
+        SENSOR,
+        Option("target", str, REQUIRED, "the reflector's target id"),
         Option("rate_hz", float, 10.0, "measurement rate", positive),
         Option("timeout_s", float, 1.0, "reply timeout", positive),
         Option("crc", bool, False, "append and check the CRC-16 of each request and reply"),
         Option("program", int, 1, "TMC measurement program (1: TMC_DEF_DIST)", in_range(0, 10)),
         Option("full", bool, False, "use TMC_GetFullMeas (angles, distance and their accuracies)"),
         Option("baudrate", int, 115200, "serial speed", positive),
-        Option("coordinates_every", int, 10, "cycles between TMC_GetCoordinate cross-checks", positive))
+        Option("coordinates_every", int, 10, "cycles between TMC_GetCoordinate cross-checks", positive),
+    )
     MAX_TIMEOUTS = 3
 
     def __init__(self, device, site, link) -> None:
@@ -207,17 +209,37 @@ class GeoComDriver(Driver):
         s_ph = acc_ang if acc_ang and acc_ang > 0 else sig.phi
         flags = [f"warning:{reply.rc}"] if reply.rc in WARNINGS else []
         raw = {"rpc": rpc, "rc": reply.rc, "Hz": hz, "V": v, "SlopeDistance": sd, "device": self.device.id}
-        if self._coords is not None:    # the instrument's own E, N, H (2082), when last asked for
+        if self._coords is not None:  # the instrument's own E, N, H (2082), when last asked for
             raw["ENH"], self._coords = self._coords, None
         self.seq += 1
         if reply.rc == RC_ANGLE_OK or sd <= 0:
-            return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "angles",
-                               {"theta": theta, "phi": phi}, np.diag([s_th**2, s_ph**2]), raw,
-                               t_host_ns=t_ns, flags=flags + ["no_distance"])
+            return Observation(
+                self.site.name,
+                self.sensor.id,
+                self.target,
+                t_ns,
+                self.seq,
+                "angles",
+                {"theta": theta, "phi": phi},
+                np.diag([s_th**2, s_ph**2]),
+                raw,
+                t_host_ns=t_ns,
+                flags=[*flags, "no_distance"],
+            )
         s_d = float(sig.distance(sd))
-        return Observation(self.site.name, self.sensor.id, self.target, t_ns, self.seq, "hybrid",
-                           {"d": sd, "theta": theta, "phi": phi}, np.diag([s_d**2, s_th**2, s_ph**2]), raw,
-                           t_host_ns=t_ns, flags=flags)
+        return Observation(
+            self.site.name,
+            self.sensor.id,
+            self.target,
+            t_ns,
+            self.seq,
+            "hybrid",
+            {"d": sd, "theta": theta, "phi": phi},
+            np.diag([s_d**2, s_th**2, s_ph**2]),
+            raw,
+            t_host_ns=t_ns,
+            flags=flags,
+        )
 
     def measure_once(self, port, framer: LineFramer) -> bool:
         """One measurement cycle; False when the instrument did not answer."""
@@ -252,8 +274,16 @@ class GeoComDriver(Driver):
         return True
 
     def open(self):
-        return self.io.open("serial", open_serial, self.device.transport, timeout=0.05, baudrate=self.baudrate, bytesize=8, parity="N",
-                           stopbits=1)
+        return self.io.open(
+            "serial",
+            open_serial,
+            self.device.transport,
+            timeout=0.05,
+            baudrate=self.baudrate,
+            bytesize=8,
+            parity="N",
+            stopbits=1,
+        )
 
     def session(self, port, stop: threading.Event) -> str:
         framer = LineFramer(max_line=1024)

@@ -49,6 +49,7 @@ class LiveIO:
 
 # --- recording ------------------------------------------------------------------------------------
 
+
 class RecordWriter:
     """Appends events to one device's `lvm.rec/1` file: a JSON header line, then one JSON object per
     event: {"t": host ns, "ev": "open"|"open_failed"|"rx"|"tx"|"error"|"close", ...}."""
@@ -61,7 +62,7 @@ class RecordWriter:
 
     def _write(self, obj: dict[str, Any]) -> None:
         with self._lock:
-            if self._f.closed:            # a driver thread still reading after the stop
+            if self._f.closed:  # a driver thread still reading after the stop
                 return
             self._f.write(json.dumps(obj, separators=(",", ":")) + "\n")
             self._f.flush()
@@ -76,8 +77,12 @@ class RecordWriter:
 
 
 def _can_fields(msg: can.Message) -> dict[str, Any]:
-    return {"id": msg.arbitration_id, "ext": bool(msg.is_extended_id), "data": bytes(msg.data).hex(),
-            "ts": msg.timestamp}
+    return {
+        "id": msg.arbitration_id,
+        "ext": bool(msg.is_extended_id),
+        "data": bytes(msg.data).hex(),
+        "ts": msg.timestamp,
+    }
 
 
 class _Tap:
@@ -185,6 +190,7 @@ class RecordingIO(LiveIO):
 
 # --- replay ---------------------------------------------------------------------------------------
 
+
 class RecordingError(LvmdError, ValueError):
     """A recording file that cannot be replayed (says the file and line)."""
 
@@ -211,9 +217,16 @@ def _valid_bytes(ev: dict[str, Any]) -> bool:
     """An rx/tx event carries `data` (hex) or `can` {id: int, ext: bool, data: hex, ts: number}."""
     if "can" in ev:
         c = ev["can"]
-        return (isinstance(c, dict) and isinstance(c.get("id"), int) and not isinstance(c.get("id"), bool)
-                and 0 <= c["id"] < 2**29 and isinstance(c.get("ext"), bool) and _hex(c.get("data"))
-                and len(c["data"]) <= 128 and isinstance(c.get("ts"), (int, float)))
+        return (
+            isinstance(c, dict)
+            and isinstance(c.get("id"), int)
+            and not isinstance(c.get("id"), bool)
+            and 0 <= c["id"] < 2**29
+            and isinstance(c.get("ext"), bool)
+            and _hex(c.get("data"))
+            and len(c["data"]) <= 128
+            and isinstance(c.get("ts"), (int, float))
+        )
     return _hex(ev.get("data"))
 
 
@@ -221,12 +234,13 @@ def _valid_bytes(ev: dict[str, Any]) -> bool:
 SALVAGE_HINT = "the recording was cut short (its writer killed?); --salvage replays the events before the cut"
 
 
-def read_recording(path: str, stream: IO[str] | None = None, salvage: bool = False
-                   ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+def read_recording(
+    path: str, stream: IO[str] | None = None, salvage: bool = False
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The header and the events of a `lvm.rec/1` file (or of `stream`, named `path` in errors),
     checked line by line. A last line cut in the middle is an error, or with `salvage` dropped."""
     events: list[dict[str, Any]] = []
-    with (stream if stream is not None else open(path, encoding="utf-8")) as f:
+    with stream if stream is not None else open(path, encoding="utf-8") as f:
         header = None
         for lineno, line in enumerate(f, start=1):
             if not line.strip():
@@ -234,7 +248,7 @@ def read_recording(path: str, stream: IO[str] | None = None, salvage: bool = Fal
             try:
                 obj = parse_json(line, MAX_RECORD_LINE)
             except WireError as e:
-                if not line.endswith("\n"):          # the last line, without its newline: a cut
+                if not line.endswith("\n"):  # the last line, without its newline: a cut
                     if salvage and header is not None:
                         break
                     raise RecordingError(f"{path}:{lineno}: ends in the middle of a line: {SALVAGE_HINT}") from None
@@ -247,10 +261,16 @@ def read_recording(path: str, stream: IO[str] | None = None, salvage: bool = Fal
                 header = obj
                 continue
             if not isinstance(obj.get("t"), int) or obj.get("ev") not in (
-                    "open", "open_failed", "rx", "tx", "error", "close"):
-                raise RecordingError(f"{path}:{lineno}: expected {{\"t\": int, \"ev\": ...}}, got {line[:80]!r}")
+                "open",
+                "open_failed",
+                "rx",
+                "tx",
+                "error",
+                "close",
+            ):
+                raise RecordingError(f'{path}:{lineno}: expected {{"t": int, "ev": ...}}, got {line[:80]!r}')
             if obj["ev"] in ("rx", "tx") and not _valid_bytes(obj):
-                raise RecordingError(f"{path}:{lineno}: {obj['ev']} event without hex \"data\" or a CAN frame")
+                raise RecordingError(f'{path}:{lineno}: {obj["ev"]} event without hex "data" or a CAN frame')
             events.append(obj)
     if header is None:
         raise RecordingError(f"{path}: empty file")
@@ -264,8 +284,9 @@ class ReplayIO(LiveIO):
     #: A recorded close that the driver does not reproduce by itself is forced after this long.
     CLOSE_SLACK_NS = 10_000_000_000
 
-    def __init__(self, events: list[dict[str, Any]], stop: threading.Event, pace: str = "fast",
-                 t0_ns: int | None = None) -> None:
+    def __init__(
+        self, events: list[dict[str, Any]], stop: threading.Event, pace: str = "fast", t0_ns: int | None = None
+    ) -> None:
         if pace not in ("fast", "recorded"):
             raise ValueError(f"pace {pace!r}: expected 'fast' or 'recorded'")
         self.events = events
@@ -274,7 +295,7 @@ class ReplayIO(LiveIO):
         self.pace = pace
         self.t = events[0]["t"] if events else 0
         self._wall0 = time.monotonic()
-        self._t0 = t0_ns if t0_ns is not None else self.t     # recorded time at the wall-clock start
+        self._t0 = t0_ns if t0_ns is not None else self.t  # recorded time at the wall-clock start
         self.tx_mismatches = 0
         self.pending = b""
 
@@ -323,7 +344,7 @@ class ReplayIO(LiveIO):
                 raise OSError(ev.get("error", "recorded I/O error"))
             return ev
         if ev["ev"] in ("close", "open", "open_failed"):
-            rest = self.events[self.i:]
+            rest = self.events[self.i :]
             if all(e["ev"] in ("close", "tx") for e in rest):
                 raise self._end()
             if self.t > ev["t"] + self.CLOSE_SLACK_NS:
@@ -345,7 +366,7 @@ class ReplayIO(LiveIO):
 
     def open(self, kind: str, opener: Callable[..., Any], url: str, **kw: Any) -> Any:
         while self.i < len(self.events) and self.events[self.i]["ev"] not in ("open", "open_failed"):
-            self.i += 1        # input the live driver never read (it closed first)
+            self.i += 1  # input the live driver never read (it closed first)
         if self.i >= len(self.events):
             raise self._end()
         ev = self.events[self.i]
@@ -379,7 +400,7 @@ class _FakeSerial:
             io.pending = bytes.fromhex(ev["data"])
         out, io.pending = io.pending[:n], io.pending[n:]
         while len(out) < n and io.ready_bytes() > len(io.pending):
-            ev = io.next_input(0.0)          # more input already due: pyserial returns it together
+            ev = io.next_input(0.0)  # more input already due: pyserial returns it together
             if ev is None:
                 break
             chunk = bytes.fromhex(ev["data"])
@@ -404,8 +425,9 @@ class _FakeCan:
         if ev is None:
             return None
         c = ev["can"]
-        return can.Message(arbitration_id=c["id"], is_extended_id=c["ext"], data=bytes.fromhex(c["data"]),
-                           timestamp=c["ts"])
+        return can.Message(
+            arbitration_id=c["id"], is_extended_id=c["ext"], data=bytes.fromhex(c["data"]), timestamp=c["ts"]
+        )
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         return None

@@ -36,9 +36,15 @@ def decode(data: bytes) -> dict:
     """One MM7.10 frame's signals (rate °/s, acceleration g, status, counter, crc, temperature)."""
     if len(data) != 8:
         raise ValueError(f"MM7 frame of {len(data)} bytes, expected 8")
-    return {"rate": bits(data, 0, 16) * 0.005 - 163.84, "acc": bits(data, 32, 16) * 0.000127465 - 4.1768,
-            "status1": bits(data, 20, 4), "status2": bits(data, 52, 4), "counter": bits(data, 48, 4),
-            "crc": bits(data, 56, 8), "temp_C": bits(data, 24, 8) - 50}
+    return {
+        "rate": bits(data, 0, 16) * 0.005 - 163.84,
+        "acc": bits(data, 32, 16) * 0.000127465 - 4.1768,
+        "status1": bits(data, 20, 4),
+        "status2": bits(data, 52, 4),
+        "counter": bits(data, 48, 4),
+        "crc": bits(data, 56, 8),
+        "temp_C": bits(data, 24, 8) - 50,
+    }
 
 
 def tilt_from_gravity(a: np.ndarray, sigma_g: float) -> tuple[float, float, np.ndarray]:
@@ -48,15 +54,14 @@ def tilt_from_gravity(a: np.ndarray, sigma_g: float) -> tuple[float, float, np.n
     h = math.hypot(ay, az)
     pitch = math.atan2(-ax, h)
     n2 = ax * ax + h * h
-    J = np.array([[0.0, az / (h * h), -ay / (h * h)],
-                  [-h / n2, ax * ay / (h * n2), ax * az / (h * n2)]])
+    J = np.array([[0.0, az / (h * h), -ay / (h * h)], [-h / n2, ax * ay / (h * n2), ax * az / (h * n2)]])
     return roll, pitch, J @ J.T * sigma_g**2
 
 
 class MM7Driver(CanDriver):
     name = "mm7"
     declared_options = (SENSOR, OPTIONAL_TARGET)
-    clock_tick_s = 1.0           # t_device: the CAN interface's frame time stamp, s
+    clock_tick_s = 1.0  # t_device: the CAN interface's frame time stamp, s
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -81,7 +86,7 @@ class MM7Driver(CanDriver):
             return
         counters = {f["counter"] for f in self._frames.values()}
         if len(counters) != 1:
-            if cid == TX3:           # a full cycle whose counters disagree: a frame was lost
+            if cid == TX3:  # a full cycle whose counters disagree: a frame was lost
                 self.link.count("counter_mismatch")
                 self._frames.clear()
             return
@@ -90,13 +95,34 @@ class MM7Driver(CanDriver):
         a = np.array([f2["acc"], f1["acc"], f3["acc"]])
         roll, pitch, cov = tilt_from_gravity(a, self.sigma_g)
         flags = []
-        if abs(np.linalg.norm(a) - 1.0) > 4 * self.sigma_g or max(abs(f1["rate"]), abs(f2["rate"]), abs(f3["rate"])) > self.still_dps:
+        if (
+            abs(np.linalg.norm(a) - 1.0) > 4 * self.sigma_g
+            or max(abs(f1["rate"]), abs(f2["rate"]), abs(f3["rate"])) > self.still_dps
+        ):
             flags.append("dynamic")
         if any(f["status1"] or f["status2"] for f in (f1, f2, f3)):
             flags.append("status")
         self.seq += 1
-        self.link.observation(Observation(
-            self.site.name, self.sensor.id, self.target, t_ns, self.seq, "tilt", {"roll": roll, "pitch": pitch},
-            cov, {"acc_g": a.tolist(), "rates_dps": [f2["rate"], f3["rate"], f1["rate"]], "temp_C": f1["temp_C"],
-                  "counter": f1["counter"], "crc": [f1["crc"], f2["crc"], f3["crc"]], "device": self.device.id},
-            t_device=msg.timestamp, t_host_ns=t_ns, flags=flags))
+        self.link.observation(
+            Observation(
+                self.site.name,
+                self.sensor.id,
+                self.target,
+                t_ns,
+                self.seq,
+                "tilt",
+                {"roll": roll, "pitch": pitch},
+                cov,
+                {
+                    "acc_g": a.tolist(),
+                    "rates_dps": [f2["rate"], f3["rate"], f1["rate"]],
+                    "temp_C": f1["temp_C"],
+                    "counter": f1["counter"],
+                    "crc": [f1["crc"], f2["crc"], f3["crc"]],
+                    "device": self.device.id,
+                },
+                t_device=msg.timestamp,
+                t_host_ns=t_ns,
+                flags=flags,
+            )
+        )

@@ -63,13 +63,23 @@ class Option:
         return value
 
     def describe(self) -> str:
-        default = "required" if self.default is REQUIRED else \
-            "optional" if self.default is None else f"default {self.default!r}"
+        default = (
+            "required"
+            if self.default is REQUIRED
+            else "optional"
+            if self.default is None
+            else f"default {self.default!r}"
+        )
         return f"{self.name} ({_TYPE_NAMES[self.type]}, {default}): {self.help}"
 
 
-_TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a finite number", str: "a non-empty string",
-               list: "a list of non-empty strings"}
+_TYPE_NAMES = {
+    bool: "true or false",
+    int: "an integer",
+    float: "a finite number",
+    str: "a non-empty string",
+    list: "a list of non-empty strings",
+}
 
 
 def positive(v: float) -> str | None:

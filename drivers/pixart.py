@@ -33,7 +33,7 @@ def decode_basic(data: bytes) -> list[Blob]:
         raise ValueError(f"basic IR block of {len(data)} bytes, expected 10")
     out = []
     for pair in range(2):
-        b = data[5 * pair:5 * pair + 5]
+        b = data[5 * pair : 5 * pair + 5]
         if b[0] != 0xFF or b[1] != 0xFF:
             out.append(Blob(2 * pair, ((b[2] & 0x30) << 4) | b[0], ((b[2] & 0xC0) << 2) | b[1]))
         if b[3] != 0xFF or b[4] != 0xFF:
@@ -46,7 +46,7 @@ def decode_extended(data: bytes) -> list[Blob]:
         raise ValueError(f"extended IR block of {len(data)} bytes, expected 12")
     out = []
     for k in range(4):
-        b0, b1, b2 = data[3 * k:3 * k + 3]
+        b0, b1, b2 = data[3 * k : 3 * k + 3]
         if b0 == 0xFF and b1 == 0xFF and b2 == 0xFF:
             continue
         out.append(Blob(k, ((b2 & 0x30) << 4) | b0, ((b2 & 0xC0) << 2) | b1, b2 & 0x0F))
@@ -58,7 +58,7 @@ def decode_full(data: bytes) -> list[Blob]:
         raise ValueError(f"full IR block of {len(data)} bytes, expected 36")
     out = []
     for k in range(4):
-        b = data[9 * k:9 * k + 9]
+        b = data[9 * k : 9 * k + 9]
         if b[0] == 0xFF and b[1] == 0xFF and b[2] == 0xFF:
             continue
         out.append(Blob(k, ((b[2] & 0x30) << 4) | b[0], ((b[2] & 0xC0) << 2) | b[1], b[2] & 0x0F, b[8]))

@@ -48,7 +48,7 @@ class FrameFramer:
             if i < 0:
                 keep = 1 if self._buf.endswith(SYNC[:1]) else 0
                 self.garbage += len(self._buf) - keep
-                del self._buf[:len(self._buf) - keep]
+                del self._buf[: len(self._buf) - keep]
                 break
             if i:
                 self.garbage += i
@@ -67,7 +67,7 @@ class FrameFramer:
 
 class PixartSerialDriver(WiimoteDriver):
     name = "pixart-serial"
-    clock_tick_s = 1e-6          # t_us: the MCU clock, µs (u32)
+    clock_tick_s = 1e-6  # t_us: the MCU clock, µs (u32)
     clock_wrap = 1 << 32
     SILENCE_S = 1.0
 

@@ -49,8 +49,8 @@ class _Track:
 
     t_strobe: float | None = None
     period: float | None = None
-    pulses: list[tuple[float, float]] = field(default_factory=list)   # (ψ, t) this revolution
-    lock: tuple[float, float] | None = None                            # ψ of fan 1 and fan 2
+    pulses: list[tuple[float, float]] = field(default_factory=list)  # (ψ, t) this revolution
+    lock: tuple[float, float] | None = None  # ψ of fan 1 and fan 2
     candidates: list[tuple[float, float, int]] = field(default_factory=list)
     misses: int = 0
 
@@ -61,7 +61,7 @@ def _dpsi(a: float, b: float) -> float:
 
 class RlatCanDriver(CanDriver):
     """Options: `node_id` (1), `targets` (photodiode index → target id), `sigma_t_s` (30e-9; the
-    timestamp quantisation is added), 
+    timestamp quantisation is added),
     `period_tol_s` (20e-6), `lock_deg` (0.5), `track_deg` (0.1: the receiver may turn by up to
     0.1° per revolution, 5°/s, as seen from a transmitter), `max_elevation_deg` (40)."""
 
@@ -73,9 +73,10 @@ class RlatCanDriver(CanDriver):
         Option("period_tol_s", float, 20e-6, "tolerance when identifying a transmitter by its period", positive),
         Option("lock_deg", float, 0.5, "angle tolerance for locking onto a transmitter", positive),
         Option("track_deg", float, 0.1, "angle tolerance while tracking", positive),
-        Option("max_elevation_deg", float, 40.0, "largest elevation the fan geometry accepts", in_range(0.0, 90.0)))
-    clock_tick_s = 1.0           # t_device: the node clock in seconds, unwrapped by the driver
-    clock_fed_by_driver = True   # fed at each pulse frame: an observation comes a revolution later
+        Option("max_elevation_deg", float, 40.0, "largest elevation the fan geometry accepts", in_range(0.0, 90.0)),
+    )
+    clock_tick_s = 1.0  # t_device: the node clock in seconds, unwrapped by the driver
+    clock_fed_by_driver = True  # fed at each pulse frame: an observation comes a revolution later
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -151,7 +152,7 @@ class RlatCanDriver(CanDriver):
                 # another unit's strobe (0.6 % of revolutions fall within 20 µs) from being taken
                 if r < min(best, self.track_tol):
                     best, owner, revs = r, sid, n
-            else:                             # never seen, or lost (occlusion, a pulled cable): acquire
+            else:  # never seen, or lost (occlusion, a pulled cable): acquire
                 for s in recent:
                     r = abs((t - s) - 1.0 / tx.rev_hz)
                     if r < best:
@@ -161,7 +162,7 @@ class RlatCanDriver(CanDriver):
         if owner is None:
             return
         tr = self.tracks.setdefault((diode, owner), _Track())
-        if revs == 0:                         # (re)acquired: start from the nominal period, unlocked
+        if revs == 0:  # (re)acquired: start from the nominal period, unlocked
             tr.period, tr.lock, tr.candidates = 1.0 / self.tx[owner].rev_hz, None, []
         elif revs == 1:
             tr.period = 0.9 * tr.period + 0.1 * (t - tr.t_strobe)
@@ -192,8 +193,10 @@ class RlatCanDriver(CanDriver):
         pulses = tr.pulses
         if tr.lock is not None:
             hits = [min(pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in tr.lock]
-            if all(h is not None and _dpsi(h[0], want) < self.track_rad for h, want in zip(hits, tr.lock)) \
-                    and hits[0] is not hits[1]:
+            if (
+                all(h is not None and _dpsi(h[0], want) < self.track_rad for h, want in zip(hits, tr.lock, strict=True))
+                and hits[0] is not hits[1]
+            ):
                 ang, cov, ok = self._angles(sid, tr, hits[0], hits[1])
                 if ok:
                     tr.lock, tr.misses = (hits[0][0], hits[1][0]), 0
@@ -216,26 +219,48 @@ class RlatCanDriver(CanDriver):
             t2 = np.array([pulses[j][1] for _, j in idx])
             ang, _, valid = model.angles(tr.t_strobe, t1, t2)
             ok = valid & (np.abs(ang[:, 1]) <= self.max_el)
-            for (i, j), good in zip(idx, ok):
+            for (i, j), good in zip(idx, ok, strict=True):
                 if not good:
                     continue
                 a, b = pulses[i], pulses[j]
-                count = 1 + max((c for pa, pb, c in tr.candidates
-                                 if _dpsi(pa, a[0]) < self.lock_rad and _dpsi(pb, b[0]) < self.lock_rad), default=0)
+                count = 1 + max(
+                    (
+                        c
+                        for pa, pb, c in tr.candidates
+                        if _dpsi(pa, a[0]) < self.lock_rad and _dpsi(pb, b[0]) < self.lock_rad
+                    ),
+                    default=0,
+                )
                 new.append((a[0], b[0], count))
         tr.candidates = new
         best = max(new, key=lambda c: c[2], default=None)
         if best is not None and best[2] >= 3 and sum(1 for c in new if c[2] >= 3) == 1:
             tr.lock, tr.candidates, tr.misses = (best[0], best[1]), [], 0
-            self.link.diag("locked", device=self.device.id, transmitter=sid, diode=diode,
-                           period_s=tr.period)
+            self.link.diag("locked", device=self.device.id, transmitter=sid, diode=diode, period_s=tr.period)
 
     def _publish(self, diode, sid, tr, hits, ang, cov) -> None:
         self.seq += 1
         t_mid = 0.5 * (hits[0][1] + hits[1][1])
         t_ns = int(t_mid * 1e9) + (self._offset_ns or 0)
-        self.link.observation(Observation(
-            self.site.name, sid, self.targets[diode], t_ns, self.seq, "angles",
-            {"theta": float(ang[0]), "phi": float(ang[1])}, np.asarray(cov, float),
-            {"t_strobe_s": tr.t_strobe, "t_fan1_s": hits[0][1], "t_fan2_s": hits[1][1], "period_s": tr.period,
-             "diode": diode, "device": self.device.id}, t_device=t_mid, t_host_ns=t_ns))
+        self.link.observation(
+            Observation(
+                self.site.name,
+                sid,
+                self.targets[diode],
+                t_ns,
+                self.seq,
+                "angles",
+                {"theta": float(ang[0]), "phi": float(ang[1])},
+                np.asarray(cov, float),
+                {
+                    "t_strobe_s": tr.t_strobe,
+                    "t_fan1_s": hits[0][1],
+                    "t_fan2_s": hits[1][1],
+                    "period_s": tr.period,
+                    "diode": diode,
+                    "device": self.device.id,
+                },
+                t_device=t_mid,
+                t_host_ns=t_ns,
+            )
+        )

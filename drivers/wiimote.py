@@ -13,10 +13,10 @@ bytes) to 0xB00000; block 2 (2 bytes) to 0xB0001A; the mode (1 basic, 3 extended
 10 IR, 9 ext), 0x37 (buttons, accel, 10 IR, 6 ext), 0x3E/0x3F (interleaved halves of 36 IR bytes).
 
 Blobs become `angles` observations through the site's `camera` model (lvmd/sensors/camera.py) with
-σ_px (book §8.8.1: 0.5 px) plus the integer rounding (1/12 px²); `target` is the device's `target` when it names the only marker this
-camera looks at, else null (matched by epipolar geometry in fusion). When the camera cannot be
-used the driver says why: `not_found` (no such HID device), `ack_failed` (no or bad 0x22 ack),
-`no_ir_reports` (initialised, but no IR report within 2 s).
+σ_px (book §8.8.1: 0.5 px) plus the integer rounding (1/12 px²); `target` is the device's `target`
+when it names the only marker this camera looks at, else null (matched by epipolar geometry in
+fusion). When the camera cannot be used the driver says why: `not_found` (no such HID device),
+`ack_failed` (no or bad 0x22 ack), `no_ir_reports` (initialised, but no IR report within 2 s).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from lvmd.model import Observation
 from lvmd.sensors.camera import CameraModel
 
 MODES = {"basic": (1, 0x37), "extended": (3, 0x33), "full": (5, 0x3E)}
-SENSITIVITY = (bytes.fromhex("000000000000900041"), bytes.fromhex("4000"))   # cwiid "max sensitivity"
+SENSITIVITY = (bytes.fromhex("000000000000900041"), bytes.fromhex("4000"))  # cwiid "max sensitivity"
 IR_REPORTS = {0x33, 0x36, 0x37, 0x3E, 0x3F}
 
 
@@ -54,7 +54,7 @@ class HidapiTransport:
         self.dev = hid.device()
         try:
             self.dev.open(vid, pid, serial)
-        except (OSError, IOError) as e:
+        except OSError as e:
             seen = [f"{d['vendor_id']:04x}:{d['product_id']:04x}" for d in hid.enumerate()]
             raise HidUnavailable(f"no HID device {vid:04x}:{pid:04x} ({e}); devices seen: {seen or 'none'}") from None
         self.dev.set_nonblocking(False)
@@ -88,8 +88,8 @@ class StreamTransport:
         while True:
             if self._buf and len(self._buf) >= 1 + self._buf[0]:
                 n = self._buf[0]
-                rep = bytes(self._buf[1:1 + n])
-                del self._buf[:1 + n]
+                rep = bytes(self._buf[1 : 1 + n])
+                del self._buf[: 1 + n]
                 if n:
                     return rep
                 continue
@@ -99,7 +99,7 @@ class StreamTransport:
             self.sock.settimeout(left)
             try:
                 chunk = self.sock.recv(4096)
-            except socket.timeout:
+            except TimeoutError:
                 return None
             if not chunk:
                 raise OSError("report stream closed")
@@ -154,7 +154,10 @@ def ir_blobs(report: bytes, half: dict) -> list | None:
 class WiimoteDriver(Driver):
     name = "wiimote"
     declared_options = (
-        SENSOR, Option("ir_mode", str, "extended", "IR camera report mode", one_of(*MODES)), OPTIONAL_TARGET)
+        SENSOR,
+        Option("ir_mode", str, "extended", "IR camera report mode", one_of(*MODES)),
+        OPTIONAL_TARGET,
+    )
     open_failed_event = "not_found"
     ACK_TIMEOUT_S = 0.5
     IR_TIMEOUT_S = 2.0
@@ -187,10 +190,16 @@ class WiimoteDriver(Driver):
 
     def initialise(self, t) -> bool:
         mode, report = MODES[self.mode]
-        steps = [(bytes([0x13, 0x04]), "IR enable"), (bytes([0x1A, 0x04]), "IR enable 2"),
-                 (write_register(0xB00030, b"\x08"), "control"), (write_register(0xB00000, SENSITIVITY[0]), "sensitivity 1"),
-                 (write_register(0xB0001A, SENSITIVITY[1]), "sensitivity 2"), (write_register(0xB00033, bytes([mode])), "mode"),
-                 (write_register(0xB00030, b"\x08"), "control"), (bytes([0x12, 0x04, report]), "reporting mode")]
+        steps = [
+            (bytes([0x13, 0x04]), "IR enable"),
+            (bytes([0x1A, 0x04]), "IR enable 2"),
+            (write_register(0xB00030, b"\x08"), "control"),
+            (write_register(0xB00000, SENSITIVITY[0]), "sensitivity 1"),
+            (write_register(0xB0001A, SENSITIVITY[1]), "sensitivity 2"),
+            (write_register(0xB00033, bytes([mode])), "mode"),
+            (write_register(0xB00030, b"\x08"), "control"),
+            (bytes([0x12, 0x04, report]), "reporting mode"),
+        ]
         return all(self._write_acked(t, rep, what) for rep, what in steps)
 
     def observations(self, blobs, t_ns: int) -> list[Observation]:
@@ -201,12 +210,22 @@ class WiimoteDriver(Driver):
         ang, cov = self.camera.pixels_to_angles(uv, np.eye(2) * (self.camera.sigma_px**2 + 1.0 / 12.0))
         target = self.target if len(blobs) == 1 else None
         out = []
-        for b, a, c in zip(blobs, ang, cov):
+        for b, a, c in zip(blobs, ang, cov, strict=True):
             self.seq += 1
-            out.append(Observation(self.site.name, self.sensor.id, target, t_ns, self.seq, "angles",
-                                   {"theta": float(a[0]), "phi": float(a[1])}, c,
-                                   {"u": b.x, "v": b.y, "size": b.size, "slot": b.slot, "device": self.device.id},
-                                   t_host_ns=t_ns))
+            out.append(
+                Observation(
+                    self.site.name,
+                    self.sensor.id,
+                    target,
+                    t_ns,
+                    self.seq,
+                    "angles",
+                    {"theta": float(a[0]), "phi": float(a[1])},
+                    c,
+                    {"u": b.x, "v": b.y, "size": b.size, "slot": b.slot, "device": self.device.id},
+                    t_host_ns=t_ns,
+                )
+            )
         return out
 
     def open(self):
@@ -223,8 +242,11 @@ class WiimoteDriver(Driver):
             now = self.io.monotonic()
             if r is None:
                 if now - last_ir > self.IR_TIMEOUT_S:
-                    self.link.diag("no_ir_reports", device=self.device.id,
-                                   error=f"initialised, but no IR report for {self.IR_TIMEOUT_S} s")
+                    self.link.diag(
+                        "no_ir_reports",
+                        device=self.device.id,
+                        error=f"initialised, but no IR report for {self.IR_TIMEOUT_S} s",
+                    )
                     return "no IR reports"
                 continue
             try:

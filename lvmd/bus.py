@@ -83,9 +83,14 @@ class ConfigDocument:
         return zenoh.Config.from_json5(self.text())
 
 
-def config_document(settings: ZenohSettings | None = None, listen: list[str] | None = None,
-                    connect: list[str] | None = None, mode: str | None = None, users_file: str | None = None,
-                    acl: dict | None = None) -> ConfigDocument:
+def config_document(
+    settings: ZenohSettings | None = None,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    mode: str | None = None,
+    users_file: str | None = None,
+    acl: dict | None = None,
+) -> ConfigDocument:
     """The zenoh configuration of a session from site settings; explicit arguments override them.
     Multicast scouting is always off: explicit endpoints are what works in CI, containers and
     across subnets."""
@@ -108,8 +113,9 @@ def make_config(*args: Any, **kwargs: Any) -> zenoh.Config:
     return config_document(*args, **kwargs).zenoh()
 
 
-def apply_security(cfg: ConfigDocument, s: ZenohSettings, users_file: str | None = None,
-                   acl: dict | None = None) -> None:
+def apply_security(
+    cfg: ConfigDocument, s: ZenohSettings, users_file: str | None = None, acl: dict | None = None
+) -> None:
     """Zenoh's own TLS, user/password authentication and access control (docs/operations.md).
     The password is read from `password_file` (never kept in a site file)."""
     t = s.tls
@@ -160,8 +166,9 @@ class Bus:
             if pub is None:
                 # BLOCK, not zenoh's default DROP for puts: a congested link must slow the
                 # publisher (where the loss, if any, is counted) rather than lose samples unseen
-                pub = self.session.declare_publisher(key, encoding=JSON,
-                                                     congestion_control=zenoh.CongestionControl.BLOCK)
+                pub = self.session.declare_publisher(
+                    key, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
+                )
                 self._pubs[key] = pub
             return pub
 
@@ -178,11 +185,13 @@ class Bus:
 
     def subscribe(self, key: str, callback: Callable[[str, bytes], None]):
         """Callback gets (key, payload bytes); exceptions in it are logged, never propagated."""
+
         def handler(sample: zenoh.Sample) -> None:
             try:
                 callback(str(sample.key_expr), sample.payload.to_bytes())
-            except Exception:  # noqa: BLE001 - a subscriber callback must never kill zenoh's thread
+            except Exception:
                 log.exception("subscriber callback for %s failed", key)
+
         return self.session.declare_subscriber(key, handler)
 
     def alive_token(self, device: str):
@@ -198,6 +207,7 @@ class Bus:
     def watch_liveliness(self, callback: Callable[[str, bool], None]):
         def handler(sample: zenoh.Sample) -> None:
             callback(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+
         return self.session.liveliness().declare_subscriber(self.keys.alive("*"), handler, history=True)
 
     def serve_config(self, document: dict) -> Any:
@@ -205,21 +215,25 @@ class Bus:
 
         def handler(query: zenoh.Query) -> None:
             query.reply(self.keys.config, payload, encoding=JSON)
+
         return self.session.declare_queryable(self.keys.config, handler)
 
     def serve(self, key: str, replies: Callable[[], list[tuple[str, str | bytes]]]) -> Any:
         """A queryable on `key` answering with `replies()` ((key, payload) pairs, each a reply);
         an exception in it is logged and the query gets no reply."""
+
         def handler(query: zenoh.Query) -> None:
             try:
                 for k, payload in replies():
                     query.reply(k, payload, encoding=JSON)
-            except Exception:  # noqa: BLE001 - a failing reply must never kill zenoh's thread
+            except Exception:
                 log.exception("answering a query on %s failed", key)
+
         return self.session.declare_queryable(key, handler)
 
-    def get(self, key: str, timeout_s: float = 2.0, max_bytes: int = MAX_SAMPLE_BYTES,
-            every_reply: bool = False) -> list[tuple[str, bytes]]:
+    def get(
+        self, key: str, timeout_s: float = 2.0, max_bytes: int = MAX_SAMPLE_BYTES, every_reply: bool = False
+    ) -> list[tuple[str, bytes]]:
         """(key, payload) of the replies to a query; replies over `max_bytes` are dropped and logged.
         `every_reply`: keep all replies (zenoh's default consolidation keeps the latest per key)."""
         out = []
@@ -229,8 +243,12 @@ class Bus:
                 continue
             payload = reply.ok.payload.to_bytes()
             if len(payload) > max_bytes:
-                log.warning("a reply on %s of %d bytes is over the %d-byte limit: ignored",
-                            reply.ok.key_expr, len(payload), max_bytes)
+                log.warning(
+                    "a reply on %s of %d bytes is over the %d-byte limit: ignored",
+                    reply.ok.key_expr,
+                    len(payload),
+                    max_bytes,
+                )
                 continue
             out.append((str(reply.ok.key_expr), payload))
         return out
@@ -251,5 +269,5 @@ class Bus:
         self._closed = True
         try:
             self.session.close()
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.debug("zenoh close failed", exc_info=True)

@@ -26,9 +26,9 @@ class ClockModel:
     n_blocks: int = 30
     jump_s: float = 0.05
     _minima: deque = field(default_factory=lambda: deque(maxlen=30))
-    _block: tuple[float, float] | None = None      # (t_dev, host − dev) of the current block's minimum
+    _block: tuple[float, float] | None = None  # (t_dev, host − dev) of the current block's minimum
     _block_start: float | None = None
-    _fit: tuple[float, float, float, np.ndarray] | None = None   # t0, drift, rms, cov of (t0, drift)
+    _fit: tuple[float, float, float, np.ndarray] | None = None  # t0, drift, rms, cov of (t0, drift)
     _last_dev: float | None = None
     #: Host time (ns) of the first reading: host times are kept as seconds after it, so a double
     #: holds them to well under a nanosecond (1.7·10⁹ s since 1970 would keep only ~240 ns).
@@ -50,7 +50,7 @@ class ClockModel:
         if self._last_dev is not None and t_dev < self._last_dev:
             event = "jump"
         elif self._fit is not None and abs(host - self.predict_s(t_dev)) > self.jump_s + 0.5:
-            event = "jump"     # far off the line: not latency (latency is < 0.5 s here)
+            event = "jump"  # far off the line: not latency (latency is < 0.5 s here)
         elif self._fit is not None and host - self.predict_s(t_dev) < -self.jump_s:
             # earlier than the lower envelope allows: the device clock moved forward, or, while the
             # line is young, its first blocks were delayed (a start-up backlog): then start again
@@ -112,11 +112,11 @@ class ClockModel:
 
     def to_site_ns(self, t_dev: float) -> tuple[int, float]:
         """Site time (ns) of a device time stamp and its standard uncertainty (s)."""
-        t0, drift, rms, cov = self._fit
+        _t0, _drift, rms, cov = self._fit
         tm = getattr(self, "_tm", 0.0)
         g = np.array([1.0, t_dev - tm])
         u = float(np.sqrt(g @ cov @ g + rms**2))
-        return self._base_ns + int(round(self.predict_s(t_dev) * 1e9)), u
+        return self._base_ns + round(self.predict_s(t_dev) * 1e9), u
 
 
 class DeviceClock:
@@ -128,8 +128,9 @@ class DeviceClock:
     time and is flagged `clock_unsynced`; after a jump it is re-synchronised the same way.
     """
 
-    def __init__(self, tick_s: float, wrap: int | None = None, stall_s: float = 1.0,
-                 model: ClockModel | None = None) -> None:
+    def __init__(
+        self, tick_s: float, wrap: int | None = None, stall_s: float = 1.0, model: ClockModel | None = None
+    ) -> None:
         self.tick_s = tick_s
         self.wrap = wrap
         self.stall_s = stall_s
@@ -137,7 +138,7 @@ class DeviceClock:
         self.stalls = 0
         self._last_raw: float | None = None
         self._wraps = 0
-        self._last_change: tuple[float, int] | None = None    # (device s, host ns) when it last moved
+        self._last_change: tuple[float, int] | None = None  # (device s, host ns) when it last moved
         self._stalled = False
         self.last_u_s: float | None = None
 
@@ -157,7 +158,7 @@ class DeviceClock:
                 self._stalled = True
                 self.stalls += 1
                 events.append("stall")
-            return events          # a frozen counter says nothing new about offset or drift
+            return events  # a frozen counter says nothing new about offset or drift
         if self._stalled:
             self._stalled = False
             events.append("resumed")
@@ -172,15 +173,20 @@ class DeviceClock:
             return None
         t = (t_device + self._wraps * (self.wrap or 0)) * self.tick_s
         if self.wrap is not None and self._last_raw is not None and t_device > self._last_raw + self.wrap / 2:
-            t -= self.wrap * self.tick_s     # a stamp from just before the last wrap
+            t -= self.wrap * self.tick_s  # a stamp from just before the last wrap
         ns, self.last_u_s = self.model.to_site_ns(t)
         return ns
 
     def state(self) -> dict:
         """For the device's status sample."""
         m = self.model
-        return {"synced": m.ready and not self._stalled, "drift_ppm": round(m.drift * 1e6, 3) if m.ready else None,
-                "u_s": self.last_u_s, "jumps": m.jumps, "stalls": self.stalls}
+        return {
+            "synced": m.ready and not self._stalled,
+            "drift_ppm": round(m.drift * 1e6, 3) if m.ready else None,
+            "u_s": self.last_u_s,
+            "jumps": m.jumps,
+            "stalls": self.stalls,
+        }
 
 
 def stamp(clock: DeviceClock | None, obs, feed: bool = True) -> list[str]:
@@ -198,9 +204,11 @@ def stamp(clock: DeviceClock | None, obs, feed: bool = True) -> list[str]:
     return events
 
 
-CLOCK_EVENTS = {"jump": "device clock jumped: re-synchronising (observations keep host time until then)",
-                "stall": "device clock has not advanced for {stall_s} s: not trusted",
-                "resumed": "device clock advancing again: re-synchronising"}
+CLOCK_EVENTS = {
+    "jump": "device clock jumped: re-synchronising (observations keep host time until then)",
+    "stall": "device clock has not advanced for {stall_s} s: not trusted",
+    "resumed": "device clock advancing again: re-synchronising",
+}
 
 
 class DeviceTime:
@@ -217,7 +225,7 @@ class DeviceTime:
     def observation(self, obs) -> list[str]:
         events = stamp(self.clock, obs, feed=not self.fed_by_driver)
         if isinstance(obs.raw, dict):
-            obs.raw.setdefault("device", self.device_id)   # whose `seq` this is (gaps are losses)
+            obs.raw.setdefault("device", self.device_id)  # whose `seq` this is (gaps are losses)
         return events
 
     def sample(self, t_device: float, t_host_ns: int) -> list[str]:

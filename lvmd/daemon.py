@@ -18,8 +18,6 @@ from collections.abc import Callable
 from typing import Any
 
 from drivers import driver_class
-from lvmd.intake import DiagAggregator, Shedder
-from lvmd.siteload import check_devices
 from drivers.io import LiveIO
 from lvmd import service
 from lvmd.bus import Bus
@@ -27,10 +25,12 @@ from lvmd.clocks import DeviceTime
 from lvmd.errors import WireError
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import SUPPORTED_KINDS
+from lvmd.intake import DiagAggregator, Shedder
 from lvmd.model import FusedPoint, Observation
 from lvmd.recent import RecentObservations, keep_s_for
 from lvmd.sequence import GapTracker, SeqStamper, stream_of
 from lvmd.site import DeviceConfig, Site
+from lvmd.siteload import check_devices
 
 log = logging.getLogger("lvmd.daemon")
 
@@ -58,8 +58,14 @@ SWITCH_INTERVAL_S = 0.0005
 class DeviceSupervisor:
     """Runs one driver in a thread; implements the driver's `DeviceLink`."""
 
-    def __init__(self, device: DeviceConfig, site: Site, bus: Bus, io: LiveIO | None = None,
-                 recent: RecentObservations | None = None) -> None:
+    def __init__(
+        self,
+        device: DeviceConfig,
+        site: Site,
+        bus: Bus,
+        io: LiveIO | None = None,
+        recent: RecentObservations | None = None,
+    ) -> None:
         self.device = device
         #: The node's recent observations, for a fusion node that joins late (lvmd.recent).
         self.recent = recent
@@ -117,15 +123,22 @@ class DeviceSupervisor:
             self.up, self.since_ns, self.last_reason = up, time.time_ns(), reason
             if up:
                 self._token = self.bus.alive_token(self.device.id)
-                log.info("device %s connected on %s", self.device.id, self.device.transport,
-                         extra={"device": self.device.id, "event": "connected"})
+                log.info(
+                    "device %s connected on %s",
+                    self.device.id,
+                    self.device.transport,
+                    extra={"device": self.device.id, "event": "connected"},
+                )
             else:
                 if self._token is not None:
                     self._token.undeclare()
                     self._token = None
                 (log.info if reason == "stopped" else log.warning)(
-                    "device %s disconnected: %s", self.device.id, reason,
-                    extra={"device": self.device.id, "event": "disconnected"})
+                    "device %s disconnected: %s",
+                    self.device.id,
+                    reason,
+                    extra={"device": self.device.id, "event": "disconnected"},
+                )
         self.diag("connected" if up else "disconnected", reason=reason, transport=self.device.transport)
         self.publish_status()
 
@@ -133,11 +146,18 @@ class DeviceSupervisor:
     def status(self) -> dict[str, Any]:
         now = time.monotonic()
         self._obs_window = [t for t in self._obs_window if now - t < 5.0]
-        return {"device": self.device.id, "driver": self.device.driver, "transport": self.device.transport,
-                "connected": self.up, "since_ns": self.since_ns, "reason": self.last_reason,
-                "rate_hz": round(len(self._obs_window) / 5.0, 2), "counters": dict(self.counters),
-                "clock": self.time.state(),
-                "t_ns": time.time_ns()}
+        return {
+            "device": self.device.id,
+            "driver": self.device.driver,
+            "transport": self.device.transport,
+            "connected": self.up,
+            "since_ns": self.since_ns,
+            "reason": self.last_reason,
+            "rate_hz": round(len(self._obs_window) / 5.0, 2),
+            "counters": dict(self.counters),
+            "clock": self.time.state(),
+            "t_ns": time.time_ns(),
+        }
 
     def publish_status(self) -> None:
         self.bus.put_json(self.bus.keys.status(self.device.id), self.status())
@@ -161,12 +181,16 @@ class DeviceSupervisor:
                 driver = driver_class(self.device.driver)(self.device, self.site, self)
                 driver.run(self._stop)
                 return
-            except Exception as e:  # noqa: BLE001 - a driver bug must not take the daemon down
+            except Exception as e:
                 failures += 1
                 delay = RESTART_BACKOFF_S[min(failures - 1, len(RESTART_BACKOFF_S) - 1)]
-                log.exception("driver %s of device %s failed; restarting in %.1f s",
-                              self.device.driver, self.device.id, delay,
-                              extra={"device": self.device.id, "event": "driver_error"})
+                log.exception(
+                    "driver %s of device %s failed; restarting in %.1f s",
+                    self.device.driver,
+                    self.device.id,
+                    delay,
+                    extra={"device": self.device.id, "event": "driver_error"},
+                )
                 self.connected(False, f"driver error: {e}")
                 self.diag("driver_error", error=repr(e), restart_in_s=delay)
                 self._stop.wait(delay)
@@ -175,9 +199,15 @@ class DeviceSupervisor:
 class FusionLoop:
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
-    def __init__(self, site: Site, bus: Bus, on_point: Callable[[FusedPoint], None] | None = None,
-                 now_ns: Callable[[], int] = time.time_ns, targets: set[str] | None = None,
-                 warm_up: bool = True) -> None:
+    def __init__(
+        self,
+        site: Site,
+        bus: Bus,
+        on_point: Callable[[FusedPoint], None] | None = None,
+        now_ns: Callable[[], int] = time.time_ns,
+        targets: set[str] | None = None,
+        warm_up: bool = True,
+    ) -> None:
         self.site = site
         self.bus = bus
         #: This node's partition of the targets (None: all); a probe's targets go together.
@@ -229,7 +259,7 @@ class FusionLoop:
         the live subscription is up, so nothing falls between the two."""
         try:
             replies = self.bus.get(self.bus.keys.obs("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
-        except Exception:  # noqa: BLE001 - no warm-up is a slower start, not a failure
+        except Exception:
             log.warning("querying recent observations failed", exc_info=True)
             return
         parsed = [(obs, key) for key, payload in replies if (obs := self._read(key, payload)) is not None]
@@ -265,7 +295,7 @@ class FusionLoop:
             self.counters["bad_samples"] += 1
             self.shedder.bad(key)
             self.reports.note("rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
-        except Exception as e:  # noqa: BLE001 - no sample may stop fusion; a parser bug is reported
+        except Exception as e:
             self.counters["bad_samples"] += 1
             self.shedder.bad(key)
             log.exception("an observation on %s could not be read", key)
@@ -276,11 +306,11 @@ class FusionLoop:
         """Check an observation against this node's site and partition and hand it to fusion;
         returns the epochs it closed. `warm`: from the warm-up query (not late, however old)."""
         if self._warm and not warm and (obs.sensor, obs.seq, obs.t_ns) in self._warm:
-            self.counters["warm_up_duplicates"] += 1     # had it from the warm-up already
+            self.counters["warm_up_duplicates"] += 1  # had it from the warm-up already
             return []
         self.gaps.see(stream_of(obs), obs.seq)
         if self.targets is not None and obs.target not in self.targets:
-            self.counters["other_partition"] += 1      # another fusion node's target
+            self.counters["other_partition"] += 1  # another fusion node's target
             return []
         if obs.site != self.site.name:
             self.counters["wrong_site"] += 1
@@ -290,8 +320,12 @@ class FusionLoop:
         if obs.sensor not in self.site.sensors:
             self.counters["unknown_sensor"] += 1
             self.shedder.bad(key)
-            self.reports.note("unknown_sensor", key, sensor=obs.sensor,
-                              error=f"sensor {obs.sensor!r} is not declared in {self.site.source}")
+            self.reports.note(
+                "unknown_sensor",
+                key,
+                sensor=obs.sensor,
+                error=f"sensor {obs.sensor!r} is not declared in {self.site.source}",
+            )
             return []
         if obs.kind not in SUPPORTED_KINDS:
             # published for every subscriber; fusion does not use this kind yet: said per sensor at
@@ -300,15 +334,21 @@ class FusionLoop:
             now = time.monotonic()
             if now - self._not_fused.get(obs.sensor, -1e9) >= NOT_FUSED_PERIOD_S:
                 self._not_fused[obs.sensor] = now
-                self.bus.diag("fusion", "not_fused", sensor=obs.sensor, kind=obs.kind,
-                              count=self.counters[f"not_fused:{obs.sensor}"],
-                              error=f"kind {obs.kind!r} observations are published but not fused by this version")
+                self.bus.diag(
+                    "fusion",
+                    "not_fused",
+                    sensor=obs.sensor,
+                    kind=obs.kind,
+                    count=self.counters[f"not_fused:{obs.sensor}"],
+                    error=f"kind {obs.kind!r} observations are published but not fused by this version",
+                )
             return []
         if obs.target is None and obs.kind != "angles":
             self.counters["no_target"] += 1
             self.shedder.bad(key)
-            self.reports.note("rejected_input", key,
-                              error="target null is only meaningful for angular (camera) observations")
+            self.reports.note(
+                "rejected_input", key, error="target null is only meaningful for angular (camera) observations"
+            )
             return []
         now = self.now_ns()
         late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
@@ -317,17 +357,23 @@ class FusionLoop:
             self.counters["late_observations"] += 1
             if now / 1e9 - self._late_said >= NOT_FUSED_PERIOD_S:
                 self._late_said = now / 1e9
-                self.bus.diag("fusion", "late_observations", count=self.counters["late_observations"],
-                              sensor=obs.sensor, lateness_s=round((now - obs.t_ns) / 1e9, 3),
-                              error="observation arrived after its epoch was fused")
+                self.bus.diag(
+                    "fusion",
+                    "late_observations",
+                    count=self.counters["late_observations"],
+                    sensor=obs.sensor,
+                    lateness_s=round((now - obs.t_ns) / 1e9, 3),
+                    error="observation arrived after its epoch was fused",
+                )
             return []
         self.counters["observations"] += 1
         try:
             epochs, tracked = self.core.add(obs)
-        except Exception as e:  # noqa: BLE001 - one observation must not stop fusion
+        except Exception as e:
             self.counters["fusion_errors"] += 1
-            log.exception("placing an observation of %s failed", obs.sensor,
-                          extra={"sensor": obs.sensor, "event": "fusion_error"})
+            log.exception(
+                "placing an observation of %s failed", obs.sensor, extra={"sensor": obs.sensor, "event": "fusion_error"}
+            )
             self.bus.diag("fusion", "fusion_error", sensor=obs.sensor, error=repr(e))
             return []
         self._emit(tracked)
@@ -335,8 +381,9 @@ class FusionLoop:
 
     def _gap_report(self, event: str, fields: dict[str, Any]) -> None:
         self.counters[event] += 1
-        (log.info if event == "seq_reset" else log.warning)("%s", fields["error"],
-                                                            extra={"sensor": fields["sensor"], "event": event})
+        (log.info if event == "seq_reset" else log.warning)(
+            "%s", fields["error"], extra={"sensor": fields["sensor"], "event": event}
+        )
         self.bus.diag("fusion", event, **fields)
 
     def _emit(self, points: list[FusedPoint]) -> None:
@@ -350,7 +397,7 @@ class FusionLoop:
             if self.on_point is not None:
                 try:
                     self.on_point(p)
-                except Exception:  # noqa: BLE001
+                except Exception:
                     log.exception("point callback failed")
 
     def _publish(self, epochs: list) -> None:
@@ -368,7 +415,7 @@ class FusionLoop:
             self._warm_up_from_bus()
         while not self._stop.is_set():
             self.heartbeat = time.monotonic()
-            if self.heartbeat >= self._next_flush:      # aggregated reports out, quiet keys trusted again
+            if self.heartbeat >= self._next_flush:  # aggregated reports out, quiet keys trusted again
                 self._next_flush = self.heartbeat + REPORT_FLUSH_S
                 self.reports.flush()
                 self.shedder.release_quiet()
@@ -383,10 +430,10 @@ class FusionLoop:
                 t1 = time.perf_counter()
                 self.busy["wait_s"] += t1 - t
                 closed += self.ingest(*item)
-                for _ in range(MAX_BATCH - 1):      # drain what is waiting: one batched solve for all
+                for _ in range(MAX_BATCH - 1):  # drain what is waiting: one batched solve for all
                     closed += self.ingest(*self._q.get_nowait())
             except queue.Empty:
-                self._warm.clear()                       # the samples queued during the warm-up are in
+                self._warm.clear()  # the samples queued during the warm-up are in
                 if t1 is None:
                     self.busy["wait_s"] += time.perf_counter() - t
                 else:
@@ -405,25 +452,30 @@ class FusionLoop:
                 self.busy["fuse_s"] += time.perf_counter() - t2
                 if static_ready is not None:
                     self._emit(self.core.flush_static(static_ready))
-            except Exception as e:  # noqa: BLE001 - one bad epoch must not stop fusion
+            except Exception as e:
                 self.counters["fusion_errors"] += 1
                 log.exception("fusing %d epoch(s) failed", len(closed))
                 self.bus.diag("fusion", "fusion_error", error=repr(e))
 
     def status(self) -> dict[str, Any]:
         """The fusion loop's own status sample (on status/fusion every second)."""
-        return {"device": "fusion", "role": "fuse", "queue": self._q.qsize(),
-                "counters": {**self.counters, **{k: v for k, v in self.shedder.counters.items() if v}},
-                "quarantined": self.shedder.quarantined,
-                "tracker": dict(self.core.tracker.counters), "tracks": sorted(self.core.tracker.tracks),
-                "sequence": self.gaps.summary(),
-                "busy_s": {k: round(v, 3) for k, v in self.busy.items()},
-                "t_ns": time.time_ns()}
+        return {
+            "device": "fusion",
+            "role": "fuse",
+            "queue": self._q.qsize(),
+            "counters": {**self.counters, **{k: v for k, v in self.shedder.counters.items() if v}},
+            "quarantined": self.shedder.quarantined,
+            "tracker": dict(self.core.tracker.counters),
+            "tracks": sorted(self.core.tracker.tracks),
+            "sequence": self.gaps.summary(),
+            "busy_s": {k: round(v, 3) for k, v in self.busy.items()},
+            "t_ns": time.time_ns(),
+        }
 
     def publish_status(self) -> None:
         try:
             self.bus.put_json(self.bus.keys.status("fusion"), self.status())
-        except Exception:  # noqa: BLE001 - status must never stop fusion
+        except Exception:
             log.debug("fusion status publish failed", exc_info=True)
 
     def stop(self) -> None:
@@ -437,9 +489,16 @@ class FusionLoop:
 class Daemon:
     """`lvmd run`: drivers and/or fusion for one site on one zenoh session."""
 
-    def __init__(self, site: Site, role: str = "all", on_point: Callable[[FusedPoint], None] | None = None,
-                 bus: Bus | None = None, io_for: Callable[[str], LiveIO] | None = None,
-                 devices: set[str] | None = None, targets: set[str] | None = None) -> None:
+    def __init__(
+        self,
+        site: Site,
+        role: str = "all",
+        on_point: Callable[[FusedPoint], None] | None = None,
+        bus: Bus | None = None,
+        io_for: Callable[[str], LiveIO] | None = None,
+        devices: set[str] | None = None,
+        targets: set[str] | None = None,
+    ) -> None:
         unknown = sorted((devices or set()) - set(site.devices))
         if unknown:
             raise ValueError(f"--devices: {', '.join(unknown)} not in {site.source}")
@@ -447,15 +506,24 @@ class Daemon:
         self.role = role
         acquire = role in ("all", "acquire")
         if acquire:
-            check_devices(site)      # an unknown driver or a bad option is a SiteError, not a restart loop
+            check_devices(site)  # an unknown driver or a bad option is a SiteError, not a restart loop
         self.bus = bus or Bus(site.name, site.zenoh)
         self.recent = RecentObservations(keep_s_for(site.fusion.static_period_s)) if acquire else None
-        self.supervisors = [DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent)
-                            for d in site.devices.values() if not devices or d.id in devices] \
-            if acquire else []
+        self.supervisors = (
+            [
+                DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent)
+                for d in site.devices.values()
+                if not devices or d.id in devices
+            ]
+            if acquire
+            else []
+        )
         # alone with its devices a node has nobody to warm up from (its own buffer is empty)
-        self.fusion = FusionLoop(site, self.bus, on_point, targets=targets, warm_up=role == "fuse") \
-            if role in ("all", "fuse") else None
+        self.fusion = (
+            FusionLoop(site, self.bus, on_point, targets=targets, warm_up=role == "fuse")
+            if role in ("all", "fuse")
+            else None
+        )
         self._stop = threading.Event()
         self._queryables: list = []
 
@@ -469,11 +537,20 @@ class Daemon:
         for s in self.supervisors:
             s.start()
         threading.Thread(target=self._status_loop, name="status", daemon=True).start()
-        log.info("site %s: %d device(s), fusion %s, zenoh %s listen=%s connect=%s", self.site.name,
-                 len(self.supervisors), "on" if self.fusion else "off", self.site.zenoh.mode,
-                 self.site.zenoh.listen, self.site.zenoh.connect, extra={"event": "started"})
-        service.notify("READY=1", f"STATUS=site {self.site.name}: {len(self.supervisors)} device(s), "
-                                  f"fusion {'on' if self.fusion else 'off'}")
+        log.info(
+            "site %s: %d device(s), fusion %s, zenoh %s listen=%s connect=%s",
+            self.site.name,
+            len(self.supervisors),
+            "on" if self.fusion else "off",
+            self.site.zenoh.mode,
+            self.site.zenoh.listen,
+            self.site.zenoh.connect,
+            extra={"event": "started"},
+        )
+        service.notify(
+            "READY=1",
+            f"STATUS=site {self.site.name}: {len(self.supervisors)} device(s), fusion {'on' if self.fusion else 'off'}",
+        )
 
     def healthy(self) -> bool:
         """What the systemd watchdog is told: the fusion loop (if any) went round in the last 5 s."""
@@ -485,14 +562,17 @@ class Daemon:
             for s in self.supervisors:
                 try:
                     s.publish_status()
-                except Exception:  # noqa: BLE001
+                except Exception:
                     log.debug("status publish failed", exc_info=True)
             if watchdog is not None:
                 if self.healthy():
                     service.notify("WATCHDOG=1")
                 else:
-                    log.error("fusion loop stalled for %.0f s: not feeding the watchdog",
-                              time.monotonic() - self.fusion.heartbeat, extra={"event": "stalled"})
+                    log.error(
+                        "fusion loop stalled for %.0f s: not feeding the watchdog",
+                        time.monotonic() - self.fusion.heartbeat,
+                        extra={"event": "stalled"},
+                    )
 
     def wait(self, duration_s: float | None = None) -> None:
         self._stop.wait(duration_s)
@@ -509,6 +589,6 @@ class Daemon:
         for q in self._queryables:
             try:
                 q.undeclare()
-            except Exception:  # noqa: BLE001
+            except Exception:
                 log.debug("undeclaring a queryable failed", exc_info=True)
         self.bus.close()

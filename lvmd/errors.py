@@ -20,7 +20,7 @@ class WireError(LvmdError, ValueError):
         prefix = f"{where}: " if where else ""
         super().__init__(f"{prefix}field '{field}': {message}")
 
-    def located(self, where: str) -> "WireError":
+    def located(self, where: str) -> WireError:
         """The same error, attributed to a source."""
         return WireError(self.field, self.message, where)
 

@@ -47,7 +47,7 @@ def cheap_reject(payload: bytes) -> str | None:
 @dataclass
 class _Tally:
     period_start: float
-    count: int = 0          # occurrences after the first in this period
+    count: int = 0  # occurrences after the first in this period
     first: dict = field(default_factory=dict)
 
 
@@ -57,8 +57,12 @@ class DiagAggregator:
     `publish(event, fields)` is called from `flush` only, so a caller in a receive thread never
     waits on the bus."""
 
-    def __init__(self, publish: Callable[[str, dict[str, Any]], None], period_s: float = 1.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        publish: Callable[[str, dict[str, Any]], None],
+        period_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.publish = publish
         self.period_s = period_s
         self.clock = clock
@@ -81,8 +85,14 @@ class DiagAggregator:
                 t.count += 1
 
     def _summary(self, key: str, t: _Tally, now: float) -> dict[str, Any]:
-        return {"key": key, "count": t.count, "period_s": round(now - t.period_start, 3), "aggregated": True,
-                "first": t.first, "error": f"{t.count} more like this in {now - t.period_start:.1f} s"}
+        return {
+            "key": key,
+            "count": t.count,
+            "period_s": round(now - t.period_start, 3),
+            "aggregated": True,
+            "first": t.first,
+            "error": f"{t.count} more like this in {now - t.period_start:.1f} s",
+        }
 
     def flush(self) -> None:
         """Publish the first reports of new periods and the summaries of ended ones."""
@@ -102,16 +112,21 @@ class DiagAggregator:
 class Shedder:
     """Per-key admission in the receive thread (see the module docstring); thread-safe counters."""
 
-    def __init__(self, report: DiagAggregator, quarantine_bad_per_s: int = 200,
-                 quarantine_rate_per_s: float = 2000.0, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        report: DiagAggregator,
+        quarantine_bad_per_s: int = 200,
+        quarantine_rate_per_s: float = 2000.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.report = report
         self.limit = quarantine_bad_per_s
         self.rate = quarantine_rate_per_s
         self.clock = clock
         self._lock = threading.Lock()
-        self._window: dict[str, list] = {}        # key → [start of its 1-s window, bad samples in it]
-        self._hot: dict[str, float] = {}          # key → when it last went over the limit
-        self._tokens: dict[str, list] = {}        # quarantined key → [tokens, last refill]
+        self._window: dict[str, list] = {}  # key → [start of its 1-s window, bad samples in it]
+        self._hot: dict[str, float] = {}  # key → when it last went over the limit
+        self._tokens: dict[str, list] = {}  # quarantined key → [tokens, last refill]
         #: shed_malformed (cheap check), shed_quarantine (over the budget of a quarantined key)
         self.counters: dict[str, int] = {"shed_malformed": 0, "shed_quarantine": 0, "quarantined_keys": 0}
 
@@ -134,8 +149,11 @@ class Shedder:
                 bucket[0] -= 1.0
                 return True
         self.counters["shed_quarantine"] += 1
-        self.report.note("shed", key, error=f"{key}: quarantined for sending bad samples; "
-                                            f"admitting ≤ {self.rate:g}/s, the rest dropped")
+        self.report.note(
+            "shed",
+            key,
+            error=f"{key}: quarantined for sending bad samples; admitting ≤ {self.rate:g}/s, the rest dropped",
+        )
         return False
 
     def bad(self, key: str) -> None:
@@ -151,8 +169,11 @@ class Shedder:
                 if key not in self._tokens:
                     self._tokens[key] = [0.0, now]
                     self.counters["quarantined_keys"] += 1
-                    self.report.note("quarantine", key, error=f"{key}: more than {self.limit} bad samples in "
-                                                              f"1 s; admitting ≤ {self.rate:g}/s from it")
+                    self.report.note(
+                        "quarantine",
+                        key,
+                        error=f"{key}: more than {self.limit} bad samples in 1 s; admitting ≤ {self.rate:g}/s from it",
+                    )
 
     def release_quiet(self, quiet_s: float = 2.0) -> None:
         """Lift the quarantine of keys not over the limit for `quiet_s` (called from the fusion loop)."""

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -52,6 +52,10 @@ def _require(d: dict, name: str) -> Any:
     return d[name]
 
 
+@overload
+def _as_str(v: Any, name: str, allow_none: Literal[False] = False) -> str: ...
+@overload
+def _as_str(v: Any, name: str, allow_none: bool) -> str | None: ...
 def _as_str(v: Any, name: str, allow_none: bool = False) -> str | None:
     if v is None and allow_none:
         return None
@@ -62,6 +66,10 @@ def _as_str(v: Any, name: str, allow_none: bool = False) -> str | None:
     return v
 
 
+@overload
+def _as_int(v: Any, name: str, allow_none: Literal[False] = False) -> int: ...
+@overload
+def _as_int(v: Any, name: str, allow_none: bool) -> int | None: ...
 def _as_int(v: Any, name: str, allow_none: bool = False) -> int | None:
     """An integer that fits numpy's int64 (time stamps and counters are int64 in fusion)."""
     if v is None and allow_none:
@@ -78,7 +86,7 @@ def _as_float(v: Any, name: str) -> float:
         raise WireError(name, f"expected a number, got {v!r:.40}")
     try:
         f = float(v)
-    except OverflowError:       # an integer beyond a double's range
+    except OverflowError:  # an integer beyond a double's range
         raise WireError(name, f"not finite: {v!r:.40}") from None
     if not math.isfinite(f):
         raise WireError(name, f"not finite: {v!r}")
@@ -137,8 +145,11 @@ def check_covariance(m: np.ndarray, name: str = "cov", rtol: float = 1e-9) -> No
         d2 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
         ok = d2 > 0
         if ok and n == 3:
-            d3 = (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
-                  + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
+            d3 = (
+                a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+                - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+                + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+            )
             ok = d3 > 0
     if not ok:
         raise WireError(name, "not positive definite")
@@ -191,7 +202,7 @@ class Observation:
         return json.dumps(self.to_dict(), separators=(",", ":"))
 
     @classmethod
-    def from_dict(cls, d: Any) -> "Observation":
+    def from_dict(cls, d: Any) -> Observation:
         """Validate and build; raises WireError naming the first bad field."""
         if not isinstance(d, dict):
             raise WireError("(root)", f"expected a JSON object, got {type(d).__name__}")
@@ -216,8 +227,12 @@ class Observation:
         if not isinstance(flags, list) or not all(isinstance(f, str) for f in flags):
             raise WireError("flags", "expected a list of strings")
         t_device = d.get("t_device")
-        if t_device is not None and (isinstance(t_device, bool) or not isinstance(t_device, (int, float))
-                                     or abs(t_device) >= INT64 or not math.isfinite(t_device)):
+        if t_device is not None and (
+            isinstance(t_device, bool)
+            or not isinstance(t_device, (int, float))
+            or abs(t_device) >= INT64
+            or not math.isfinite(t_device)
+        ):
             raise WireError("t_device", f"expected a finite number or null, got {t_device!r:.40}")
         t_ns = _as_int(_require(d, "t_ns"), "t_ns")
         if t_ns < 0:
@@ -238,7 +253,7 @@ class Observation:
         )
 
     @classmethod
-    def from_json(cls, text: str | bytes) -> "Observation":
+    def from_json(cls, text: str | bytes) -> Observation:
         return cls.from_dict(parse_json(text))
 
 
@@ -252,7 +267,7 @@ def bounded_lines(stream, max_bytes: int = MAX_SAMPLE_BYTES):
             return
         lineno += 1
         if len(line) > max_bytes and not line.endswith("\n"):
-            while True:                          # skip to the end of this line
+            while True:  # skip to the end of this line
                 rest = stream.readline(max_bytes + 1)
                 if not rest or rest.endswith("\n"):
                     break
@@ -309,7 +324,7 @@ class Check:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any) -> "Check":
+    def from_dict(cls, d: Any) -> Check:
         if not isinstance(d, dict):
             raise WireError("checks", f"expected an object per check, got {d!r:.80}")
         opt = lambda k: None if d.get(k) is None else _as_float(d[k], f"checks.{k}")  # noqa: E731
@@ -386,7 +401,7 @@ class FusedPoint:
         return json.dumps(self.to_dict(), separators=(",", ":"))
 
     @classmethod
-    def from_dict(cls, d: Any) -> "FusedPoint":
+    def from_dict(cls, d: Any) -> FusedPoint:
         if not isinstance(d, dict):
             raise WireError("(root)", "expected a JSON object")
         if d.get("schema") != POINT_SCHEMA:
@@ -424,5 +439,5 @@ class FusedPoint:
         )
 
     @classmethod
-    def from_json(cls, text: str | bytes) -> "FusedPoint":
+    def from_json(cls, text: str | bytes) -> FusedPoint:
         return cls.from_dict(parse_json(text))

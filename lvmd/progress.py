@@ -26,7 +26,7 @@ class WorkEstimate:
         self.order = list(sizes)
         self.workers = max(1, workers)
         self._done: dict[int, float] = {}
-        self._started: dict[int, float] = {k: 0.0 for k in self.order[:self.workers]}
+        self._started: dict[int, float] = dict.fromkeys(self.order[: self.workers], 0.0)
         self._next = min(self.workers, len(self.order))
 
     def done(self, item: int, seconds: float, now: float | None = None) -> None:
@@ -42,11 +42,11 @@ class WorkEstimate:
         t = np.array(list(self._done.values()), float)
         if len(x) == 0:
             return 0.0, 0.0
-        if x.max() < SPAN_FOR_INTERCEPT * x.min():     # too narrow a range to tell a from b
+        if x.max() < SPAN_FOR_INTERCEPT * x.min():  # too narrow a range to tell a from b
             return 0.0, float(t.sum() / max(x.sum(), 1e-12))
         A = np.column_stack([np.ones_like(x), x])
         (a, b), *_ = np.linalg.lstsq(A, t, rcond=None)
-        if a < 0 or b < 0:                   # a fit outside physics: back to proportional
+        if a < 0 or b < 0:  # a fit outside physics: back to proportional
             return 0.0, float(t.sum() / max(x.sum(), 1e-12))
         return float(a), float(b)
 
@@ -54,10 +54,11 @@ class WorkEstimate:
         """Predicted wall time until every item is done: the running items finish their predicted
         time (never before now), then the pool's order is played out with predicted durations."""
         a, b = self.model()
-        free = [now + max(a + b * self.sizes[k] - (now - t), 0.0)
-                for k, t in self._started.items() if k not in self._done]
+        free = [
+            now + max(a + b * self.sizes[k] - (now - t), 0.0) for k, t in self._started.items() if k not in self._done
+        ]
         free += [now] * (self.workers - len(free))
-        for k in self.order[self._next:]:
+        for k in self.order[self._next :]:
             w = min(range(len(free)), key=free.__getitem__)
             free[w] += a + b * self.sizes[k]
         return max(free) - now

@@ -24,8 +24,7 @@ def keep_s_for(static_period_s: float) -> float:
 class RecentObservations:
     """A time-bounded buffer of (key, t_ns, payload), shared by a node's device threads."""
 
-    def __init__(self, keep_s: float = RECENT_MIN_S, max_n: int = RECENT_MAX,
-                 now_ns=time.time_ns) -> None:
+    def __init__(self, keep_s: float = RECENT_MIN_S, max_n: int = RECENT_MAX, now_ns=time.time_ns) -> None:
         self.keep_ns = int(keep_s * 1e9)
         self.now_ns = now_ns
         self._items: deque[tuple[str, int, str]] = deque(maxlen=max_n)
@@ -34,7 +33,7 @@ class RecentObservations:
     def add(self, key: str, t_ns: int, payload: str) -> None:
         with self._lock:
             self._items.append((key, t_ns, payload))
-            self._prune(t_ns - self.keep_ns)     # amortised O(1): memory stays at keep_s of data
+            self._prune(t_ns - self.keep_ns)  # amortised O(1): memory stays at keep_s of data
 
     def _prune(self, oldest: int) -> None:
         items = self._items

@@ -24,7 +24,7 @@ import threading
 import time
 import zlib
 from collections import Counter
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any
 
@@ -45,16 +45,27 @@ REC_SUFFIXES = (".rec.jsonl", ".rec.jsonl.gz")
 
 
 def _open_text(path: str | Path, mode: str) -> IO[str]:
-    return gzip.open(path, mode + "t", encoding="utf-8") if str(path).endswith(".gz") else \
-        open(path, mode, encoding="utf-8")
+    return (
+        gzip.open(path, mode + "t", encoding="utf-8")
+        if str(path).endswith(".gz")
+        else open(path, mode, encoding="utf-8")
+    )
 
 
 def header_for(site: Site, device_id: str) -> dict[str, Any]:
     """The `lvm.rec/1` header of one device (gpsd-log style: what, how, when, where)."""
     d = site.devices[device_id]
-    return {"device": d.id, "driver": d.driver, "transport": d.transport, "settings": dict(d.options),
-            "site": site.name, "date": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-            "lvmd": __version__, "host": platform.node(), "python": platform.python_version()}
+    return {
+        "device": d.id,
+        "driver": d.driver,
+        "transport": d.transport,
+        "settings": dict(d.options),
+        "site": site.name,
+        "date": datetime.now(UTC).isoformat(timespec="milliseconds"),
+        "lvmd": __version__,
+        "host": platform.node(),
+        "python": platform.python_version(),
+    }
 
 
 class Recorder:
@@ -67,21 +78,23 @@ class Recorder:
         out.mkdir(parents=True, exist_ok=True)
         if site_path is not None:
             shutil.copyfile(site_path, out / SITE_FILE)
-        else:                                   # a site from the config queryable
-            (out / SITE_FILE).write_text(dump_site_toml(site.document, f"site {site.name} from {site.source}"),
-                                         encoding="utf-8")
+        else:  # a site from the config queryable
+            (out / SITE_FILE).write_text(
+                dump_site_toml(site.document, f"site {site.name} from {site.source}"), encoding="utf-8"
+            )
         self.site = site
         self.out = out
         self.suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
         #: One writer per device this node runs, made when the daemon asks for its transports.
         self.writers: dict[str, RecordWriter] = {}
-        self._obs_file = open(out / OBS_FILE, "w", encoding="utf-8")
+        self._obs_file = open(out / OBS_FILE, "w", encoding="utf-8")  # noqa: SIM115 - open until close()
         self._obs_lock = threading.Lock()
         self.observations = 0
 
     def io_for(self, device_id: str) -> RecordingIO:
-        w = self.writers[device_id] = RecordWriter(_open_text(self.out / f"{device_id}{self.suffix}", "w"),
-                                                   header_for(self.site, device_id))
+        w = self.writers[device_id] = RecordWriter(
+            _open_text(self.out / f"{device_id}{self.suffix}", "w"), header_for(self.site, device_id)
+        )
         return RecordingIO(w)
 
     def keep(self, obs: Observation) -> None:
@@ -100,16 +113,22 @@ class Recorder:
             w.close()
         with self._obs_lock:
             self._obs_file.close()
-        log.info("recording %s closed: %d observation(s), events per device %s", self.out, self.observations,
-                 {d: w.events for d, w in self.writers.items()})
+        log.info(
+            "recording %s closed: %d observation(s), events per device %s",
+            self.out,
+            self.observations,
+            {d: w.events for d, w in self.writers.items()},
+        )
         return {d: w.events for d, w in self.writers.items()}
 
 
-def record(site_path: str, out_dir: str, duration_s: float | None, stop: threading.Event,
-           compress: bool = False, on_point=None) -> dict[str, int]:
+def record(
+    site_path: str, out_dir: str, duration_s: float | None, stop: threading.Event, compress: bool = False, on_point=None
+) -> dict[str, int]:
     """`lvmd record`: run the site's devices (and fusion) with every transport tapped; returns the
     number of events written per device."""
     from lvmd.daemon import Daemon
+
     site = load_site(site_path)
     rec = Recorder(site, site_path, out_dir, compress)
     daemon = Daemon(site, on_point=on_point, io_for=rec.io_for)
@@ -202,8 +221,9 @@ def _load(directory: str | Path, salvage: bool = False) -> tuple[Site, dict[str,
     return site, recs
 
 
-def replay_device(site: Site, device_id: str, events: list, pace: str = "fast", bus=None,
-                  t0_ns: int | None = None) -> ReplayLink:
+def replay_device(
+    site: Site, device_id: str, events: list, pace: str = "fast", bus=None, t0_ns: int | None = None
+) -> ReplayLink:
     """Run one device's driver over its recording until the recording ends."""
     stop = threading.Event()
     rio = ReplayIO(events, stop, pace, t0_ns)
@@ -213,43 +233,57 @@ def replay_device(site: Site, device_id: str, events: list, pace: str = "fast", 
     return link
 
 
-def replay(directory: str, pace: str = "fast", points_out: IO[str] | None = None, bus=None,
-           method: str = "cooperative", errors: IO[str] | None = None, salvage: bool = False) -> dict[str, Any]:
+def replay(
+    directory: str,
+    pace: str = "fast",
+    points_out: IO[str] | None = None,
+    bus=None,
+    method: str = "cooperative",
+    errors: IO[str] | None = None,
+    salvage: bool = False,
+) -> dict[str, Any]:
     """`lvmd replay`: returns a summary (observations and diag events per device, points)."""
     site, recs = _load(directory, salvage)
     summary: dict[str, Any] = {"devices": {}, "points": 0}
     if pace == "fast":
         links = {dev: replay_device(site, dev, events, "fast", bus) for dev, (_, events) in recs.items()}
         # the order the live loop saw them in: arrival time, then device, then the driver's order
-        keyed = sorted((o.t_host_ns if o.t_host_ns is not None else o.t_ns, di, k, o)
-                       for di, dev in enumerate(sorted(links)) for k, o in enumerate(links[dev].obs))
+        keyed = sorted(
+            (o.t_host_ns if o.t_host_ns is not None else o.t_ns, di, k, o)
+            for di, dev in enumerate(sorted(links))
+            for k, o in enumerate(links[dev].obs)
+        )
         merged = [o for *_, o in keyed]
         summary["points"] = _fuse(site, merged, points_out, bus, method, errors)
     else:
         from lvmd.daemon import FusionLoop
+
         points = Counter()
 
         def on_point(p):
             points["n"] += 1
             if points_out is not None:
                 points_out.write(p.to_json() + "\n")
+
         if bus is None:
             raise ValueError("a replay at the recorded pace publishes as live: it needs a bus")
         t_rec0 = min(events[0]["t"] for _, events in recs.values() if events)
-        offset = time.time_ns() - t_rec0        # the fusion loop runs on the recording's time
+        offset = time.time_ns() - t_rec0  # the fusion loop runs on the recording's time
         loop = FusionLoop(site, bus, on_point, now_ns=lambda: time.time_ns() - offset)
         loop.start()
         links = {}
         threads = []
         for dev, (_, events) in recs.items():
+
             def run(dev=dev, events=events):
                 links[dev] = replay_device(site, dev, events, "recorded", bus, t_rec0)
+
             threads.append(threading.Thread(target=run, name=f"replay-{dev}", daemon=True))
         for t in threads:
             t.start()
         for t in threads:
             t.join()
-        time.sleep(0.6)       # the loop's grace for the last epochs
+        time.sleep(0.6)  # the loop's grace for the last epochs
         loop.stop()
         summary["points"] = points["n"]
     for dev, link in sorted(links.items()):
@@ -261,6 +295,7 @@ def _fuse(site: Site, merged: list[Observation], points_out, bus, method, errors
     """Fuse the merged observations with `lvmd fuse`'s code; fusion's remarks are counted by text
     (a tilt sensor says the same thing every epoch) and printed once each."""
     from lvmd.fusion.offline import fuse_observations
+
     remarks: Counter[str] = Counter()
     n = 0
 
@@ -273,9 +308,14 @@ def _fuse(site: Site, merged: list[Observation], points_out, bus, method, errors
         if bus is not None:
             bus.put(bus.keys.point(p.target), text)
 
-    fuse_observations(site, enumerate(merged, start=1), on_point,
-                      lambda k, msg: remarks.update([f"observation {k}: {msg}"]),
-                      lambda t_ns, msg: remarks.update([msg]), method)
+    fuse_observations(
+        site,
+        enumerate(merged, start=1),
+        on_point,
+        lambda k, msg: remarks.update([f"observation {k}: {msg}"]),
+        lambda t_ns, msg: remarks.update([msg]),
+        method,
+    )
     if errors is not None:
         for text, count in sorted(remarks.items()):
             print(f"replay: {count} × {text}", file=errors)

@@ -39,16 +39,27 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
 
     def rule(rid, messages, keys, flows=("ingress",)):
         return {"id": rid, "permission": "allow", "flows": list(flows), "messages": messages, "key_exprs": keys}
+
     rules = [
-        rule("subscribe", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
-             [f"{base}/**"], ("ingress", "egress")),
+        rule(
+            "subscribe",
+            ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
+            [f"{base}/**"],
+            ("ingress", "egress"),
+        ),
         rule("deliver", ["put", "delete", "reply", "liveliness_token"], [f"{base}/**"], ("egress",)),
-        rule("acquire", ["put", "delete", "liveliness_token"],
-             [f"{base}/obs/**", f"{base}/status/**", f"{base}/alive/**", f"{base}/diag/device/**"]),
+        rule(
+            "acquire",
+            ["put", "delete", "liveliness_token"],
+            [f"{base}/obs/**", f"{base}/status/**", f"{base}/alive/**", f"{base}/diag/device/**"],
+        ),
         # an acquisition node answers for its recent observations and the site config (late joiners)
         rule("acquire-serve", ["declare_queryable", "reply"], [f"{base}/obs/**", f"{base}/config"]),
-        rule("fuse", ["put", "delete", "declare_queryable", "reply"],
-             [f"{base}/point/**", f"{base}/diag/fusion", f"{base}/status/fusion", f"{base}/config"]),
+        rule(
+            "fuse",
+            ["put", "delete", "declare_queryable", "reply"],
+            [f"{base}/point/**", f"{base}/diag/fusion", f"{base}/status/fusion", f"{base}/config"],
+        ),
         rule("sim", ["put", "delete"], [f"{base}/truth/**", f"{base}/diag/sim"]),
     ]
     subjects, policies = [], []
@@ -59,12 +70,12 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         if roles.get(role):
             subjects.append({"id": f"role-{role}", "usernames": roles[role]})
             policies.append({"rules": role_rules, "subjects": [f"role-{role}"]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def make_certs(out_dir: str, names: list[str], days: int = 365,
-               extra_san: list[str] | None = None) -> dict[str, dict[str, str]]:
+def make_certs(
+    out_dir: str, names: list[str], days: int = 365, extra_san: list[str] | None = None
+) -> dict[str, dict[str, str]]:
     """A test CA (ca.pem, ca.key) and, per name, a key and a certificate signed by it with the name,
     `localhost` and 127.0.0.1 as subject alternative names. For tests and first setups: a site
     should use its own PKI."""
@@ -81,21 +92,52 @@ def make_certs(out_dir: str, names: list[str], days: int = 365,
 
     def run(*args):
         subprocess.run(["openssl", *args], check=True, capture_output=True)
+
     ca_key, ca = out / "ca.key", out / "ca.pem"
     if not ca.exists():
-        run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(ca_key), "-out", str(ca),
-            "-days", str(days), "-subj", "/CN=lvmd test CA")
+        run(
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            str(ca_key),
+            "-out",
+            str(ca),
+            "-days",
+            str(days),
+            "-subj",
+            "/CN=lvmd test CA",
+        )
         ca_key.chmod(0o600)
     made = {}
     for n in names:
         sans = ",".join([f"DNS:{n}", "DNS:localhost", "IP:127.0.0.1", *(extra_san or [])])
         key, csr, crt, ext = out / f"{n}.key", out / f"{n}.csr", out / f"{n}.pem", out / f"{n}.ext"
-        ext.write_text(f"subjectAltName={sans}\n"
-                       "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
-                       "extendedKeyUsage=serverAuth,clientAuth\n")
+        ext.write_text(
+            f"subjectAltName={sans}\n"
+            "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature,keyEncipherment\n"
+            "extendedKeyUsage=serverAuth,clientAuth\n"
+        )
         run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={n}")
-        run("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial",
-            "-out", str(crt), "-days", str(days), "-extfile", str(ext))
+        run(
+            "x509",
+            "-req",
+            "-in",
+            str(csr),
+            "-CA",
+            str(ca),
+            "-CAkey",
+            str(ca_key),
+            "-CAcreateserial",
+            "-out",
+            str(crt),
+            "-days",
+            str(days),
+            "-extfile",
+            str(ext),
+        )
         csr.unlink()
         ext.unlink()
         key.chmod(0o600)

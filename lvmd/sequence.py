@@ -60,8 +60,9 @@ class GapTracker:
     duplicates; `report(event, fields)` is called for each gap (rate-limited per stream) and restart.
     The `sensor` of a report names the stream (`sensor:target`)."""
 
-    def __init__(self, report: Callable[[str, dict[str, Any]], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, report: Callable[[str, dict[str, Any]], None] | None = None, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.sensors: dict[str, SensorSeq] = {}
         self.report = report
         self.clock = clock
@@ -96,9 +97,15 @@ class GapTracker:
         self.totals["resets"] += 1
         previous, s.last = s.last, seq
         if self.report is not None:
-            self.report("seq_reset", {"sensor": sensor, "previous": previous, "seq": seq,
-                                      "error": f"sensor {sensor}: seq went back from {previous} to {seq} "
-                                               "(its publisher restarted)"})
+            self.report(
+                "seq_reset",
+                {
+                    "sensor": sensor,
+                    "previous": previous,
+                    "seq": seq,
+                    "error": f"sensor {sensor}: seq went back from {previous} to {seq} (its publisher restarted)",
+                },
+            )
         return 0
 
     def _maybe_report(self, sensor: str, s: SensorSeq, **where: int) -> None:
@@ -109,9 +116,17 @@ class GapTracker:
             return
         s.reported_at = now
         n, s.unreported = s.unreported, 0
-        self.report("seq_gap", {"sensor": sensor, "missing": n, "missing_total": s.missing,
-                                "received_total": s.received, **where,
-                                "error": f"sensor {sensor}: {n} observation(s) missing on the bus"})
+        self.report(
+            "seq_gap",
+            {
+                "sensor": sensor,
+                "missing": n,
+                "missing_total": s.missing,
+                "received_total": s.received,
+                **where,
+                "error": f"sensor {sensor}: {n} observation(s) missing on the bus",
+            },
+        )
 
     def flush(self) -> None:
         """Report gaps still held back by the rate limit (at shutdown, at a status period)."""
@@ -121,5 +136,13 @@ class GapTracker:
                 self._maybe_report(sensor, s)
 
     def summary(self) -> dict[str, dict[str, int]]:
-        return {k: {"received": s.received, "missing": s.missing, "resets": s.resets,
-                    "duplicates": s.duplicates, "last": s.last} for k, s in sorted(self.sensors.items())}
+        return {
+            k: {
+                "received": s.received,
+                "missing": s.missing,
+                "resets": s.resets,
+                "duplicates": s.duplicates,
+                "last": s.last,
+            }
+            for k, s in sorted(self.sensors.items())
+        }

@@ -55,10 +55,16 @@ class JournalHandler(logging.Handler):
             message += "\n" + "".join(traceback.format_exception(*record.exc_info))
         if len(message) > MAX_ENTRY_BYTES:
             message = message[:MAX_ENTRY_BYTES] + " [cut]"
-        parts = [_field("MESSAGE", message), _field("PRIORITY", PRIORITY.get(record.levelno, 6)),
-                 _field("SYSLOG_IDENTIFIER", self.identifier), _field("LOGGER", record.name),
-                 _field("CODE_FILE", record.pathname), _field("CODE_LINE", record.lineno),
-                 _field("CODE_FUNC", record.funcName), _field("THREAD_NAME", record.threadName)]
+        parts = [
+            _field("MESSAGE", message),
+            _field("PRIORITY", PRIORITY.get(record.levelno, 6)),
+            _field("SYSLOG_IDENTIFIER", self.identifier),
+            _field("LOGGER", record.name),
+            _field("CODE_FILE", record.pathname),
+            _field("CODE_LINE", record.lineno),
+            _field("CODE_FUNC", record.funcName),
+            _field("THREAD_NAME", record.threadName),
+        ]
         parts += [_field(k, v) for k, v in self.fields.items()]
         for name in EXTRA_FIELDS:
             v = getattr(record, name, None)
@@ -69,7 +75,7 @@ class JournalHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         try:
             self._sock.sendto(self.entry(record), self.socket_path)
-        except Exception:  # noqa: BLE001 - logging must never stop the daemon
+        except Exception:
             self.handleError(record)
 
     def close(self) -> None:
@@ -97,7 +103,7 @@ def notify(*states: str) -> bool:
     path = os.environ.get("NOTIFY_SOCKET")
     if not path:
         return False
-    if path.startswith("@"):                        # abstract namespace
+    if path.startswith("@"):  # abstract namespace
         path = "\0" + path[1:]
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:

@@ -71,7 +71,7 @@ class DeviceConfig:
     driver: str
     transport: str
     options: dict[str, Any] = field(default_factory=dict)
-    where: str = ""   # its table in the site file, for errors: "device[2] (id='lt-1')"
+    where: str = ""  # its table in the site file, for errors: "device[2] (id='lt-1')"
 
 
 @dataclass
@@ -107,9 +107,9 @@ class DiagnosticsSettings:
     alpha: float = 0.05
     dof_mode: str = "redundancy"  # "redundancy" (N − 3) or "book" (N − 1), book_ch6-8 E2
     per_link_alpha: str = "book"  # D2: "book" (α per link) or "sidak" (α for the epoch)
-    exclude_and_resolve: bool = False   # drop the one suspect observation, re-solve: "degraded"
-    domain: str = "warn"          # D1 outside the operating domain: "warn" or "reject"
-    sigma_test: str = "warn"      # D5 a-priori vs a-posteriori σ: "warn" or "reject"
+    exclude_and_resolve: bool = False  # drop the one suspect observation, re-solve: "degraded"
+    domain: str = "warn"  # D1 outside the operating domain: "warn" or "reject"
+    sigma_test: str = "warn"  # D5 a-priori vs a-posteriori σ: "warn" or "reject"
 
 
 FUSION_MODES = ("epoch", "static", "dynamic")
@@ -119,13 +119,13 @@ FUSION_MODES = ("epoch", "static", "dynamic")
 class FusionSettings:
     """`[fusion]`: how each target is fused (DESIGN.md §11; docs/fusion-modes.md)."""
 
-    mode: str = "epoch"           # every target: "epoch", "static" (averaged) or "dynamic" (tracked)
-    targets: dict[str, str] = field(default_factory=dict)   # per-target mode
+    mode: str = "epoch"  # every target: "epoch", "static" (averaged) or "dynamic" (tracked)
+    targets: dict[str, str] = field(default_factory=dict)  # per-target mode
     static_period_s: float = 1.0  # averaging period (book: 1 s MScMS-II, 2 s iGPS)
-    dynamic_accel: float = 1.0    # m/s²: σ of the white-noise acceleration of the tracked target
-    dynamic_history_s: float = 0.5   # out-of-order observations accepted this far back
+    dynamic_accel: float = 1.0  # m/s²: σ of the white-noise acceleration of the tracked target
+    dynamic_history_s: float = 0.5  # out-of-order observations accepted this far back
     dynamic_rate_hz: float = 0.0  # points published per target per second (0: one per update)
-    dynamic_gate_alpha: float = 0.001   # innovation gate: false-rejection rate of a good observation
+    dynamic_gate_alpha: float = 0.001  # innovation gate: false-rejection rate of a good observation
 
     def mode_of(self, target: str | None) -> str:
         return self.targets.get(target, self.mode) if target is not None else "epoch"
@@ -172,8 +172,9 @@ def _names(types: tuple) -> str:
     return " or ".join(t.__name__ for t in types)
 
 
-def _num(table: dict, key: str, where: str, source: str, default: Any = ..., positive: bool = False,
-         nonneg: bool = False) -> float:
+def _num(
+    table: dict, key: str, where: str, source: str, default: Any = ..., positive: bool = False, nonneg: bool = False
+) -> float:
     v = _get(table, key, where, source, (int, float), default)
     if v is None:
         return v
@@ -222,7 +223,9 @@ def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
         password_file=_get(z_t, "password_file", "zenoh", source, (str,), None),
     )
     if (zen.user is None) != (zen.password_file is None):
-        raise SiteError(source, "zenoh.user", "give both user and password_file (the password is never in the site file)")
+        raise SiteError(
+            source, "zenoh.user", "give both user and password_file (the password is never in the site file)"
+        )
     return zen
 
 
@@ -244,17 +247,26 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
     if dof_mode not in ("redundancy", "book"):
         raise SiteError(source, "diagnostics.dof_mode", f"expected 'redundancy' or 'book', got {dof_mode!r}")
     choices = {}
-    for key, allowed in (("per_link_alpha", ("book", "sidak")), ("domain", ("warn", "reject")),
-                         ("sigma_test", ("warn", "reject"))):
+    for key, allowed in (
+        ("per_link_alpha", ("book", "sidak")),
+        ("domain", ("warn", "reject")),
+        ("sigma_test", ("warn", "reject")),
+    ):
         choices[key] = _get(d_t, key, "diagnostics", source, (str,), allowed[0])
         if choices[key] not in allowed:
             raise SiteError(source, f"diagnostics.{key}", f"expected one of {allowed}, got {choices[key]!r}")
-    diag = DiagnosticsSettings(alpha=alpha, dof_mode=dof_mode,
-                               exclude_and_resolve=_get(d_t, "exclude_and_resolve", "diagnostics", source, (bool,),
-                                                        False), **choices)
+    diag = DiagnosticsSettings(
+        alpha=alpha,
+        dof_mode=dof_mode,
+        exclude_and_resolve=_get(d_t, "exclude_and_resolve", "diagnostics", source, (bool,), False),
+        **choices,
+    )
     if diag.exclude_and_resolve and diag.dof_mode == "book":
-        raise SiteError(source, "diagnostics.exclude_and_resolve",
-                        "exclude-and-resolve is an extension of the book: it cannot be combined with dof_mode = 'book'")
+        raise SiteError(
+            source,
+            "diagnostics.exclude_and_resolve",
+            "exclude-and-resolve is an extension of the book: it cannot be combined with dof_mode = 'book'",
+        )
     fusion = _fusion_settings(_get(doc, "fusion", "(root)", source, (dict,), {}), source)
 
     sensors: dict[str, SensorConfig] = {}
@@ -335,8 +347,18 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
             sigma_d_AV=_num(p, "sigma_d_AV", where, source, 1e-5, nonneg=True),
             sigma_AB=sigma_AB,
         )
-    return Site(name=name, epoch_window_s=window, sensors=sensors, devices=devices, probes=probes,
-                zenoh=zen, diagnostics=diag, source=source, document=doc, fusion=fusion)
+    return Site(
+        name=name,
+        epoch_window_s=window,
+        sensors=sensors,
+        devices=devices,
+        probes=probes,
+        zenoh=zen,
+        diagnostics=diag,
+        source=source,
+        document=doc,
+        fusion=fusion,
+    )
 
 
 def _fusion_settings(f_t: dict, source: str) -> FusionSettings:
@@ -348,12 +370,14 @@ def _fusion_settings(f_t: dict, source: str) -> FusionSettings:
         if m not in FUSION_MODES:
             raise SiteError(source, f"fusion.targets.{t}", f"expected one of {FUSION_MODES}, got {m!r}")
     return FusionSettings(
-        mode=mode, targets=dict(targets),
+        mode=mode,
+        targets=dict(targets),
         static_period_s=_num(f_t, "static_period_s", "fusion", source, 1.0, positive=True),
         dynamic_accel=_num(f_t, "dynamic_accel", "fusion", source, 1.0, positive=True),
         dynamic_history_s=_num(f_t, "dynamic_history_s", "fusion", source, 0.5, positive=True),
         dynamic_rate_hz=_num(f_t, "dynamic_rate_hz", "fusion", source, 0.0, nonneg=True),
-        dynamic_gate_alpha=_num(f_t, "dynamic_gate_alpha", "fusion", source, 0.001, positive=True))
+        dynamic_gate_alpha=_num(f_t, "dynamic_gate_alpha", "fusion", source, 0.001, positive=True),
+    )
 
 
 def _read_toml(path: str | Path) -> tuple[dict[str, Any], str]:

@@ -12,7 +12,9 @@ from typing import Any
 from drivers import driver_class, registry
 from drivers.options import OptionError
 from lvmd.errors import SiteError
-from lvmd.site import Site, load_site as _parse_file, site_from_document as _parse_document
+from lvmd.site import Site
+from lvmd.site import load_site as _parse_file
+from lvmd.site import site_from_document as _parse_document
 
 
 class _NullLink:
@@ -32,9 +34,12 @@ def check_devices(site: Site) -> Site:
         try:
             cls = driver_class(dev.driver)
         except KeyError:
-            raise SiteError(site.source, f"{where}.driver",
-                            f"no driver named {dev.driver!r} (known: {', '.join(sorted(registry()))})") from None
-        except Exception as e:  # noqa: BLE001 - a plugin that fails to import is the site's problem here
+            raise SiteError(
+                site.source,
+                f"{where}.driver",
+                f"no driver named {dev.driver!r} (known: {', '.join(sorted(registry()))})",
+            ) from None
+        except Exception as e:
             raise SiteError(site.source, f"{where}.driver", f"driver {dev.driver!r} cannot be loaded: {e}") from None
         try:
             cls(dev, site, _NullLink())

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-BUILTIN = {"cricket": "sims.cricket:CricketSimulator", "geocom": "sims.geocom:GeoComSimulator",
-           "emscon": "sims.emscon:EmsconSimulator",
-           "cia410": "sims.inclinometers:TiltSimulator", "mm7": "sims.inclinometers:TiltSimulator",
-           "rlat-can": "sims.rlat:RlatSimulator",
-           "wiimote": "sims.wiimote:WiimoteSimulator", "pixart-serial": "sims.pixart_serial:PixartSerialSimulator"}
+BUILTIN = {
+    "cricket": "sims.cricket:CricketSimulator",
+    "geocom": "sims.geocom:GeoComSimulator",
+    "emscon": "sims.emscon:EmsconSimulator",
+    "cia410": "sims.inclinometers:TiltSimulator",
+    "mm7": "sims.inclinometers:TiltSimulator",
+    "rlat-can": "sims.rlat:RlatSimulator",
+    "wiimote": "sims.wiimote:WiimoteSimulator",
+    "pixart-serial": "sims.pixart_serial:PixartSerialSimulator",
+}
 
 #: Scenarios `lvmd sim` can serve (built by `sims.scenarios.build`).
 SCENARIOS = {
@@ -16,8 +21,8 @@ SCENARIOS = {
     "tilt": "a CiA 410 inclinometer and a Bosch MM7.10 IMU on a probe, on a socketcand CAN bus",
     "rlat": "4 rotary-laser transmitters and a 2-photodiode V-bar probe on a socketcand CAN receiver node",
     "workshop": "every family around one probe: 16 Cricket beacons, 2 laser trackers (GeoCOM, emScon), "
-                "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
+    "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
     "design": "the cameras of a site file from `lvmd design --site-out` (needs --site-in FILE)",
     "workshop-full": "the workshop at the devices' full rates: emScon 1 kHz, GeoCOM 100 Hz, cameras 100 Hz "
-                     "(benchmarks/pipeline.py)",
+    "(benchmarks/pipeline.py)",
 }

@@ -28,7 +28,7 @@ import numpy as np
 from sims.transport import PtyPort, publish_truth
 from sims.world import Beacon, ProbeMotion, mscms1_beacons, sound_speed_air
 
-US_PERIOD_US = 25.0     # 40 kHz carrier: one late cycle is 25 µs
+US_PERIOD_US = 25.0  # 40 kHz carrier: one late cycle is 25 µs
 LAMBDA_D = (0.0, 1.5, 3.5, 6.0)
 LAMBDA_DEG = (60.0, 60.0, 45.0, 40.0)
 
@@ -44,8 +44,8 @@ class CricketErrorModel:
     T_C: float = 21.0
     d_max: float = 6.0
     interval_s: tuple[float, float] = (0.150, 0.350)
-    busy_s: float = 0.012          # RF packet + ultrasound flight: the channel is taken this long
-    collision_s: float = 0.0005    # starts closer than this collide
+    busy_s: float = 0.012  # RF packet + ultrasound flight: the channel is taken this long
+    collision_s: float = 0.0005  # starts closer than this collide
     collisions: bool = True
     late_cycle: bool = True
     reflections: bool = True
@@ -65,14 +65,14 @@ class CricketErrorModel:
 @dataclass
 class Listener:
     device_id: str
-    target: str             # "A" or "B"
+    target: str  # "A" or "B"
     unique_id: str
-    boot_offset_s: float    # listener uptime when the simulation starts
+    boot_offset_s: float  # listener uptime when the simulation starts
 
 
 @dataclass
 class RangeLine:
-    t: float                # simulation time the line leaves the listener, s
+    t: float  # simulation time the line leaves the listener, s
     listener: str
     beacon: str
     line: bytes
@@ -91,7 +91,7 @@ class CricketWorld:
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
-        lo, hi = self.model.interval_s
+        _lo, hi = self.model.interval_s
         self._next = {b.sensor_id: self.rng.uniform(0, hi) for b in self.beacons}
         self._busy_until = -1.0
         self._t = 0.0
@@ -117,7 +117,7 @@ class CricketWorld:
             self.stats["cycles"] += 1
             if rivals and self.model.collisions:
                 self.stats["collisions"] += 1 + len(rivals)
-                for s in [sid] + rivals:
+                for s in [sid, *rivals]:
                     self._next[s] = t + self.rng.uniform(lo, hi)
                 self._busy_until = t + self.model.busy_s
                 continue
@@ -153,7 +153,7 @@ class CricketWorld:
             if m.reflections and self.rng.random() < m.p_reflection:
                 tof_us += self.rng.uniform(0.030, 0.150) / c * 1e6
                 self.stats["reflections"] += 1
-            dr = int(round(tof_us))
+            dr = round(tof_us)
             t_out = t + dr * 1e-6 + m.line_latency_s
             lines.append(RangeLine(t_out, lst.device_id, beacon.sensor_id, self.format3(lst, beacon, dr, t_out)))
             self.stats["heard"] += 1
@@ -161,11 +161,12 @@ class CricketWorld:
 
     def format3(self, lst: Listener, beacon: Beacon, dr_us: int, t_out: float) -> bytes:
         """`VR=2.0,ID=…,SP=…,DB=…,DR=…,TM=…,TS=…` (Cricket v2 manual, output format 3)."""
-        db_cm = int(round(dr_us * 1e-6 * 344.0 * 100))   # the unit's own distance, fixed 344 m/s
-        tm = dr_us + 550                                  # TM: kept raw by the driver (meaning unverified)
+        db_cm = round(dr_us * 1e-6 * 344.0 * 100)  # the unit's own distance, fixed 344 m/s
+        tm = dr_us + 550  # TM: kept raw by the driver (meaning unverified)
         ts = int((lst.boot_offset_s + t_out) * 1000) % (1 << 32)
-        return (f"VR=2.0,ID={beacon.unique_id},SP={self.space_id},DB={db_cm},DR={dr_us},"
-                f"TM={tm},TS={ts}\r\n").encode("ascii")
+        return (f"VR=2.0,ID={beacon.unique_id},SP={self.space_id},DB={db_cm},DR={dr_us},TM={tm},TS={ts}\r\n").encode(
+            "ascii"
+        )
 
     def cf_report(self, lst: Listener, t: float) -> bytes:
         """The `G CF` configuration report, laid out as in the Cricket v2 manual."""
@@ -200,13 +201,20 @@ def mscms1_world(seed: int = 7, clean: bool = False, motion: ProbeMotion | None 
     if clean:
         model.late_cycle = False
         model.reflections = False
-    listeners = [Listener("cricket-A", "A", "1:c8:6a:b3:a:0:0:dc", 3600.0),
-                 Listener("cricket-B", "B", "1:c8:6a:b4:a:0:0:de", 3725.0)]
+    listeners = [
+        Listener("cricket-A", "A", "1:c8:6a:b3:a:0:0:dc", 3600.0),
+        Listener("cricket-B", "B", "1:c8:6a:b4:a:0:0:de", 3725.0),
+    ]
     return CricketWorld(mscms1_beacons(), listeners, motion or ProbeMotion(seed=seed), model, seed=seed)
 
 
-def site_document(world: CricketWorld, transports: dict[str, str], name: str = "mscms1",
-                  endpoint: str = "tcp/127.0.0.1:7447", epoch_window_s: float = 0.4) -> dict:
+def site_document(
+    world: CricketWorld,
+    transports: dict[str, str],
+    name: str = "mscms1",
+    endpoint: str = "tcp/127.0.0.1:7447",
+    epoch_window_s: float = 0.4,
+) -> dict:
     """The site file that points a daemon at this simulation (DESIGN.md §7 plus `[[device]]`)."""
     sigma = world.model.stated_sigma_m()
     doc: dict = {
@@ -215,19 +223,34 @@ def site_document(world: CricketWorld, transports: dict[str, str], name: str = "
         "diagnostics": {"alpha": 0.01, "dof_mode": "redundancy"},
         "sensor": [],
         "device": [],
-        "probe": [{"id": "probe-1", "targets": ["A", "B"], "tip": "V", "d_AB": world.motion.d_AB,
-                   "d_AV": world.motion.d_AV, "sigma_d_AB": 1e-5, "sigma_d_AV": 1e-5}],
+        "probe": [
+            {
+                "id": "probe-1",
+                "targets": ["A", "B"],
+                "tip": "V",
+                "d_AB": world.motion.d_AB,
+                "d_AV": world.motion.d_AV,
+                "sigma_d_AB": 1e-5,
+                "sigma_d_AV": 1e-5,
+            }
+        ],
     }
     for b in world.beacons:
-        doc["sensor"].append({
-            "id": b.sensor_id, "system": b.sensor_id, "kind": "distance",
-            "position": [float(v) for v in b.position], "rotation": list(b.rotation),
-            "sigma": {"d": round(sigma, 9), "d_rel": 0.0},
-            "ultrasound": {"beacon_id": b.unique_id, "offset_us": 0.0, "T_C": world.model.T_C},
-        })
+        doc["sensor"].append(
+            {
+                "id": b.sensor_id,
+                "system": b.sensor_id,
+                "kind": "distance",
+                "position": [float(v) for v in b.position],
+                "rotation": list(b.rotation),
+                "sigma": {"d": round(sigma, 9), "d_rel": 0.0},
+                "ultrasound": {"beacon_id": b.unique_id, "offset_us": 0.0, "T_C": world.model.T_C},
+            }
+        )
     for lst in world.listeners:
-        doc["device"].append({"id": lst.device_id, "driver": "cricket", "transport": transports[lst.device_id],
-                              "target": lst.target})
+        doc["device"].append(
+            {"id": lst.device_id, "driver": "cricket", "transport": transports[lst.device_id], "target": lst.target}
+        )
     return doc
 
 
@@ -237,8 +260,14 @@ class CricketSimulator:
     `unplug` is a list of (device_id, at_s, for_s): the device's pty disappears at `at_s` and a new
     one appears behind the same path `for_s` later (a pulled and re-inserted USB-serial adapter)."""
 
-    def __init__(self, world: CricketWorld, directory: str, bus=None,
-                 unplug: list[tuple[str, float, float]] | None = None, truth_hz: float = 20.0) -> None:
+    def __init__(
+        self,
+        world: CricketWorld,
+        directory: str,
+        bus=None,
+        unplug: list[tuple[str, float, float]] | None = None,
+        truth_hz: float = 20.0,
+    ) -> None:
         self.world = world
         self.ports = {lst.device_id: PtyPort(os.path.join(directory, lst.device_id)) for lst in world.listeners}
         self.bus = bus
@@ -256,6 +285,7 @@ class CricketSimulator:
 
     def run(self, stop, duration_s: float | None = None, site: str = "mscms1", t0_ns: int | None = None) -> None:
         import time as _time
+
         for port in self.ports.values():
             port.plug()
         t0 = _time.monotonic()
@@ -270,7 +300,7 @@ class CricketSimulator:
                 break
             for dev, at, dur in [e for e in events if e[1] <= t]:
                 events.remove((dev, at, dur))
-                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
+                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
                 self.ports[dev].unplug()
                 replug.append((t + dur, dev))
                 if self.bus:

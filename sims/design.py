@@ -69,8 +69,16 @@ def build(doc: dict, seed: int = 7, rate_hz: float = 50.0):
         if "camera" not in s:
             continue
         model = CameraModel.from_params(s["camera"])
-        cam = WiimoteCamera(np.array(s["position"], float), rotation(*s.get("rotation", [0, 0, 0])), model, marker,
-                            marker_diameter=0.040, rate_hz=rate_hz, sigma_px=model.sigma_px, seed=seed + k)
+        cam = WiimoteCamera(
+            np.array(s["position"], float),
+            rotation(*s.get("rotation", [0, 0, 0])),
+            model,
+            marker,
+            marker_diameter=0.040,
+            rate_hz=rate_hz,
+            sigma_px=model.sigma_px,
+            seed=seed + k,
+        )
         sim = WiimoteSimulator(cam)
         sim.plug()
         sims.append(sim)

@@ -32,7 +32,7 @@ class TrackerFaults:
     unsolicited: float = 0.0
 
     @classmethod
-    def realistic(cls) -> "TrackerFaults":
+    def realistic(cls) -> TrackerFaults:
         return cls(busy=0.02, truncated=0.005, garbage=0.005, drop=0.001, unsolicited=0.01)
 
 
@@ -40,7 +40,7 @@ class TrackerFaults:
 class Tracker:
     position: np.ndarray
     rotation: np.ndarray
-    target: "callable"
+    target: callable
     seed: int = 1
     faults: TrackerFaults = field(default_factory=TrackerFaults)
     meteo: tuple[float, float, float] = (20.5, 1013.25, 45.0)
@@ -64,9 +64,25 @@ class Tracker:
         zen = math.acos(loc[2] / r) + self.rng.normal(0, s_t / r)
         d = r + self.rng.normal(0, s_r)
         std = (s_t / r, s_t / r, s_r)
-        return struct.pack(SINGLE, struct.calcsize(SINGLE), 2, 0, 0, 0, az, zen, d, *std,
-                           math.sqrt(sum(s * s for s in std)), 0.0, 0.0, 0.0, *std, math.sqrt(sum(s * s for s in std)),
-                           *self.meteo)
+        return struct.pack(
+            SINGLE,
+            struct.calcsize(SINGLE),
+            2,
+            0,
+            0,
+            0,
+            az,
+            zen,
+            d,
+            *std,
+            math.sqrt(sum(s * s for s in std)),
+            0.0,
+            0.0,
+            0.0,
+            *std,
+            math.sqrt(sum(s * s for s in std)),
+            *self.meteo,
+        )
 
     def answer(self, packet: bytes, t: float) -> tuple[list[bytes], bool]:
         """Packets to send for one client packet, and whether to drop the connection."""
@@ -78,23 +94,23 @@ class Tracker:
             out.append(struct.pack("<iII", 12, 8, int(self.rng.integers(1, 20))))
         if rnd() < f.garbage:
             out.append(bytes(self.rng.integers(0, 256, int(self.rng.integers(1, 40)), dtype=np.uint8)))
-        size, typ, cmd = struct.unpack_from("<iII", packet)
-        if cmd == 7:                                    # Initialize
+        _size, _typ, cmd = struct.unpack_from("<iII", packet)
+        if cmd == 7:  # Initialize
             self.initialised = True
             out.append(self.result(cmd, 0))
-        elif cmd == 5:                                  # SetUnits: only SI (all zero) is accepted here
+        elif cmd == 5:  # SetUnits: only SI (all zero) is accepted here
             units = struct.unpack_from("<5I", packet, 12)
             out.append(self.result(cmd, 0 if not any(units) else 3))
-        elif cmd == 10:                                 # SetCoordinateSystemType
+        elif cmd == 10:  # SetCoordinateSystemType
             self.cs = struct.unpack_from("<I", packet, 12)[0]
             out.append(self.result(cmd, 0 if self.cs == 7 else 2))
-        elif cmd == 1:                                  # GetSystemStatus
+        elif cmd == 1:  # GetSystemStatus
             out.append(struct.pack("<iIII4Ii", 36, 0, cmd, 0, 0, 0, 0, 0, 123456))
-        elif cmd == 49:                                 # StartMeasurement
+        elif cmd == 49:  # StartMeasurement
             if not self.initialised:
-                out.append(self.error(cmd, 39))         # TrackerNotInitialized
+                out.append(self.error(cmd, 39))  # TrackerNotInitialized
             elif rnd() < f.busy:
-                out.append(self.error(cmd, 1))          # ServerBusy
+                out.append(self.error(cmd, 1))  # ServerBusy
             else:
                 out.append(self.result(cmd, 0))
                 m = self.measurement(t)
@@ -102,7 +118,7 @@ class Tracker:
                     m = m[: int(self.rng.integers(8, len(m)))]
                 out.append(m)
         else:
-            out.append(self.error(cmd, 2))              # NotImplemented
+            out.append(self.error(cmd, 2))  # NotImplemented
         return out, False
 
 
@@ -117,6 +133,7 @@ class EmsconSimulator:
 
     def run(self, stop, duration_s: float | None = None, site: str = "tracker") -> None:
         import time as _time
+
         if not self.port.plugged:
             self.port.plug()
         t0, t0_ns = _time.monotonic(), _time.time_ns()

@@ -56,15 +56,15 @@ class Faults:
     bad_crc: float = 0.0
 
     @classmethod
-    def realistic(cls) -> "Faults":
+    def realistic(cls) -> Faults:
         return cls(busy=0.02, warning=0.02, angle_only=0.01, short=0.005, late=0.005, drop=0.001, bad_crc=0.005)
 
 
 @dataclass
 class GeoComInstrument:
     position: np.ndarray
-    rotation: np.ndarray                    # R: local → global
-    target: "callable"                      # t → reflector position (global)
+    rotation: np.ndarray  # R: local → global
+    target: callable  # t → reflector position (global)
     seed: int = 1
     faults: Faults = field(default_factory=Faults)
 
@@ -132,8 +132,15 @@ class GeoComInstrument:
 class GeoComSimulator:
     """Serves a GeoComInstrument over a PtyPort or TcpPort in real time, truth on the bus."""
 
-    def __init__(self, instrument: GeoComInstrument, port, bus=None, target_id: str = "R1",
-                 unplug: list[tuple[float, float]] | None = None, truth_hz: float = 20.0) -> None:
+    def __init__(
+        self,
+        instrument: GeoComInstrument,
+        port,
+        bus=None,
+        target_id: str = "R1",
+        unplug: list[tuple[float, float]] | None = None,
+        truth_hz: float = 20.0,
+    ) -> None:
         self.instrument = instrument
         self.port = port
         self.bus = bus
@@ -144,6 +151,7 @@ class GeoComSimulator:
 
     def run(self, stop, duration_s: float | None = None, site: str = "geocom") -> None:
         import time as _time
+
         self.port.plug()
         t0, t0_ns = _time.monotonic(), _time.time_ns()
         pending: list[tuple[float, bytes]] = []
@@ -155,7 +163,7 @@ class GeoComSimulator:
                 break
             if self.unplug and t >= self.unplug[0][0] and replug_at is None:
                 _, dur = self.unplug.pop(0)
-                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
+                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
                 self.port.unplug()
                 replug_at = t + dur
                 if self.bus:
@@ -194,20 +202,45 @@ def circle_target(center=(4.0, 2.0, 1.0), radius: float = 0.5, period_s: float =
     def at(t: float) -> np.ndarray:
         a = 2 * math.pi * t / period_s
         return c + radius * np.array([math.cos(a), math.sin(a), 0.0])
+
     return at
 
 
-def site_document(transport: str, endpoint: str, position=(0.0, 0.0, 1.5), kappa: float = 0.3,
-                  target: str = "R1", options: dict | None = None) -> dict:
+def site_document(
+    transport: str,
+    endpoint: str,
+    position=(0.0, 0.0, 1.5),
+    kappa: float = 0.3,
+    target: str = "R1",
+    options: dict | None = None,
+) -> dict:
     """A one-instrument site for `lvmd sim --scenario geocom`."""
-    s_ang = 18e-6 / 2 / 5.0   # σ_transverse/R at a typical 5 m; the instrument's own AccAngle is used with full=true
+    s_ang = 18e-6 / 2 / 5.0  # σ_transverse/R at a typical 5 m; the instrument's own AccAngle is used with full=true
     return {
         "site": {"name": "geocom", "epoch_window_s": 0.002},
         "zenoh": {"mode": "peer", "listen": [endpoint], "connect": []},
         "diagnostics": {"alpha": 0.01},
-        "sensor": [{"id": "ts-1", "system": "TS1", "kind": "hybrid", "position": list(position),
-                    "rotation": [0.0, 0.0, kappa],
-                    "sigma": {"d": 10e-6, "d_rel": 0.55e-6, "theta": s_ang, "phi": s_ang}}],
-        "device": [{"id": "geocom-1", "driver": "geocom", "transport": transport, "sensor": "ts-1",
-                    "target": target, "rate_hz": 20.0, "timeout_s": 0.5, "full": True, **(options or {})}],
+        "sensor": [
+            {
+                "id": "ts-1",
+                "system": "TS1",
+                "kind": "hybrid",
+                "position": list(position),
+                "rotation": [0.0, 0.0, kappa],
+                "sigma": {"d": 10e-6, "d_rel": 0.55e-6, "theta": s_ang, "phi": s_ang},
+            }
+        ],
+        "device": [
+            {
+                "id": "geocom-1",
+                "driver": "geocom",
+                "transport": transport,
+                "sensor": "ts-1",
+                "target": target,
+                "rate_hz": 20.0,
+                "timeout_s": 0.5,
+                "full": True,
+                **(options or {}),
+            }
+        ],
     }

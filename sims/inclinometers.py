@@ -22,8 +22,10 @@ class TiltMotion:
 
     def at(self, t: float) -> tuple[float, float]:
         """(roll, pitch) in rad."""
-        return (self.amp_rad[0] * math.sin(2 * math.pi * t / self.period_s[0]),
-                self.amp_rad[1] * math.sin(2 * math.pi * t / self.period_s[1]))
+        return (
+            self.amp_rad[0] * math.sin(2 * math.pi * t / self.period_s[0]),
+            self.amp_rad[1] * math.sin(2 * math.pi * t / self.period_s[1]),
+        )
 
 
 @dataclass
@@ -51,9 +53,11 @@ class CiA410Node:
             self._next_hb += 1.0
         if self.state == 0x05 and t >= self._next_pdo:
             k = math.radians(self.resolution_deg)
-            lon = int(round((pitch + self._rng.normal(0, self.sigma_rad)) / k))
-            lat = int(round((roll + self._rng.normal(0, self.sigma_rad)) / k))
-            out.append((0x180 + self.node, lon.to_bytes(2, "little", signed=True) + lat.to_bytes(2, "little", signed=True)))
+            lon = round((pitch + self._rng.normal(0, self.sigma_rad)) / k)
+            lat = round((roll + self._rng.normal(0, self.sigma_rad)) / k)
+            out.append(
+                (0x180 + self.node, lon.to_bytes(2, "little", signed=True) + lat.to_bytes(2, "little", signed=True))
+            )
             self._next_pdo += 1.0 / self.rate_hz
         return out
 
@@ -74,8 +78,8 @@ class MM7Node:
 
     @staticmethod
     def _pack(rate_dps: float, acc_g: float, counter: int, temp_C: int = 25) -> bytes:
-        r = int(round((rate_dps + 163.84) / 0.005)) & 0xFFFF
-        a = int(round((acc_g + 4.1768) / 0.000127465)) & 0xFFFF
+        r = round((rate_dps + 163.84) / 0.005) & 0xFFFF
+        a = round((acc_g + 4.1768) / 0.000127465) & 0xFFFF
         v = r | ((temp_C + 50) & 0xFF) << 24 | a << 32 | (counter & 0xF) << 48
         return v.to_bytes(8, "little")
 
@@ -93,8 +97,14 @@ class MM7Node:
 class TiltSimulator:
     """Both nodes on one socketcand bus; `unplug` = [(at_s, for_s)] stops the server for a while."""
 
-    def __init__(self, server, motion: TiltMotion | None = None, cia: CiA410Node | None = None,
-                 mm7: MM7Node | None = None, unplug: list[tuple[float, float]] | None = None) -> None:
+    def __init__(
+        self,
+        server,
+        motion: TiltMotion | None = None,
+        cia: CiA410Node | None = None,
+        mm7: MM7Node | None = None,
+        unplug: list[tuple[float, float]] | None = None,
+    ) -> None:
         self.server = server
         self.motion = motion or TiltMotion()
         self.cia, self.mm7 = cia or CiA410Node(), mm7 or MM7Node()
@@ -104,6 +114,7 @@ class TiltSimulator:
 
     def run(self, stop, duration_s: float | None = None, site: str = "tilt") -> None:
         import time as _time
+
         if not self.server.plugged:
             self.server.plug()
         t0 = _time.monotonic()
@@ -114,9 +125,9 @@ class TiltSimulator:
                 break
             if self.unplug and replug_at is None and t >= self.unplug[0][0]:
                 replug_at = t + self.unplug.pop(0)[1]
-                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
+                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
                 self.server.unplug()
-                self.cia.state = 0x7F              # a power cycle: the node boots again
+                self.cia.state = 0x7F  # a power cycle: the node boots again
                 if self.bus:
                     self.bus.diag("sim", "unplugged", device="can", t_ns=t_ns)
             if replug_at is not None and t >= replug_at:

@@ -43,6 +43,7 @@ class PixartSerialSimulator:
 
     def run(self, stop, duration_s: float | None = None, site: str = "cams") -> None:
         import time as _time
+
         self.port.plug()
         t0 = _time.monotonic()
         next_t = self.cam.phase

@@ -26,7 +26,7 @@ TICK_S = 1.0 / 24e6
 class SimTransmitter:
     sensor_id: str
     position: np.ndarray
-    angles: tuple[float, float, float]          # (ω, φ, κ) of the spin frame
+    angles: tuple[float, float, float]  # (ω, φ, κ) of the spin frame
     rev_hz: float
     tilt: tuple[float, float]
     gamma: tuple[float, float]
@@ -39,10 +39,14 @@ class SimTransmitter:
     def hit_angles(self, s_local: np.ndarray) -> list[float | None]:
         """Head angle ψ at which each fan sweeps over the local direction s (None: no hit)."""
         out = []
-        for lam, gam in zip(self.tilt, self.gamma):
-            def f(psi):
+        for lam, gam in zip(self.tilt, self.gamma, strict=True):
+
+            def f(psi, lam=lam, gam=gam):
                 a = psi - gam
-                return math.sin(lam) * s_local[2] - math.cos(lam) * (-math.sin(a) * s_local[0] + math.cos(a) * s_local[1])
+                return math.sin(lam) * s_local[2] - math.cos(lam) * (
+                    -math.sin(a) * s_local[0] + math.cos(a) * s_local[1]
+                )
+
             grid = np.linspace(0.0, 2 * math.pi, 25)
             a = grid - gam
             vals = math.sin(lam) * s_local[2] - math.cos(lam) * (-np.sin(a) * s_local[0] + np.cos(a) * s_local[1])
@@ -50,7 +54,7 @@ class SimTransmitter:
             for i in np.nonzero((vals[:-1] * vals[1:] <= 0) & (vals[:-1] != vals[1:]))[0]:
                 r = brentq(f, grid[i], grid[i + 1], xtol=1e-13)
                 a = r - gam
-                if math.cos(a) * s_local[0] + math.sin(a) * s_local[1] > 0:   # the emitting half
+                if math.cos(a) * s_local[0] + math.sin(a) * s_local[1] > 0:  # the emitting half
                     hit = r
                     break
             out.append(hit)
@@ -69,7 +73,7 @@ class RlatNetwork:
     fan_extent: float = math.radians(40.0)
     seed: int = 1
     clock_offset_s: float = 1234.5
-    pose: "callable" = None              # t → (A, axis); None: the probe stays at probe_A / probe_axis
+    pose: callable = None  # t → (A, axis); None: the probe stays at probe_A / probe_axis
     rng: np.random.Generator = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -115,11 +119,18 @@ def default_network(seed: int = 1, occlusion: float = 0.0) -> RlatNetwork:
     spots = [(0.0, 0.0, 2.2), (10.0, 0.5, 1.6), (9.5, 8.0, 2.4), (0.5, 7.5, 1.4)]
     speeds = (49.2, 50.0, 50.9, 51.7)
     txs = []
-    for k, (pos, hz) in enumerate(zip(spots, speeds)):
-        txs.append(SimTransmitter(
-            f"tx-{k + 1}", np.array(pos), (rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(-math.pi, math.pi)),
-            hz, (math.radians(30 + rng.normal(0, 0.5)), math.radians(-30 + rng.normal(0, 0.5))),
-            (0.0, math.radians(90 + rng.normal(0, 1.0))), phase_s=rng.uniform(0, 1 / hz)))
+    for k, (pos, hz) in enumerate(zip(spots, speeds, strict=True)):
+        txs.append(
+            SimTransmitter(
+                f"tx-{k + 1}",
+                np.array(pos),
+                (rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(-math.pi, math.pi)),
+                hz,
+                (math.radians(30 + rng.normal(0, 0.5)), math.radians(-30 + rng.normal(0, 0.5))),
+                (0.0, math.radians(90 + rng.normal(0, 1.0))),
+                phase_s=rng.uniform(0, 1 / hz),
+            )
+        )
     axis = np.array([0.1, -0.05, 1.0])
     return RlatNetwork(txs, np.array([4.8, 3.9, 1.3]), axis / np.linalg.norm(axis), seed=seed, occlusion=occlusion)
 
@@ -127,7 +138,9 @@ def default_network(seed: int = 1, occlusion: float = 0.0) -> RlatNetwork:
 class RlatSimulator:
     """Real-time pulse events of node `node_id` on a SocketcandServer; truth of A, B, V on the bus."""
 
-    def __init__(self, net: RlatNetwork, server, node_id: int = 1, unplug: list[tuple[float, float]] | None = None) -> None:
+    def __init__(
+        self, net: RlatNetwork, server, node_id: int = 1, unplug: list[tuple[float, float]] | None = None
+    ) -> None:
         self.net, self.server, self.node = net, server, node_id
         self.unplug = list(unplug or [])
         self.bus = None
@@ -135,14 +148,15 @@ class RlatSimulator:
         self._seq = 0
 
     def frame(self, t: float, diode: int, kind: int) -> bytes:
-        ticks = int(round((t + self.net.clock_offset_s) / TICK_S)) % (1 << 40)
-        width = 480 if kind == 0 else 48            # 20 µs strobe, 2 µs fan
+        ticks = round((t + self.net.clock_offset_s) / TICK_S) % (1 << 40)
+        width = 480 if kind == 0 else 48  # 20 µs strobe, 2 µs fan
         b0 = (diode & 3) | (kind & 3) << 2 | (self._seq & 0xF) << 4
         self._seq = (self._seq + 1) % 16
         return bytes([b0]) + width.to_bytes(2, "little") + ticks.to_bytes(5, "little")
 
     def run(self, stop, duration_s: float | None = None, site: str = "rlat") -> None:
         import time as _time
+
         if not self.server.plugged:
             self.server.plug()
         t0_mono, t0_ns = _time.monotonic(), _time.time_ns()
@@ -154,7 +168,7 @@ class RlatSimulator:
                 break
             if self.unplug and replug_at is None and t >= self.unplug[0][0]:
                 replug_at = t + self.unplug.pop(0)[1]
-                t_ns = _time.time_ns()          # stamped before: the daemon may see it go at once
+                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
                 self.server.unplug()
                 if self.bus:
                     self.bus.diag("sim", "unplugged", device="rlat-1", t_ns=t_ns)
@@ -188,12 +202,27 @@ def site_document(net: RlatNetwork, transport: str, endpoint: str, node_id: int 
         "site": {"name": "rlat", "epoch_window_s": 0.021},
         "zenoh": {"mode": "peer", "listen": [endpoint], "connect": []},
         "diagnostics": {"alpha": 0.01},
-        "sensor": [{"id": tx.sensor_id, "system": tx.sensor_id, "kind": "angles",
-                    "position": [float(v) for v in tx.position], "rotation": [float(a) for a in tx.angles],
-                    "sigma": {"theta": 1e-5, "phi": 1e-5},
-                    "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)}}
-                   for tx in net.transmitters],
-        "device": [{"id": "rlat-1", "driver": "rlat-can", "transport": transport, "node_id": node_id,
-                    "targets": ["A", "B"], "sigma_t_s": net.sigma_t}],
+        "sensor": [
+            {
+                "id": tx.sensor_id,
+                "system": tx.sensor_id,
+                "kind": "angles",
+                "position": [float(v) for v in tx.position],
+                "rotation": [float(a) for a in tx.angles],
+                "sigma": {"theta": 1e-5, "phi": 1e-5},
+                "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)},
+            }
+            for tx in net.transmitters
+        ],
+        "device": [
+            {
+                "id": "rlat-1",
+                "driver": "rlat-can",
+                "transport": transport,
+                "node_id": node_id,
+                "targets": ["A", "B"],
+                "sigma_t_s": net.sigma_t,
+            }
+        ],
         "probe": [{"id": "vbar", "targets": ["A", "B"], "tip": "V", "d_AB": net.d_AB, "d_AV": net.d_AV}],
     }

@@ -19,8 +19,8 @@ from lvmd.geometry import cartesian_to_spherical, rotation, to_local
 from lvmd.model import Observation
 
 T0_NS = 1_800_000_000_000_000_000
-SIGMA_ANGLE = 2.5e-5                       # rad: ≈ 0.16 mm across at 6.5 m
-REV_HZ = (40.1, 43.3, 46.7, 49.9)          # distinct rates, as real transmitters are set apart
+SIGMA_ANGLE = 2.5e-5  # rad: ≈ 0.16 mm across at 6.5 m
+REV_HZ = (40.1, 43.3, 46.7, 49.9)  # distinct rates, as real transmitters are set apart
 CENTRE = np.array([0.0, 0.0, 1.0])
 
 
@@ -28,7 +28,7 @@ CENTRE = np.array([0.0, 0.0, 1.0])
 class Transmitter:
     id: str
     position: np.ndarray
-    angles: tuple[float, float, float]     # (ω, φ, κ)
+    angles: tuple[float, float, float]  # (ω, φ, κ)
     rev_hz: float
     phase_s: float
 
@@ -45,15 +45,24 @@ def network(rng: np.random.Generator) -> list[Transmitter]:
     return out
 
 
-def site_document(txs: list[Transmitter], mode: str = "epoch", window_s: float = 0.02,
-                  accel: float = 0.15) -> dict:
+def site_document(txs: list[Transmitter], mode: str = "epoch", window_s: float = 0.02, accel: float = 0.15) -> dict:
     """The site of the network; `accel` = √q of the tracker, by the rule of thumb √q ≈ a_max·√T
     (a_max = 2 m/s² of the robot, T ≈ 5.5 ms between observations)."""
-    return {"site": {"name": "robot", "epoch_window_s": window_s},
-            "fusion": {"mode": mode, "dynamic_accel": accel},
-            "sensor": [{"id": t.id, "system": t.id, "kind": "angles", "position": list(map(float, t.position)),
-                        "rotation": list(t.angles), "sigma": {"theta": SIGMA_ANGLE, "phi": SIGMA_ANGLE}}
-                       for t in txs]}
+    return {
+        "site": {"name": "robot", "epoch_window_s": window_s},
+        "fusion": {"mode": mode, "dynamic_accel": accel},
+        "sensor": [
+            {
+                "id": t.id,
+                "system": t.id,
+                "kind": "angles",
+                "position": list(map(float, t.position)),
+                "rotation": list(t.angles),
+                "sigma": {"theta": SIGMA_ANGLE, "phi": SIGMA_ANGLE},
+            }
+            for t in txs
+        ],
+    }
 
 
 def line_motion(speed: float, length: float = 1.0, accel: float = 2.0, axis: int = 0):
@@ -61,41 +70,56 @@ def line_motion(speed: float, length: float = 1.0, accel: float = 2.0, axis: int
     accelerate; `accel` m/s²). Returns X(t) for t in s, vectorised, and one cycle's duration."""
     t_acc = speed / accel
     d_acc = 0.5 * accel * t_acc**2
-    if 2 * d_acc > length:                  # never reaches the speed: a triangle profile
+    if 2 * d_acc > length:  # never reaches the speed: a triangle profile
         t_acc = np.sqrt(length / accel)
         d_acc, speed = length / 2, accel * t_acc
     t_flat = (length - 2 * d_acc) / speed
     leg = 2 * t_acc + t_flat
 
-    def s_of(tau):                           # distance along one leg
+    def s_of(tau):  # distance along one leg
         tau = np.clip(tau, 0, leg)
-        return np.where(tau < t_acc, 0.5 * accel * tau**2,
-                        np.where(tau < t_acc + t_flat, d_acc + speed * (tau - t_acc),
-                                 length - 0.5 * accel * (leg - tau) ** 2))
+        return np.where(
+            tau < t_acc,
+            0.5 * accel * tau**2,
+            np.where(tau < t_acc + t_flat, d_acc + speed * (tau - t_acc), length - 0.5 * accel * (leg - tau) ** 2),
+        )
 
     def X(t):
         t = np.asarray(t, float)
         k, tau = np.divmod(t, leg)
         s = np.where(k % 2 == 0, s_of(tau), length - s_of(tau))
-        out = np.tile(CENTRE - np.eye(3)[axis] * length / 2, t.shape + (1,))
+        out = np.tile(CENTRE - np.eye(3)[axis] * length / 2, (*t.shape, 1))
         out[..., axis] += s
         return out
+
     return X, 2 * leg
 
 
-def observe(txs: list[Transmitter], X, duration_s: float, rng: np.random.Generator,
-            sigma: float = SIGMA_ANGLE) -> list[Observation]:
+def observe(
+    txs: list[Transmitter], X, duration_s: float, rng: np.random.Generator, sigma: float = SIGMA_ANGLE
+) -> list[Observation]:
     """Every transmitter's angles of the receiver once per revolution at its own instants, in time
     order, with noise σ."""
     obs = []
     for t in txs:
         times = t.phase_s + np.arange(0.0, duration_s, 1.0 / t.rev_hz)
-        d, th, ph = cartesian_to_spherical(to_local(rotation(*t.angles), t.position, X(times)))
+        _d, th, ph = cartesian_to_spherical(to_local(rotation(*t.angles), t.position, X(times)))
         th = th + rng.normal(0, sigma, len(times))
         ph = ph + rng.normal(0, sigma, len(times))
-        for k, (tt, a, b) in enumerate(zip(times, th, ph)):
-            obs.append(Observation("robot", t.id, "R", T0_NS + int(round(tt * 1e9)), k, "angles",
-                                   {"theta": float(a), "phi": float(b)}, np.eye(2) * sigma**2, {}))
+        for k, (tt, a, b) in enumerate(zip(times, th, ph, strict=True)):
+            obs.append(
+                Observation(
+                    "robot",
+                    t.id,
+                    "R",
+                    T0_NS + round(tt * 1e9),
+                    k,
+                    "angles",
+                    {"theta": float(a), "phi": float(b)},
+                    np.eye(2) * sigma**2,
+                    {},
+                )
+            )
     obs.sort(key=lambda o: o.t_ns)
     return obs
 

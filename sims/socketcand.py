@@ -9,6 +9,7 @@ client sends `< send <id> <dlc> <byte> … >`. Every connected client sees every
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import time
 from dataclasses import dataclass, field
@@ -31,7 +32,7 @@ class SocketcandServer(Listening):
     bus: str = "can0"
     server: socket.socket | None = None
     clients: list = field(default_factory=list)
-    received: list = field(default_factory=list)   # (id, data) the clients sent
+    received: list = field(default_factory=list)  # (id, data) the clients sent
     sent: int = 0
 
     @property
@@ -42,10 +43,8 @@ class SocketcandServer(Listening):
 
     def drop_clients(self) -> None:
         for c in self.clients:
-            try:
+            with contextlib.suppress(OSError):
                 c.sock.close()
-            except OSError:
-                pass
         self.clients = []
 
     def unplug(self) -> None:
@@ -96,7 +95,7 @@ class SocketcandServer(Listening):
                 b = c.rx.index(">", a) if ">" in c.rx[a:] else -1
                 if b < 0:
                     break
-                words, c.rx = c.rx[a + 1:b].split(), c.rx[b + 1:]
+                words, c.rx = c.rx[a + 1 : b].split(), c.rx[b + 1 :]
                 if c.state == "hi" and len(words) == 2 and words[0] == "open" and words[1] == self.bus:
                     c.state = "open"
                     ok = self._send(c, "< ok >")
@@ -104,19 +103,15 @@ class SocketcandServer(Listening):
                     c.state, c.raw_since = "raw", time.monotonic()
                     ok = self._send(c, "< ok >")
                 elif c.state == "raw" and words[:1] == ["send"] and len(words) >= 3:
-                    try:
+                    with contextlib.suppress(ValueError):
                         self.received.append((int(words[1], 16), bytes(int(x, 16) for x in words[3:])))
-                    except ValueError:
-                        pass
                 else:
                     ok = self._send(c, "< error >")
             if ok:
                 alive.append(c)
             else:
-                try:
+                with contextlib.suppress(OSError):
                     c.sock.close()
-                except OSError:
-                    pass
         self.clients = alive
 
     def frame(self, can_id: int, data: bytes, t: float, extended: bool = False) -> None:
@@ -126,6 +121,5 @@ class SocketcandServer(Listening):
         now = time.monotonic()
         for c in self.clients:
             # python-can reads each handshake answer with one recv(): let it settle before frames
-            if c.state == "raw" and now - c.raw_since > 0.15:
-                if self._send(c, text):
-                    self.sent += 1
+            if c.state == "raw" and now - c.raw_since > 0.15 and self._send(c, text):
+                self.sent += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import tty
@@ -26,7 +27,7 @@ class PtyPort:
 
     def plug(self) -> None:
         master, slave = os.openpty()
-        tty.setraw(slave)           # a device line: no echo, no line editing
+        tty.setraw(slave)  # a device line: no echo, no line editing
         os.set_blocking(master, False)
         tmp = self.link_path + ".new"
         if os.path.lexists(tmp):
@@ -38,10 +39,8 @@ class PtyPort:
     def unplug(self) -> None:
         for fd in (self.master, self.slave):
             if fd is not None:
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
         self.master = self.slave = None
         if os.path.lexists(self.link_path):
             os.unlink(self.link_path)
@@ -86,11 +85,27 @@ def listen(host: str, port: int, backlog: int = 1) -> socket.socket:
 
 def publish_truth(bus, site: str, target: str, x, t_ns: int, **extra) -> None:
     """Ground truth of a target on `lvm/@v1/<site>/truth/<target>` as lvm.point/1 (zero covariance)."""
-    bus.put_json(bus.keys.truth(target), {
-        "schema": "lvm.point/1", "site": site, "target": target, "t_ns": int(t_ns),
-        "x": [float(v) for v in x], "cov": [[0.0] * 3 for _ in range(3)], "method": "truth", "sensors": [],
-        "n_obs": 0, "dof": 0, "chi2": None, "s0": None, "iterations": 0, "verdict": "accepted", "checks": [],
-        **extra})
+    bus.put_json(
+        bus.keys.truth(target),
+        {
+            "schema": "lvm.point/1",
+            "site": site,
+            "target": target,
+            "t_ns": int(t_ns),
+            "x": [float(v) for v in x],
+            "cov": [[0.0] * 3 for _ in range(3)],
+            "method": "truth",
+            "sensors": [],
+            "n_obs": 0,
+            "dof": 0,
+            "chi2": None,
+            "s0": None,
+            "iterations": 0,
+            "verdict": "accepted",
+            "checks": [],
+            **extra,
+        },
+    )
 
 
 class Listening:
@@ -141,10 +156,8 @@ class TcpPort(Listening):
     def drop_client(self) -> None:
         """Close the current connection (the instrument resets its link)."""
         if self.client is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self.client.close()
-            except OSError:
-                pass
             self.client = None
 
     def unplug(self) -> None:
@@ -218,8 +231,17 @@ def run_all(sims: list, stop, duration_s: float | None, site: str) -> None:
     """Run simulators side by side, each `sim.run(stop, duration_s=…, site=…)` in its own thread,
     until all end or `stop` is set (then `stop` is set for the others)."""
     import threading
-    threads = [threading.Thread(target=s.run, args=(stop,), kwargs={"duration_s": duration_s, "site": site},
-                                daemon=True, name=type(s).__name__) for s in sims]
+
+    threads = [
+        threading.Thread(
+            target=s.run,
+            args=(stop,),
+            kwargs={"duration_s": duration_s, "site": site},
+            daemon=True,
+            name=type(s).__name__,
+        )
+        for s in sims
+    ]
     for t in threads:
         t.start()
     for t in threads:

@@ -26,7 +26,9 @@ def pack_extended(blobs: list[tuple[int, int, int, int]]) -> bytes:
     """12 bytes, 3 per slot: Xlo, Ylo, [Yhi:2 Xhi:2 size:4]; an empty slot is FF FF FF."""
     out = bytearray(b"\xff" * 12)
     for slot, x, y, size in blobs:
-        out[3 * slot:3 * slot + 3] = bytes([x & 0xFF, y & 0xFF, ((y >> 8) & 3) << 6 | ((x >> 8) & 3) << 4 | (size & 0xF)])
+        out[3 * slot : 3 * slot + 3] = bytes(
+            [x & 0xFF, y & 0xFF, ((y >> 8) & 3) << 6 | ((x >> 8) & 3) << 4 | (size & 0xF)]
+        )
     return bytes(out)
 
 
@@ -48,17 +50,25 @@ def pack_full(blobs: list[tuple[int, int, int, int]]) -> bytes:
     out = bytearray(b"\xff" * 36)
     ext = pack_extended(blobs)
     for slot, x, y, size in blobs:
-        out[9 * slot:9 * slot + 9] = ext[3 * slot:3 * slot + 3] + bytes([max(0, x // 8 - size) & 0x7F, max(0, y // 8 - size) & 0x7F,
-                                                                          min(127, x // 8 + size), min(95, y // 8 + size), 0, 200])
+        out[9 * slot : 9 * slot + 9] = ext[3 * slot : 3 * slot + 3] + bytes(
+            [
+                max(0, x // 8 - size) & 0x7F,
+                max(0, y // 8 - size) & 0x7F,
+                min(127, x // 8 + size),
+                min(95, y // 8 + size),
+                0,
+                200,
+            ]
+        )
     return bytes(out)
 
 
 @dataclass
 class WiimoteCamera:
     position: np.ndarray
-    R: np.ndarray                       # camera → world
+    R: np.ndarray  # camera → world
     model: CameraModel
-    markers: "callable"                 # t → (n, 3) marker positions
+    markers: callable  # t → (n, 3) marker positions
     marker_diameter: float = 0.040
     rate_hz: float = 100.0
     sigma_px: float = 0.5
@@ -68,7 +78,7 @@ class WiimoteCamera:
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
-        self.phase = self.rng.uniform(0, 1 / self.rate_hz)   # unsynchronised cameras
+        self.phase = self.rng.uniform(0, 1 / self.rate_hz)  # unsynchronised cameras
 
     def blobs(self, t: float) -> list[tuple[int, int, int, int]]:
         """(slot, x, y, size) of what the chip reports at time t."""
@@ -84,7 +94,7 @@ class WiimoteCamera:
             if not self.model.in_view(uv):
                 continue
             size = int(np.clip(round(self.marker_diameter * self.model.f[0] / dist / 8), 1, 15))
-            seen[k] = (int(round(uv[0])), int(round(uv[1])), size)
+            seen[k] = (round(uv[0]), round(uv[1]), size)
         if self.rng.random() < self.false_blob:
             seen[-1] = (int(self.rng.integers(0, 1024)), int(self.rng.integers(0, 768)), 1)
         # sticky slots: keep the slot of a marker still in view, new ones take the lowest free slot
@@ -138,7 +148,7 @@ class WiimoteSimulator(Listening):
             self.client, self._mode = None, None
 
     def _poll(self) -> None:
-        if self.server is None:         # unplugged
+        if self.server is None:  # unplugged
             return
         if self.client is None:
             try:
@@ -162,8 +172,8 @@ class WiimoteSimulator(Listening):
             return
         while self._rx and len(self._rx) >= 1 + self._rx[0]:
             n = self._rx[0]
-            rep = bytes(self._rx[1:1 + n])
-            del self._rx[:1 + n]
+            rep = bytes(self._rx[1 : 1 + n])
+            del self._rx[: 1 + n]
             if not rep:
                 continue
             rid = rep[0]
@@ -175,6 +185,7 @@ class WiimoteSimulator(Listening):
 
     def run(self, stop, duration_s: float | None = None, site: str = "cams") -> None:
         import time as _time
+
         if not self.plugged:
             self.plug()
         t0 = _time.monotonic()

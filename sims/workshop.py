@@ -29,8 +29,14 @@ from sims.socketcand import SocketcandServer
 from sims.transport import PtyPort, TcpPort, run_all
 from sims.wiimote import WiimoteCamera, WiimoteSimulator
 
-CAMERA = {"size": [1024, 768], "f": [1236.0, 1236.0], "c": [512.0, 384.0], "skew": 0.0,
-          "k": [0.0, 0.0, 0.0, 0.0, 0.0], "sigma_px": 0.5}
+CAMERA = {
+    "size": [1024, 768],
+    "f": [1236.0, 1236.0],
+    "c": [512.0, 384.0],
+    "skew": 0.0,
+    "k": [0.0, 0.0, 0.0, 0.0, 0.0],
+    "sigma_px": 0.5,
+}
 
 
 def _look_at(C, target) -> np.ndarray:
@@ -69,7 +75,7 @@ class WorkshopRunner:
     @bus.setter
     def bus(self, b) -> None:
         self._bus = b
-        self.truth_sim.bus = b          # one source of truth for A, B, V
+        self.truth_sim.bus = b  # one source of truth for A, B, V
 
     @property
     def stats(self) -> dict:
@@ -98,45 +104,119 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
     for k, (pos, kappa) in enumerate((((-2.0, 2.5, 1.5), 0.0), ((8.0, 2.4, 1.6), math.pi))):
         sid = f"lt-{k + 1}"
         s_ang = 18e-6 / 2 / 5.0
-        doc["sensor"].append({"id": sid, "system": f"LT{k + 1}", "kind": "hybrid", "position": list(pos),
-                              "rotation": [0.0, 0.0, kappa], "sigma": {"d": 10e-6, "d_rel": 0.55e-6, "theta": s_ang, "phi": s_ang},
-                              "driver": "geocom" if k == 0 else "emscon"})
+        doc["sensor"].append(
+            {
+                "id": sid,
+                "system": f"LT{k + 1}",
+                "kind": "hybrid",
+                "position": list(pos),
+                "rotation": [0.0, 0.0, kappa],
+                "sigma": {"d": 10e-6, "d_rel": 0.55e-6, "theta": s_ang, "phi": s_ang},
+                "driver": "geocom" if k == 0 else "emscon",
+            }
+        )
         if k == 0:
             port = PtyPort(os.path.join(directory, "geocom-1"))
-            inst = geocom.GeoComInstrument(np.array(pos), rotation(0, 0, kappa), A, seed=seed + 11,
-                                           faults=geocom.Faults() if clean else geocom.Faults.realistic())
+            inst = geocom.GeoComInstrument(
+                np.array(pos),
+                rotation(0, 0, kappa),
+                A,
+                seed=seed + 11,
+                faults=geocom.Faults() if clean else geocom.Faults.realistic(),
+            )
             sims.append(geocom.GeoComSimulator(inst, port))
-            doc["device"].append({"id": "geocom-1", "driver": "geocom", "transport": port.link_path, "sensor": sid,
-                                  "target": "A", "rate_hz": r_geocom, "timeout_s": 0.5, "full": True})
+            doc["device"].append(
+                {
+                    "id": "geocom-1",
+                    "driver": "geocom",
+                    "transport": port.link_path,
+                    "sensor": sid,
+                    "target": "A",
+                    "rate_hz": r_geocom,
+                    "timeout_s": 0.5,
+                    "full": True,
+                }
+            )
         else:
             port = TcpPort()
             port.plug()
-            tr = emscon.Tracker(np.array(pos), rotation(0, 0, kappa), A, seed=seed + 12,
-                                faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic())
+            tr = emscon.Tracker(
+                np.array(pos),
+                rotation(0, 0, kappa),
+                A,
+                seed=seed + 12,
+                faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic(),
+            )
             sims.append(emscon.EmsconSimulator(tr, port))
-            doc["device"].append({"id": "emscon-1", "driver": "emscon", "transport": port.url, "sensor": sid,
-                                  "target": "A", "rate_hz": r_emscon, "timeout_s": 0.5})
+            doc["device"].append(
+                {
+                    "id": "emscon-1",
+                    "driver": "emscon",
+                    "transport": port.url,
+                    "sensor": sid,
+                    "target": "A",
+                    "rate_hz": r_emscon,
+                    "timeout_s": 0.5,
+                }
+            )
 
     # rotary lasers: four transmitters around the room, photodiodes at A and B
     rng = np.random.default_rng(seed)
     txs = []
-    for k, (pos, hz) in enumerate(zip(((-1.0, -1.0, 2.2), (7.0, -0.5, 1.6), (6.5, 6.0, 2.4), (-0.5, 5.5, 1.4)),
-                                      (49.2, 50.0, 50.9, 51.7))):
-        txs.append(SimTransmitter(f"tx-{k + 1}", np.array(pos), (rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(-3, 3)),
-                                  hz, (math.radians(30 + rng.normal(0, 0.5)), math.radians(-30 + rng.normal(0, 0.5))),
-                                  (0.0, math.radians(90 + rng.normal(0, 1.0))), phase_s=rng.uniform(0, 1 / hz)))
-    net = RlatNetwork(txs, np.zeros(3), np.array([0, 0, 1.0]), d_AB=motion.d_AB, d_AV=motion.d_AV, seed=seed,
-                      occlusion=0.0 if clean else 0.01, pose=lambda t: (motion.pose(t).A, motion.pose(t).axis))
+    for k, (pos, hz) in enumerate(
+        zip(
+            ((-1.0, -1.0, 2.2), (7.0, -0.5, 1.6), (6.5, 6.0, 2.4), (-0.5, 5.5, 1.4)),
+            (49.2, 50.0, 50.9, 51.7),
+            strict=True,
+        )
+    ):
+        txs.append(
+            SimTransmitter(
+                f"tx-{k + 1}",
+                np.array(pos),
+                (rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(-3, 3)),
+                hz,
+                (math.radians(30 + rng.normal(0, 0.5)), math.radians(-30 + rng.normal(0, 0.5))),
+                (0.0, math.radians(90 + rng.normal(0, 1.0))),
+                phase_s=rng.uniform(0, 1 / hz),
+            )
+        )
+    net = RlatNetwork(
+        txs,
+        np.zeros(3),
+        np.array([0, 0, 1.0]),
+        d_AB=motion.d_AB,
+        d_AV=motion.d_AV,
+        seed=seed,
+        occlusion=0.0 if clean else 0.01,
+        pose=lambda t: (motion.pose(t).A, motion.pose(t).axis),
+    )
     can1 = SocketcandServer()
     can1.plug()
     sims.append(RlatSimulator(net, can1))
     for tx in txs:
-        doc["sensor"].append({"id": tx.sensor_id, "system": tx.sensor_id, "kind": "angles",
-                              "position": [float(v) for v in tx.position], "rotation": [float(a) for a in tx.angles],
-                              "sigma": {"theta": 1e-5, "phi": 1e-5}, "driver": "rlat-can",
-                              "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)}})
-    doc["device"].append({"id": "rlat-1", "driver": "rlat-can", "transport": can1.url, "node_id": 1,
-                          "targets": ["A", "B"], "sigma_t_s": net.sigma_t})
+        doc["sensor"].append(
+            {
+                "id": tx.sensor_id,
+                "system": tx.sensor_id,
+                "kind": "angles",
+                "position": [float(v) for v in tx.position],
+                "rotation": [float(a) for a in tx.angles],
+                "sigma": {"theta": 1e-5, "phi": 1e-5},
+                "driver": "rlat-can",
+                "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)},
+            }
+        )
+    doc["device"].append(
+        {
+            "id": "rlat-1",
+            "driver": "rlat-can",
+            "transport": can1.url,
+            "node_id": 1,
+            "targets": ["A", "B"],
+            "sigma_t_s": net.sigma_t,
+        }
+    )
 
     # IR cameras: 12 around the room at 2.8 m, looking at the middle of the working volume
     model = CameraModel.from_params(CAMERA)
@@ -148,32 +228,58 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
         # 50 Hz, unsynchronised, as in the book's MScMS-II tests (book §3.3.4; the chip can do 100 Hz)
         cam = WiimoteCamera(C, R, model, A, marker_diameter=0.040, rate_hz=r_camera, seed=seed + 100 + k)
         driver = "pixart-serial" if k == 11 else "wiimote"
-        doc["sensor"].append({"id": sid, "system": "MScMS-II", "kind": "angles", "position": [float(v) for v in C],
-                              "rotation": _angles_of(R), "sigma": {"theta": 1e-3, "phi": 1e-3}, "camera": CAMERA,
-                              "driver": driver})
+        doc["sensor"].append(
+            {
+                "id": sid,
+                "system": "MScMS-II",
+                "kind": "angles",
+                "position": [float(v) for v in C],
+                "rotation": _angles_of(R),
+                "sigma": {"theta": 1e-3, "phi": 1e-3},
+                "camera": CAMERA,
+                "driver": driver,
+            }
+        )
         if k == 11:
             port = PtyPort(os.path.join(directory, "pixart-1"))
             sims.append(PixartSerialSimulator(cam, port))
-            doc["device"].append({"id": "pixart-1", "driver": driver, "transport": port.link_path, "sensor": sid,
-                                  "target": "A"})
+            doc["device"].append(
+                {"id": "pixart-1", "driver": driver, "transport": port.link_path, "sensor": sid, "target": "A"}
+            )
         else:
             sim = WiimoteSimulator(cam)
             sim.plug()
             sims.append(sim)
-            doc["device"].append({"id": f"wii-{k + 1:02d}", "driver": driver, "transport": sim.url, "sensor": sid,
-                                  "target": "A"})
+            doc["device"].append(
+                {"id": f"wii-{k + 1:02d}", "driver": driver, "transport": sim.url, "sensor": sid, "target": "A"}
+            )
 
     # probe inclinometers on their own CAN bus
     can2 = SocketcandServer()
     can2.plug()
     sims.append(TiltSimulator(can2, motion=_Tilt(motion)))
-    doc["sensor"] += [{"id": "incl-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0], "driver": "cia410",
-                       "inclinometer": {"resolution_deg": 0.01, "sigma_rad": math.radians(0.01)}},
-                      {"id": "imu-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0], "driver": "mm7",
-                       "imu": {"sigma_g": 0.002}}]
-    doc["device"] += [{"id": "cia410-1", "driver": "cia410", "transport": can2.url, "sensor": "incl-1", "node_id": 16,
-                       "target": "A"},
-                      {"id": "mm7-1", "driver": "mm7", "transport": can2.url, "sensor": "imu-1", "target": "A"}]
+    doc["sensor"] += [
+        {
+            "id": "incl-1",
+            "system": "probe",
+            "kind": "tilt",
+            "position": [0.0, 0.0, 0.0],
+            "driver": "cia410",
+            "inclinometer": {"resolution_deg": 0.01, "sigma_rad": math.radians(0.01)},
+        },
+        {
+            "id": "imu-1",
+            "system": "probe",
+            "kind": "tilt",
+            "position": [0.0, 0.0, 0.0],
+            "driver": "mm7",
+            "imu": {"sigma_g": 0.002},
+        },
+    ]
+    doc["device"] += [
+        {"id": "cia410-1", "driver": "cia410", "transport": can2.url, "sensor": "incl-1", "node_id": 16, "target": "A"},
+        {"id": "mm7-1", "driver": "mm7", "transport": can2.url, "sensor": "imu-1", "target": "A"},
+    ]
     for s in doc["sensor"]:
         s.setdefault("driver", "cricket")
     transports = {d["id"]: d["transport"] for d in doc["device"]}

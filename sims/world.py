@@ -21,10 +21,10 @@ def sound_speed_air(T_C: float) -> float:
 @dataclass
 class Beacon:
     sensor_id: str
-    unique_id: str            # the Cricket's 8-byte id as it prints it: "1:5e:3c:3c:a:0:0:ba"
+    unique_id: str  # the Cricket's 8-byte id as it prints it: "1:5e:3c:3c:a:0:0:ba"
     position: np.ndarray
     rotation: tuple[float, float, float]
-    boresight: np.ndarray     # unit vector the transducer faces
+    boresight: np.ndarray  # unit vector the transducer faces
 
 
 @dataclass
@@ -32,7 +32,7 @@ class ProbePose:
     A: np.ndarray
     B: np.ndarray
     V: np.ndarray
-    axis: np.ndarray          # unit, from V towards A: the listeners face along it
+    axis: np.ndarray  # unit, from V towards A: the listeners face along it
     moving: bool
 
 
@@ -50,7 +50,7 @@ class ProbeMotion:
     max_tilt_deg: float = 12.0
     speed: float = 0.020
     hold_s: float = 8.0
-    step_max: float = 0.6       # the next pose lies within this distance of the current one
+    step_max: float = 0.6  # the next pose lies within this distance of the current one
     seed: int = 1
     _legs: list = field(default_factory=list, repr=False)
 
@@ -74,11 +74,11 @@ class ProbeMotion:
         while self._legs[-1][0] + self._legs[-1][5] <= until:
             t0, _, _, A1, ax1, dur = self._legs[-1]
             t = t0 + dur
-            if np.allclose(self._legs[-1][1], A1):      # was holding: now move
+            if np.allclose(self._legs[-1][1], A1):  # was holding: now move
                 A2, ax2 = self._random_pose(self._rng, A1)
                 move = max(float(np.linalg.norm(A2 - A1)) / self.speed, 0.1)
                 self._legs.append((t, A1, ax1, A2, ax2, move))
-            else:                                        # was moving: now hold
+            else:  # was moving: now hold
                 self._legs.append((t, A1, ax1, A1, ax1, self.hold_s))
 
     def pose(self, t: float) -> ProbePose:
@@ -89,7 +89,7 @@ class ProbeMotion:
                 A = A0 + (A1 - A0) * f
                 ax = ax0 + (ax1 - ax0) * f
                 ax = ax / np.linalg.norm(ax)
-                moving = bool(np.any(A0 != A1))      # a hold leg repeats the same array
+                moving = bool(np.any(A0 != A1))  # a hold leg repeats the same array
                 return ProbePose(A=A, B=A - self.d_AB * ax, V=A - self.d_AV * ax, axis=ax, moving=moving)
         raise ValueError("negative time")
 
@@ -102,6 +102,7 @@ def mscms1_beacons(ceiling: float = 3.0) -> list[Beacon]:
         for x in (0.75, 2.25, 3.75, 5.25):
             k += 1
             uid = f"1:{0x50 + k:x}:3c:{0x10 + 3 * k:x}:a:0:0:{0x80 + 7 * k:x}"
-            beacons.append(Beacon(f"us-{k:02d}", uid, np.array([x, y, ceiling]), (math.pi, 0.0, 0.0),
-                                  np.array([0.0, 0.0, -1.0])))
+            beacons.append(
+                Beacon(f"us-{k:02d}", uid, np.array([x, y, ceiling]), (math.pi, 0.0, 0.0), np.array([0.0, 0.0, -1.0]))
+            )
     return beacons

@@ -28,19 +28,27 @@ from lvmd.geometry import cartesian_to_spherical, rotation
 def _skew(v: np.ndarray) -> np.ndarray:
     """[v]_× for (…, 3) vectors."""
     z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Generator) -> Result:
     """Like `seed001.simulate`, with σ_d and the position errors predicted (μ_P reported as the
     mean predicted RMS error √tr Σ_jj)."""
     if len(study.types) != 2 or any(t.kind != "angles" for t in study.types):
-        raise ValueError("the analytic mode covers two types of angular devices (seed 001's networks); "
-                         "use the Monte Carlo for other mixes")
+        raise ValueError(
+            "the analytic mode covers two types of angular devices (seed 001's networks); "
+            "use the Monte Carlo for other mixes"
+        )
     pos = grid(study, s)
     n_dev = len(pos)
-    n_a = int(round(p_a * n_dev))
+    n_a = round(p_a * n_dev)
     ta, tb = study.types
     R_down = rotation(math.pi, 0.0, 0.0)
     var_d, rms_p = [], []
@@ -67,14 +75,14 @@ def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Gene
             continue
         idx = np.nonzero(ok)[0]
         Na = int(n_seen[idx].max())
-        cams = np.argsort(~seen[idx], axis=1, kind="stable")[:, :Na]          # (m, Na)
+        cams = np.argsort(~seen[idx], axis=1, kind="stable")[:, :Na]  # (m, Na)
         mask = (np.arange(Na)[None] < n_seen[idx, None]).astype(float)
         rows = idx[:, None]
-        rho, phi, lcl = d[rows, cams], ph[rows, cams], loc[rows, cams]       # (m, Na), (m, Na, 3)
-        n = angle_normals(th[rows, cams], phi)                                # (m, Na, 2, 3) local
-        C = np.einsum("mnij,mnkj->mnik", n, R[cams])                          # n Rᵀ: (m, Na, 2, 3)
+        rho, phi, lcl = d[rows, cams], ph[rows, cams], loc[rows, cams]  # (m, Na), (m, Na, 3)
+        n = angle_normals(th[rows, cams], phi)  # (m, Na, 2, 3) local
+        C = np.einsum("mnij,mnkj->mnik", n, R[cams])  # n Rᵀ: (m, Na, 2, 3)
         sa2 = sig_ang[cams] ** 2
-        S_ang = np.zeros(rho.shape + (2, 2))
+        S_ang = np.zeros((*rho.shape, 2, 2))
         S_ang[..., 0, 0] = sa2 * (rho * np.cos(phi)) ** 2
         S_ang[..., 1, 1] = sa2 * rho**2
         S_used = S_ang.copy()
@@ -85,19 +93,19 @@ def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Gene
         S_used[mask == 0] = np.eye(2)
         W = np.linalg.inv(S_used) * mask[..., None, None]
         m = len(idx)
-        CtW = np.einsum("mnri,mnrs->mnis", C, W)                              # (m, Na, 3, 2)
+        CtW = np.einsum("mnri,mnrs->mnis", C, W)  # (m, Na, 3, 2)
         N = np.einsum("mnis,mnsj->mij", CtW, C)
-        A4 = np.einsum("mij,mnjs->mins", np.linalg.inv(N), CtW)            # (m, 3, Na, 2)
-        Sig = np.einsum("mink,mnkl,mjnl->mij", A4, S_ang, A4)                # angular part (m, 3, 3)
+        A4 = np.einsum("mij,mnjs->mins", np.linalg.inv(N), CtW)  # (m, 3, Na, 2)
+        Sig = np.einsum("mink,mnkl,mjnl->mij", A4, S_ang, A4)  # angular part (m, 3, 3)
         # pose sensitivities G_ji (3 × 6) scattered onto the devices, scaled by the pose σ
-        Bpose = np.concatenate([-C, np.einsum("mnki,mnij->mnkj", n, _skew(lcl))], axis=-1)   # (m, Na, 2, 6)
-        G = np.einsum("mink,mnkq->mniq", A4, Bpose) * mask[:, :, None, None]                # (m, Na, 3, 6)
+        Bpose = np.concatenate([-C, np.einsum("mnki,mnij->mnkj", n, _skew(lcl))], axis=-1)  # (m, Na, 2, 6)
+        G = np.einsum("mink,mnkq->mniq", A4, Bpose) * mask[:, :, None, None]  # (m, Na, 3, 6)
         sd = np.concatenate([np.repeat(sig_loc[:, None], 3, 1), np.repeat(sig_ori[:, None], 3, 1)], 1)
         G = G * sd[cams][:, :, None, :]
         Gd = np.zeros((m, n_dev, 3, 6))
         np.add.at(Gd, (np.repeat(np.arange(m), Na), cams.ravel()), G.reshape(m * Na, 3, 6))
         M2 = Gd.transpose(0, 2, 1, 3).reshape(3 * m, 6 * n_dev)
-        cross = (M2 @ M2.T).reshape(m, 3, m, 3).transpose(0, 2, 1, 3)        # Σ_jk from shared poses
+        cross = (M2 @ M2.T).reshape(m, 3, m, 3).transpose(0, 2, 1, 3)  # Σ_jk from shared poses
         full_jj = Sig + cross[np.arange(m), np.arange(m)]
         rms_p.append(np.sqrt(np.trace(full_jj, axis1=1, axis2=2)))
         X = P[idx]
@@ -109,7 +117,19 @@ def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Gene
     vd = np.concatenate(var_d) if var_d else np.zeros(0)
     rp = np.concatenate(rms_p) if rms_p else np.zeros(0)
     total = study.reps * study.points
-    return Result(config, 1 / s**2, s, p_a, cost_per_m2(study, s, p_a), 100.0 * covered / total,
-                  100.0 * covered3 / total, 0.0, 1e3 * float(np.sqrt(vd.mean())) if len(vd) else float("nan"),
-                  1e3 * float(rp.mean()) if len(rp) else float("nan"), float("nan"), int(len(rp)), int(len(vd)),
-                  {"mode": "analytic", "weighting": study.weighting})
+    return Result(
+        config,
+        1 / s**2,
+        s,
+        p_a,
+        cost_per_m2(study, s, p_a),
+        100.0 * covered / total,
+        100.0 * covered3 / total,
+        0.0,
+        1e3 * float(np.sqrt(vd.mean())) if len(vd) else float("nan"),
+        1e3 * float(rp.mean()) if len(rp) else float("nan"),
+        float("nan"),
+        len(rp),
+        len(vd),
+        {"mode": "analytic", "weighting": study.weighting},
+    )

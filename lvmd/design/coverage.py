@@ -23,6 +23,7 @@ def _local(C: np.ndarray, R: np.ndarray, X: np.ndarray) -> np.ndarray:
 @dataclass
 class BinaryDisk:
     """Covered iff within range R of the device (omnidirectional)."""
+
     R: float
 
     def p(self, C, Rot, X) -> np.ndarray:
@@ -33,14 +34,14 @@ class BinaryDisk:
 class ProbabilisticDisk:
     """Book eq. 4.1: p = 1 for r ≤ R − R′, e^(−α r) for R − R′ < r ≤ R + R′, 0 beyond (as printed:
     the exponent is of r itself, so p jumps at R − R′)."""
+
     R: float
     R_unc: float
     alpha: float
 
     def p_of_r(self, r) -> np.ndarray:
         r = np.asarray(r, float)
-        return np.where(r <= self.R - self.R_unc, 1.0,
-                        np.where(r <= self.R + self.R_unc, np.exp(-self.alpha * r), 0.0))
+        return np.where(r <= self.R - self.R_unc, 1.0, np.where(r <= self.R + self.R_unc, np.exp(-self.alpha * r), 0.0))
 
     def p(self, C, Rot, X) -> np.ndarray:
         return self.p_of_r(np.linalg.norm(np.asarray(X, float) - C, axis=-1))
@@ -50,6 +51,7 @@ class ProbabilisticDisk:
 class RangeCone:
     """The ultrasound model of book §4.5.1.1: covered iff h = z_local > 0, h ≤ h_range and the
     distance from the axis ρ ≤ h·tan λ(h), λ(h) interpolated in a user table (h, λ in degrees)."""
+
     h_table: tuple[float, ...]
     lambda_deg_table: tuple[float, ...]
     h_range: float
@@ -68,6 +70,7 @@ class CameraFrustum:
     """A camera's field of view 2α_H × 2α_V about its z axis, between d_min and d_max; the range
     scales with the marker diameter (a marker must image to at least `min_px` pixels wide and be no
     closer than `d_min_per_m` per metre of diameter; book §3.3.4: 16 mm → 0.05–3.5 m)."""
+
     half_h_deg: float
     half_v_deg: float
     f_px: float
@@ -88,8 +91,11 @@ class CameraFrustum:
         z = x[..., 2]
         d = np.linalg.norm(x, axis=-1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            ok = (z > 0) & (np.abs(np.arctan2(x[..., 0], z)) <= math.radians(self.half_h_deg)) \
+            ok = (
+                (z > 0)
+                & (np.abs(np.arctan2(x[..., 0], z)) <= math.radians(self.half_h_deg))
                 & (np.abs(np.arctan2(x[..., 1], z)) <= math.radians(self.half_v_deg))
+            )
         return (ok & (d >= self.d_min) & (d <= self.d_max)).astype(float)
 
 
@@ -97,6 +103,7 @@ class CameraFrustum:
 class RotaryLaser:
     """A rotary-laser transmitter: 360° in azimuth about its z axis, elevation within ±fan_deg,
     range ≤ R (book §2.2: ≈ 30 m)."""
+
     R: float = 30.0
     fan_deg: float = 30.0
 
@@ -126,7 +133,7 @@ def p_grid(model: RangeCone, h_min: float, h_max: float, samples: int = 200) -> 
 
 def square_grid(pitch: float, area: tuple[float, float], height: float) -> np.ndarray:
     """Devices at the nodes of a square grid of `pitch` over the area, extended to cover its edges."""
-    nx, ny = (int(math.ceil(L / pitch)) + 1 for L in area)
+    nx, ny = (math.ceil(L / pitch) + 1 for L in area)
     X, Y = np.meshgrid(np.arange(nx) * pitch, np.arange(ny) * pitch, indexing="ij")
     return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, height)])
 
@@ -160,7 +167,7 @@ def fitness(o: tuple[float, float, float], K: tuple[float, float, float]) -> flo
     """Eq. 4.12: FF = K1·O1 + K2·O2 + K3·O3 with K_i ≥ 0, ΣK = 1."""
     if any(k < 0 for k in K) or abs(sum(K) - 1.0) > 1e-9:
         raise ValueError(f"weights {K}: expected K_i ≥ 0 summing to 1")
-    return float(sum(k * v for k, v in zip(K, o)))
+    return float(sum(k * v for k, v in zip(K, o, strict=True)))
 
 
 def pdop(C: np.ndarray, X: np.ndarray) -> float:

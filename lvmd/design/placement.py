@@ -21,10 +21,10 @@ from lvmd.geometry import rotation
 
 @dataclass
 class PlacementProblem:
-    model: object                           # a sensing model with .p(C, R, X)
-    bounds: np.ndarray                      # (5, 2): x, y, z, ω, φ
-    receivers_a: np.ndarray                 # (m, 3) probe receiver A per measurement point
-    receivers_b: np.ndarray                 # (m, 3)
+    model: object  # a sensing model with .p(C, R, X)
+    bounds: np.ndarray  # (5, 2): x, y, z, ω, φ
+    receivers_a: np.ndarray  # (m, 3) probe receiver A per measurement point
+    receivers_b: np.ndarray  # (m, 3)
     n_max: int = 10
     n_min: int = 4
     pdop_lim: float = 6.0
@@ -33,17 +33,17 @@ class PlacementProblem:
 
 @dataclass
 class GAResult:
-    best: np.ndarray                        # (n_max, 6): x, y, z, ω, φ, enabled
+    best: np.ndarray  # (n_max, 6): x, y, z, ω, φ, enabled
     best_ff: float
     objectives: tuple[float, float, float]
-    history: list[tuple[float, float]] = field(default_factory=list)   # (best, worst) per generation
+    history: list[tuple[float, float]] = field(default_factory=list)  # (best, worst) per generation
 
 
 def decode(problem: PlacementProblem, genome: np.ndarray, bits: int) -> np.ndarray:
     """(n_max, 6) sensors from a bit string of n_max × (5·bits + 1)."""
     g = genome.reshape(problem.n_max, 5 * bits + 1)
     weights = 2.0 ** np.arange(bits - 1, -1, -1)
-    vals = (g[:, :5 * bits].reshape(problem.n_max, 5, bits) @ weights) / (2**bits - 1)
+    vals = (g[:, : 5 * bits].reshape(problem.n_max, 5, bits) @ weights) / (2**bits - 1)
     lo, hi = problem.bounds[:, 0], problem.bounds[:, 1]
     return np.column_stack([lo + vals * (hi - lo), g[:, -1]])
 
@@ -59,16 +59,27 @@ def evaluate(problem: PlacementProblem, sensors: np.ndarray) -> tuple[float, tup
     cov_a = np.array([problem.model.p(C[i], Rs[i], problem.receivers_a) > 0 for i in range(len(on))])
     cov_b = np.array([problem.model.p(C[i], Rs[i], problem.receivers_b) > 0 for i in range(len(on))])
     na, nb = cov_a.sum(0), cov_b.sum(0)
-    O2 = float(np.mean([o2_point(a, b, problem.n_min) for a, b in zip(na, nb)]))
-    o3 = [o3_point(pdop(C[cov_a[:, j]], problem.receivers_a[j]), pdop(C[cov_b[:, j]], problem.receivers_b[j]),
-                   problem.pdop_lim)
-          for j in range(len(na)) if na[j] >= problem.n_min and nb[j] >= problem.n_min]
+    O2 = float(np.mean([o2_point(a, b, problem.n_min) for a, b in zip(na, nb, strict=True)]))
+    o3 = [
+        o3_point(
+            pdop(C[cov_a[:, j]], problem.receivers_a[j]), pdop(C[cov_b[:, j]], problem.receivers_b[j]), problem.pdop_lim
+        )
+        for j in range(len(na))
+        if na[j] >= problem.n_min and nb[j] >= problem.n_min
+    ]
     O3 = float(np.mean(o3)) if o3 else 0.0
     return fitness((O1, O2, O3), problem.K), (O1, O2, O3)
 
 
-def optimise(problem: PlacementProblem, rng: np.random.Generator, population: int = 30, generations: int = 200,
-             bits: int = 8, p_c: float = 0.9, p_m: float | None = None) -> GAResult:
+def optimise(
+    problem: PlacementProblem,
+    rng: np.random.Generator,
+    population: int = 30,
+    generations: int = 200,
+    bits: int = 8,
+    p_c: float = 0.9,
+    p_m: float | None = None,
+) -> GAResult:
     """Steady-state GA of the module docstring; returns the best layout and the per-generation
     (best, worst) fitness."""
     L = problem.n_max * (5 * bits + 1)
@@ -77,9 +88,11 @@ def optimise(problem: PlacementProblem, rng: np.random.Generator, population: in
     ff = np.array([evaluate(problem, decode(problem, g, bits))[0] for g in pop])
     history = []
     for _ in range(generations):
+
         def pick():
             i, j = rng.integers(0, population, 2)
             return pop[i] if ff[i] >= ff[j] else pop[j]
+
         a, b = pick().copy(), pick().copy()
         if rng.random() < p_c:
             cut = int(rng.integers(1, L))

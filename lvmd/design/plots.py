@@ -31,8 +31,10 @@ def grids(results: list[Result]):
 def plot(results: list[Result], out_dir: str, selected: Result | None = None) -> list[str]:
     """Write sigma_d.{png,svg} and cost.{png,svg}; returns the paths."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     D, P, g = grids(results)
     written = []
     for q, label, cmap in (("sigma_d", "σ_d [mm]", "viridis"), ("cost", "c [€/m²]", "magma")):
@@ -45,8 +47,14 @@ def plot(results: list[Result], out_dir: str, selected: Result | None = None) ->
         c2 = ax.contour(D, P, cvg, levels=[95, 99], colors=["red", "orange"], linewidths=1.5)
         ax.clabel(c2, fmt={95: "Cvg 95 %", 99: "Cvg 99 %"}, fontsize=8)
         if selected is not None:
-            ax.plot([selected.delta], [100 * selected.pA], "w*", markersize=14, markeredgecolor="k",
-                    label=f"selected: no. {selected.config}")
+            ax.plot(
+                [selected.delta],
+                [100 * selected.pA],
+                "w*",
+                markersize=14,
+                markeredgecolor="k",
+                label=f"selected: no. {selected.config}",
+            )
             ax.legend(loc="upper right")
         ax.set_xlabel("δ [devices/m²]")
         ax.set_ylabel("p_A [%]")

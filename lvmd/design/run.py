@@ -45,8 +45,10 @@ def load_spec(path: str) -> Study:
         raise ValueError(f"{path}: one [[type]] needs [study] shares = [[1.0]]")
     try:
         tt = tuple(DeviceType(**t) for t in types)
-        args = {k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
-                for k, v in st.items()}
+        args = {
+            k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+            for k, v in st.items()
+        }
         study = Study(types=tt, **args)
     except TypeError as e:
         raise ValueError(f"{path}: {e}") from None
@@ -73,6 +75,7 @@ def _one(study: Study, config: int, s: float, p_a: float) -> tuple[dict, float]:
     rng = np.random.default_rng([study.seed, config])
     if study.mode == "analytic":
         from lvmd.design.analytic import predict
+
         return predict(study, config, s, p_a, rng).to_dict(), time.perf_counter() - t0
     return simulate(study, config, s, p_a, rng).to_dict(), time.perf_counter() - t0
 
@@ -87,8 +90,9 @@ def work_size(study: Study, s: float) -> float:
     return float(study.reps * study.points * len(grid(study, s)))
 
 
-def run_study(study: Study, out_dir: str, only: set[int] | None = None, workers: int | None = None,
-              progress: IO[str] = sys.stderr) -> list[Result]:
+def run_study(
+    study: Study, out_dir: str, only: set[int] | None = None, workers: int | None = None, progress: IO[str] = sys.stderr
+) -> list[Result]:
     out = Path(out_dir)
     (out / "configs").mkdir(parents=True, exist_ok=True)
     key_file = out / "study.json"
@@ -104,8 +108,11 @@ def run_study(study: Study, out_dir: str, only: set[int] | None = None, workers:
             done[c[0]] = json.loads(f.read_text())
     pending = [c for c in todo if c[0] not in done]
     if done:
-        print(f"lvmd design: resuming, {len(done)} of {len(todo)} configuration(s) already in {out_dir}",
-              file=progress, flush=True)
+        print(
+            f"lvmd design: resuming, {len(done)} of {len(todo)} configuration(s) already in {out_dir}",
+            file=progress,
+            flush=True,
+        )
     t0 = time.monotonic()
     workers = workers or min(len(pending), os.cpu_count() or 1) or 1
     estimate = WorkEstimate({k: work_size(study, s) for k, s, _ in pending}, workers)
@@ -117,9 +124,13 @@ def run_study(study: Study, out_dir: str, only: set[int] | None = None, workers:
             done[r["config"]] = r
             el = time.monotonic() - t0
             estimate.done(r["config"], took_s, el)
-            print(f"lvmd design: {len(done)}/{len(todo)} configurations; config {r['config']} "
-                  f"(s {r['s']} m, pA {100 * r['pA']:.1f} %): sigma_d {r['sigma_d']:.2f} mm, Cvg {r['Cvg']:.1f} %; "
-                  f"{el:.0f} s elapsed, ≈ {_seconds(estimate.seconds_left(el))} s left", file=progress, flush=True)
+            print(
+                f"lvmd design: {len(done)}/{len(todo)} configurations; config {r['config']} "
+                f"(s {r['s']} m, pA {100 * r['pA']:.1f} %): sigma_d {r['sigma_d']:.2f} mm, Cvg {r['Cvg']:.1f} %; "
+                f"{el:.0f} s elapsed, ≈ {_seconds(estimate.seconds_left(el))} s left",
+                file=progress,
+                flush=True,
+            )
     results = [Result(**done[k]) for k, _, _ in todo]
     write_results(out, results)
     return results
@@ -130,13 +141,40 @@ def write_results(out: Path, results: list[Result]) -> None:
         w = csv.writer(f)
         w.writerow(CSV_COLUMNS)
         for r in results:
-            w.writerow([r.config, f"{r.delta:.2f}", f"{r.s:.2f}", f"{100 * r.pA:.1f}", f"{r.cost:.1f}",
-                        f"{r.Cvg:.1f}", f"{r.mu_d:.2f}", f"{r.sigma_d:.2f}", f"{r.mu_P:.2f}", f"{r.sigma_P:.2f}"])
-    (out / "results.json").write_text(json.dumps({"units": {"delta": "devices/m²", "s": "m", "pA": "fraction",
-                                                            "cost": "€/m²", "Cvg": "%", "Cvg3": "%",
-                                                            "mu_d": "mm", "sigma_d": "mm", "mu_P": "mm",
-                                                            "sigma_P": "mm"},
-                                                  "results": [r.to_dict() for r in results]}, indent=1))
+            w.writerow(
+                [
+                    r.config,
+                    f"{r.delta:.2f}",
+                    f"{r.s:.2f}",
+                    f"{100 * r.pA:.1f}",
+                    f"{r.cost:.1f}",
+                    f"{r.Cvg:.1f}",
+                    f"{r.mu_d:.2f}",
+                    f"{r.sigma_d:.2f}",
+                    f"{r.mu_P:.2f}",
+                    f"{r.sigma_P:.2f}",
+                ]
+            )
+    (out / "results.json").write_text(
+        json.dumps(
+            {
+                "units": {
+                    "delta": "devices/m²",
+                    "s": "m",
+                    "pA": "fraction",
+                    "cost": "€/m²",
+                    "Cvg": "%",
+                    "Cvg3": "%",
+                    "mu_d": "mm",
+                    "sigma_d": "mm",
+                    "mu_P": "mm",
+                    "sigma_P": "mm",
+                },
+                "results": [r.to_dict() for r in results],
+            },
+            indent=1,
+        )
+    )
 
 
 def preset(name: str) -> Study:
@@ -146,7 +184,7 @@ def preset(name: str) -> Study:
 
 
 def parse_requirements(text: str) -> list[tuple[str, str, float]]:
-    """"sigma_d<=5,Cvg>=95" → [("sigma_d", "<=", 5.0), ("Cvg", ">=", 95.0)] (names of results.csv)."""
+    """ "sigma_d<=5,Cvg>=95" → [("sigma_d", "<=", 5.0), ("Cvg", ">=", 95.0)] (names of results.csv)."""
     out = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         for op in ("<=", ">=", "<", ">"):
@@ -154,7 +192,9 @@ def parse_requirements(text: str) -> list[tuple[str, str, float]]:
                 name, _, value = part.partition(op)
                 name = name.strip()
                 if name not in CSV_COLUMNS:
-                    raise ValueError(f"requirement {part!r}: unknown quantity {name!r}; one of {', '.join(CSV_COLUMNS)}")
+                    raise ValueError(
+                        f"requirement {part!r}: unknown quantity {name!r}; one of {', '.join(CSV_COLUMNS)}"
+                    )
                 try:
                     out.append((name, op, float(value)))
                 except ValueError:
@@ -167,7 +207,7 @@ def parse_requirements(text: str) -> list[tuple[str, str, float]]:
 
 def _value(r: Result, name: str) -> float:
     v = getattr(r, name)
-    return 100.0 * v if name == "pA" else v       # as in results.csv
+    return 100.0 * v if name == "pA" else v  # as in results.csv
 
 
 def select(results: list[Result], requirements: list[tuple[str, str, float]]) -> Result | None:

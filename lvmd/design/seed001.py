@@ -32,15 +32,15 @@ class DeviceType:
     """One device type of seed 001 §3.1.2 (Table 1 for the preset). Angles in degrees, lengths in m."""
 
     name: str
-    sigma_angle_deg: float          # σ_θ = σ_φ (eq. 26)
-    sigma_location_m: float         # σ_X0 = σ_Y0 = σ_Z0 (eq. 24)
-    sigma_orientation_deg: float    # σ_ω = σ_φ = σ_κ (eq. 24)
-    phi_min_deg: float              # range: elevation ≥ φ_min in the device frame
+    sigma_angle_deg: float  # σ_θ = σ_φ (eq. 26)
+    sigma_location_m: float  # σ_X0 = σ_Y0 = σ_Z0 (eq. 24)
+    sigma_orientation_deg: float  # σ_ω = σ_φ = σ_κ (eq. 24)
+    phi_min_deg: float  # range: elevation ≥ φ_min in the device frame
     d_max_m: float
-    cost: float                     # € per device
-    kind: str = "angles"            # "angles" (cameras, R-LAT), "distance" (ultrasound), "hybrid" (trackers)
-    sigma_distance_m: float = 0.0   # σ_d of distance and hybrid devices
-    phi_max_deg: float = 90.0       # range: elevation ≤ φ_max
+    cost: float  # € per device
+    kind: str = "angles"  # "angles" (cameras, R-LAT), "distance" (ultrasound), "hybrid" (trackers)
+    sigma_distance_m: float = 0.0  # σ_d of distance and hybrid devices
+    phi_max_deg: float = 90.0  # range: elevation ≤ φ_max
 
 
 @dataclass
@@ -48,16 +48,16 @@ class Study:
     """The whole design study: volume, device types, levels and Monte Carlo sizes."""
 
     area_m: tuple[float, float] = (15.0, 15.0)
-    height_m: float = 3.0           # points uniform in [0, height] above the floor
-    mount_height_m: float = 4.5     # ceiling cameras, facing down
+    height_m: float = 3.0  # points uniform in [0, height] above the floor
+    mount_height_m: float = 4.5  # ceiling cameras, facing down
     types: tuple[DeviceType, DeviceType] = ()
     spacings_m: tuple[float, ...] = ()
-    p_a: tuple[float, ...] = ()     # share of type-A devices (first type), two types
+    p_a: tuple[float, ...] = ()  # share of type-A devices (first type), two types
     #: mix levels for any number of types: each a share per type summing to 1 (instead of p_a)
     shares: tuple[tuple[float, ...], ...] = ()
     reps: int = 200
     points: int = 100
-    min_devices: int = 2            # coverage rule: N ≥ 2 (seed 001 §3.1.3); 3 is measured beside it
+    min_devices: int = 2  # coverage rule: N ≥ 2 (seed 001 §3.1.3); 3 is measured beside it
     seed: int = 1
     #: "angles": the paper's GLS weights from σ_θ only (eq. 18); "pose": the angles' covariance
     #: also carries the devices' calibration σ (issue 6 item 4, see `pose_angle_cov`)
@@ -91,15 +91,16 @@ def seed001_preset() -> Study:
     15 × 15 × 3 m; 14 spacings × 10 mixes, R = 200, M = 100."""
     a = DeviceType("A (Hitachi)", 0.02, 0.08e-3, 0.02, 40.0, 8.0, 350.0)
     b = DeviceType("B (PixArt/Wii Remote)", 0.3, 1.1e-3, 0.1, 45.0, 6.0, 40.0)
-    return Study(types=(a, b), spacings_m=tuple(0.75 + 0.25 * k for k in range(14)),
-                 p_a=tuple(0.025 * k for k in range(10)))
+    return Study(
+        types=(a, b), spacings_m=tuple(0.75 + 0.25 * k for k in range(14)), p_a=tuple(0.025 * k for k in range(10))
+    )
 
 
 def grid(study: Study, s: float) -> np.ndarray:
     """Device positions at the centres of square meshes of side s, centred on the floor area."""
     axes = []
     for L in study.area_m:
-        n = max(1, int(round(L / s)))
+        n = max(1, round(L / s))
         axes.append(L / 2 + (np.arange(n) - (n - 1) / 2) * s)
     X, Y = np.meshgrid(*axes, indexing="ij")
     return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, study.mount_height_m)])
@@ -111,10 +112,10 @@ class Result:
     delta: float
     s: float
     pA: float
-    cost: float                      # € per m², eq. 22
-    Cvg: float                       # with N ≥ min_devices, %
-    Cvg3: float                      # with N ≥ 3, % (seed 001's table may fit this better)
-    mu_d: float                      # mm
+    cost: float  # € per m², eq. 22
+    Cvg: float  # with N ≥ min_devices, %
+    Cvg3: float  # with N ≥ 3, % (seed 001's table may fit this better)
+    mu_d: float  # mm
     sigma_d: float
     mu_P: float
     sigma_P: float
@@ -126,8 +127,9 @@ class Result:
         return asdict(self)
 
 
-def pose_angle_cov(sig_ang: np.ndarray, sig_loc: np.ndarray, sig_ori: np.ndarray, rho: np.ndarray,
-                   phi: np.ndarray) -> np.ndarray:
+def pose_angle_cov(
+    sig_ang: np.ndarray, sig_loc: np.ndarray, sig_ori: np.ndarray, rho: np.ndarray, phi: np.ndarray
+) -> np.ndarray:
     """(…, 2, 2) covariance of (θ, φ) that also carries the device's pose uncertainty, to first
     order. A location error δX0 moves the line of sight sideways by δX0 (σ_loc² per normal
     direction), a small rotation δω by δω × x (σ_ori²·ρ² per normal direction); in the GLS's
@@ -135,7 +137,7 @@ def pose_angle_cov(sig_ang: np.ndarray, sig_loc: np.ndarray, sig_ori: np.ndarray
     σ_φ² += σ_ori² + σ_loc²/ρ² and σ_θ² += the same / cos² φ."""
     extra = sig_ori**2 + (sig_loc / rho) ** 2
     c = np.maximum(np.cos(phi), 1e-9)
-    out = np.zeros(np.shape(rho) + (2, 2))
+    out = np.zeros((*np.shape(rho), 2, 2))
     out[..., 0, 0] = sig_ang**2 + extra / c**2
     out[..., 1, 1] = sig_ang**2 + extra
     return out
@@ -143,7 +145,7 @@ def pose_angle_cov(sig_ang: np.ndarray, sig_loc: np.ndarray, sig_ori: np.ndarray
 
 def cost_per_m2(study: Study, s: float, mix) -> float:
     """Seed 001 eq. 22: c = [p_A C_A + (1 − p_A) C_B]·δ (Σ_k p_k C_k·δ for more types)."""
-    return sum(p * t.cost for p, t in zip(study.shares_of(mix), study.types)) / s**2
+    return sum(p * t.cost for p, t in zip(study.shares_of(mix), study.types, strict=True)) / s**2
 
 
 def _counts(shares, n: int) -> np.ndarray:
@@ -162,17 +164,26 @@ def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator)
     pos = grid(study, s)
     n_dev = len(pos)
     types = study.types
-    col = {f: np.array([getattr(t, f) for t in types], float) for f in
-           ("sigma_location_m", "sigma_orientation_deg", "sigma_angle_deg", "phi_min_deg", "phi_max_deg",
-            "d_max_m", "sigma_distance_m")}
+    col = {
+        f: np.array([getattr(t, f) for t in types], float)
+        for f in (
+            "sigma_location_m",
+            "sigma_orientation_deg",
+            "sigma_angle_deg",
+            "phi_min_deg",
+            "phi_max_deg",
+            "d_max_m",
+            "sigma_distance_m",
+        )
+    }
     kinds = np.array([t.kind for t in types])
-    R_down = rotation(math.pi, 0.0, 0.0)            # local z down: the optical axis (DESIGN.md §7)
+    R_down = rotation(math.pi, 0.0, 0.0)  # local z down: the optical axis (DESIGN.md §7)
     eps_p, eps_d, nees = [], [], []
     covered = covered3 = 0
     for _ in range(study.reps):
         if len(types) == 2:
             t_idx = np.ones(n_dev, int)
-            t_idx[rng.choice(n_dev, int(round(shares[0] * n_dev)), replace=False)] = 0
+            t_idx[rng.choice(n_dev, round(shares[0] * n_dev), replace=False)] = 0
         else:
             t_idx = rng.permutation(np.repeat(np.arange(len(types)), _counts(shares, n_dev)))
         sig_loc = col["sigma_location_m"][t_idx]
@@ -205,7 +216,7 @@ def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator)
         cnt = {k: v.sum(1) for k, v in sel.items()}
         N = {k: int(v.max()) for k, v in cnt.items()}
         # each point's visible devices of a kind first (stable order), padded and masked
-        cams = {k: np.argsort(~sel[k], axis=1, kind="stable")[:, :N[k]] for k in sel}
+        cams = {k: np.argsort(~sel[k], axis=1, kind="stable")[:, : N[k]] for k in sel}
         mask = {k: np.arange(N[k])[None] < cnt[k][:, None] for k in sel}
         b = gls.ObsBatch.allocate(len(idx), N["distance"], N["angles"], N["hybrid"])
         if N["angles"]:
@@ -236,7 +247,7 @@ def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator)
             b.h_val[..., 0] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
             b.h_val[..., 1] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
             b.h_val[..., 2] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
-            cov = np.zeros(sd.shape + (3, 3))
+            cov = np.zeros((*sd.shape, 3, 3))
             if study.weighting == "pose":
                 cov[..., 1:, 1:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
                 cov[..., 0, 0] = sd**2 + sig_loc[c] ** 2
@@ -257,16 +268,29 @@ def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator)
     ep = np.concatenate(eps_p) if eps_p else np.zeros(0)
     ed = np.concatenate(eps_d) if eps_d else np.zeros(0)
     total = study.reps * study.points
-    return Result(config, 1 / s**2, s, shares[0], cost_per_m2(study, s, mix), 100.0 * covered / total,
-                  100.0 * covered3 / total, 1e3 * float(ed.mean()) if len(ed) else float("nan"),
-                  1e3 * float(ed.std(ddof=1)) if len(ed) > 1 else float("nan"),
-                  1e3 * float(ep.mean()) if len(ep) else float("nan"),
-                  1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"), int(len(ep)), int(len(ed)),
-                  {"nees_mean": float(np.concatenate(nees).mean()) if nees else float("nan"),
-                   "weighting": study.weighting, "shares": list(shares)})
+    return Result(
+        config,
+        1 / s**2,
+        s,
+        shares[0],
+        cost_per_m2(study, s, mix),
+        100.0 * covered / total,
+        100.0 * covered3 / total,
+        1e3 * float(ed.mean()) if len(ed) else float("nan"),
+        1e3 * float(ed.std(ddof=1)) if len(ed) > 1 else float("nan"),
+        1e3 * float(ep.mean()) if len(ep) else float("nan"),
+        1e3 * float(ep.std(ddof=1)) if len(ep) > 1 else float("nan"),
+        len(ep),
+        len(ed),
+        {
+            "nees_mean": float(np.concatenate(nees).mean()) if nees else float("nan"),
+            "weighting": study.weighting,
+            "shares": list(shares),
+        },
+    )
 
 
-def layout_site(study: Study, result: "Result", seed: int = 1, name: str = "design") -> dict:
+def layout_site(study: Study, result: Result, seed: int = 1, name: str = "design") -> dict:
     """One repositioning of a configuration as a site document (issue 6 item 6): every device a
     camera sensor facing down from the ceiling, its σ the type's angular σ, its `camera` table a
     1024 × 768 pinhole whose horizontal half-FOV is the type's cone half-angle (90° − φ_min) and
@@ -276,7 +300,7 @@ def layout_site(study: Study, result: "Result", seed: int = 1, name: str = "desi
     shares = result.extra.get("shares") or [result.pA, 1.0 - result.pA]
     t_idx = rng.permutation(np.repeat(np.arange(len(study.types)), _counts(shares, len(pos))))
     sensors = []
-    for i, (p, k) in enumerate(zip(pos, t_idx)):
+    for i, (p, k) in enumerate(zip(pos, t_idx, strict=True)):
         t = study.types[k]
         a = k == 0
         half = math.radians(90.0 - t.phi_min_deg)
@@ -284,21 +308,51 @@ def layout_site(study: Study, result: "Result", seed: int = 1, name: str = "desi
         sig = math.radians(t.sigma_angle_deg)
         if t.kind != "angles":
             sd = t.sigma_distance_m
-            sensors.append({"id": f"dev-{i + 1:03d}", "system": t.name, "kind": t.kind,
-                            "position": [float(v) for v in p], "rotation": [math.pi, 0.0, 0.0],
-                            "sigma": {"d": sd, "theta": math.radians(t.sigma_angle_deg) or 1e-6,
-                                      "phi": math.radians(t.sigma_angle_deg) or 1e-6},
-                            "design": {"type": t.name, "phi_min_deg": t.phi_min_deg, "d_max_m": t.d_max_m}})
+            sensors.append(
+                {
+                    "id": f"dev-{i + 1:03d}",
+                    "system": t.name,
+                    "kind": t.kind,
+                    "position": [float(v) for v in p],
+                    "rotation": [math.pi, 0.0, 0.0],
+                    "sigma": {
+                        "d": sd,
+                        "theta": math.radians(t.sigma_angle_deg) or 1e-6,
+                        "phi": math.radians(t.sigma_angle_deg) or 1e-6,
+                    },
+                    "design": {"type": t.name, "phi_min_deg": t.phi_min_deg, "d_max_m": t.d_max_m},
+                }
+            )
             continue
-        sensors.append({"id": f"cam-{i + 1:03d}", "system": "A" if a else "B", "kind": "angles",
-                        "position": [float(v) for v in p],
-                        "rotation": [math.pi, 0.0, float(rng.uniform(-math.pi, math.pi))],
-                        "sigma": {"theta": sig, "phi": sig},
-                        "camera": {"size": [1024, 768], "f": [f, f], "c": [512.0, 384.0], "skew": 0.0,
-                                   "k": [0.0] * 5, "sigma_px": max(sig * f, 0.05)},
-                        "design": {"type": t.name, "phi_min_deg": t.phi_min_deg, "d_max_m": t.d_max_m}})
-    return {"site": {"name": name, "epoch_window_s": 0.02},
-            "design": {"config": result.config, "s_m": result.s, "pA": result.pA, "cost_per_m2": result.cost,
-                       "sigma_d_mm": result.sigma_d, "Cvg": result.Cvg,
-                       "volume_m": [*study.area_m, study.height_m]},
-            "sensor": sensors}
+        sensors.append(
+            {
+                "id": f"cam-{i + 1:03d}",
+                "system": "A" if a else "B",
+                "kind": "angles",
+                "position": [float(v) for v in p],
+                "rotation": [math.pi, 0.0, float(rng.uniform(-math.pi, math.pi))],
+                "sigma": {"theta": sig, "phi": sig},
+                "camera": {
+                    "size": [1024, 768],
+                    "f": [f, f],
+                    "c": [512.0, 384.0],
+                    "skew": 0.0,
+                    "k": [0.0] * 5,
+                    "sigma_px": max(sig * f, 0.05),
+                },
+                "design": {"type": t.name, "phi_min_deg": t.phi_min_deg, "d_max_m": t.d_max_m},
+            }
+        )
+    return {
+        "site": {"name": name, "epoch_window_s": 0.02},
+        "design": {
+            "config": result.config,
+            "s_m": result.s,
+            "pA": result.pA,
+            "cost_per_m2": result.cost,
+            "sigma_d_mm": result.sigma_d,
+            "Cvg": result.Cvg,
+            "volume_m": [*study.area_m, study.height_m],
+        },
+        "sensor": sensors,
+    }

@@ -70,8 +70,16 @@ def operating_domain(site: Site, job: Sequence[Observation], x: np.ndarray) -> C
             bad.append(o.sensor)
     if not checked:
         return None
-    return Check("operating_domain", worst, None, None, None, not bad, sorted(set(bad)),
-                 "" if not bad else f"{len(bad)} observation(s) outside the operating domain")
+    return Check(
+        "operating_domain",
+        worst,
+        None,
+        None,
+        None,
+        not bad,
+        sorted(set(bad)),
+        "" if not bad else f"{len(bad)} observation(s) outside the operating domain",
+    )
 
 
 def _way(o: Observation) -> tuple:
@@ -100,14 +108,14 @@ def sensor_physical(job: Sequence[Observation], d: DiagnosticsSettings) -> Check
         return None
     # every link is tested against its own σ: normalise so one threshold fits all
     eps = [(a.values["d"] - b.values["d"]) / np.sqrt(a.cov[0, 0] + b.cov[0, 0]) for a, b in pairs]
-    c = transmitter_receiver_check(eps, np.zeros(len(eps)), 1.0, d.alpha, [a.sensor for a, _ in pairs],
-                                   sidak=d.per_link_alpha == "sidak")
+    c = transmitter_receiver_check(
+        eps, np.zeros(len(eps)), 1.0, d.alpha, [a.sensor for a, _ in pairs], sidak=d.per_link_alpha == "sidak"
+    )
     c.detail = f"{len(pairs)} link(s) measured both ways; statistic and threshold in σ of the difference"
     return c
 
 
-def energy(chi2: float, n_eq: int, d: DiagnosticsSettings, residuals: Sequence[float],
-           ids: Sequence[str]) -> Check:
+def energy(chi2: float, n_eq: int, d: DiagnosticsSettings, residuals: Sequence[float], ids: Sequence[str]) -> Check:
     """D3 (book §6.5): χ² of the normalised residuals against χ²_{1−α}(ν)."""
     return energy_check(chi2, n_eq, d.alpha, d.dof_mode, 3, residuals, ids)
 
@@ -138,8 +146,9 @@ def advisory(d: DiagnosticsSettings) -> set[str]:
     return out
 
 
-def run_chain(site: Site, job: Sequence[Observation], status: str, x: np.ndarray | None, chi2: float,
-              residuals: Sequence[float]) -> list[Check]:
+def run_chain(
+    site: Site, job: Sequence[Observation], status: str, x: np.ndarray | None, chi2: float, residuals: Sequence[float]
+) -> list[Check]:
     """D0, D1, D2, D3, D5 for one solved target, in that order (D0 alone when it fails)."""
     d = site.diagnostics
     checks = [observability(job, status)]
@@ -147,8 +156,12 @@ def run_chain(site: Site, job: Sequence[Observation], status: str, x: np.ndarray
         return checks
     ids = [o.sensor for o in job]
     n_eq = sum(len(o.components) for o in job)
-    for c in (operating_domain(site, job, x), sensor_physical(job, d), energy(chi2, n_eq, d, residuals, ids),
-              sigma_ratio(chi2, n_eq, d)):
+    for c in (
+        operating_domain(site, job, x),
+        sensor_physical(job, d),
+        energy(chi2, n_eq, d, residuals, ids),
+        sigma_ratio(chi2, n_eq, d),
+    ):
         if c is not None:
             checks.append(c)
     warn = advisory(d)

@@ -35,9 +35,15 @@ def energy_dof(n_obs: int, n_unknowns: int, dof_mode: str) -> int:
     return n_obs - 1 if dof_mode == "book" else n_obs - n_unknowns
 
 
-def energy_check(chi2: float, n_obs: int, alpha: float, dof_mode: str = "redundancy",
-                 n_unknowns: int = 3, normalised_residuals: Sequence[float] = (),
-                 ids: Sequence[str] = ()) -> Check:
+def energy_check(
+    chi2: float,
+    n_obs: int,
+    alpha: float,
+    dof_mode: str = "redundancy",
+    n_unknowns: int = 3,
+    normalised_residuals: Sequence[float] = (),
+    ids: Sequence[str] = (),
+) -> Check:
     """D3: χ²* = Σ (r_i/σ_i)² ≤ χ²_{1−α}(ν) (book eqs. 6.16–6.18). On failure the observation with
     the largest |r_i/σ_i| is named as the suspect (book §6.7 operator hint)."""
     dof = energy_dof(n_obs, n_unknowns, dof_mode)
@@ -51,8 +57,9 @@ def energy_check(chi2: float, n_obs: int, alpha: float, dof_mode: str = "redunda
     return Check("energy", float(chi2), threshold, alpha, dof, passed, offending)
 
 
-def probe_length_check(A: np.ndarray, B: np.ndarray, d_AB: float, sigma_AB: float, alpha: float,
-                       targets: tuple[str, str] = ("A", "B")) -> Check:
+def probe_length_check(
+    A: np.ndarray, B: np.ndarray, d_AB: float, sigma_AB: float, alpha: float, targets: tuple[str, str] = ("A", "B")
+) -> Check:
     """D4: |‖B − A‖ − d_AB| ≤ z_{1−α/2}·σ_AB (book eqs. 6.3–6.8, two-sided)."""
     eps = float(np.linalg.norm(np.asarray(B) - np.asarray(A)) - d_AB)
     threshold = z_quantile(1.0 - alpha / 2.0) * sigma_AB
@@ -60,8 +67,7 @@ def probe_length_check(A: np.ndarray, B: np.ndarray, d_AB: float, sigma_AB: floa
     return Check("probe_length", eps, threshold, alpha, None, passed, [] if passed else list(targets))
 
 
-def propagated_sigma_AB(A: np.ndarray, B: np.ndarray, cov_A: np.ndarray, cov_B: np.ndarray,
-                        sigma_d_AB: float) -> float:
+def propagated_sigma_AB(A: np.ndarray, B: np.ndarray, cov_A: np.ndarray, cov_B: np.ndarray, sigma_d_AB: float) -> float:
     """σ of ε_AB by the law of propagation: uᵀ(Σ_A + Σ_B)u + σ²_d(A−B), u = (B − A)/‖B − A‖."""
     u = np.asarray(B) - np.asarray(A)
     u = u / np.linalg.norm(u)
@@ -84,8 +90,14 @@ def sidak_alpha(alpha: float, n: int) -> float:
     return 1.0 - (1.0 - alpha) ** (1.0 / n)
 
 
-def transmitter_receiver_check(d_T: Sequence[float], d_R: Sequence[float], sigma_TR: float, alpha: float,
-                               ids: Sequence[str] = (), sidak: bool = False) -> Check:
+def transmitter_receiver_check(
+    d_T: Sequence[float],
+    d_R: Sequence[float],
+    sigma_TR: float,
+    alpha: float,
+    ids: Sequence[str] = (),
+    sidak: bool = False,
+) -> Check:
     """D2, sensor physical diagnostics (book §6.6, eqs. 6.28–6.35): each link measured both ways;
     ε_TR,i = d_T,i − d_R,i must satisfy |ε_TR,i| ≤ z_{1−α/2}·σ̂_TR. With `sidak` the per-link α is
     chosen so that the whole epoch's false-alarm rate is α (book_ch6-8 §5(a))."""
@@ -98,8 +110,9 @@ def transmitter_receiver_check(d_T: Sequence[float], d_R: Sequence[float], sigma
     return Check("sensor_physical", worst, threshold, a, None, len(bad) == 0, [names[i] for i in bad])
 
 
-def energy_from_residuals(residuals: Sequence[float], sigma_hat: float, alpha: float, dof_mode: str = "book",
-                          n_unknowns: int = 3) -> tuple[float, Check]:
+def energy_from_residuals(
+    residuals: Sequence[float], sigma_hat: float, alpha: float, dof_mode: str = "book", n_unknowns: int = 3
+) -> tuple[float, Check]:
     """EF = Σ ε²/N (book eq. 6.15) and the energy test χ²* = N·EF/σ̂² (eqs. 6.16–6.18)."""
     eps = np.asarray(residuals, float)
     ef = float(np.mean(eps * eps))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import IO, Any
 
 import numpy as np
@@ -32,8 +32,8 @@ ARTEFACT = "lvm.sigma/1"
 class ComponentStats:
     n: int
     mean: float
-    sigma_hat: float        # zero-mean RMS, divisor n
-    sd: float               # sample SD about the mean, divisor n − 1
+    sigma_hat: float  # zero-mean RMS, divisor n
+    sd: float  # sample SD about the mean, divisor n − 1
     gof_chi2: float | None
     gof_dof: int | None
     gof_p: float | None
@@ -62,9 +62,13 @@ def normality_gof(eps: np.ndarray, classes: int | None = None) -> tuple[float, i
 def component_stats(eps: np.ndarray) -> ComponentStats:
     eps = np.asarray(eps, float)
     g = normality_gof(eps)
-    return ComponentStats(len(eps), float(np.mean(eps)), float(np.sqrt(np.mean(eps**2))),
-                          float(np.std(eps, ddof=1)) if len(eps) > 1 else float("nan"),
-                          *(g if g else (None, None, None)))
+    return ComponentStats(
+        len(eps),
+        float(np.mean(eps)),
+        float(np.sqrt(np.mean(eps**2))),
+        float(np.std(eps, ddof=1)) if len(eps) > 1 else float("nan"),
+        *(g if g else (None, None, None)),
+    )
 
 
 class References:
@@ -102,13 +106,14 @@ def residuals(site: Site, obs: Observation, X: np.ndarray) -> dict[str, float]:
     if "d" in obs.values:
         out["d"] = obs.values["d"] - d
     if "theta" in obs.values:
-        out["theta"] = float(np.angle(np.exp(1j * (obs.values["theta"] - th))))   # wrapped to (−π, π]
+        out["theta"] = float(np.angle(np.exp(1j * (obs.values["theta"] - th))))  # wrapped to (−π, π]
         out["phi"] = obs.values["phi"] - ph
     return out
 
 
-def estimate(site: Site, obs_lines: IO[str], ref_lines: IO[str], max_dt_s: float = 0.002,
-             errors: IO[str] | None = None) -> dict[str, Any]:
+def estimate(
+    site: Site, obs_lines: IO[str], ref_lines: IO[str], max_dt_s: float = 0.002, errors: IO[str] | None = None
+) -> dict[str, Any]:
     """The `lvm.sigma/1` artefact: per sensor and component, the statistics above."""
     refs = References(max_dt_s)
     for lineno, line in bounded_lines(ref_lines):
@@ -152,9 +157,18 @@ def estimate(site: Site, obs_lines: IO[str], ref_lines: IO[str], max_dt_s: float
             continue
         for comp, r in residuals(site, o, X).items():
             eps.setdefault(o.sensor, {}).setdefault(comp, []).append(r)
-    sensors = {sid: {c: component_stats(np.array(v)).to_dict() for c, v in sorted(comps.items())}
-               for sid, comps in sorted(eps.items())}
-    return {"schema": ARTEFACT, "site": site.name, "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "max_dt_s": max_dt_s, "skipped": skipped, "sensors": sensors,
-            "site_sigma": {sid: {c: round(st["sigma_hat"], 9) for c, st in comps.items()}
-                           for sid, comps in sensors.items()}}
+    sensors = {
+        sid: {c: component_stats(np.array(v)).to_dict() for c, v in sorted(comps.items())}
+        for sid, comps in sorted(eps.items())
+    }
+    return {
+        "schema": ARTEFACT,
+        "site": site.name,
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "max_dt_s": max_dt_s,
+        "skipped": skipped,
+        "sensors": sensors,
+        "site_sigma": {
+            sid: {c: round(st["sigma_hat"], 9) for c, st in comps.items()} for sid, comps in sensors.items()
+        },
+    }

@@ -19,7 +19,6 @@ from scipy.stats import chi2 as chi2_dist
 from lvmd.fusion.equations import ObsBatch, System, line_of_sight
 from lvmd.fusion.lm import levenberg_marquardt
 
-
 NEAR_PLANAR_RATIO = 0.2
 #: Below this planarity ratio the sensors lie in one plane to rounding: the mirror is exact.
 EXACT_PLANE_RATIO = 1e-9
@@ -74,8 +73,9 @@ def _distance_only(b: ObsBatch) -> np.ndarray:
     return (b.a_mask.sum(1) == 0) & (b.h_mask.sum(1) == 0) & (b.d_mask.sum(1) >= 3)
 
 
-def mirror_candidates(b: ObsBatch, cands: Candidates, active: np.ndarray, frame: tuple | None, max_iter: int,
-                       tol_m: float) -> None:
+def mirror_candidates(
+    b: ObsBatch, cands: Candidates, active: np.ndarray, frame: tuple | None, max_iter: int, tol_m: float
+) -> None:
     """Distance-only epochs on near-planar networks: LM again from the first solution's mirror
     image through the sensors' best-fit plane (the other side of book_ch1-3 §4.2.3)."""
     idx = np.nonzero(active & _distance_only(b))[0]
@@ -109,16 +109,17 @@ def _starts(b: ObsBatch, idx: np.ndarray) -> np.ndarray:
     m = np.concatenate([b.d_mask[idx], b.a_mask[idx], b.h_mask[idx]], axis=1).astype(float)
     centroid = (pos * m[..., None]).sum(1) / np.maximum(m.sum(1), 1.0)[:, None]
     spread = np.sqrt((((pos - centroid[:, None]) ** 2).sum(-1) * m).sum(1) / np.maximum(m.sum(1), 1.0))
-    ranges = np.concatenate([np.where(b.d_mask[idx], b.d_val[idx], np.nan),
-                             np.where(b.h_mask[idx], b.h_val[idx, :, 0], np.nan)], 1)
+    ranges = np.concatenate(
+        [np.where(b.d_mask[idx], b.d_val[idx], np.nan), np.where(b.h_mask[idx], b.h_val[idx, :, 0], np.nan)], 1
+    )
     has = np.isfinite(ranges).any(axis=1)
-    r = np.maximum(spread, 1.0)                       # no measured range: the network's own size
+    r = np.maximum(spread, 1.0)  # no measured range: the network's own size
     if has.any():
         r[has] = np.nanmedian(ranges[has], axis=1)
     axes = np.concatenate([np.eye(3), -np.eye(3)])
     diag = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) / np.sqrt(3.0)
     shells = [np.zeros((1, 3)), 0.5 * axes, np.concatenate([axes, diag])]
-    dirs = np.concatenate(shells)                                             # (21, 3)
+    dirs = np.concatenate(shells)  # (21, 3)
     out = [centroid[:, None, :] + r[:, None, None] * dirs[None]]
     if b.d_val.shape[1]:
         along = b.d_pos[idx] + b.d_val[idx][..., None] * b.d_front[idx]
@@ -127,8 +128,7 @@ def _starts(b: ObsBatch, idx: np.ndarray) -> np.ndarray:
     return np.concatenate(out, axis=1)
 
 
-def multistart_candidates(b: ObsBatch, cands: Candidates, active: np.ndarray, max_iter: int,
-                           tol_m: float) -> None:
+def multistart_candidates(b: ObsBatch, cands: Candidates, active: np.ndarray, max_iter: int, tol_m: float) -> None:
     """Epochs whose best χ² fails the energy test by `MULTISTART_FACTOR`: LM from `_starts`."""
     dof = np.maximum(b.n_equations() - 3, 1)
     best = cands.cost.min(axis=1)

@@ -28,7 +28,7 @@ class FusionCore:
         self.method = method
         seq = itertools.count()
         self.builder = EpochBuilder(site, window_s, counter=seq)
-        self.solo = EpochBuilder(site, window_s, probes=False, counter=seq)   # dynamic targets, untracked yet
+        self.solo = EpochBuilder(site, window_s, probes=False, counter=seq)  # dynamic targets, untracked yet
         self.static = StaticAverager(site)
         self.tracker = Tracker(site)
         self._tips = {p.tip: p.targets[0] for p in site.probes.values()}

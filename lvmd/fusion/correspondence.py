@@ -47,10 +47,10 @@ class View:
     """One camera's blobs in one frame: the camera pose and each blob's (θ, φ) with covariance."""
 
     camera: str
-    position: np.ndarray           # C, m
-    R: np.ndarray                  # camera → world (the site's R(ω, φ, κ))
-    angles: np.ndarray             # (n_blobs, 2) θ, φ in the camera frame
-    cov: np.ndarray                # (n_blobs, 2, 2)
+    position: np.ndarray  # C, m
+    R: np.ndarray  # camera → world (the site's R(ω, φ, κ))
+    angles: np.ndarray  # (n_blobs, 2) θ, φ in the camera frame
+    cov: np.ndarray  # (n_blobs, 2, 2)
 
     def rays(self) -> np.ndarray:
         return line_of_sight(self.angles[:, 0], self.angles[:, 1]) @ self.R.T
@@ -58,7 +58,7 @@ class View:
 
 @dataclass
 class Match:
-    views: list[tuple[int, int]]   # (view index, blob index)
+    views: list[tuple[int, int]]  # (view index, blob index)
     x: np.ndarray | None
     cov: np.ndarray | None
     chi2: float
@@ -89,6 +89,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
         c = np.clip(r @ r.T, -1, 1)
         np.fill_diagonal(c, -1)
         return float(np.arccos(c.max()))
+
     ref = max(range(len(views)), key=lambda i: (len(views[i].angles), separation(views[i])))
     rr = views[ref].rays()
     groups: list[list[tuple[int, int]]] = [[(ref, k)] for k in range(len(rr))]
@@ -118,7 +119,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
     pairs = [(gi, a, b) for gi, g in enumerate(groups) for a in range(len(g)) for b in range(a + 1, len(g))]
     psol = _triangulate(views, [[groups[gi][a], groups[gi][b]] for gi, a, b in pairs])
     best: dict[int, tuple[float, int]] = {}
-    for k, (gi, a, b) in enumerate(pairs):
+    for k, (gi, _, _) in enumerate(pairs):
         c = float(psol.chi2[k]) if psol.ok[k] else np.inf
         if c < best.get(gi, (np.inf, -1))[0]:
             best[gi] = (c, k)
@@ -138,7 +139,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
             continue
         cost = _miss(v, X[rows_free], XC[rows_free])[:, cols_free]
         rows, cols = linear_sum_assignment(np.where(cost <= gate, cost, 1e12))
-        for i, j in zip(rows, cols):
+        for i, j in zip(rows, cols, strict=True):
             if cost[i, j] <= gate:
                 new_groups[rows_free[i]].append((vi, cols_free[j]))
     groups = new_groups
@@ -176,7 +177,7 @@ def _miss(v: View, X: np.ndarray, X_cov: np.ndarray) -> np.ndarray:
     sysm = System(b)
     x = np.repeat(np.nan_to_num(X), nb, axis=0)
     Sx = np.repeat(np.nan_to_num(X_cov), nb, axis=0)
-    C = sysm.aC[:, 0]                                                  # (n·nb, 2, 3)
+    C = sysm.aC[:, 0]  # (n·nb, 2, 3)
     r = sysm.aq[:, 0] - np.einsum("bij,bj->bi", C, x)
     S = np.linalg.inv(sysm.angle_weights(x)[:, 0]) + C @ Sx @ np.swapaxes(C, 1, 2)
     cost = np.einsum("bi,bij,bj->b", r, np.linalg.inv(S), r).reshape(n, nb)

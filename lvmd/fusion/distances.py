@@ -17,22 +17,23 @@ STATUS_UNOBSERVABLE = "unobservable"  # too few distances
 
 @dataclass
 class BatchSolution:
-    x: np.ndarray           # (B, 3)
-    cov: np.ndarray         # (B, 3, 3) (Jᵀ W J)⁻¹ at the solution, m²
-    chi2: np.ndarray        # (B,) Σ w_i r_i²
-    dof: np.ndarray         # (B,) n − 3
-    n_obs: np.ndarray       # (B,)
+    x: np.ndarray  # (B, 3)
+    cov: np.ndarray  # (B, 3, 3) (Jᵀ W J)⁻¹ at the solution, m²
+    chi2: np.ndarray  # (B,) Σ w_i r_i²
+    dof: np.ndarray  # (B,) n − 3
+    n_obs: np.ndarray  # (B,)
     iterations: np.ndarray  # (B,)
-    residuals: np.ndarray   # (B, N) measured − computed, m (0 on padding)
-    status: np.ndarray      # (B,) of STATUS_* strings
+    residuals: np.ndarray  # (B, N) measured − computed, m (0 on padding)
+    status: np.ndarray  # (B,) of STATUS_* strings
 
     @property
     def ok(self) -> np.ndarray:
         return self.status == STATUS_OK
 
 
-def solve_distances(batch: DistanceBatch, x0: np.ndarray | None = None, max_iter: int = 50,
-                    tol_m: float = 1e-9, min_obs: int = 4) -> BatchSolution:
+def solve_distances(
+    batch: DistanceBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9, min_obs: int = 4
+) -> BatchSolution:
     """Fuse every epoch of `batch` (book eqs. 3.9–3.10; covariance eq. 8.42) with the cooperative
     GLS engine (`lvmd.fusion.gls`, distance rows only), and require `min_obs` distances."""
     B, N = batch.d.shape
@@ -44,6 +45,13 @@ def solve_distances(batch: DistanceBatch, x0: np.ndarray | None = None, max_iter
     status = sol.status.copy()
     status[n_obs < min_obs] = STATUS_UNOBSERVABLE
     g = np.linalg.norm(sol.x[:, None, :] - batch.anchors, axis=-1)
-    return BatchSolution(x=sol.x, cov=sol.cov, chi2=sol.chi2, dof=n_obs - 3, n_obs=n_obs,
-                         iterations=sol.iterations, residuals=np.where(batch.mask, batch.d - g, 0.0),
-                         status=status)
+    return BatchSolution(
+        x=sol.x,
+        cov=sol.cov,
+        chi2=sol.chi2,
+        dof=n_obs - 3,
+        n_obs=n_obs,
+        iterations=sol.iterations,
+        residuals=np.where(batch.mask, batch.d - g, 0.0),
+        status=status,
+    )

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvmd.diagnostics.chain import chain_verdict, observability, run_chain, suspect, advisory
+from lvmd.diagnostics.chain import advisory, chain_verdict, observability, run_chain, suspect
 from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB
+from lvmd.fusion import gls
 from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
-from lvmd.fusion import gls
 from lvmd.fusion.probe import joint_cov, probe_tip
 from lvmd.model import Check, FusedPoint, Observation, mean_ns
 from lvmd.site import Site
@@ -107,14 +107,15 @@ def fuse_epochs(site: Site, epochs: list[Epoch], method: str = "cooperative") ->
             targets.append((i, target, obs, ep.t_first_ns))
     points = (_cooperative if method == "cooperative" else _competitive)(site, targets)
     solved: dict[tuple[int, str], FusedPoint] = {}
-    for (i, target, _, _), p in zip(targets, points):
+    for (i, target, _, _), p in zip(targets, points, strict=True):
         reports[i].points.append(p)
         solved[(i, target)] = p
     for i, ep in enumerate(epochs):
         probe = site.probe_of(ep.targets[0]) if len(ep.targets) == 2 else None
         if probe is not None:
-            reports[i].points.append(_tip_point(site, probe, solved[(i, probe.targets[0])],
-                                                solved[(i, probe.targets[1])], method))
+            reports[i].points.append(
+                _tip_point(site, probe, solved[(i, probe.targets[0])], solved[(i, probe.targets[1])], method)
+            )
     return reports
 
 
@@ -134,16 +135,26 @@ def _point(site: Site, target: str, job: list[Observation], t0: int, sol: gls.So
     ids = [o.sensor for o in job]
     n_eq = sum(len(o.components) for o in job)
     ok = str(sol.status[b]) == "ok"
-    checks = run_chain(site, job, str(sol.status[b]), sol.x[b] if ok else None, float(sol.chi2[b]),
-                       _row_residuals(sol, b, job))
+    checks = run_chain(
+        site, job, str(sol.status[b]), sol.x[b] if ok else None, float(sol.chi2[b]), _row_residuals(sol, b, job)
+    )
     ok = checks[0].passed
     return FusedPoint(
-        site=site.name, target=target, t_ns=_mean_t(job, t0),
-        x=sol.x[b].copy() if ok else None, cov=sol.cov[b].copy() if ok else None,
-        method="cooperative", sensors=sorted(set(ids)), n_obs=len(job), dof=max(n_eq - 3, 0),
+        site=site.name,
+        target=target,
+        t_ns=_mean_t(job, t0),
+        x=sol.x[b].copy() if ok else None,
+        cov=sol.cov[b].copy() if ok else None,
+        method="cooperative",
+        sensors=sorted(set(ids)),
+        n_obs=len(job),
+        dof=max(n_eq - 3, 0),
         chi2=float(sol.chi2[b]) if ok else None,
         s0=float(np.sqrt(sol.chi2[b] / (n_eq - 3))) if ok and n_eq > 3 else None,
-        iterations=int(sol.iterations[b]), verdict=chain_verdict(site, checks), checks=checks)
+        iterations=int(sol.iterations[b]),
+        verdict=chain_verdict(site, checks),
+        checks=checks,
+    )
 
 
 #: Checks whose failure one bad observation can explain (and its exclusion cure).
@@ -164,7 +175,7 @@ def _exclude_and_resolve(site: Site, targets, sol: gls.Solution, points: list[Fu
             continue
         job = targets[b][2]
         k = suspect(job, _row_residuals(sol, b, job))
-        rest = job[:k] + job[k + 1:]
+        rest = job[:k] + job[k + 1 :]
         if sum(len(o.components) for o in rest) - 3 < 1:
             continue
         redo.append((b, k, rest))
@@ -178,10 +189,18 @@ def _exclude_and_resolve(site: Site, targets, sol: gls.Solution, points: list[Fu
             continue
         was = [c for c in points[b].checks if not c.passed and c.name in EXCLUDABLE]
         o = job[k]
-        note = Check("excluded", float(_row_residuals(sol, b, job)[k]), None, site.diagnostics.alpha, None, True,
-                     [o.sensor], f"{o.kind} observation seq {o.seq} of {o.sensor} excluded after "
-                     + ", ".join(f"{c.name} {c.statistic:.4g} > {c.threshold:.4g}" for c in was)
-                     + "; re-solved")
+        note = Check(
+            "excluded",
+            float(_row_residuals(sol, b, job)[k]),
+            None,
+            site.diagnostics.alpha,
+            None,
+            True,
+            [o.sensor],
+            f"{o.kind} observation seq {o.seq} of {o.sensor} excluded after "
+            + ", ".join(f"{c.name} {c.statistic:.4g} > {c.threshold:.4g}" for c in was)
+            + "; re-solved",
+        )
         p2.checks.append(note)
         p2.verdict = "degraded"
         points[b] = p2
@@ -205,30 +224,64 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
         ok = observability(sub_jobs[j], str(sol.status[j])).passed
         per_target[k].append((name, j, ok))
     out = []
-    for k, (i, target, job, t0) in enumerate(targets):
+    for k, (_, target, job, t0) in enumerate(targets):
         good = [j for _, j, ok in per_target[k] if ok]
         failed = [name for name, _, ok in per_target[k] if not ok]
         used = sorted({o.sensor for j in good for o in sub_jobs[j]})
-        check = Check("competitive_systems", float(len(good)), 1.0, None, None, bool(good), failed,
-                      "" if not failed else f"cannot localise alone: {', '.join(failed)}")
-        base = dict(site=site.name, target=target, t_ns=_mean_t(job, t0), method="competitive", sensors=used,
-                    n_obs=sum(len(sub_jobs[j]) for j in good))
+        check = Check(
+            "competitive_systems",
+            float(len(good)),
+            1.0,
+            None,
+            None,
+            bool(good),
+            failed,
+            "" if not failed else f"cannot localise alone: {', '.join(failed)}",
+        )
+        base = {
+            "site": site.name,
+            "target": target,
+            "t_ns": _mean_t(job, t0),
+            "method": "competitive",
+            "sensors": used,
+            "n_obs": sum(len(sub_jobs[j]) for j in good),
+        }
         if not good:
-            out.append(FusedPoint(x=None, cov=None, dof=0, chi2=None, s0=None, iterations=0,
-                                  verdict="rejected", checks=[check], **base))
+            out.append(
+                FusedPoint(
+                    x=None,
+                    cov=None,
+                    dof=0,
+                    chi2=None,
+                    s0=None,
+                    iterations=0,
+                    verdict="rejected",
+                    checks=[check],
+                    **base,
+                )
+            )
             continue
-        xg, cg, chi2g, _ = gls.combine_competitive(sol.x[good][None], sol.cov[good][None],
-                                                   np.ones((1, len(good)), bool))
+        xg, cg, chi2g, _ = gls.combine_competitive(
+            sol.x[good][None], sol.cov[good][None], np.ones((1, len(good)), bool)
+        )
         x, cov, chi2 = xg[0], cg[0], float(chi2g[0])
         dof = 3 * (len(good) - 1)
         checks = [check]
         if dof > 0:
             checks.append(energy_check(chi2, dof + 3, site.diagnostics.alpha, "redundancy", 3))
-        out.append(FusedPoint(x=x, cov=cov, dof=dof, chi2=chi2,
-                              s0=float(np.sqrt(chi2 / dof)) if dof else None,
-                              iterations=int(sol.iterations[good].max()),
-                              verdict="accepted" if all(c.passed for c in checks) else "rejected",
-                              checks=checks, **base))
+        out.append(
+            FusedPoint(
+                x=x,
+                cov=cov,
+                dof=dof,
+                chi2=chi2,
+                s0=float(np.sqrt(chi2 / dof)) if dof else None,
+                iterations=int(sol.iterations[good].max()),
+                verdict="accepted" if all(c.passed for c in checks) else "rejected",
+                checks=checks,
+                **base,
+            )
+        )
     return out
 
 
@@ -243,8 +296,15 @@ def _unlabelled(site: Site, ep: Epoch, problems: list[str]) -> list[FusedPoint]:
     views, index = [], []
     for cam, obs in sorted(by_cam.items()):
         s = site.sensors[cam]
-        views.append(View(cam, s.position, s.R, np.array([[o.values["theta"], o.values["phi"]] for o in obs]),
-                          np.array([o.cov for o in obs])))
+        views.append(
+            View(
+                cam,
+                s.position,
+                s.R,
+                np.array([[o.values["theta"], o.values["phi"]] for o in obs]),
+                np.array([o.cov for o in obs]),
+            )
+        )
         index.append(obs)
     matches = match_blobs(views, alpha=site.diagnostics.alpha) if len(views) >= 2 else []
     matches = sorted((m for m in matches if m.x is not None), key=lambda m: tuple(m.x))
@@ -252,11 +312,24 @@ def _unlabelled(site: Site, ep: Epoch, problems: list[str]) -> list[FusedPoint]:
     for k, m in enumerate(matches):
         obs = [index[vi][bj] for vi, bj in m.views]
         check = Check("triangulation_residual", m.chi2, None, site.diagnostics.alpha, m.dof, m.accepted)
-        out.append(FusedPoint(site=site.name, target=f"blob-{k + 1}", t_ns=_mean_t(obs, ep.t_first_ns), x=m.x,
-                              cov=m.cov, method="cooperative", sensors=sorted({o.sensor for o in obs}),
-                              n_obs=len(obs), dof=m.dof, chi2=m.chi2,
-                              s0=float(np.sqrt(m.chi2 / m.dof)) if m.dof > 0 else None, iterations=0,
-                              verdict="accepted" if m.accepted else "rejected", checks=[check]))
+        out.append(
+            FusedPoint(
+                site=site.name,
+                target=f"blob-{k + 1}",
+                t_ns=_mean_t(obs, ep.t_first_ns),
+                x=m.x,
+                cov=m.cov,
+                method="cooperative",
+                sensors=sorted({o.sensor for o in obs}),
+                n_obs=len(obs),
+                dof=m.dof,
+                chi2=m.chi2,
+                s0=float(np.sqrt(m.chi2 / m.dof)) if m.dof > 0 else None,
+                iterations=0,
+                verdict="accepted" if m.accepted else "rejected",
+                checks=[check],
+            )
+        )
     if not matches:
         problems.append(f"{sum(map(len, index))} unlabelled blob(s) in {len(views)} camera(s) matched no marker")
     return out
@@ -268,24 +341,46 @@ def _mean_t(job: list[Observation], default: int) -> int:
 
 def _tip_point(site: Site, probe, pa: FusedPoint, pb: FusedPoint, method: str) -> FusedPoint:
     """V by book eq. 3.6 with Σ_V by eq. 8.86, and the probe-length check of book §6.4."""
-    inherited = [Check(f"{c.name}:{pt.target}", c.statistic, c.threshold, c.alpha, c.dof, c.passed,
-                       c.offending, c.detail) for pt in (pa, pb) for c in pt.checks if not c.passed]
-    base = dict(site=site.name, target=probe.tip, t_ns=(pa.t_ns + pb.t_ns) // 2, method=method,
-                sensors=sorted(set(pa.sensors) | set(pb.sensors)), n_obs=pa.n_obs + pb.n_obs,
-                dof=pa.dof + pb.dof, iterations=max(pa.iterations, pb.iterations))
+    inherited = [
+        Check(f"{c.name}:{pt.target}", c.statistic, c.threshold, c.alpha, c.dof, c.passed, c.offending, c.detail)
+        for pt in (pa, pb)
+        for c in pt.checks
+        if not c.passed
+    ]
+    base = {
+        "site": site.name,
+        "target": probe.tip,
+        "t_ns": (pa.t_ns + pb.t_ns) // 2,
+        "method": method,
+        "sensors": sorted(set(pa.sensors) | set(pb.sensors)),
+        "n_obs": pa.n_obs + pb.n_obs,
+        "dof": pa.dof + pb.dof,
+        "iterations": max(pa.iterations, pb.iterations),
+    }
     if pa.x is None or pb.x is None:
-        missing = Check("tip_inputs", None, None, None, None, False,
-                        [p.target for p in (pa, pb) if p.x is None], "a probe target was not localised")
-        return FusedPoint(x=None, cov=None, chi2=None, s0=None, verdict="rejected",
-                          checks=[missing] + inherited, **base)
-    V, cov_V = probe_tip(pa.x, pb.x, joint_cov(pa.cov, pb.cov), probe.d_AV, probe.d_AB,
-                         probe.sigma_d_AV, probe.sigma_d_AB)
+        missing = Check(
+            "tip_inputs",
+            None,
+            None,
+            None,
+            None,
+            False,
+            [p.target for p in (pa, pb) if p.x is None],
+            "a probe target was not localised",
+        )
+        return FusedPoint(
+            x=None, cov=None, chi2=None, s0=None, verdict="rejected", checks=[missing, *inherited], **base
+        )
+    V, cov_V = probe_tip(
+        pa.x, pb.x, joint_cov(pa.cov, pb.cov), probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB
+    )
     sigma_AB = probe.sigma_AB or propagated_sigma_AB(pa.x, pb.x, pa.cov, pb.cov, probe.sigma_d_AB)
     length = probe_length_check(pa.x, pb.x, probe.d_AB, sigma_AB, site.diagnostics.alpha, probe.targets)
-    checks = [length] + inherited
+    checks = [length, *inherited]
     chi2 = (pa.chi2 or 0.0) + (pb.chi2 or 0.0)
     s0 = float(np.sqrt(chi2 / base["dof"])) if base["dof"] > 0 else None
     parts = (pa.verdict, pb.verdict)
-    tip_verdict = "rejected" if not length.passed or "rejected" in parts else \
-        "degraded" if "degraded" in parts else "accepted"
+    tip_verdict = (
+        "rejected" if not length.passed or "rejected" in parts else "degraded" if "degraded" in parts else "accepted"
+    )
     return FusedPoint(x=V, cov=cov_V, chi2=chi2, s0=s0, verdict=tip_verdict, checks=checks, **base)

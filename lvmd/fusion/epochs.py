@@ -16,11 +16,11 @@ UNLABELLED = "(unlabelled)"
 
 @dataclass
 class Epoch:
-    group: str                  # probe id, or the target id for a lone target
-    targets: tuple[str, ...]    # targets solved in this epoch
+    group: str  # probe id, or the target id for a lone target
+    targets: tuple[str, ...]  # targets solved in this epoch
     t_first_ns: int
     observations: list[Observation] = field(default_factory=list)
-    seq: int = 0                # order of creation, to keep output in input order
+    seq: int = 0  # order of creation, to keep output in input order
 
 
 class EpochBuilder:
@@ -32,13 +32,18 @@ class EpochBuilder:
     arrives more than two windows after the epoch's start (nothing of that epoch can still come
     in input order), or by `flush`."""
 
-    def __init__(self, site: Site, window_s: float | None = None, probes: bool = True,
-                 counter: "itertools.count[int] | None" = None) -> None:
+    def __init__(
+        self,
+        site: Site,
+        window_s: float | None = None,
+        probes: bool = True,
+        counter: itertools.count[int] | None = None,
+    ) -> None:
         self.site = site
-        self.probes = probes   # False: every target alone (tracked targets; the tracker makes the tip)
-        self.window_ns = int(round((window_s if window_s is not None else site.epoch_window_s) * 1e9))
+        self.probes = probes  # False: every target alone (tracked targets; the tracker makes the tip)
+        self.window_ns = round((window_s if window_s is not None else site.epoch_window_s) * 1e9)
         self._open: dict[str, list[Epoch]] = {}
-        self._seq = counter if counter is not None else itertools.count()   # shared: one creation order
+        self._seq = counter if counter is not None else itertools.count()  # shared: one creation order
 
     def group_of(self, target: str | None) -> tuple[str, tuple[str, ...]]:
         if target is None:  # unlabelled camera blobs: matched by epipolar geometry at fusion

@@ -38,22 +38,22 @@ class ObsBatch:
     """B epochs of observations in the global frame's sensor geometry (all SI)."""
 
     # distance rows
-    d_pos: np.ndarray     # (B, Nd, 3)
-    d_val: np.ndarray     # (B, Nd)
-    d_var: np.ndarray     # (B, Nd)
-    d_mask: np.ndarray    # (B, Nd) bool
-    d_front: np.ndarray   # (B, Nd, 3) boresights, for the mirror choice of planar networks
+    d_pos: np.ndarray  # (B, Nd, 3)
+    d_val: np.ndarray  # (B, Nd)
+    d_var: np.ndarray  # (B, Nd)
+    d_mask: np.ndarray  # (B, Nd) bool
+    d_front: np.ndarray  # (B, Nd, 3) boresights, for the mirror choice of planar networks
     # angular rows
-    a_pos: np.ndarray     # (B, Na, 3)
-    a_R: np.ndarray       # (B, Na, 3, 3)
-    a_val: np.ndarray     # (B, Na, 2) θ, φ
-    a_cov: np.ndarray     # (B, Na, 2, 2)
+    a_pos: np.ndarray  # (B, Na, 3)
+    a_R: np.ndarray  # (B, Na, 3, 3)
+    a_val: np.ndarray  # (B, Na, 2) θ, φ
+    a_cov: np.ndarray  # (B, Na, 2, 2)
     a_mask: np.ndarray
     # hybrid rows
-    h_pos: np.ndarray     # (B, Nh, 3)
-    h_R: np.ndarray       # (B, Nh, 3, 3)
-    h_val: np.ndarray     # (B, Nh, 3) d, θ, φ
-    h_cov: np.ndarray     # (B, Nh, 3, 3)
+    h_pos: np.ndarray  # (B, Nh, 3)
+    h_R: np.ndarray  # (B, Nh, 3, 3)
+    h_val: np.ndarray  # (B, Nh, 3) d, θ, φ
+    h_cov: np.ndarray  # (B, Nh, 3, 3)
     h_mask: np.ndarray
 
     @property
@@ -61,24 +61,34 @@ class ObsBatch:
         return self.d_val.shape[0]
 
     @classmethod
-    def allocate(cls, B: int, Nd: int, Na: int, Nh: int) -> "ObsBatch":
+    def allocate(cls, B: int, Nd: int, Na: int, Nh: int) -> ObsBatch:
         eye = np.broadcast_to(np.eye(3), (B, max(Na, 0), 3, 3)).copy()
         eyeh = np.broadcast_to(np.eye(3), (B, max(Nh, 0), 3, 3)).copy()
         return cls(
-            d_pos=_empty(B, Nd, 3), d_val=np.ones((B, Nd)), d_var=np.ones((B, Nd)),
-            d_mask=np.zeros((B, Nd), bool), d_front=_empty(B, Nd, 3),
-            a_pos=_empty(B, Na, 3), a_R=eye, a_val=_empty(B, Na, 2),
-            a_cov=np.broadcast_to(np.eye(2), (B, Na, 2, 2)).copy(), a_mask=np.zeros((B, Na), bool),
-            h_pos=_empty(B, Nh, 3), h_R=eyeh, h_val=np.concatenate([np.ones((B, Nh, 1)), _empty(B, Nh, 2)], axis=2),
-            h_cov=np.broadcast_to(np.eye(3), (B, Nh, 3, 3)).copy(), h_mask=np.zeros((B, Nh), bool))
+            d_pos=_empty(B, Nd, 3),
+            d_val=np.ones((B, Nd)),
+            d_var=np.ones((B, Nd)),
+            d_mask=np.zeros((B, Nd), bool),
+            d_front=_empty(B, Nd, 3),
+            a_pos=_empty(B, Na, 3),
+            a_R=eye,
+            a_val=_empty(B, Na, 2),
+            a_cov=np.broadcast_to(np.eye(2), (B, Na, 2, 2)).copy(),
+            a_mask=np.zeros((B, Na), bool),
+            h_pos=_empty(B, Nh, 3),
+            h_R=eyeh,
+            h_val=np.concatenate([np.ones((B, Nh, 1)), _empty(B, Nh, 2)], axis=2),
+            h_cov=np.broadcast_to(np.eye(3), (B, Nh, 3, 3)).copy(),
+            h_mask=np.zeros((B, Nh), bool),
+        )
 
     def n_equations(self) -> np.ndarray:
         return self.d_mask.sum(1) + 2 * self.a_mask.sum(1) + 3 * self.h_mask.sum(1)
 
-    def take(self, idx: np.ndarray) -> "ObsBatch":
+    def take(self, idx: np.ndarray) -> ObsBatch:
         return ObsBatch(**{k: getattr(self, k)[idx] for k in self.__dataclass_fields__})
 
-    def restricted(self, d=None, a=None, h=None) -> "ObsBatch":
+    def restricted(self, d=None, a=None, h=None) -> ObsBatch:
         """The same epochs with only the given row slots of each kind (None: none of that kind),
         e.g. one system's sensors for competitive fusion."""
         out = ObsBatch(**{k: getattr(self, k) for k in self.__dataclass_fields__})
@@ -89,7 +99,6 @@ class ObsBatch:
                 sel[keep] = True
             setattr(out, f"{prefix}_mask", m & sel)
         return out
-
 
 
 def angle_normals(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -110,7 +119,7 @@ def hybrid_jacobian(val: np.ndarray) -> np.ndarray:
     """∂t/∂(d, θ, φ) of seed 000 eq. 35 (…, 3, 3)."""
     d, th, ph = val[..., 0], val[..., 1], val[..., 2]
     ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
-    J = np.zeros(val.shape[:-1] + (3, 3))
+    J = np.zeros((*val.shape[:-1], 3, 3))
     J[..., 0, 0], J[..., 0, 1], J[..., 0, 2] = cp * ct, -d * cp * st, -d * sp * ct
     J[..., 1, 0], J[..., 1, 1], J[..., 1, 2] = cp * st, d * cp * ct, -d * sp * st
     J[..., 2, 0], J[..., 2, 1], J[..., 2, 2] = sp, 0.0, d * cp
@@ -137,30 +146,30 @@ class System:
     def __init__(self, b: ObsBatch) -> None:
         self.b = b
         self.dw = np.where(b.d_mask, 1.0 / np.where(b.d_mask, b.d_var, 1.0), 0.0)
-        self.an = angle_normals(b.a_val[..., 0], b.a_val[..., 1])                # (B,Na,2,3) local
-        self.aC = np.einsum("bnij,bnkj->bnik", self.an, b.a_R)                     # rows (R n)ᵀ: (B,Na,2,3)
-        self.aq = np.einsum("bnij,bnj->bni", self.aC, b.a_pos)                     # C·X0
+        self.an = angle_normals(b.a_val[..., 0], b.a_val[..., 1])  # (B,Na,2,3) local
+        self.aC = np.einsum("bnij,bnkj->bnik", self.an, b.a_R)  # rows (R n)ᵀ: (B,Na,2,3)
+        self.aq = np.einsum("bnij,bnj->bni", self.aC, b.a_pos)  # C·X0
         Jh = hybrid_jacobian(b.h_val)
         Sh = Jh @ b.h_cov @ np.swapaxes(Jh, -1, -2)
         Sh[~b.h_mask] = np.eye(3)
         self.hW = _inv_sym(Sh) * b.h_mask[..., None, None]
-        self.hC = np.swapaxes(b.h_R, -1, -2)                                       # Rᵀ
+        self.hC = np.swapaxes(b.h_R, -1, -2)  # Rᵀ
         t = line_of_sight(b.h_val[..., 1], b.h_val[..., 2]) * b.h_val[..., :1]
         self.hq = np.einsum("bnij,bnj->bni", self.hC, b.h_pos) + t
 
     def angle_weights(self, x: np.ndarray) -> np.ndarray:
         """Ω of the angular rows by the MLPU at X (seed 000 eqs. 30–32 for the n1/n2 form)."""
         b = self.b
-        loc = np.einsum("bnji,bnj->bni", b.a_R, x[:, None, :] - b.a_pos)          # Rᵀ(X − X0)
+        loc = np.einsum("bnji,bnj->bni", b.a_R, x[:, None, :] - b.a_pos)  # Rᵀ(X − X0)
         th, ph = b.a_val[..., 0], b.a_val[..., 1]
         st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
         lx, ly, lz = loc[..., 0], loc[..., 1], loc[..., 2]
-        J = np.zeros(th.shape + (2, 2))
+        J = np.zeros((*th.shape, 2, 2))
         J[..., 0, 0] = ct * lx + st * ly
         J[..., 1, 0] = -st * sp * lx + ct * sp * ly
         J[..., 1, 1] = ct * cp * lx + st * cp * ly + sp * lz
         S = J @ b.a_cov @ np.swapaxes(J, -1, -2)
-        S += np.eye(2) * 1e-24   # (1e-12 m)²: keeps a point at a sensor's origin from dividing by 0
+        S += np.eye(2) * 1e-24  # (1e-12 m)²: keeps a point at a sensor's origin from dividing by 0
         S[~b.a_mask] = np.eye(2)
         return _inv2(S) * b.a_mask[..., None, None]
 
@@ -170,8 +179,11 @@ class System:
         rd = np.where(b.d_mask, b.d_val - np.linalg.norm(x[:, None, :] - b.d_pos, axis=-1), 0.0)
         ra = self.aq - (self.aC @ x[:, None, :, None])[..., 0]
         rh = (self.hq - (self.hC @ x[:, None, :, None])[..., 0]) * b.h_mask[..., None]
-        return ((self.dw * rd * rd).sum(1) + np.einsum("bni,bnij,bnj->b", ra, aW, ra)
-                + np.einsum("bni,bnij,bnj->b", rh, self.hW, rh))
+        return (
+            (self.dw * rd * rd).sum(1)
+            + np.einsum("bni,bnij,bnj->b", ra, aW, ra)
+            + np.einsum("bni,bnij,bnj->b", rh, self.hW, rh)
+        )
 
     def normal(self, x: np.ndarray, aW: np.ndarray | None = None):
         """H = Σ JᵀΩJ, g = Σ JᵀΩr, cost = Σ rᵀΩr and the per-row costs; the angular Ω is taken
@@ -189,8 +201,8 @@ class System:
 
         if aW is None:
             aW = self.angle_weights(x)
-        ra = self.aq - (self.aC @ x[:, None, :, None])[..., 0]                   # q − C X
-        WC = aW @ self.aC                                                          # (B,Na,2,3)
+        ra = self.aq - (self.aC @ x[:, None, :, None])[..., 0]  # q − C X
+        WC = aW @ self.aC  # (B,Na,2,3)
         C2 = self.aC.reshape(B, -1, 3)
         H += np.swapaxes(C2, 1, 2) @ WC.reshape(B, -1, 3)
         Wr = (aW @ ra[..., None])[..., 0]

@@ -21,35 +21,42 @@ from lvmd.fusion import multilateration as ml
 from lvmd.fusion.equations import ObsBatch, System, angle_normals, hybrid_jacobian, line_of_sight
 from lvmd.fusion.lm import levenberg_marquardt
 
-__all__ = ["ObsBatch", "Solution", "angle_normals", "combine_competitive", "competitive", "hybrid_jacobian",
-           "initial_guess", "line_of_sight", "solve"]
+__all__ = [
+    "ObsBatch",
+    "Solution",
+    "angle_normals",
+    "combine_competitive",
+    "competitive",
+    "hybrid_jacobian",
+    "initial_guess",
+    "line_of_sight",
+    "solve",
+]
 
 STATUS_OK = "ok"
 STATUS_UNOBSERVABLE = "unobservable"
 STATUS_DEGENERATE = "degenerate"
 STATUS_NOT_CONVERGED = "not_converged"
-STATUS_BEHIND = "behind_sensor"      # the only solution is behind an angular sensor
-STATUS_AMBIGUOUS = "ambiguous"       # two solutions fit the observations equally well
+STATUS_BEHIND = "behind_sensor"  # the only solution is behind an angular sensor
+STATUS_AMBIGUOUS = "ambiguous"  # two solutions fit the observations equally well
 MAX_CONDITION = 1e12
 
 
 @dataclass
 class Solution:
-    x: np.ndarray          # (B, 3)
-    cov: np.ndarray        # (B, 3, 3)
-    chi2: np.ndarray       # (B,)
-    dof: np.ndarray        # (B,)
+    x: np.ndarray  # (B, 3)
+    cov: np.ndarray  # (B, 3, 3)
+    chi2: np.ndarray  # (B,)
+    dof: np.ndarray  # (B,)
     iterations: np.ndarray
-    status: np.ndarray     # (B,) object
-    d_res: np.ndarray      # (B, Nd) normalised residuals r/σ
-    a_res: np.ndarray      # (B, Na) per-row √(rᵀΩr)
-    h_res: np.ndarray      # (B, Nh)
+    status: np.ndarray  # (B,) object
+    d_res: np.ndarray  # (B, Nd) normalised residuals r/σ
+    a_res: np.ndarray  # (B, Na) per-row √(rᵀΩr)
+    h_res: np.ndarray  # (B, Nh)
 
     @property
     def ok(self) -> np.ndarray:
         return self.status == STATUS_OK
-
-
 
 
 def _distance_batch(b: ObsBatch, idx) -> ml.DistanceBatch:
@@ -75,8 +82,9 @@ def initial_guess(b: ObsBatch, frame: tuple | None = None) -> tuple[np.ndarray, 
     # (1) hybrid
     sel = nh > 0
     if sel.any():
-        pts = b.h_pos[sel] + np.einsum("bnij,bnj->bni", b.h_R[sel],
-                                       line_of_sight(b.h_val[sel, :, 1], b.h_val[sel, :, 2]) * b.h_val[sel, :, :1])
+        pts = b.h_pos[sel] + np.einsum(
+            "bnij,bnj->bni", b.h_R[sel], line_of_sight(b.h_val[sel, :, 1], b.h_val[sel, :, 2]) * b.h_val[sel, :, :1]
+        )
         w = b.h_mask[sel].astype(float)
         x[sel] = (pts * w[..., None]).sum(1) / w.sum(1)[:, None]
         have[sel] = True
@@ -121,8 +129,6 @@ def initial_guess(b: ObsBatch, frame: tuple | None = None) -> tuple[np.ndarray, 
     return x, have, ambiguous
 
 
-
-
 def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9) -> Solution:
     """Cooperative GLS of every epoch in `b` (seed 000 eq. 36, iterated); see the module docstring.
 
@@ -164,9 +170,17 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
     cov = np.full((B, 3, 3), np.nan)
     good = ~bad
     cov[good] = np.linalg.inv(H[good])
-    return Solution(x=x, cov=cov, chi2=cost, dof=n_eq - 3, iterations=iters, status=status,
-                    d_res=np.sqrt(cd) * np.sign(np.where(b.d_mask, b.d_val - np.linalg.norm(x[:, None] - b.d_pos, axis=-1), 0)),
-                    a_res=np.sqrt(np.maximum(ca, 0)), h_res=np.sqrt(np.maximum(ch, 0)))
+    return Solution(
+        x=x,
+        cov=cov,
+        chi2=cost,
+        dof=n_eq - 3,
+        iterations=iters,
+        status=status,
+        d_res=np.sqrt(cd) * np.sign(np.where(b.d_mask, b.d_val - np.linalg.norm(x[:, None] - b.d_pos, axis=-1), 0)),
+        a_res=np.sqrt(np.maximum(ca, 0)),
+        h_res=np.sqrt(np.maximum(ch, 0)),
+    )
 
 
 #: Networks whose out-of-plane spread is below this fraction of their largest spread are solved
@@ -179,7 +193,7 @@ def combine_competitive(x: np.ndarray, cov: np.ndarray, ok: np.ndarray):
 
     Returns x (B, 3), cov (B, 3, 3), χ² (B,) of the positions about x, and the number of systems
     used; epochs where no system localised get NaN."""
-    B, S = ok.shape
+    _B, _S = ok.shape
     covs = np.where(ok[..., None, None], cov, np.eye(3))
     W = np.linalg.inv(covs) * ok[..., None, None]
     N = W.sum(axis=1)

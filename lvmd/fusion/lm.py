@@ -8,8 +8,9 @@ import numpy as np
 from lvmd.fusion.equations import System
 
 
-def levenberg_marquardt(sysm: System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: float
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def levenberg_marquardt(
+    sysm: System, x: np.ndarray, active: np.ndarray, max_iter: int, tol_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vectorised Levenberg–Marquardt over epochs; a step is kept only if it lowers rᵀΩr."""
     B = x.shape[0]
     x = x.copy()
@@ -23,20 +24,22 @@ def levenberg_marquardt(sysm: System, x: np.ndarray, active: np.ndarray, max_ite
     for it in range(max_iter):
         if not active.any():
             break
-        if B > 64 and active.sum() < B // 4:   # a few stragglers: finish them on a compact batch
+        if B > 64 and active.sum() < B // 4:  # a few stragglers: finish them on a compact batch
             idx = np.nonzero(active)[0]
-            xs, its, cs = levenberg_marquardt(System(sysm.b.take(idx)), x[idx], np.ones(len(idx), bool), max_iter - it, tol_m)
+            xs, its, cs = levenberg_marquardt(
+                System(sysm.b.take(idx)), x[idx], np.ones(len(idx), bool), max_iter - it, tol_m
+            )
             x[idx], iters[idx], conv[idx] = xs, iters[idx] + its, cs
             break
         # whole-batch evaluations: cheaper than re-slicing the batch as epochs converge
         diag = np.einsum("bii->bi", H)
-        floor = 1e-12 * diag.sum(axis=1, keepdims=True) + 1e-300   # keeps rank-deficient H solvable
+        floor = 1e-12 * diag.sum(axis=1, keepdims=True) + 1e-300  # keeps rank-deficient H solvable
         Hd = H + (lam[:, None] * np.maximum(diag, floor))[:, :, None] * eye
         Hd[~active] = eye
         step = np.linalg.solve(Hd, g[..., None])[..., 0]
         step[~active] = 0.0
         x_new = x + step
-        cost_new = sysm.cost(x_new, aW)                     # judged with the current weights
+        cost_new = sysm.cost(x_new, aW)  # judged with the current weights
         better = active & (cost_new <= cost * (1 + 1e-12) + 1e-300)
         worse = active & ~better
         x[better] = x_new[better]
@@ -49,6 +52,6 @@ def levenberg_marquardt(sysm: System, x: np.ndarray, active: np.ndarray, max_ite
         done = small | stuck
         conv[done] = True
         active &= ~done
-        aW = sysm.angle_weights(x)                          # Ω re-evaluated at the new iterate
+        aW = sysm.angle_weights(x)  # Ω re-evaluated at the new iterate
         H, g, cost, _ = sysm.normal(x, aW)
     return x, iters, conv

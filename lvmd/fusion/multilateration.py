@@ -23,15 +23,14 @@ import numpy as np
 COPLANAR_RATIO = 1e-2
 
 
-
 @dataclass
 class DistanceBatch:
     """B epochs of up to N distances each; masked-out rows are padding."""
 
-    anchors: np.ndarray    # (B, N, 3) sensor positions X0, m
-    d: np.ndarray          # (B, N) measured distances, m
-    sigma: np.ndarray      # (B, N) standard uncertainties, m
-    mask: np.ndarray       # (B, N) True where a row is real
+    anchors: np.ndarray  # (B, N, 3) sensor positions X0, m
+    d: np.ndarray  # (B, N) measured distances, m
+    sigma: np.ndarray  # (B, N) standard uncertainties, m
+    mask: np.ndarray  # (B, N) True where a row is real
     front: np.ndarray | None = None  # (B, N, 3) sensor boresights (unit), for the side choice
 
     @property
@@ -66,8 +65,18 @@ def gauss_newton_step(anchors: np.ndarray, d: np.ndarray, P: np.ndarray, x0: np.
     m, n = A.shape
     s0 = float(np.sqrt(v @ P @ v / (m - n)))
     Ninv = np.linalg.inv(N)
-    return {"A": A, "dd": dd, "N": N, "T": T, "dx": dx, "x": np.asarray(x0, float) + dx, "v": v,
-            "s0": s0, "cov": s0**2 * Ninv, "Ninv": Ninv}
+    return {
+        "A": A,
+        "dd": dd,
+        "N": N,
+        "T": T,
+        "dx": dx,
+        "x": np.asarray(x0, float) + dx,
+        "v": v,
+        "s0": s0,
+        "cov": s0**2 * Ninv,
+        "Ninv": Ninv,
+    }
 
 
 def network_frame(batch: DistanceBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -110,7 +119,7 @@ def initial_guess(batch: DistanceBatch, frame: tuple | None = None) -> np.ndarra
     t1 = np.cross(normal, e1)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     t2 = np.cross(normal, t1)
-    basis3 = np.stack([t1, t2, normal], axis=2)          # (B, 3, 3) columns
+    basis3 = np.stack([t1, t2, normal], axis=2)  # (B, 3, 3) columns
     basis2 = basis3[:, :, :2]
     y = np.empty_like(centroid)
     if planar.any():

@@ -15,10 +15,15 @@ from lvmd.site import Site
 BATCH = 4096  # epochs fused per batched solve
 
 
-def fuse_observations(site: Site, items: Iterable[tuple[int, Observation | str]],
-                      on_point: Callable[[FusedPoint], None], on_bad: Callable[[int, str], None],
-                      on_problem: Callable[[int, str], None], method: str = "cooperative",
-                      window_s: float | None = None) -> None:
+def fuse_observations(
+    site: Site,
+    items: Iterable[tuple[int, Observation | str]],
+    on_point: Callable[[FusedPoint], None],
+    on_bad: Callable[[int, str], None],
+    on_problem: Callable[[int, str], None],
+    method: str = "cooperative",
+    window_s: float | None = None,
+) -> None:
     """The offline fusion of `lvmd fuse` and `lvmd replay`: `items` are (number, observation) or
     (number, why it is not one); epoch points come out in the order their epochs opened, tracked
     points (dynamic mode) as they are made, static averages when their period is complete."""
@@ -73,8 +78,14 @@ def _parsed(src: IO[str]):
             yield lineno, str(e)
 
 
-def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperative",
-                window_s: float | None = None, errors: IO[str] | None = None) -> int:
+def fuse_stream(
+    site: Site,
+    src: IO[str],
+    dst: IO[str],
+    method: str = "cooperative",
+    window_s: float | None = None,
+    errors: IO[str] | None = None,
+) -> int:
     """`lvmd fuse`: fuse a JSONL stream; returns the number of bad lines (each reported on `errors`
     with its number)."""
     bad = 0
@@ -88,6 +99,6 @@ def fuse_stream(site: Site, src: IO[str], dst: IO[str], method: str = "cooperati
     def on_problem(t_ns: int, msg: str) -> None:
         if errors is not None:
             print(f"epoch at t_ns={t_ns}: {msg}", file=errors)
-    fuse_observations(site, _parsed(src), lambda p: dst.write(p.to_json() + "\n"), on_bad, on_problem,
-                      method, window_s)
+
+    fuse_observations(site, _parsed(src), lambda p: dst.write(p.to_json() + "\n"), on_bad, on_problem, method, window_s)
     return bad

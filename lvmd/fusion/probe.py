@@ -21,7 +21,7 @@ def tip_jacobian(A: np.ndarray, B: np.ndarray, d_AV: float, d_AB: float) -> np.n
     B = np.asarray(B, float)
     t = d_AV / d_AB
     shape = np.broadcast(A, B).shape[:-1]
-    J = np.zeros(shape + (3, 8))
+    J = np.zeros((*shape, 3, 8))
     eye = np.eye(3)
     J[..., :, 0:3] = (1.0 - t) * eye
     J[..., :, 3:6] = t * eye
@@ -30,8 +30,9 @@ def tip_jacobian(A: np.ndarray, B: np.ndarray, d_AV: float, d_AB: float) -> np.n
     return J
 
 
-def probe_tip(A: np.ndarray, B: np.ndarray, cov_AB: np.ndarray, d_AV: float, d_AB: float,
-              sigma_d_AV: float, sigma_d_AB: float) -> tuple[np.ndarray, np.ndarray]:
+def probe_tip(
+    A: np.ndarray, B: np.ndarray, cov_AB: np.ndarray, d_AV: float, d_AB: float, sigma_d_AV: float, sigma_d_AB: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Tip V (…, 3) and Σ_V (…, 3, 3) by book eqs. 3.6 and 8.86.
 
     `cov_AB` is the joint (…, 6, 6) covariance of (A, B); the book's block-diagonal Σ_E (eq. 8.88)
@@ -41,7 +42,7 @@ def probe_tip(A: np.ndarray, B: np.ndarray, cov_AB: np.ndarray, d_AV: float, d_A
     V = A + (B - A) * (d_AV / d_AB)
     J = tip_jacobian(A, B, d_AV, d_AB)
     cov_AB = np.asarray(cov_AB, float)
-    SE = np.zeros(cov_AB.shape[:-2] + (8, 8))
+    SE = np.zeros((*cov_AB.shape[:-2], 8, 8))
     SE[..., :6, :6] = cov_AB
     SE[..., 6, 6] = sigma_d_AV**2
     SE[..., 7, 7] = sigma_d_AB**2
@@ -52,7 +53,7 @@ def probe_tip(A: np.ndarray, B: np.ndarray, cov_AB: np.ndarray, d_AV: float, d_A
 def joint_cov(cov_A: np.ndarray, cov_B: np.ndarray) -> np.ndarray:
     """Block-diagonal (…, 6, 6) covariance of independently localised A and B (book eq. 8.88)."""
     cov_A = np.asarray(cov_A, float)
-    out = np.zeros(cov_A.shape[:-2] + (6, 6))
+    out = np.zeros((*cov_A.shape[:-2], 6, 6))
     out[..., :3, :3] = cov_A
     out[..., 3:, 3:] = cov_B
     return out

@@ -60,12 +60,33 @@ class StaticAverager:
         per = self._open.pop(target)
         alpha = self.site.diagnostics.alpha
         n = len(per.points)
-        summary = Check("static_average", float(n), None, None, None, n >= 1, [],
-                        f"{n} epoch(s) averaged over {self.site.fusion.static_period_s:g} s, {per.rejected} rejected")
+        summary = Check(
+            "static_average",
+            float(n),
+            None,
+            None,
+            None,
+            n >= 1,
+            [],
+            f"{n} epoch(s) averaged over {self.site.fusion.static_period_s:g} s, {per.rejected} rejected",
+        )
         if n == 0:
-            return FusedPoint(site=self.site.name, target=target, t_ns=per.t_start, x=None, cov=None,
-                              method="cooperative", sensors=[], n_obs=0, dof=0, chi2=None, s0=None, iterations=0,
-                              verdict="rejected", checks=[summary])
+            return FusedPoint(
+                site=self.site.name,
+                target=target,
+                t_ns=per.t_start,
+                x=None,
+                cov=None,
+                method="cooperative",
+                sensors=[],
+                n_obs=0,
+                dof=0,
+                chi2=None,
+                s0=None,
+                iterations=0,
+                verdict="rejected",
+                checks=[summary],
+            )
         X = np.array([p.x for p in per.points])
         W = np.linalg.inv(np.array([p.cov for p in per.points]))
         cov = np.linalg.inv(W.sum(0))
@@ -77,11 +98,31 @@ class StaticAverager:
         if dof:
             thr = chi2_quantile(1.0 - alpha, dof)
             spread = float(np.max(np.linalg.norm(r, axis=1)))
-            checks.append(Check("stillness", chi2, thr, alpha, dof, chi2 <= thr, [],
-                                f"largest departure from the mean {spread * 1e3:.2f} mm"))
-        return FusedPoint(site=self.site.name, target=target, t_ns=mean_ns(p.t_ns for p in per.points),
-                          x=xbar, cov=0.5 * (cov + cov.T), method=per.points[0].method,
-                          sensors=sorted({s for p in per.points for s in p.sensors}),
-                          n_obs=sum(p.n_obs for p in per.points), dof=dof, chi2=chi2 if dof else None,
-                          s0=float(np.sqrt(chi2 / dof)) if dof else None, iterations=0,
-                          verdict="accepted" if all(c.passed for c in checks) else "rejected", checks=checks)
+            checks.append(
+                Check(
+                    "stillness",
+                    chi2,
+                    thr,
+                    alpha,
+                    dof,
+                    chi2 <= thr,
+                    [],
+                    f"largest departure from the mean {spread * 1e3:.2f} mm",
+                )
+            )
+        return FusedPoint(
+            site=self.site.name,
+            target=target,
+            t_ns=mean_ns(p.t_ns for p in per.points),
+            x=xbar,
+            cov=0.5 * (cov + cov.T),
+            method=per.points[0].method,
+            sensors=sorted({s for p in per.points for s in p.sensors}),
+            n_obs=sum(p.n_obs for p in per.points),
+            dof=dof,
+            chi2=chi2 if dof else None,
+            s0=float(np.sqrt(chi2 / dof)) if dof else None,
+            iterations=0,
+            verdict="accepted" if all(c.passed for c in checks) else "rejected",
+            checks=checks,
+        )

@@ -35,7 +35,7 @@ from lvmd.fusion.equations import System
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
 
-V_MAX = 1.0            # m/s: prior σ of each velocity component at track start (book robot: ≤ 1 m/s)
+V_MAX = 1.0  # m/s: prior σ of each velocity component at track start (book robot: ≤ 1 m/s)
 MAX_GATED = 10
 MAX_SILENCE_S = 1.0
 #: Out-of-order observations re-run exactly when at most this many later ones must be re-run.
@@ -64,6 +64,7 @@ def measurement_rows_batch(site: Site, obs: Observation, X: np.ndarray) -> tuple
     """(r, C, R) of one observation linearised at X through the batched GLS's own `System`: the
     reference that `measurement_rows` reproduces (tested), kept for that test."""
     from lvmd.fusion.engine import build_batch
+
     b = build_batch(site, [[obs]])
     sysm = System(b)
     if obs.kind == "distance":
@@ -198,7 +199,7 @@ class Tracker:
     def update(self, obs: Observation) -> list[FusedPoint]:
         tr = self.tracks[obs.target]
         if (obs.t_ns - tr.t_ns) > MAX_SILENCE_S * 1e9:
-            del self.tracks[obs.target]          # silent too long: the motion model no longer holds
+            del self.tracks[obs.target]  # silent too long: the motion model no longer holds
             self.counters["restarts"] += 1
             return []
         if obs.t_ns < tr.t_ns:
@@ -224,8 +225,8 @@ class Tracker:
                 tr.history.clear()
         else:
             ok = self._apply(tr, obs)
-        if len(tr.history) > MAX_REDO + 1:      # only the last few can be re-run exactly
-            del tr.history[:-MAX_REDO - 1]
+        if len(tr.history) > MAX_REDO + 1:  # only the last few can be re-run exactly
+            del tr.history[: -MAX_REDO - 1]
         if tr.gated_in_a_row >= MAX_GATED:
             del self.tracks[obs.target]
             self.counters["restarts"] += 1
@@ -244,18 +245,37 @@ class Tracker:
     def point(self, tr: Track, obs: Observation) -> FusedPoint:
         """The track's position at its latest observation, as `lvm.point/1` (method "tracked")."""
         m = tr.last_dof
-        gate = Check("gate", tr.last_d2, gate_threshold(self.gate_alpha, m), self.gate_alpha, m, True,
-                     sorted(set(tr.gated_since_point)),
-                     f"{len(tr.gated_since_point)} observation(s) gated since the last point" if tr.gated_since_point
-                     else "")
+        gate = Check(
+            "gate",
+            tr.last_d2,
+            gate_threshold(self.gate_alpha, m),
+            self.gate_alpha,
+            m,
+            True,
+            sorted(set(tr.gated_since_point)),
+            f"{len(tr.gated_since_point)} observation(s) gated since the last point" if tr.gated_since_point else "",
+        )
         tr.gated_since_point = []
         speed = float(np.linalg.norm(tr.s[3:]))
-        motion = Check("velocity", speed, None, None, None, True, [],
-                       f"v = [{tr.s[3]:.4f}, {tr.s[4]:.4f}, {tr.s[5]:.4f}] m/s")
-        return FusedPoint(site=self.site.name, target=tr.target, t_ns=tr.t_ns, x=tr.s[:3].copy(),
-                          cov=0.5 * (tr.P[:3, :3] + tr.P[:3, :3].T), method="tracked", sensors=[obs.sensor],
-                          n_obs=1, dof=m, chi2=tr.last_d2, s0=float(np.sqrt(tr.last_d2 / m)) if m else None,
-                          iterations=0, verdict="accepted", checks=[gate, motion])
+        motion = Check(
+            "velocity", speed, None, None, None, True, [], f"v = [{tr.s[3]:.4f}, {tr.s[4]:.4f}, {tr.s[5]:.4f}] m/s"
+        )
+        return FusedPoint(
+            site=self.site.name,
+            target=tr.target,
+            t_ns=tr.t_ns,
+            x=tr.s[:3].copy(),
+            cov=0.5 * (tr.P[:3, :3] + tr.P[:3, :3].T),
+            method="tracked",
+            sensors=[obs.sensor],
+            n_obs=1,
+            dof=m,
+            chi2=tr.last_d2,
+            s0=float(np.sqrt(tr.last_d2 / m)) if m else None,
+            iterations=0,
+            verdict="accepted",
+            checks=[gate, motion],
+        )
 
     def _tip(self, target: str, tr: Track) -> FusedPoint | None:
         """A probe's tip from its two tracks at the time of the newer one (book eq. 3.6, §8.7.3)."""
@@ -268,11 +288,25 @@ class Tracker:
         so, Po = self.tracks[other].predicted(tr.t_ns, self.q)
         from lvmd.diagnostics.checks import probe_length_check, propagated_sigma_AB
         from lvmd.fusion.probe import joint_cov, probe_tip
+
         pos = {target: (tr.s[:3], tr.P[:3, :3]), other: (so[:3], Po[:3, :3])}
         (A, cA), (B, cB) = pos[probe.targets[0]], pos[probe.targets[1]]
         V, cov_V = probe_tip(A, B, joint_cov(cA, cB), probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB)
         sigma_AB = probe.sigma_AB or propagated_sigma_AB(A, B, cA, cB, probe.sigma_d_AB)
         length = probe_length_check(A, B, probe.d_AB, sigma_AB, self.site.diagnostics.alpha, probe.targets)
-        return FusedPoint(site=self.site.name, target=probe.tip, t_ns=tr.t_ns, x=V, cov=cov_V, method="tracked",
-                          sensors=[], n_obs=0, dof=0, chi2=None, s0=None, iterations=0,
-                          verdict="accepted" if length.passed else "rejected", checks=[length])
+        return FusedPoint(
+            site=self.site.name,
+            target=probe.tip,
+            t_ns=tr.t_ns,
+            x=V,
+            cov=cov_V,
+            method="tracked",
+            sensors=[],
+            n_obs=0,
+            dof=0,
+            chi2=None,
+            s0=None,
+            iterations=0,
+            verdict="accepted" if length.passed else "rejected",
+            checks=[length],
+        )

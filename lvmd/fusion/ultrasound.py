@@ -19,7 +19,7 @@ import numpy as np
 from lvmd.fusion.distances import solve_distances
 from lvmd.fusion.multilateration import DistanceBatch
 
-K_FULL = (84.6410, 0.0206548, 0.0314441, 0.00033568)   # book Fig. 7.16
+K_FULL = (84.6410, 0.0206548, 0.0314441, 0.00033568)  # book Fig. 7.16
 DOMAIN_D_MM = (500.0, 4000.0)
 DOMAIN_THETA_DEG = (0.0, 60.0)
 
@@ -45,24 +45,36 @@ def feasible(d_mm, theta_deg):
 def in_domain(d_mm, theta_deg):
     """Inside the calibrated region of eq. 7.6 (else the correction is an extrapolation)."""
     d, th = np.asarray(d_mm, float), np.asarray(theta_deg, float)
-    return (d >= DOMAIN_D_MM[0]) & (d <= DOMAIN_D_MM[1]) & (th >= DOMAIN_THETA_DEG[0]) & (th <= DOMAIN_THETA_DEG[1]) \
+    return (
+        (d >= DOMAIN_D_MM[0])
+        & (d <= DOMAIN_D_MM[1])
+        & (th >= DOMAIN_THETA_DEG[0])
+        & (th <= DOMAIN_THETA_DEG[1])
         & feasible(d, th)
+    )
 
 
 @dataclass
 class Correction:
-    x: np.ndarray                 # final position, m
-    d_mm: np.ndarray              # corrected distances
+    x: np.ndarray  # final position, m
+    d_mm: np.ndarray  # corrected distances
     theta_deg: np.ndarray
-    correction_mm: np.ndarray     # C_i = d_corrected − d_raw (negative when the raw distance was long)
-    positions: list[np.ndarray]   # P(1), P(2), … one per localisation
+    correction_mm: np.ndarray  # C_i = d_corrected − d_raw (negative when the raw distance was long)
+    positions: list[np.ndarray]  # P(1), P(2), … one per localisation
     iterations: int
     converged: bool
-    extrapolated: np.ndarray      # links outside the model's domain
+    extrapolated: np.ndarray  # links outside the model's domain
 
 
-def correct_tofs(anchors_m: np.ndarray, tof_us: np.ndarray, s_m_s: float, sigma_m: float = 0.005,
-                 tol_mm: float = 1.0, max_iter: int = 10, K=K_FULL) -> Correction:
+def correct_tofs(
+    anchors_m: np.ndarray,
+    tof_us: np.ndarray,
+    s_m_s: float,
+    sigma_m: float = 0.005,
+    tol_mm: float = 1.0,
+    max_iter: int = 10,
+    K=K_FULL,
+) -> Correction:
     """The iterative procedure of book §7.2.5.1 for one target, with the fusion's trilateration."""
     anchors_m = np.asarray(anchors_m, float)
     tof1 = np.asarray(tof_us, float)
@@ -75,16 +87,18 @@ def correct_tofs(anchors_m: np.ndarray, tof_us: np.ndarray, s_m_s: float, sigma_
     converged = False
     for _ in range(max_iter):
         d_mm = s_m_s * tof * 1e-3
-        sol = solve_distances(DistanceBatch(anchors_m[None], d_mm[None] / 1000.0, np.full((1, n), sigma_m),
-                                            np.ones((1, n), bool), down))
+        sol = solve_distances(
+            DistanceBatch(anchors_m[None], d_mm[None] / 1000.0, np.full((1, n), sigma_m), np.ones((1, n), bool), down)
+        )
         P = sol.x[0]
         positions.append(P)
         cosang = np.clip((anchors_m[:, 2] - P[2]) * 1000.0 / d_mm, -1.0, 1.0)
-        theta = np.degrees(np.arccos(cosang))                                   # eq. 7.7
+        theta = np.degrees(np.arccos(cosang))  # eq. 7.7
         if len(positions) > 1 and np.linalg.norm(positions[-1] - positions[-2]) * 1000.0 < tol_mm:
             converged = True
             break
-        tof = tof1 - tof_error_us(d_mm, theta, K)                                # eq. 7.8
+        tof = tof1 - tof_error_us(d_mm, theta, K)  # eq. 7.8
     d_raw = s_m_s * tof1 * 1e-3
-    return Correction(positions[-1], d_mm, theta, d_mm - d_raw, positions, len(positions), converged,
-                      ~in_domain(d_mm, theta))
+    return Correction(
+        positions[-1], d_mm, theta, d_mm - d_raw, positions, len(positions), converged, ~in_domain(d_mm, theta)
+    )

@@ -31,11 +31,16 @@ class CameraModel:
     _undistort_iter: int = field(default=20, repr=False)
 
     @classmethod
-    def from_params(cls, p: dict) -> "CameraModel":
+    def from_params(cls, p: dict) -> CameraModel:
         """From a site file's `camera = {…}` table (DESIGN.md §7)."""
-        return cls(size=tuple(p.get("size", (1024, 768))), f=tuple(p["f"]), c=tuple(p["c"]),
-                   skew=float(p.get("skew", 0.0)), k=tuple(p.get("k", (0.0,) * 5)),
-                   sigma_px=float(p.get("sigma_px", 0.5)))
+        return cls(
+            size=tuple(p.get("size", (1024, 768))),
+            f=tuple(p["f"]),
+            c=tuple(p["c"]),
+            skew=float(p.get("skew", 0.0)),
+            k=tuple(p.get("k", (0.0,) * 5)),
+            sigma_px=float(p.get("sigma_px", 0.5)),
+        )
 
     # --- forward -------------------------------------------------------------------------------
     def distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,8 +56,8 @@ class CameraModel:
         k1, k2, p1, p2, k3 = self.k
         r2 = x * x + y * y
         radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
-        dradial = k1 + 2 * k2 * r2 + 3 * k3 * r2**2          # ∂radial/∂(r²)
-        J = np.empty(np.shape(x) + (2, 2))
+        dradial = k1 + 2 * k2 * r2 + 3 * k3 * r2**2  # ∂radial/∂(r²)
+        J = np.empty((*np.shape(x), 2, 2))
         J[..., 0, 0] = radial + x * dradial * 2 * x + 2 * p1 * y + 6 * p2 * x
         J[..., 0, 1] = x * dradial * 2 * y + 2 * p1 * x + 2 * p2 * y
         J[..., 1, 0] = y * dradial * 2 * x + 2 * p1 * x + 2 * p2 * y
@@ -71,7 +76,7 @@ class CameraModel:
         """Solve distort(x, y) = (x_d, y_d) by Newton's method from (x_d, y_d)."""
         x, y = np.array(xd, float), np.array(yd, float)
         if not any(self.k):
-            return x, y                       # no distortion: nothing to solve
+            return x, y  # no distortion: nothing to solve
         for _ in range(self._undistort_iter):
             fx, fy = self.distort(x, y)
             ex, ey = fx - xd, fy - yd
@@ -98,12 +103,12 @@ class CameraModel:
         theta = np.arctan2(y, x)
         phi = np.arctan2(1.0, r)
         # chain rule: angles ← undistorted ← distorted ← pixels
-        A = np.empty(np.shape(x) + (2, 2))
-        A[..., 0, 0], A[..., 0, 1] = -y / r2, x / r2                     # ∂θ/∂(x, y)
-        A[..., 1, 0], A[..., 1, 1] = -x / (r * (1 + r2)), -y / (r * (1 + r2))   # ∂φ/∂(x, y)
+        A = np.empty((*np.shape(x), 2, 2))
+        A[..., 0, 0], A[..., 0, 1] = -y / r2, x / r2  # ∂θ/∂(x, y)
+        A[..., 1, 0], A[..., 1, 1] = -x / (r * (1 + r2)), -y / (r * (1 + r2))  # ∂φ/∂(x, y)
         # ∂(x, y)/∂(x_d, y_d); the identity without distortion
         D = np.linalg.inv(self.distortion_jacobian(x, y)) if any(self.k) else np.eye(2)
-        K = np.zeros(np.shape(x) + (2, 2))                               # ∂(x_d, y_d)/∂(u, v)
+        K = np.zeros((*np.shape(x), 2, 2))  # ∂(x_d, y_d)/∂(u, v)
         K[..., 0, 0] = 1.0 / self.f[0]
         K[..., 0, 1] = -self.skew / (self.f[0] * self.f[1])
         K[..., 1, 1] = 1.0 / self.f[1]

@@ -29,17 +29,21 @@ import numpy as np
 @dataclass
 class Transmitter:
     rev_hz: float
-    tilt: tuple[float, float] = (np.radians(30.0), np.radians(-30.0))   # λ1, λ2
-    gamma: tuple[float, float] = (0.0, np.pi / 2)                       # γ1, γ2
-    fan_extent: float | None = None   # |φ| the fans' optics reach (rad); None: only the geometric limit
+    tilt: tuple[float, float] = (np.radians(30.0), np.radians(-30.0))  # λ1, λ2
+    gamma: tuple[float, float] = (0.0, np.pi / 2)  # γ1, γ2
+    fan_extent: float | None = None  # |φ| the fans' optics reach (rad); None: only the geometric limit
 
     @classmethod
-    def from_params(cls, p: dict) -> "Transmitter":
+    def from_params(cls, p: dict) -> Transmitter:
         """From a site file's `rlat = {rev_hz, tilt, beta, cone}` table (DESIGN.md §7)."""
         if any(abs(c) > 0 for c in p.get("cone", (0.0, 0.0))):
             raise ValueError("rlat.cone: conical fans are not modelled; only planar fans (cone = [0, 0])")
-        return cls(float(p["rev_hz"]), tuple(p.get("tilt", (np.radians(30), np.radians(-30)))),
-                   tuple(p.get("beta", (0.0, np.pi / 2))), p.get("fan_extent"))
+        return cls(
+            float(p["rev_hz"]),
+            tuple(p.get("tilt", (np.radians(30), np.radians(-30)))),
+            tuple(p.get("beta", (0.0, np.pi / 2))),
+            p.get("fan_extent"),
+        )
 
     @property
     def omega(self) -> float:
@@ -57,7 +61,7 @@ class Transmitter:
         a1, a2 = np.tan(self.tilt[0]), np.tan(self.tilt[1])
         umax = np.tan(self.max_elevation) * (1 - 1e-12)
         lo, hi = np.full_like(target, -umax), np.full_like(target, umax)
-        u = np.clip(target / (a1 - a2), -umax, umax)          # g ≈ (a1 − a2)·u near 0
+        u = np.clip(target / (a1 - a2), -umax, umax)  # g ≈ (a1 − a2)·u near 0
         for _ in range(60):
             s1, s2 = np.sqrt(np.maximum(1 - (a1 * u) ** 2, 1e-300)), np.sqrt(np.maximum(1 - (a2 * u) ** 2, 1e-300))
             f = np.arcsin(a1 * u) - np.arcsin(a2 * u) - target
@@ -75,7 +79,7 @@ class Transmitter:
     def _dg(self, phi):
         sec2 = 1.0 / np.cos(phi) ** 2
         out = 0.0
-        for lam, sign in zip(self.tilt, (1.0, -1.0)):
+        for lam, sign in zip(self.tilt, (1.0, -1.0), strict=True):
             a = np.tan(lam) * np.tan(phi)
             out = out + sign * np.tan(lam) * sec2 / np.sqrt(np.maximum(1 - a * a, 1e-300))
         return out
@@ -88,7 +92,9 @@ class Transmitter:
     def hit_times(self, theta, phi) -> np.ndarray:
         """Times of fan 1 and fan 2 after the strobe, in [0, T_rev) (eqs. D1–D2)."""
         theta, phi = np.asarray(theta, float), np.asarray(phi, float)
-        psi = np.stack([theta + g - np.arcsin(np.tan(lam) * np.tan(phi)) for lam, g in zip(self.tilt, self.gamma)], -1)
+        psi = np.stack(
+            [theta + g - np.arcsin(np.tan(lam) * np.tan(phi)) for lam, g in zip(self.tilt, self.gamma, strict=True)], -1
+        )
         return np.mod(psi, 2 * np.pi) / self.omega
 
     def angles(self, t_strobe, t1, t2, sigma_t: float = 0.0, sigma_strobe: float | None = None):
@@ -108,7 +114,7 @@ class Transmitter:
         dg = self._dg(phi)
         a1 = np.tan(self.tilt[0]) * np.tan(phi)
         dh1 = np.tan(self.tilt[0]) / np.cos(phi) ** 2 / np.sqrt(np.maximum(1 - a1 * a1, 1e-300))
-        J = np.zeros(np.shape(phi) + (2, 3))
+        J = np.zeros((*np.shape(phi), 2, 3))
         J[..., 1, 1], J[..., 1, 2] = -w / dg, w / dg
         J[..., 0, 0] = -w
         J[..., 0, 1] = w - dh1 * w / dg

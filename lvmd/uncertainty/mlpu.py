@@ -20,13 +20,19 @@ def beacon_jacobian(anchors: np.ndarray, x: np.ndarray) -> np.ndarray:
     g = np.linalg.norm(diff, axis=1)
     J = np.zeros((n, 3 * n))
     for i in range(n):
-        J[i, 3 * i:3 * i + 3] = diff[i] / g[i]
+        J[i, 3 * i : 3 * i + 3] = diff[i] / g[i]
     return J
 
 
-def adjustment_covariance(A: np.ndarray, P: np.ndarray, Sigma_d: np.ndarray,
-                          J_B: np.ndarray | None = None, Sigma_B: np.ndarray | None = None,
-                          J_C: np.ndarray | None = None, Sigma_C: np.ndarray | None = None) -> np.ndarray:
+def adjustment_covariance(
+    A: np.ndarray,
+    P: np.ndarray,
+    Sigma_d: np.ndarray,
+    J_B: np.ndarray | None = None,
+    Sigma_B: np.ndarray | None = None,
+    J_C: np.ndarray | None = None,
+    Sigma_C: np.ndarray | None = None,
+) -> np.ndarray:
     """Σ_x = K (Σ_d + J_B Σ_B J_Bᵀ + J_C Σ_C J_Cᵀ) Kᵀ with K = (AᵀPA)⁻¹AᵀP (book eq. 8.74 generalised)."""
     K = np.linalg.solve(A.T @ P @ A, A.T @ P)
     S = np.array(Sigma_d, float)
