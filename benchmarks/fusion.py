@@ -86,7 +86,7 @@ def main() -> None:
         t_r = time.perf_counter() - t
         rb, rr = args.epochs / t_b, nb / t_r
         print(f"{n:7d} {rb:13.0f} {rr:11.0f} {rb / rr:7.1f} {np.max(np.abs(sol.x[:nb] - ref)):11.1e}")
-    candidates(args.candidate_epochs)
+    choice_cost(args.candidate_epochs)
 
 
 def distance_networks(rng, B: int, kind: str) -> DistanceBatch:
@@ -110,7 +110,7 @@ def distance_networks(rng, B: int, kind: str) -> DistanceBatch:
     return DistanceBatch(anchors, d, np.full((B, N), sig), mask, front)
 
 
-def candidates(epochs: int) -> None:
+def choice_cost(epochs: int) -> None:
     rng = np.random.default_rng(1)
     mirror, multi = candidates.mirror_candidates, candidates.multistart_candidates
     print(f"\n{'network':>12} {'epochs/s':>10} {'first start only':>17} {'cost':>6} {'changed':>8}")

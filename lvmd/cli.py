@@ -25,37 +25,30 @@ from lvmd.siteload import load_site
 log = logging.getLogger("lvmd")
 
 
+def _number(text: str, kind: type, ok, expected: str):
+    """An argparse value of `kind` (float or int) for which `ok(value)` holds, else a clear error."""
+    try:
+        v = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+    if not ok(v):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
+    return v
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0 (durations, windows, waits)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
-    return v
+    return _number(text, float, lambda v: 0 < v < float("inf"), "a number > 0")
 
 
 def non_negative_float(text: str) -> float:
     """argparse type: a finite number ≥ 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (0 <= v < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number ≥ 0")
-    return v
+    return _number(text, float, lambda v: 0 <= v < float("inf"), "a number ≥ 0")
 
 
 def positive_int(text: str) -> int:
     """argparse type: an integer ≥ 1 (repetitions, counts, processes)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer ≥ 1")
-    return v
+    return _number(text, int, lambda v: v >= 1, "an integer ≥ 1")
 
 
 def out_dir(path: str, flag: str) -> str:

@@ -105,6 +105,17 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+def _packages(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The graph between packages: lvmd.fusion.gls → lvmd.fusion; top-level modules stay."""
+    def pkg(m: str) -> str:
+        parts = m.split(".")
+        return ".".join(parts[:2]) if len(parts) > 2 else m
+    out: dict[str, set[str]] = {}
+    for m, deps in graph.items():
+        out.setdefault(pkg(m), set()).update(pkg(d) for d in deps if pkg(d) != pkg(m))
+    return out
+
+
 def functions(path: Path) -> list[tuple[str, int]]:
     tree = ast.parse(path.read_text(), str(path))
     out = []
@@ -141,14 +152,18 @@ def main() -> int:
     for n, p in sorted(long_classes, reverse=True):
         print(f"  {n:5d} {p}")
     c_top, c_all = cycles(top), cycles(every)
+    c_pkg = cycles(_packages(top))
     print(f"import cycles, module-level imports: {len(c_top)}")
     for c in c_top:
         print("  " + " ↔ ".join(c))
     print(f"import cycles, counting imports inside functions: {len(c_all)}")
     for c in c_all:
         print("  " + " ↔ ".join(c))
+    print(f"import cycles between packages (lvmd.fusion, lvmd.diagnostics, …), module-level: {len(c_pkg)}")
+    for c in c_pkg:
+        print("  " + " ↔ ".join(c))
     if args.check:
-        bad = [p for n, p in long_files if n > 500] + [p for n, p in long_funcs if n > 100] + c_top + c_all
+        bad = [p for n, p in long_files if n > 500] + [p for n, p in long_funcs if n > 100] + c_top + c_all + c_pkg
         return 1 if bad else 0
     return 0
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lvmd.fusion.ultrasound import correct_tofs, feasible, moore_distance_mm, tof_error_us
+from lvmd.fusion.ultrasound import correct_tofs
+from lvmd.sensors.ultrasound import feasible, moore_distance_mm, tof_error_us
 
 
 @pytest.mark.parametrize("d, theta, expected", [(1000, 0, 105.30), (2000, 30, 174.39), (3000, 45, 255.60),

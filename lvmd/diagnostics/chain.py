@@ -17,8 +17,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from lvmd.diagnostics.checks import chi2_quantile, energy_check, energy_dof, transmitter_receiver_check
-from lvmd.fusion.ultrasound import feasible
 from lvmd.model import Check, Observation
+from lvmd.sensors.ultrasound import feasible
 from lvmd.site import DiagnosticsSettings, Site
 
 #: Observation flags that mean "outside the device's operating domain".
