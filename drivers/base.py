@@ -116,7 +116,7 @@ class Driver(ABC):
             except self.lost_errors as e:
                 reason = f"device lost: {e}"
             finally:
-                with contextlib.suppress(Exception):
+                with contextlib.suppress(Exception):  # closing a dead device may fail in many ways
                     self.close(handle)
             self.link.connected(False, reason)
             if not stop.is_set():

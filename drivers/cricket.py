@@ -229,12 +229,11 @@ MAX_CONFIG_KEYS = 64
 class CricketConverter:
     """Reading → `lvm.obs/1` distance observation, using the site's beacon table."""
 
-    def __init__(self, site, device) -> None:
+    def __init__(self, site, device, target: str, T_C: float | None = None) -> None:
         self.site = site
         self.device = device
-        self.target = device.options.get("target")
-        if not isinstance(self.target, str):  # checked at site load (CricketDriver.declared_options)
-            raise ValueError(f'device {device.id!r}: a Cricket listener needs target = "<id>" in the site file')
+        self.target = target
+        self.T_C = T_C  # the device's `T_C` option: the temperature when nothing measures it
         self.beacons: dict[str, Any] = {}
         for s in site.sensors.values():
             us = s.params.get("ultrasound", {})
@@ -250,7 +249,7 @@ class CricketConverter:
         flags: list[str] = []
         T = state.temperature_C
         if T is None:
-            T = us.get("T_C", self.device.options.get("T_C"))
+            T = us.get("T_C", self.T_C)
         if T is None:
             T, flags = DEFAULT_T_C, ["assumed_temperature"]
         c = speed_of_sound(float(T))
@@ -307,7 +306,7 @@ class CricketDriver(Driver):
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
-        self.converter = CricketConverter(site, device)
+        self.converter = CricketConverter(site, device, self.opt["target"], self.opt["T_C"])
         self.state = ListenerState()
 
     def handle_bytes(self, data: bytes, framer: LineFramer, t_host_ns: int) -> None:

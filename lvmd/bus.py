@@ -189,7 +189,7 @@ class Bus:
         def handler(sample: zenoh.Sample) -> None:
             try:
                 callback(str(sample.key_expr), sample.payload.to_bytes())
-            except Exception:
+            except Exception:  # a subscriber callback must never kill zenoh's thread
                 log.exception("subscriber callback for %s failed", key)
 
         return self.session.declare_subscriber(key, handler)
@@ -226,7 +226,7 @@ class Bus:
             try:
                 for k, payload in replies():
                     query.reply(k, payload, encoding=JSON)
-            except Exception:
+            except Exception:  # a failing reply must never kill zenoh's thread
                 log.exception("answering a query on %s failed", key)
 
         return self.session.declare_queryable(key, handler)

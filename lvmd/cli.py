@@ -721,7 +721,7 @@ def _router_acl(args, site: str) -> dict | None:
     text = Path(path).read_text(encoding="utf-8")
     try:
         cfg = zenoh.Config.from_json5('{"access_control": ' + text + "}")
-    except Exception as e:
+    except Exception as e:  # zenoh's parser error is the message
         raise ValueError(f"{path}: not a zenoh access_control block: {e}") from None
     return json.loads(cfg.get_json("access_control"))
 
@@ -775,7 +775,7 @@ def cmd_router(args) -> int:
     _journal_fields(site=args.site or "", role="router")
     try:
         session = zenoh.open(doc.zenoh())
-    except Exception as e:
+    except Exception as e:  # zenoh raises ZError for endpoints, ports, TLS files
         raise BusError(f"cannot start the router on {', '.join(args.listen)}: {str(e).split(' at /')[0]}") from None
     service.notify("READY=1", f"STATUS=listening on {', '.join(args.listen)}")
     print(
@@ -1132,7 +1132,7 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"lvmd {args.verb}: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-    except Exception as e:
+    except Exception as e:  # a bug still ends in one line; -vv shows where
         log.debug("internal error", exc_info=True)
         print(
             f"lvmd {args.verb}: internal error, please report it: {type(e).__name__}: {e} "

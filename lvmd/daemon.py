@@ -181,7 +181,7 @@ class DeviceSupervisor:
                 driver = driver_class(self.device.driver)(self.device, self.site, self)
                 driver.run(self._stop)
                 return
-            except Exception as e:
+            except Exception as e:  # a driver bug must not take the daemon down
                 failures += 1
                 delay = RESTART_BACKOFF_S[min(failures - 1, len(RESTART_BACKOFF_S) - 1)]
                 log.exception(
@@ -259,7 +259,7 @@ class FusionLoop:
         the live subscription is up, so nothing falls between the two."""
         try:
             replies = self.bus.get(self.bus.keys.obs("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
-        except Exception:
+        except Exception:  # no warm-up is a slower start, not a failure
             log.warning("querying recent observations failed", exc_info=True)
             return
         parsed = [(obs, key) for key, payload in replies if (obs := self._read(key, payload)) is not None]
@@ -292,15 +292,17 @@ class FusionLoop:
         try:
             return Observation.from_json(payload)
         except WireError as e:
-            self.counters["bad_samples"] += 1
-            self.shedder.bad(key)
-            self.reports.note("rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
-        except Exception as e:
-            self.counters["bad_samples"] += 1
-            self.shedder.bad(key)
+            self._reject("bad_samples", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
+        except Exception as e:  # no sample may stop fusion; a parser bug is reported
             log.exception("an observation on %s could not be read", key)
-            self.reports.note("rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
+            self._reject("bad_samples", "rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
         return None
+
+    def _reject(self, counter: str, event: str, key: str, **fields: Any) -> None:
+        """A sample that cannot be fused: counted, reported aggregated, and held against its key."""
+        self.counters[counter] += 1
+        self.shedder.bad(key)
+        self.reports.note(event, key, **fields)
 
     def place(self, obs: Observation, key: str, warm: bool = False) -> list:
         """Check an observation against this node's site and partition and hand it to fusion;
@@ -313,19 +315,11 @@ class FusionLoop:
             self.counters["other_partition"] += 1  # another fusion node's target
             return []
         if obs.site != self.site.name:
-            self.counters["wrong_site"] += 1
-            self.shedder.bad(key)
-            self.reports.note("rejected_input", key, error=f"site {obs.site!r} is not {self.site.name!r}")
+            self._reject("wrong_site", "rejected_input", key, error=f"site {obs.site!r} is not {self.site.name!r}")
             return []
         if obs.sensor not in self.site.sensors:
-            self.counters["unknown_sensor"] += 1
-            self.shedder.bad(key)
-            self.reports.note(
-                "unknown_sensor",
-                key,
-                sensor=obs.sensor,
-                error=f"sensor {obs.sensor!r} is not declared in {self.site.source}",
-            )
+            error = f"sensor {obs.sensor!r} is not declared in {self.site.source}"
+            self._reject("unknown_sensor", "unknown_sensor", key, sensor=obs.sensor, error=error)
             return []
         if obs.kind not in SUPPORTED_KINDS:
             # published for every subscriber; fusion does not use this kind yet: said per sensor at
@@ -344,11 +338,8 @@ class FusionLoop:
                 )
             return []
         if obs.target is None and obs.kind != "angles":
-            self.counters["no_target"] += 1
-            self.shedder.bad(key)
-            self.reports.note(
-                "rejected_input", key, error="target null is only meaningful for angular (camera) observations"
-            )
+            error = "target null is only meaningful for angular (camera) observations"
+            self._reject("no_target", "rejected_input", key, error=error)
             return []
         now = self.now_ns()
         late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
@@ -369,7 +360,7 @@ class FusionLoop:
         self.counters["observations"] += 1
         try:
             epochs, tracked = self.core.add(obs)
-        except Exception as e:
+        except Exception as e:  # one observation must not stop fusion
             self.counters["fusion_errors"] += 1
             log.exception(
                 "placing an observation of %s failed", obs.sensor, extra={"sensor": obs.sensor, "event": "fusion_error"}
@@ -452,7 +443,7 @@ class FusionLoop:
                 self.busy["fuse_s"] += time.perf_counter() - t2
                 if static_ready is not None:
                     self._emit(self.core.flush_static(static_ready))
-            except Exception as e:
+            except Exception as e:  # one bad epoch must not stop fusion
                 self.counters["fusion_errors"] += 1
                 log.exception("fusing %d epoch(s) failed", len(closed))
                 self.bus.diag("fusion", "fusion_error", error=repr(e))
@@ -475,7 +466,7 @@ class FusionLoop:
     def publish_status(self) -> None:
         try:
             self.bus.put_json(self.bus.keys.status("fusion"), self.status())
-        except Exception:
+        except Exception:  # status must never stop fusion
             log.debug("fusion status publish failed", exc_info=True)
 
     def stop(self) -> None:

@@ -182,6 +182,10 @@ class Shedder:
             for key in [k for k in self._tokens if now - self._hot.get(k, 0.0) >= quiet_s]:
                 del self._tokens[key]
                 self.report.note("quarantine_lifted", key, error=f"{key}: no flood of bad samples for {quiet_s:g} s")
+            # forget quiet keys: a peer publishing to ever new obs/<key> must not grow these tables
+            for key in [k for k, w in self._window.items() if now - w[0] >= quiet_s and k not in self._tokens]:
+                del self._window[key]
+                self._hot.pop(key, None)
 
     @property
     def quarantined(self) -> list[str]:

@@ -75,7 +75,7 @@ class JournalHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         try:
             self._sock.sendto(self.entry(record), self.socket_path)
-        except Exception:
+        except Exception:  # logging must never stop the daemon
             self.handleError(record)
 
     def close(self) -> None:

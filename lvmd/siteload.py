@@ -39,7 +39,7 @@ def check_devices(site: Site) -> Site:
                 f"{where}.driver",
                 f"no driver named {dev.driver!r} (known: {', '.join(sorted(registry()))})",
             ) from None
-        except Exception as e:
+        except Exception as e:  # a plugin that fails to import is this site's problem here
             raise SiteError(site.source, f"{where}.driver", f"driver {dev.driver!r} cannot be loaded: {e}") from None
         try:
             cls(dev, site, _NullLink())

@@ -16,6 +16,7 @@ Exit status 1 if anything was found. CI runs a short budget of it (tests/test_fu
 from __future__ import annotations
 
 import argparse
+import gzip
 import io
 import json
 import os
@@ -88,7 +89,6 @@ class Target:
 # --- seeds from the golden sessions ----------------------------------------------------------
 def _golden_events() -> dict[str, tuple[str, list[dict]]]:
     """device id → (driver name, recorded events) over every golden session."""
-    import gzip
     out: dict[str, tuple[str, list[dict]]] = {}
     for d in sorted(p for p in GOLDEN.iterdir() if p.is_dir()):
         for f in sorted(d.glob("*.rec.jsonl*")):
@@ -206,9 +206,7 @@ def targets() -> list[Target]:
             return          # the bus's JSON reader refuses these before the site parser sees them
         site_from_document(doc, "fuzz")
     out.append(Target("site", site_json, site, (SiteError,)))
-    rec_lines = [(GOLDEN / "mscms1").joinpath("cricket-A.rec.jsonl.gz")]
-    import gzip
-    rec_text = gzip.decompress(rec_lines[0].read_bytes())
+    rec_text = gzip.decompress((GOLDEN / "mscms1" / "cricket-A.rec.jsonl.gz").read_bytes())
     header, body = rec_text.split(b"\n", 1)
     chunks = [header + b"\n" + b"\n".join(body.split(b"\n")[i:i + 3]) for i in range(0, 60, 3)]
 

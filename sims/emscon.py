@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +41,7 @@ class TrackerFaults:
 class Tracker:
     position: np.ndarray
     rotation: np.ndarray
-    target: callable
+    target: Callable[[float], np.ndarray]
     seed: int = 1
     faults: TrackerFaults = field(default_factory=TrackerFaults)
     meteo: tuple[float, float, float] = (20.5, 1013.25, 45.0)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,7 +65,7 @@ class Faults:
 class GeoComInstrument:
     position: np.ndarray
     rotation: np.ndarray  # R: local → global
-    target: callable  # t → reflector position (global)
+    target: Callable[[float], np.ndarray]  # t → reflector position (global)
     seed: int = 1
     faults: Faults = field(default_factory=Faults)
 

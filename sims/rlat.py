@@ -11,6 +11,7 @@ occlusion drops single pulses; a fan reaches elevations up to ±`fan_extent`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,7 +74,9 @@ class RlatNetwork:
     fan_extent: float = math.radians(40.0)
     seed: int = 1
     clock_offset_s: float = 1234.5
-    pose: callable = None  # t → (A, axis); None: the probe stays at probe_A / probe_axis
+    pose: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = (
+        None  # t → (A, axis); None: the probe stays at probe_A / probe_axis
+    )
     rng: np.random.Generator = field(default=None, repr=False)
 
     def __post_init__(self) -> None:

@@ -12,6 +12,7 @@ report bytes (never imports the driver).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,7 +69,7 @@ class WiimoteCamera:
     position: np.ndarray
     R: np.ndarray  # camera → world
     model: CameraModel
-    markers: callable  # t → (n, 3) marker positions
+    markers: Callable[[float], np.ndarray]  # t → (n, 3) marker positions
     marker_diameter: float = 0.040
     rate_hz: float = 100.0
     sigma_px: float = 0.5

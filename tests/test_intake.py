@@ -84,3 +84,15 @@ def test_malformed_samples_are_shed_and_counted_without_quarantining_valid_keys(
         assert not sh.admit("k", b"")
     assert sh.counters["shed_malformed"] == 500 and sh.quarantined == ["k"]
     assert sh.admit("j", GOOD)
+
+
+def test_keys_that_went_quiet_are_forgotten():
+    """A peer publishing bad samples to ever new keys must not grow the shedder's tables."""
+    clock = Clock()
+    sh = Shedder(DiagAggregator(lambda ev, f: None, 1.0, clock), quarantine_bad_per_s=100, clock=clock)
+    for k in range(1000):
+        sh.admit(f"obs/k{k}", b"")
+    assert len(sh._window) == 1000
+    clock.t += 3.0
+    sh.release_quiet()
+    assert not sh._window and not sh._hot

@@ -30,8 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lvmd.diagnostics.checks import chi2_quantile
-from lvmd.fusion import gls
-from lvmd.fusion.equations import System
+from lvmd.fusion.equations import System, hybrid_jacobian, line_of_sight
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
 
@@ -97,8 +96,8 @@ def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.nd
         J = np.array([[ct * lx + st * ly, 0.0], [-st * sp * lx + ct * sp * ly, ct * cp * lx + st * cp * ly + sp * lz]])
         return -(C @ (X - s.position)), C, J @ obs.cov @ J.T + 1e-24 * np.eye(2)
     d, th, ph = v["d"], v["theta"], v["phi"]
-    Jh = gls.hybrid_jacobian(np.array([d, th, ph]))
-    t = gls.line_of_sight(th, ph) * d
+    Jh = hybrid_jacobian(np.array([d, th, ph]))
+    t = line_of_sight(th, ph) * d
     C = R.T
     return C @ s.position + t - C @ X, C, Jh @ obs.cov @ Jh.T
 
