@@ -140,6 +140,23 @@ def apply_security(
         cfg.insert_json5("access_control", json.dumps(acl))
 
 
+def access_control_from_json5(text: str, where: str) -> dict:
+    """Zenoh's own `access_control` block (JSON5), read by zenoh's parser: a ValueError names `where`."""
+    try:
+        cfg = zenoh.Config.from_json5('{"access_control": ' + text + "}")
+    except Exception as e:  # zenoh's parser error is the message
+        raise ValueError(f"{where}: not a zenoh access_control block: {e}") from None
+    return json.loads(cfg.get_json("access_control"))
+
+
+def open_router(doc: ConfigDocument, listen: list[str]) -> zenoh.Session:
+    """A zenoh session in router mode from `doc`; a port, endpoint or TLS file zenoh refuses is a BusError."""
+    try:
+        return zenoh.open(doc.zenoh())
+    except Exception as e:  # zenoh raises ZError for endpoints, ports, TLS files
+        raise BusError(f"cannot start the router on {', '.join(listen)}: {str(e).split(' at /')[0]}") from None
+
+
 def client_settings(connect: str | None) -> ZenohSettings:
     """Settings for a tool that only joins an existing bus (watch, devices, a simulator)."""
     return ZenohSettings(mode="peer", listen=[], connect=[connect or DEFAULT_ENDPOINT])

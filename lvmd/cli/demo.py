@@ -1,0 +1,85 @@
+"""`lvmd demo`: a simulated site and the daemon in one command, printing the probe tip."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from lvmd.cli.args import Subparsers, positive_float
+from lvmd.cli.console import format_point, stop_on_signals
+from lvmd.errors import UsageError
+from lvmd.procs import stop_group
+from lvmd.site import DEFAULT_ENDPOINT
+from lvmd.siteload import load_site
+
+
+def add_parser(sub: Subparsers) -> None:
+    d = sub.add_parser(
+        "demo",
+        help="simulated site + daemon in one command, printing the probe tip",
+        description="Start `lvmd sim` and the daemon together and print the fused probe tip V.",
+    )
+    d.add_argument("--scenario", default="mscms1", help="scenario (default mscms1)")
+    d.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"daemon endpoint (default {DEFAULT_ENDPOINT})")
+    d.add_argument("--seed", type=int, default=7)
+    d.add_argument("--duration", type=positive_float, help="stop after this many seconds")
+    d.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from lvmd.daemon import Daemon
+    from sims import SCENARIOS
+
+    if args.scenario not in SCENARIOS:
+        raise UsageError(f"unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}")
+    directory = tempfile.mkdtemp(prefix="lvmd-demo-")
+    site_path = os.path.join(directory, "site.toml")
+    sim_cmd = [
+        sys.executable,
+        "-m",
+        "lvmd.cli",
+        "sim",
+        "--scenario",
+        args.scenario,
+        "--site-out",
+        site_path,
+        "--dir",
+        directory,
+        "--zenoh",
+        args.zenoh,
+        "--seed",
+        str(args.seed),
+    ]
+    sim = subprocess.Popen(sim_cmd, start_new_session=True)
+    stop = threading.Event()
+    stop_on_signals(stop)
+    daemon = None
+    try:
+        t_end = time.monotonic() + 10
+        while not os.path.exists(site_path):
+            if sim.poll() is not None or time.monotonic() > t_end:
+                print("lvmd demo: the simulator did not start", file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        site = load_site(site_path)
+        print(
+            f"lvmd demo: simulated {args.scenario} site in {directory}; daemon on {site.zenoh.listen[0]}; "
+            "`lvmd watch` in another terminal sees the same points. Ctrl-C stops.",
+            flush=True,
+        )
+        tips = {p.tip for p in site.probes.values()}
+        print("Probe tips (book eq. 3.6)" if tips else "Fused points", "with U = 2·√tr Σ (book eq. 8.90):", flush=True)
+        daemon = Daemon(site, on_point=lambda p: (not tips or p.target in tips) and print(format_point(p), flush=True))
+        daemon.start()
+        stop.wait(args.duration)
+    finally:
+        if daemon is not None:
+            daemon.stop()
+        stop_group(sim)
+        print("lvmd demo: stopped", flush=True)
+    return 0
