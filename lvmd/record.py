@@ -256,7 +256,7 @@ def replay(
         merged = [o for *_, o in keyed]
         summary["points"] = _fuse(site, merged, points_out, bus, method, errors)
     else:
-        from lvmd.daemon import FusionLoop
+        from lvmd.fusion_loop import FusionLoop
 
         points = Counter()
 

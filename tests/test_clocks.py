@@ -108,7 +108,7 @@ class _Bus:
 def test_supervisor_stamps_observations_with_site_time_and_reports_jumps(tmp_path):
     """A Cricket listener whose TS counter runs 80 ppm fast and resets once: observations get the
     site time of their measurement (not their arrival), and the reset is a diag event."""
-    from lvmd.daemon import DeviceSupervisor
+    from lvmd.supervisor import DeviceSupervisor
     from lvmd.model import Observation
     from lvmd.site import parse_site
     import tomllib

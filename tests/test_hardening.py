@@ -83,7 +83,7 @@ def test_any_site_document_is_a_site_or_a_site_error(changes):
 
 def test_fusion_survives_a_sample_its_parser_cannot_read(monkeypatch):
     """A bug in a parser (not a WireError) is counted and reported; the loop goes on."""
-    from lvmd.daemon import FusionLoop
+    from lvmd.fusion_loop import FusionLoop
     from lvmd.site import parse_site as ps
     site = ps(copy.deepcopy(SITE))
     said = []

@@ -141,7 +141,8 @@ def test_mtls_needs_a_client_certificate_from_the_sites_ca(tmp_path):
 
 
 def test_fusion_nodes_partition_the_targets_and_acquisition_nodes_the_devices():
-    from lvmd.daemon import Daemon, FusionLoop
+    from lvmd.daemon import Daemon
+    from lvmd.fusion_loop import FusionLoop
     from lvmd.site import parse_site
     from sims.cricket import mscms1_world, site_document
     world = mscms1_world(seed=1)

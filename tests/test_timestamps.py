@@ -76,7 +76,7 @@ def test_static_and_tracked_points_are_integer_exact():
         for o in obs:
             epochs, tracked = core.add(o)
             points += tracked + [p for rep in core.fuse(epochs) for p in rep.points]
-        points += [p for rep in core.fuse(core.flush()) for p in rep.points] + core.flush_static()
+        points += [p for rep in core.fuse(core.flush_epochs()) for p in rep.points] + core.flush_modes()
         stamps = {o.t_ns for o in obs}
         assert points, mode
         if mode == "dynamic":    # a track's time is the time of the observation that updated it

@@ -17,13 +17,13 @@ import numpy as np
 from lvmd.diagnostics.chain import advisory, chain_verdict, observability, run_chain, suspect
 from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB
 from lvmd.fusion import gls
+from lvmd.fusion.admission import SUPPORTED_KINDS, refusal
 from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
 from lvmd.fusion.probe import joint_cov, probe_tip
 from lvmd.model import Check, FusedPoint, Observation, mean_ns
 from lvmd.site import Site
 
-SUPPORTED_KINDS = ("distance", "angles", "hybrid")
 METHODS = ("cooperative", "competitive")
 
 
@@ -37,14 +37,15 @@ class FuseReport:
 
 
 def _usable(site: Site, obs_list: list[Observation], problems: list[str]) -> list[Observation]:
+    """The observations admission accepts (lvmd.fusion.admission; their covariance was checked on
+    the way in); the others are named in `problems`."""
     out = []
     for o in obs_list:
-        if o.sensor not in site.sensors:
-            problems.append(f"observation from unknown sensor {o.sensor!r} (not in {site.source})")
-        elif o.kind not in SUPPORTED_KINDS:
-            problems.append(f"sensor {o.sensor!r}: kind {o.kind!r} is not fused by this engine version")
-        else:
+        r = refusal(site, o, check_cov=False)
+        if r is None:
             out.append(o)
+        else:
+            problems.append(r.error)
     return out
 
 

@@ -7,6 +7,7 @@ from collections.abc import Callable, Iterable
 from typing import IO
 
 from lvmd.errors import WireError
+from lvmd.fusion.admission import refusal
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.engine import METHODS
 from lvmd.model import MAX_SAMPLE_BYTES, FusedPoint, Observation, bounded_lines
@@ -44,11 +45,9 @@ def fuse_observations(
         if isinstance(obs, str):
             on_bad(number, obs)
             continue
-        if obs.sensor not in site.sensors:
-            on_bad(number, f"sensor {obs.sensor!r} is not declared in {site.source}")
-            continue
-        if obs.target is None and obs.kind != "angles":
-            on_bad(number, "field 'target': null is only meaningful for angular (camera) observations")
+        refused = refusal(site, obs)
+        if refused is not None:
+            (on_bad if refused.bad else on_problem)(number if refused.bad else obs.t_ns, refused.error)
             continue
         epochs, tracked = core.add(obs)
         for p in tracked:
@@ -60,8 +59,8 @@ def fuse_observations(
             ready = [e for e in closed if oldest_open is None or e.seq < oldest_open]
             closed = [e for e in closed if not (oldest_open is None or e.seq < oldest_open)]
             emit(ready)
-    emit(closed + core.flush())
-    for p in core.flush_static():
+    emit(closed + core.flush_epochs())
+    for p in core.flush_modes():
         on_point(p)
 
 

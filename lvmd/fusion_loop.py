@@ -1,0 +1,315 @@
+"""The live fusion loop: every observation of the site from the bus, admitted
+(lvmd.fusion.admission), placed into epochs or tracks (lvmd.fusion.core), fused and published as
+points, with its own status sample and aggregated reports of rejected input (lvmd.intake)."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+from lvmd.bus import Bus
+from lvmd.errors import WireError
+from lvmd.fusion.admission import refusal
+from lvmd.fusion.core import FusionCore
+from lvmd.intake import DiagAggregator, Shedder
+from lvmd.model import FusedPoint, Observation
+from lvmd.sequence import GapTracker, stream_of
+from lvmd.site import Site
+
+log = logging.getLogger("lvmd.daemon")
+
+STATUS_PERIOD_S = 1.0
+#: Extra wait after an epoch's window before it is fused, for observations still in flight (a
+#: rotary-laser revolution is reported after it ends; a loaded host delays some drivers).
+EPOCH_GRACE_S = 0.25
+NOT_FUSED_PERIOD_S = 5.0
+#: How long a starting fusion node waits for the acquisition nodes' recent observations.
+WARM_UP_TIMEOUT_S = 1.0
+#: Observations taken off the queue per fusion step.
+MAX_BATCH = 2000
+#: How often the fusion loop publishes its aggregated input reports (lvmd.intake).
+REPORT_FLUSH_S = 0.05
+
+
+class FusionLoop:
+    """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
+
+    def __init__(
+        self,
+        site: Site,
+        bus: Bus,
+        on_point: Callable[[FusedPoint], None] | None = None,
+        now_ns: Callable[[], int] = time.time_ns,
+        targets: set[str] | None = None,
+        warm_up: bool = True,
+    ) -> None:
+        self.site = site
+        self.bus = bus
+        #: This node's partition of the targets (None: all); a probe's targets go together.
+        self.targets = None
+        if targets:
+            self.targets = set(targets)
+            for t in list(targets):
+                pr = site.probe_of(t) or next((q for q in site.probes.values() if q.tip == t), None)
+                if pr is not None:
+                    self.targets |= set(pr.targets)
+        #: The site time now (a replay at the recorded pace runs on the recording's time).
+        self.now_ns = now_ns
+        self.on_point = on_point
+        self.core = FusionCore(site)
+        self.counters: Counter[str] = Counter()
+        #: Sequence gaps per sensor on the bus (lvmd.sequence): lost observations are reported.
+        self.gaps = GapTracker(self._gap_report)
+        #: Seconds spent per activity (in the status sample): where a loaded loop's time goes.
+        self.busy: Counter[str] = Counter()
+        self._not_fused: dict[str, float] = {}
+        self._late_said = 0.0
+        self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
+        #: Rejected input is reported aggregated (first sample of each key and second, then a count),
+        #: and bad samples are shed in the receive thread (lvmd.intake).
+        self.reports = DiagAggregator(lambda event, fields: self.bus.diag("fusion", event, **fields))
+        self.shedder = Shedder(self.reports)
+        self._next_flush = 0.0
+        self._sub = None
+        self._point_q = None
+        #: The newest point of each target (answered on a query of point/*: a late subscriber's state).
+        self.latest: dict[str, str] = {}
+        #: (sensor, seq, t_ns) of the observations the warm-up took from the acquisition nodes'
+        #: recent buffers: the same ones arriving live meanwhile are not fused twice.
+        self._warm: set[tuple[str, int, int]] = set()
+        #: Query the acquisition nodes' recent observations at start (lvmd.recent).
+        self.warm_up = warm_up
+        self._thread = threading.Thread(target=self._main, name="fusion", daemon=True)
+        self._stop = threading.Event()
+        #: monotonic time the loop last went round (the systemd watchdog's health check)
+        self.heartbeat = time.monotonic()
+
+    def start(self) -> None:
+        self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample)
+        self._point_q = self.bus.serve(self.bus.keys.point("*"), lambda: list(self.latest.items()))
+        self._thread.start()
+
+    def _warm_up_from_bus(self) -> None:
+        """Fuse the last seconds the acquisition nodes kept (lvmd.recent): run once at start, after
+        the live subscription is up, so nothing falls between the two."""
+        try:
+            replies = self.bus.get(self.bus.keys.obs("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
+        except Exception:  # no warm-up is a slower start, not a failure
+            log.warning("querying recent observations failed", exc_info=True)
+            return
+        parsed = [(obs, key) for key, payload in replies if (obs := self._read(key, payload)) is not None]
+        parsed.sort(key=lambda x: x[0].t_ns)
+        closed = []
+        for obs, key in parsed:
+            self._warm.add((obs.sensor, obs.seq, obs.t_ns))
+            closed += self.place(obs, key, warm=True)
+        self.counters["warm_up_observations"] += len(parsed)
+        self._publish(closed)
+        if parsed:
+            log.info("warm-up: %d recent observation(s) from the acquisition nodes", len(parsed))
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        if not self.shedder.admit(key, payload):
+            return
+        try:
+            self._q.put_nowait((key, payload))
+        except queue.Full:
+            self.counters["queue_full"] += 1
+            self.reports.note("overload", key, error="fusion queue full; observation dropped")
+
+    def ingest(self, key: str, payload: bytes) -> list:
+        """Validate one sample and place it; returns epochs it closed. Bad samples are reported."""
+        obs = self._read(key, payload)
+        return [] if obs is None else self.place(obs, key)
+
+    def _read(self, key: str, payload: bytes) -> Observation | None:
+        """The observation of a sample, or None after counting and reporting why not."""
+        try:
+            return Observation.from_json(payload)
+        except WireError as e:
+            self._reject("bad_samples", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
+        except Exception as e:  # no sample may stop fusion; a parser bug is reported
+            log.exception("an observation on %s could not be read", key)
+            self._reject("bad_samples", "rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
+        return None
+
+    def _reject(self, counter: str, event: str, key: str, **fields: Any) -> None:
+        """A sample that cannot be fused: counted, reported aggregated, and held against its key."""
+        self.counters[counter] += 1
+        self.shedder.bad(key)
+        self.reports.note(event, key, **fields)
+
+    def place(self, obs: Observation, key: str, warm: bool = False) -> list:
+        """Check an observation against this node's site and partition and hand it to fusion;
+        returns the epochs it closed. `warm`: from the warm-up query (not late, however old)."""
+        if self._warm and not warm and (obs.sensor, obs.seq, obs.t_ns) in self._warm:
+            self.counters["warm_up_duplicates"] += 1  # had it from the warm-up already
+            return []
+        self.gaps.see(stream_of(obs), obs.seq)
+        if self.targets is not None and obs.target not in self.targets:
+            self.counters["other_partition"] += 1  # another fusion node's target
+            return []
+        refused = refusal(self.site, obs, check_cov=False)  # from_json checked the covariance
+        if refused is not None:
+            if refused.bad:
+                fields = {"sensor": obs.sensor} if refused.reason == "unknown_sensor" else {}
+                event = "unknown_sensor" if refused.reason == "unknown_sensor" else "rejected_input"
+                self._reject(refused.reason, event, key, error=refused.error, **fields)
+            else:
+                self._not_fused_kind(obs)
+            return []
+        now = self.now_ns()
+        late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
+        if not warm and now - obs.t_ns > late_ns and not self.core.would_join(obs):
+            # its epoch was fused already: counted and reported (every 5 s), not fused alone
+            self.counters["late_observations"] += 1
+            if now / 1e9 - self._late_said >= NOT_FUSED_PERIOD_S:
+                self._late_said = now / 1e9
+                self.bus.diag(
+                    "fusion",
+                    "late_observations",
+                    count=self.counters["late_observations"],
+                    sensor=obs.sensor,
+                    lateness_s=round((now - obs.t_ns) / 1e9, 3),
+                    error="observation arrived after its epoch was fused",
+                )
+            return []
+        self.counters["observations"] += 1
+        try:
+            epochs, tracked = self.core.add(obs)
+        except Exception as e:  # one observation must not stop fusion
+            self.counters["fusion_errors"] += 1
+            log.exception(
+                "placing an observation of %s failed", obs.sensor, extra={"sensor": obs.sensor, "event": "fusion_error"}
+            )
+            self.bus.diag("fusion", "fusion_error", sensor=obs.sensor, error=repr(e))
+            return []
+        self._emit(tracked)
+        return epochs
+
+    def _not_fused_kind(self, obs: Observation) -> None:
+        """A kind published for every subscriber that fusion does not use yet: said per sensor at
+        most every NOT_FUSED_PERIOD_S, with the count, so a late subscriber learns it too."""
+        self.counters[f"not_fused:{obs.sensor}"] += 1
+        now = time.monotonic()
+        if now - self._not_fused.get(obs.sensor, -1e9) >= NOT_FUSED_PERIOD_S:
+            self._not_fused[obs.sensor] = now
+            self.bus.diag(
+                "fusion",
+                "not_fused",
+                sensor=obs.sensor,
+                kind=obs.kind,
+                count=self.counters[f"not_fused:{obs.sensor}"],
+                error=f"kind {obs.kind!r} observations are published but not fused by this version",
+            )
+
+    def _gap_report(self, event: str, fields: dict[str, Any]) -> None:
+        self.counters[event] += 1
+        (log.info if event == "seq_reset" else log.warning)(
+            "%s", fields["error"], extra={"sensor": fields["sensor"], "event": event}
+        )
+        self.bus.diag("fusion", event, **fields)
+
+    def _emit(self, points: list[FusedPoint]) -> None:
+        for p in points:
+            self.counters[f"points:{p.verdict}"] += 1
+            key, payload = self.bus.keys.point(p.target), p.to_json()
+            self.latest[key] = payload
+            t = time.perf_counter()
+            self.bus.put(key, payload)
+            self.busy["put_s"] += time.perf_counter() - t
+            if self.on_point is not None:
+                try:
+                    self.on_point(p)
+                except Exception:
+                    log.exception("point callback failed")
+
+    def _publish(self, epochs: list) -> None:
+        if not epochs:
+            return
+        for report in self.core.fuse(epochs):
+            for problem in report.problems:
+                self.bus.diag("fusion", "unusable_observation", error=problem)
+            self._emit(report.points)
+
+    def _main(self) -> None:
+        grace_ns = int((EPOCH_GRACE_S) * 1e9)
+        next_status = time.monotonic()
+        if self.warm_up:
+            self._warm_up_from_bus()
+        while not self._stop.is_set():
+            self.heartbeat = time.monotonic()
+            if self.heartbeat >= self._next_flush:  # aggregated reports out, quiet keys trusted again
+                self._next_flush = self.heartbeat + REPORT_FLUSH_S
+                self.reports.flush()
+                self.shedder.release_quiet()
+            if time.monotonic() >= next_status:
+                next_status += STATUS_PERIOD_S
+                self.gaps.flush()
+                self.publish_status()
+            closed = []
+            t, t1 = time.perf_counter(), None
+            try:
+                item = self._q.get(timeout=0.05)
+                t1 = time.perf_counter()
+                self.busy["wait_s"] += t1 - t
+                closed += self.ingest(*item)
+                for _ in range(MAX_BATCH - 1):  # drain what is waiting: one batched solve for all
+                    closed += self.ingest(*self._q.get_nowait())
+            except queue.Empty:
+                self._warm.clear()  # the samples queued during the warm-up are in
+                if t1 is None:
+                    self.busy["wait_s"] += time.perf_counter() - t
+                else:
+                    self.busy["ingest_s"] += time.perf_counter() - t1
+                # caught up: epochs whose window has passed on the wall clock are complete. (While a
+                # backlog is drained, epochs close only by the observations' own times.)
+                now = self.now_ns()
+                closed += self.core.flush_epochs(now - grace_ns)
+                static_ready = now - grace_ns - 2 * self.core.window_ns
+            else:
+                static_ready = None
+                self.busy["ingest_s"] += time.perf_counter() - t1
+            try:
+                t2 = time.perf_counter()
+                self._publish(closed)
+                self.busy["fuse_s"] += time.perf_counter() - t2
+                if static_ready is not None:
+                    self._emit(self.core.flush_modes(static_ready))
+            except Exception as e:  # one bad epoch must not stop fusion
+                self.counters["fusion_errors"] += 1
+                log.exception("fusing %d epoch(s) failed", len(closed))
+                self.bus.diag("fusion", "fusion_error", error=repr(e))
+
+    def status(self) -> dict[str, Any]:
+        """The fusion loop's own status sample (on status/fusion every second)."""
+        return {
+            "device": "fusion",
+            "role": "fuse",
+            "queue": self._q.qsize(),
+            "counters": {**self.counters, **{k: v for k, v in self.shedder.counters.items() if v}},
+            "quarantined": self.shedder.quarantined,
+            "tracker": dict(self.core.tracker.counters),
+            "tracks": sorted(self.core.tracker.tracks),
+            "sequence": self.gaps.summary(),
+            "busy_s": {k: round(v, 3) for k, v in self.busy.items()},
+            "t_ns": time.time_ns(),
+        }
+
+    def publish_status(self) -> None:
+        try:
+            self.bus.put_json(self.bus.keys.status("fusion"), self.status())
+        except Exception:  # status must never stop fusion
+            log.debug("fusion status publish failed", exc_info=True)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        for q in (self._sub, self._point_q):
+            if q is not None:
+                q.undeclare()

@@ -1,0 +1,165 @@
+"""One device's driver in a supervised thread: the driver's `DeviceLink` (stamps, sequence numbers,
+publishing on the bus), status and liveliness, and a restart with back-off when the driver raises."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+from drivers import driver_class
+from drivers.io import LiveIO
+from lvmd.bus import Bus
+from lvmd.clocks import DeviceTime
+from lvmd.model import Observation
+from lvmd.recent import RecentObservations
+from lvmd.sequence import SeqStamper
+from lvmd.site import DeviceConfig, Site
+
+log = logging.getLogger("lvmd.daemon")
+
+RESTART_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
+
+
+class DeviceSupervisor:
+    """Runs one driver in a thread; implements the driver's `DeviceLink`."""
+
+    def __init__(
+        self,
+        device: DeviceConfig,
+        site: Site,
+        bus: Bus,
+        io: LiveIO | None = None,
+        recent: RecentObservations | None = None,
+    ) -> None:
+        self.device = device
+        #: The node's recent observations, for a fusion node that joins late (lvmd.recent).
+        self.recent = recent
+        #: The driver's transports and clock (drivers.io); a RecordingIO for `lvmd record`.
+        self.io = io or LiveIO()
+        self.time = DeviceTime(driver_class(device.driver), device.id)
+        #: Called with every observation after it is stamped (the recorder keeps them).
+        self.on_observation: Callable[[Observation], None] | None = None
+        self.site = site
+        self.bus = bus
+        self.counters: Counter[str] = Counter()
+        self.up = False
+        self.since_ns = time.time_ns()
+        self.last_reason = ""
+        self._token = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._main, name=f"dev-{device.id}", daemon=True)
+        self._obs_window: list[float] = []
+        self.seq = SeqStamper()
+
+    # --- DeviceLink ---------------------------------------------------------------------------
+    def observation(self, obs: Observation) -> None:
+        self._clock_events(self.time.observation(obs))
+        self.seq.stamp(obs)
+        self.counters["observations"] += 1
+        if self.on_observation is not None:
+            self.on_observation(obs)
+        self._obs_window.append(time.monotonic())
+        key, payload = self.bus.keys.obs(obs.sensor), obs.to_json()
+        self.bus.put(key, payload)
+        if self.recent is not None:
+            self.recent.add(key, obs.t_ns, payload)
+
+    def clock_sample(self, t_device: float, t_host_ns: int) -> None:
+        self._clock_events(self.time.sample(t_device, t_host_ns))
+
+    def _clock_events(self, events: list[str]) -> None:
+        for ev in events:
+            why = self.time.why(ev)
+            log.warning("device %s: %s", self.device.id, why, extra={"device": self.device.id, "event": f"clock_{ev}"})
+            self.diag(f"clock_{ev}", error=why, clock=self.time.state())
+
+    def diag(self, event: str, **fields: Any) -> None:
+        self.counters[f"diag:{event}"] += 1
+        self.bus.diag(f"device/{self.device.id}", event, t_ns=time.time_ns(), **fields)
+
+    def count(self, counter: str, n: int = 1) -> None:
+        self.counters[counter] += n
+
+    def connected(self, up: bool, reason: str = "") -> None:
+        with self._lock:
+            if up == self.up:
+                return
+            self.up, self.since_ns, self.last_reason = up, time.time_ns(), reason
+            if up:
+                self._token = self.bus.alive_token(self.device.id)
+                log.info(
+                    "device %s connected on %s",
+                    self.device.id,
+                    self.device.transport,
+                    extra={"device": self.device.id, "event": "connected"},
+                )
+            else:
+                if self._token is not None:
+                    self._token.undeclare()
+                    self._token = None
+                (log.info if reason == "stopped" else log.warning)(
+                    "device %s disconnected: %s",
+                    self.device.id,
+                    reason,
+                    extra={"device": self.device.id, "event": "disconnected"},
+                )
+        self.diag("connected" if up else "disconnected", reason=reason, transport=self.device.transport)
+        self.publish_status()
+
+    # --- supervision --------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        now = time.monotonic()
+        self._obs_window = [t for t in self._obs_window if now - t < 5.0]
+        return {
+            "device": self.device.id,
+            "driver": self.device.driver,
+            "transport": self.device.transport,
+            "connected": self.up,
+            "since_ns": self.since_ns,
+            "reason": self.last_reason,
+            "rate_hz": round(len(self._obs_window) / 5.0, 2),
+            "counters": dict(self.counters),
+            "clock": self.time.state(),
+            "t_ns": time.time_ns(),
+        }
+
+    def publish_status(self) -> None:
+        self.bus.put_json(self.bus.keys.status(self.device.id), self.status())
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    def _main(self) -> None:
+        failures = 0
+        while not self._stop.is_set():
+            try:
+                driver = driver_class(self.device.driver)(self.device, self.site, self)
+                driver.run(self._stop)
+                return
+            except Exception as e:  # a driver bug must not take the daemon down
+                failures += 1
+                delay = RESTART_BACKOFF_S[min(failures - 1, len(RESTART_BACKOFF_S) - 1)]
+                log.exception(
+                    "driver %s of device %s failed; restarting in %.1f s",
+                    self.device.driver,
+                    self.device.id,
+                    delay,
+                    extra={"device": self.device.id, "event": "driver_error"},
+                )
+                self.connected(False, f"driver error: {e}")
+                self.diag("driver_error", error=repr(e), restart_in_s=delay)
+                self._stop.wait(delay)
