@@ -112,28 +112,6 @@ def test_observations_far_out_of_order_are_retrodicted_close_to_the_in_order_tra
     assert np.trace(tb.P[:3, :3]) < 1.5 * np.trace(ta.P[:3, :3])
 
 
-def test_the_trackers_rows_are_the_batched_solvers_rows():
-    """One measurement model: the tracker's written-out rows equal the GLS's `System` rows."""
-    from lvmd.fusion.tracking import measurement_rows, measurement_rows_batch
-    site = parse_site({"site": {"name": "lab"}, "sensor": [
-        {"id": "d", "kind": "distance", "position": [0.0, 0.0, 3.0], "sigma": {"d": 0.003}},
-        {"id": "a", "kind": "angles", "position": [5.0, 1.0, 1.0], "rotation": [0.1, -0.2, 2.5],
-         "sigma": {"theta": 1e-4, "phi": 1e-4}},
-        {"id": "h", "kind": "hybrid", "position": [-3.0, 2.0, 1.5], "rotation": [0.0, 0.05, -0.7],
-         "sigma": {"d": 1e-5, "theta": 1e-5, "phi": 1e-5}}]})
-    rng = np.random.default_rng(12)
-    X = np.array([1.0, 1.5, 1.2])
-    cov3 = np.array([[1e-10, 0, 0], [0, 2e-10, 1e-11], [0, 1e-11, 3e-10]])
-    for sid, kind, vals, cov in (("d", "distance", {"d": 2.6}, np.array([[9e-6]])),
-                                 ("a", "angles", {"theta": 0.3, "phi": -0.1}, np.array([[1e-8, 2e-9], [2e-9, 3e-8]])),
-                                 ("h", "hybrid", {"d": 4.2, "theta": 0.4, "phi": 0.2}, cov3)):
-        o = Observation("lab", sid, "A", 1, 1, kind, vals, cov, {})
-        for _ in range(3):
-            Xk = X + rng.normal(0, 0.2, 3)
-            for got, want in zip(measurement_rows(site, o, Xk), measurement_rows_batch(site, o, Xk)):
-                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-18)
-
-
 def test_a_blunder_is_gated_named_and_does_not_pull_the_track():
     rng = np.random.default_rng(8)
     txs = robot.network(rng)

@@ -104,15 +104,18 @@ class ObsBatch:
 def angle_normals(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """(…, 2, 3): n1, n2, the unit normals of the line of sight (see module docstring)."""
     st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
-    n1 = np.stack([st, -ct, np.zeros_like(st)], axis=-1)
-    n2 = np.stack([ct * sp, st * sp, -cp], axis=-1)
-    return np.stack([n1, n2], axis=-2)
+    n = np.empty((*np.shape(theta), 2, 3))  # filled in place: np.stack costs ~15 µs on one observation
+    n[..., 0, 0], n[..., 0, 1], n[..., 0, 2] = st, -ct, 0.0
+    n[..., 1, 0], n[..., 1, 1], n[..., 1, 2] = ct * sp, st * sp, -cp
+    return n
 
 
 def line_of_sight(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Unit local direction of (θ, φ) (DESIGN.md §4)."""
     cp = np.cos(phi)
-    return np.stack([cp * np.cos(theta), cp * np.sin(theta), np.sin(phi)], axis=-1)
+    u = np.empty((*np.shape(theta), 3))
+    u[..., 0], u[..., 1], u[..., 2] = cp * np.cos(theta), cp * np.sin(theta), np.sin(phi)
+    return u
 
 
 def hybrid_jacobian(val: np.ndarray) -> np.ndarray:
@@ -124,6 +127,99 @@ def hybrid_jacobian(val: np.ndarray) -> np.ndarray:
     J[..., 1, 0], J[..., 1, 1], J[..., 1, 2] = cp * st, d * cp * ct, -d * sp * st
     J[..., 2, 0], J[..., 2, 1], J[..., 2, 2] = sp, 0.0, d * cp
     return J
+
+
+def _T(M: np.ndarray) -> np.ndarray:
+    return np.swapaxes(M, -1, -2)
+
+
+def distance_rows(d: np.ndarray, X0: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (seed 000 eqs. 14–18, unsquared): residual r = d̂ − ‖X − X0‖ (…) and the unit vector
+    u = (X − X0)/‖X − X0‖ (…, 3), the row's Jacobian ∂‖X − X0‖/∂X. Its covariance is σ_d² itself."""
+    diff = X - X0
+    g = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+    return d - g, diff / np.where(g > 0, g, 1.0)[..., None]
+
+
+def angle_rows(theta: np.ndarray, phi: np.ndarray, R: np.ndarray, X0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angular (seed 000 eqs. 19–24, n1/n2 form): the rows C = n Rᵀ (…, 2, 3) and q = C X0 (…, 2) of
+    the linear equations C X = q; the residual at X is q − C X."""
+    C = angle_normals(theta, phi) @ _T(R)
+    return C, (C @ X0[..., None])[..., 0]
+
+
+def angle_row_cov(
+    theta: np.ndarray, phi: np.ndarray, R: np.ndarray, X0: np.ndarray, cov: np.ndarray, X: np.ndarray
+) -> np.ndarray:
+    """Covariance (…, 2, 2) of the two angular rows at X by the MLPU (seed 000 eqs. 30–32):
+    J Σ_θφ Jᵀ with J = ∂(n1·x, n2·x)/∂(θ̂, φ̂), x = Rᵀ(X − X0) the local coordinates."""
+    loc = (_T(R) @ (X - X0)[..., None])[..., 0]
+    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+    lx, ly, lz = loc[..., 0], loc[..., 1], loc[..., 2]
+    J = np.zeros((*np.shape(theta), 2, 2))
+    J[..., 0, 0] = ct * lx + st * ly
+    J[..., 1, 0] = -st * sp * lx + ct * sp * ly
+    J[..., 1, 1] = ct * cp * lx + st * cp * ly + sp * lz
+    # + (1e-12 m)²: keeps a point at a sensor's origin from dividing by 0
+    return J @ cov @ _T(J) + np.eye(2) * 1e-24
+
+
+def hybrid_rows(
+    val: np.ndarray, R: np.ndarray, X0: np.ndarray, cov: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hybrid (seed 000 eqs. 25–27): the rows C = Rᵀ (…, 3, 3), q = Rᵀ X0 + t(d̂, θ̂, φ̂) (…, 3) of
+    C X = q, and their covariance J35 Σ J35ᵀ (…, 3, 3) with J35 of eq. 35."""
+    C = _T(R)
+    t = line_of_sight(val[..., 1], val[..., 2]) * val[..., :1]
+    Jh = hybrid_jacobian(val)
+    return C, (C @ X0[..., None])[..., 0] + t, Jh @ cov @ _T(Jh)
+
+
+def tilt_of(R: np.ndarray) -> np.ndarray:
+    """(roll, pitch) (…, 2) an inclinometer with local-to-global rotation R reads at rest: the
+    specific force (up, e_z) in local axes u = Rᵀ e_z gives roll = atan2(u_y, u_z),
+    pitch = atan2(−u_x, √(u_y² + u_z²)) (the MM7 and CiA 410 convention, docs/protocols/can-tilt.md)."""
+    u = _T(R)[..., :, 2]
+    return np.stack([np.arctan2(u[..., 1], u[..., 2]), np.arctan2(-u[..., 0], np.hypot(u[..., 1], u[..., 2]))], -1)
+
+
+def tilt_rows(val: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt: residual r = (roll, pitch)̂ − tilt_of(R) (…, 2) and its Jacobian (…, 2, 3) with respect
+    to a small rotation δ of the sensor in its own axes, R → R·exp([δ]×) (the unknown is the pose,
+    not a point: the calibration's row). The covariance is the observation's own."""
+    h = tilt_of(R)
+    u = _T(R)[..., :, 2]
+    ux, uy, uz = u[..., 0], u[..., 1], u[..., 2]
+    # u' = exp(−[δ]×) u ≈ u − δ × u = u + [u]× δ: du/dδ = [u]×
+    du = np.zeros((*u.shape[:-1], 3, 3))
+    du[..., 0, 1], du[..., 0, 2] = -uz, uy
+    du[..., 1, 0], du[..., 1, 2] = uz, -ux
+    du[..., 2, 0], du[..., 2, 1] = -uy, ux
+    s2 = uy * uy + uz * uz
+    n = np.sqrt(s2)
+    d_roll = np.stack([np.zeros_like(uy), uz / s2, -uy / s2], -1)
+    d_pitch = np.stack([-n, ux * uy / n, ux * uz / n], -1) / (s2 + ux * ux)[..., None]
+    dh = np.stack([d_roll, d_pitch], -2) @ du
+    return val - h, -dh
+
+
+def observation_rows(
+    kind: str, val: np.ndarray, cov: np.ndarray, X0: np.ndarray, R: np.ndarray, X: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One observation of a point linearised at X: residual r (m,), Jacobian C = ∂ĥ/∂X (m, 3) of
+    the predicted rows and their covariance (m, m), so r ≈ C δX + noise. The same row functions as
+    the batched `System` (distance_rows, angle_rows, hybrid_rows); for the tracker, which updates
+    once per observation. `val` in the kind's component order (DESIGN.md §5)."""
+    if kind == "distance":
+        r, u = distance_rows(val[0], X0, X)
+        return np.array([r]), u[None], cov[:1, :1]
+    if kind == "angles":
+        C, q = angle_rows(val[0], val[1], R, X0)
+        return q - C @ X, C, angle_row_cov(val[0], val[1], R, X0, cov, X)
+    if kind == "hybrid":
+        C, q, S = hybrid_rows(val, R, X0, cov)
+        return q - C @ X, C, S
+    raise ValueError(f"kind {kind!r} has no rows in a point (tilt observes a pose: tilt_rows)")
 
 
 def _inv_sym(M: np.ndarray) -> np.ndarray:
@@ -146,30 +242,15 @@ class System:
     def __init__(self, b: ObsBatch) -> None:
         self.b = b
         self.dw = np.where(b.d_mask, 1.0 / np.where(b.d_mask, b.d_var, 1.0), 0.0)
-        self.an = angle_normals(b.a_val[..., 0], b.a_val[..., 1])  # (B,Na,2,3) local
-        self.aC = np.einsum("bnij,bnkj->bnik", self.an, b.a_R)  # rows (R n)ᵀ: (B,Na,2,3)
-        self.aq = np.einsum("bnij,bnj->bni", self.aC, b.a_pos)  # C·X0
-        Jh = hybrid_jacobian(b.h_val)
-        Sh = Jh @ b.h_cov @ np.swapaxes(Jh, -1, -2)
+        self.aC, self.aq = angle_rows(b.a_val[..., 0], b.a_val[..., 1], b.a_R, b.a_pos)  # (B,Na,2,3), (B,Na,2)
+        self.hC, self.hq, Sh = hybrid_rows(b.h_val, b.h_R, b.h_pos, b.h_cov)
         Sh[~b.h_mask] = np.eye(3)
         self.hW = _inv_sym(Sh) * b.h_mask[..., None, None]
-        self.hC = np.swapaxes(b.h_R, -1, -2)  # Rᵀ
-        t = line_of_sight(b.h_val[..., 1], b.h_val[..., 2]) * b.h_val[..., :1]
-        self.hq = np.einsum("bnij,bnj->bni", self.hC, b.h_pos) + t
 
     def angle_weights(self, x: np.ndarray) -> np.ndarray:
         """Ω of the angular rows by the MLPU at X (seed 000 eqs. 30–32 for the n1/n2 form)."""
         b = self.b
-        loc = np.einsum("bnji,bnj->bni", b.a_R, x[:, None, :] - b.a_pos)  # Rᵀ(X − X0)
-        th, ph = b.a_val[..., 0], b.a_val[..., 1]
-        st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
-        lx, ly, lz = loc[..., 0], loc[..., 1], loc[..., 2]
-        J = np.zeros((*th.shape, 2, 2))
-        J[..., 0, 0] = ct * lx + st * ly
-        J[..., 1, 0] = -st * sp * lx + ct * sp * ly
-        J[..., 1, 1] = ct * cp * lx + st * cp * ly + sp * lz
-        S = J @ b.a_cov @ np.swapaxes(J, -1, -2)
-        S += np.eye(2) * 1e-24  # (1e-12 m)²: keeps a point at a sensor's origin from dividing by 0
+        S = angle_row_cov(b.a_val[..., 0], b.a_val[..., 1], b.a_R, b.a_pos, b.a_cov, x[:, None, :])
         S[~b.a_mask] = np.eye(2)
         return _inv2(S) * b.a_mask[..., None, None]
 

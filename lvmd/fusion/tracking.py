@@ -9,7 +9,7 @@ constant velocity disturbed by white-noise acceleration of power spectral densit
 
 Each observation is one block of rows of the cooperative GLS (`lvmd.fusion.gls`, seed 000 eqs.
 14–27 with the n1/n2 angular form): its residual r, Jacobian C = ∂h/∂X and covariance R come from
-the same `System` the epoch solver uses, so both modes see one measurement model. The update is
+the row functions of `lvmd.fusion.equations` the epoch solver uses, so both modes see one model. The update is
 the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph form for symmetry.
 
 - Gating: an observation whose innovation has Mahalanobis d² = rᵀ S⁻¹ r above χ²_{1−α_g}(m) is
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lvmd.diagnostics.checks import chi2_quantile
-from lvmd.fusion.equations import System, hybrid_jacobian, line_of_sight
+from lvmd.fusion.equations import observation_rows
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
 
@@ -59,47 +59,11 @@ def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return _I6 + dt * _E, q * (dt**3 / 3 * _QA + dt**2 / 2 * _QB + dt * _QC)
 
 
-def measurement_rows_batch(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(r, C, R) of one observation linearised at X through the batched GLS's own `System`: the
-    reference that `measurement_rows` reproduces (tested), kept for that test."""
-    from lvmd.fusion.engine import build_batch
-
-    b = build_batch(site, [[obs]])
-    sysm = System(b)
-    if obs.kind == "distance":
-        diff = X - b.d_pos[0, 0]
-        g = float(np.linalg.norm(diff))
-        return np.array([b.d_val[0, 0] - g]), (diff / g)[None], np.array([[b.d_var[0, 0]]])
-    if obs.kind == "angles":
-        return sysm.aq[0, 0] - sysm.aC[0, 0] @ X, sysm.aC[0, 0], np.linalg.inv(sysm.angle_weights(X[None])[0, 0])
-    return sysm.hq[0, 0] - sysm.hC[0, 0] @ X, sysm.hC[0, 0], np.linalg.inv(sysm.hW[0, 0])
-
-
 def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(r, C, R) of one observation linearised at X: residual (m,), Jacobian of the predicted rows
-    w.r.t. X (m, 3) and their covariance (m, m). The rows of the cooperative GLS (`lvmd.fusion.gls`:
-    distance; n1/n2 angular rows with the MLPU covariance; hybrid eq. 25–27 with eq. 35), written
-    out for one observation because the tracker runs once per observation."""
+    """(r, C, R) of one observation linearised at X: the observation model of the epoch solver
+    (`lvmd.fusion.equations.observation_rows`) with the sensor's pose from the site."""
     s = site.sensors[obs.sensor]
-    v = obs.values
-    if obs.kind == "distance":
-        diff = X - s.position
-        g = float(np.sqrt(diff @ diff))
-        return np.array([v["d"] - g]), (diff / g)[None], obs.cov[:1, :1]
-    R = s.R
-    if obs.kind == "angles":
-        th, ph = v["theta"], v["phi"]
-        st, ct, sp, cp = np.sin(th), np.cos(th), np.sin(ph), np.cos(ph)
-        n = np.array([[st, -ct, 0.0], [ct * sp, st * sp, -cp]])
-        C = n @ R.T
-        lx, ly, lz = (X - s.position) @ R
-        J = np.array([[ct * lx + st * ly, 0.0], [-st * sp * lx + ct * sp * ly, ct * cp * lx + st * cp * ly + sp * lz]])
-        return -(C @ (X - s.position)), C, J @ obs.cov @ J.T + 1e-24 * np.eye(2)
-    d, th, ph = v["d"], v["theta"], v["phi"]
-    Jh = hybrid_jacobian(np.array([d, th, ph]))
-    t = line_of_sight(th, ph) * d
-    C = R.T
-    return C @ s.position + t - C @ X, C, Jh @ obs.cov @ Jh.T
+    return observation_rows(obs.kind, obs.vector(), obs.cov, s.position, s.R, X)
 
 
 @dataclass
