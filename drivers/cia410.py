@@ -24,7 +24,7 @@ import numpy as np
 from drivers.base import OPTIONAL_TARGET, SENSOR
 from drivers.can_base import CanDriver
 from drivers.options import Option, in_range
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 
 NMT_STATES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 
@@ -60,7 +60,6 @@ class CiA410Driver(CanDriver):
         )
         self.target = o["target"]
         self.state = None
-        self.seq = 0
         self.bus = None
 
     def on_open(self, bus) -> None:
@@ -70,14 +69,13 @@ class CiA410Driver(CanDriver):
         cid, data = msg.arbitration_id, bytes(msg.data)
         if cid == 0x180 + self.node:
             lon, lat = decode_tpdo1(data, self.resolution)
-            self.seq += 1
             self.link.observation(
                 Observation(
                     self.site.name,
                     self.sensor.id,
                     self.target,
                     t_ns,
-                    self.seq,
+                    UNSTAMPED,
                     "tilt",
                     {"roll": lat, "pitch": lon},
                     np.eye(2) * self.sigma**2,

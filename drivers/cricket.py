@@ -28,7 +28,7 @@ import numpy as np
 from drivers.base import Driver
 from drivers.options import REQUIRED, Option, in_range
 from drivers.transport import open_serial, read_available
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 
 SERIAL_SETTINGS = {"baudrate": 115200, "bytesize": 8, "parity": "N", "stopbits": 1, "xonxoff": True}
 MAX_LINE = 256  # longest line accepted; longer runs are garbage (format 3 lines are < 90 B)
@@ -239,7 +239,6 @@ class CricketConverter:
             us = s.params.get("ultrasound", {})
             if "beacon_id" in us:
                 self.beacons[str(us["beacon_id"]).lower()] = s
-        self.seq = 0
 
     def convert(self, r: CricketReading, state: ListenerState, t_host_ns: int) -> Observation | None:
         sensor = self.beacons.get(r.beacon_id)
@@ -258,13 +257,12 @@ class CricketConverter:
         if d <= 0:
             return None
         sigma = float(sensor.sigma.distance(d))
-        self.seq += 1
         return Observation(
             site=self.site.name,
             sensor=sensor.id,
             target=self.target,
             t_ns=t_host_ns,
-            seq=self.seq,
+            seq=UNSTAMPED,
             kind="distance",
             values={"d": d},
             cov=np.array([[sigma * sigma]]),

@@ -26,7 +26,7 @@ import numpy as np
 from drivers.base import SENSOR, Driver
 from drivers.options import REQUIRED, Option, positive
 from drivers.transport import open_serial, read_available
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 
 # ES_DataType
 DT_COMMAND, DT_ERROR, DT_SINGLE_MEAS, DT_STATUS_CHANGE = 0, 1, 2, 8
@@ -163,7 +163,6 @@ class EmsconDriver(Driver):
         self.period = 1.0 / o["rate_hz"]
         self.timeout = o["timeout_s"]
         self.status_every_s = o["status_every_s"]
-        self.seq = 0
         self._status = None
 
     def handle(self, p: Packet, t_ns: int) -> tuple[str, object]:
@@ -189,7 +188,6 @@ class EmsconDriver(Driver):
         flags = [] if m.status == RS_ALL_OK else [f"status:{m.status}"]
         if m.try_mode:
             flags.append("try_mode")
-        self.seq += 1
         raw = {
             "emscon": {
                 "dVal1": az,
@@ -212,7 +210,7 @@ class EmsconDriver(Driver):
             self.sensor.id,
             self.target,
             t_ns,
-            self.seq,
+            UNSTAMPED,
             "hybrid",
             {"d": d, "theta": math.remainder(az, 2 * math.pi), "phi": math.pi / 2 - zen},
             np.diag([s_d**2, s_az**2, s_zen**2]),

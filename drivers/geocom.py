@@ -33,7 +33,7 @@ from drivers.base import SENSOR, Driver
 from drivers.cricket import LineFramer
 from drivers.options import REQUIRED, Option, in_range, positive
 from drivers.transport import open_serial, read_available
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 
 RC_OK = 0
 WARNINGS = {1283: "no_full_correction", 1284: "accuracy_not_guaranteed"}
@@ -154,7 +154,6 @@ class GeoComDriver(Driver):
         self.full = o["full"]
         self.baudrate = o["baudrate"]
         self._trid = 0
-        self.seq = 0
         self.cycle = 0
         self.coords_every = o["coordinates_every"]
         self._coords: list[float] | None = None
@@ -211,14 +210,13 @@ class GeoComDriver(Driver):
         raw = {"rpc": rpc, "rc": reply.rc, "Hz": hz, "V": v, "SlopeDistance": sd, "device": self.device.id}
         if self._coords is not None:  # the instrument's own E, N, H (2082), when last asked for
             raw["ENH"], self._coords = self._coords, None
-        self.seq += 1
         if reply.rc == RC_ANGLE_OK or sd <= 0:
             return Observation(
                 self.site.name,
                 self.sensor.id,
                 self.target,
                 t_ns,
-                self.seq,
+                UNSTAMPED,
                 "angles",
                 {"theta": theta, "phi": phi},
                 np.diag([s_th**2, s_ph**2]),
@@ -232,7 +230,7 @@ class GeoComDriver(Driver):
             self.sensor.id,
             self.target,
             t_ns,
-            self.seq,
+            UNSTAMPED,
             "hybrid",
             {"d": sd, "theta": theta, "phi": phi},
             np.diag([s_d**2, s_th**2, s_ph**2]),

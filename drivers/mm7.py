@@ -23,7 +23,7 @@ import numpy as np
 
 from drivers.base import OPTIONAL_TARGET, SENSOR
 from drivers.can_base import CanDriver
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 
 TX1, TX2, TX3 = 0x174, 0x178, 0x17C
 
@@ -72,7 +72,6 @@ class MM7Driver(CanDriver):
         self.still_dps = float(p.get("still_dps", 2.0))
         self.target = o["target"]
         self._frames: dict[int, dict] = {}
-        self.seq = 0
 
     def handle(self, msg: can.Message, t_ns: int) -> None:
         cid, data = msg.arbitration_id, bytes(msg.data)
@@ -102,14 +101,13 @@ class MM7Driver(CanDriver):
             flags.append("dynamic")
         if any(f["status1"] or f["status2"] for f in (f1, f2, f3)):
             flags.append("status")
-        self.seq += 1
         self.link.observation(
             Observation(
                 self.site.name,
                 self.sensor.id,
                 self.target,
                 t_ns,
-                self.seq,
+                UNSTAMPED,
                 "tilt",
                 {"roll": roll, "pitch": pitch},
                 cov,

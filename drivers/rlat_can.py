@@ -16,7 +16,7 @@ import numpy as np
 
 from drivers.can_base import CanDriver
 from drivers.options import REQUIRED, Option, in_range, non_empty, positive
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 from lvmd.sensors.rlat import Transmitter
 
 TICK_S = 1.0 / 24e6
@@ -99,7 +99,6 @@ class RlatCanDriver(CanDriver):
         self._last_ticks = None
         self._offset_ns = None
         self._seq_expected = None
-        self.seq = 0
 
     # --- time -------------------------------------------------------------------------------
     def _node_time(self, ticks: int) -> float:
@@ -239,7 +238,6 @@ class RlatCanDriver(CanDriver):
             self.link.diag("locked", device=self.device.id, transmitter=sid, diode=diode, period_s=tr.period)
 
     def _publish(self, diode, sid, tr, hits, ang, cov) -> None:
-        self.seq += 1
         t_mid = 0.5 * (hits[0][1] + hits[1][1])
         t_ns = int(t_mid * 1e9) + (self._offset_ns or 0)
         self.link.observation(
@@ -248,7 +246,7 @@ class RlatCanDriver(CanDriver):
                 sid,
                 self.targets[diode],
                 t_ns,
-                self.seq,
+                UNSTAMPED,
                 "angles",
                 {"theta": float(ang[0]), "phi": float(ang[1])},
                 np.asarray(cov, float),

@@ -31,7 +31,7 @@ import numpy as np
 from drivers.base import OPTIONAL_TARGET, SENSOR, Driver
 from drivers.options import Option, one_of
 from drivers.pixart import decode_basic, decode_extended, decode_full
-from lvmd.model import Observation
+from lvmd.model import UNSTAMPED, Observation
 from lvmd.sensors.camera import CameraModel
 
 MODES = {"basic": (1, 0x37), "extended": (3, 0x33), "full": (5, 0x3E)}
@@ -171,7 +171,6 @@ class WiimoteDriver(Driver):
         self.camera = CameraModel.from_params(self.sensor.params["camera"])
         self.mode = o["ir_mode"]
         self.target = o["target"]
-        self.seq = 0
 
     def _write_acked(self, t, report: bytes, what: str, tries: int = 3) -> bool:
         for attempt in range(tries):
@@ -211,14 +210,13 @@ class WiimoteDriver(Driver):
         target = self.target if len(blobs) == 1 else None
         out = []
         for b, a, c in zip(blobs, ang, cov, strict=True):
-            self.seq += 1
             out.append(
                 Observation(
                     self.site.name,
                     self.sensor.id,
                     target,
                     t_ns,
-                    self.seq,
+                    UNSTAMPED,
                     "angles",
                     {"theta": float(a[0]), "phi": float(a[1])},
                     c,

@@ -29,6 +29,10 @@ KIND_COMPONENTS: dict[str, tuple[str, ...]] = {
 
 VERDICTS = ("accepted", "rejected", "degraded")
 
+#: The `seq` a driver gives an observation: the publishing link numbers it per (sensor, target)
+#: stream (lvmd.sequence.SeqStamper), so drivers keep no counter of their own.
+UNSTAMPED = 0
+
 #: Size limits for anything read from the bus or a file (hardening: no unbounded input).
 MAX_SAMPLE_BYTES = 64 * 1024
 MAX_ID_LEN = 128

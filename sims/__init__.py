@@ -1,17 +1,7 @@
-"""Simulators: a world model plus one byte-exact simulator per driver (entry points `lvmd.sims`)."""
+"""Simulators: a world model plus one byte-exact simulator per driver (entry points `lvmd.sims`,
+in pyproject.toml; lvmd.plugins reads the one list)."""
 
 from __future__ import annotations
-
-BUILTIN = {
-    "cricket": "sims.cricket:CricketSimulator",
-    "geocom": "sims.geocom:GeoComSimulator",
-    "emscon": "sims.emscon:EmsconSimulator",
-    "cia410": "sims.inclinometers:TiltSimulator",
-    "mm7": "sims.inclinometers:TiltSimulator",
-    "rlat-can": "sims.rlat:RlatSimulator",
-    "wiimote": "sims.wiimote:WiimoteSimulator",
-    "pixart-serial": "sims.pixart_serial:PixartSerialSimulator",
-}
 
 #: Scenarios `lvmd sim` can serve (built by `sims.scenarios.build`).
 SCENARIOS = {

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sims.transport import PtyPort, publish_truth
+from sims.unplug import UnplugSchedule
 from sims.world import Beacon, ProbeMotion, mscms1_beacons, sound_speed_air
 
 US_PERIOD_US = 25.0  # 40 kHz carrier: one late cycle is 25 µs
@@ -292,24 +293,12 @@ class CricketSimulator:
         t0_ns = t0_ns or _time.time_ns()
         pending: list[RangeLine] = []
         next_truth = 0.0
-        events = sorted(self.unplug, key=lambda u: u[1])
-        replug: list[tuple[float, str]] = []
+        schedule = UnplugSchedule(self.unplug, self.ports)
         while not stop.is_set():
             t = _time.monotonic() - t0
             if duration_s is not None and t >= duration_s:
                 break
-            for dev, at, dur in [e for e in events if e[1] <= t]:
-                events.remove((dev, at, dur))
-                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
-                self.ports[dev].unplug()
-                replug.append((t + dur, dev))
-                if self.bus:
-                    self.bus.diag("sim", "unplugged", device=dev, t_ns=t_ns)
-            for when, dev in [r for r in replug if r[0] <= t]:
-                replug.remove((when, dev))
-                self.ports[dev].plug()
-                if self.bus:
-                    self.bus.diag("sim", "replugged", device=dev, t_ns=_time.time_ns())
+            schedule.step(t, self.bus)
             pending.extend(self.world.advance(t + 0.05))
             pending.sort(key=lambda r: r.t)
             while pending and pending[0].t <= t:

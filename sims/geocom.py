@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sims.transport import publish_truth
+from sims.unplug import UnplugSchedule
 
 _REQ = re.compile(r"^%R1Q,(\d+)(?:,(\d+))?(?:,(\d+))?:(.*)$")
 
@@ -146,7 +147,7 @@ class GeoComSimulator:
         self.port = port
         self.bus = bus
         self.target_id = target_id
-        self.unplug = list(unplug or [])
+        self.unplug = UnplugSchedule([("geocom", at, dur) for at, dur in unplug or []], {"geocom": port})
         self.truth_period = 1.0 / truth_hz
         self.stats = {"requests": 0, "late": 0, "dropped": 0}
 
@@ -157,23 +158,11 @@ class GeoComSimulator:
         t0, t0_ns = _time.monotonic(), _time.time_ns()
         pending: list[tuple[float, bytes]] = []
         next_truth = 0.0
-        replug_at = None
         while not stop.is_set():
             t = _time.monotonic() - t0
             if duration_s is not None and t >= duration_s:
                 break
-            if self.unplug and t >= self.unplug[0][0] and replug_at is None:
-                _, dur = self.unplug.pop(0)
-                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
-                self.port.unplug()
-                replug_at = t + dur
-                if self.bus:
-                    self.bus.diag("sim", "unplugged", device="geocom", t_ns=t_ns)
-            if replug_at is not None and t >= replug_at:
-                self.port.plug()
-                replug_at = None
-                if self.bus:
-                    self.bus.diag("sim", "replugged", device="geocom", t_ns=_time.time_ns())
+            self.unplug.step(t, self.bus)
             for cmd in self.port.read_commands():
                 self.stats["requests"] += 1
                 reply, delay, drop = self.instrument.answer(cmd, t)

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sims.unplug import UnplugSchedule
+
 
 @dataclass
 class TiltMotion:
@@ -108,9 +110,15 @@ class TiltSimulator:
         self.server = server
         self.motion = motion or TiltMotion()
         self.cia, self.mm7 = cia or CiA410Node(), mm7 or MM7Node()
-        self.unplug = list(unplug or [])
+        # a power cycle: the CiA 410 node boots again, pre-operational
+        self.unplug = UnplugSchedule(
+            [("can", at, dur) for at, dur in unplug or []], {"can": server}, on_unplug=self._power_cycled
+        )
         self.bus = None
         self.stats = {"frames": 0}
+
+    def _power_cycled(self, device: str) -> None:
+        self.cia.state = 0x7F
 
     def run(self, stop, duration_s: float | None = None, site: str = "tilt") -> None:
         import time as _time
@@ -118,23 +126,11 @@ class TiltSimulator:
         if not self.server.plugged:
             self.server.plug()
         t0 = _time.monotonic()
-        replug_at = None
         while not stop.is_set():
             t = _time.monotonic() - t0
             if duration_s is not None and t >= duration_s:
                 break
-            if self.unplug and replug_at is None and t >= self.unplug[0][0]:
-                replug_at = t + self.unplug.pop(0)[1]
-                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
-                self.server.unplug()
-                self.cia.state = 0x7F  # a power cycle: the node boots again
-                if self.bus:
-                    self.bus.diag("sim", "unplugged", device="can", t_ns=t_ns)
-            if replug_at is not None and t >= replug_at:
-                self.server.plug()
-                replug_at = None
-                if self.bus:
-                    self.bus.diag("sim", "replugged", device="can", t_ns=_time.time_ns())
+            self.unplug.step(t, self.bus)
             self.server.poll()
             nmt, self.server.received = self.server.received, []
             roll, pitch = self.motion.at(t)

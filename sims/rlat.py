@@ -19,6 +19,7 @@ from scipy.optimize import brentq
 
 from lvmd.geometry import rotation
 from sims.transport import publish_truth
+from sims.unplug import UnplugSchedule
 
 TICK_S = 1.0 / 24e6
 
@@ -145,7 +146,7 @@ class RlatSimulator:
         self, net: RlatNetwork, server, node_id: int = 1, unplug: list[tuple[float, float]] | None = None
     ) -> None:
         self.net, self.server, self.node = net, server, node_id
-        self.unplug = list(unplug or [])
+        self.unplug = UnplugSchedule([("rlat-1", at, dur) for at, dur in unplug or []], {"rlat-1": server})
         self.bus = None
         self.stats = {"events": 0}
         self._seq = 0
@@ -163,23 +164,13 @@ class RlatSimulator:
         if not self.server.plugged:
             self.server.plug()
         t0_mono, t0_ns = _time.monotonic(), _time.time_ns()
-        t_done, next_truth, next_hb, replug_at = 0.0, 0.0, 0.0, None
+        t_done, next_truth, next_hb = 0.0, 0.0, 0.0
         pending: list[tuple[float, int, int]] = []
         while not stop.is_set():
             t = _time.monotonic() - t0_mono
             if duration_s is not None and t >= duration_s:
                 break
-            if self.unplug and replug_at is None and t >= self.unplug[0][0]:
-                replug_at = t + self.unplug.pop(0)[1]
-                t_ns = _time.time_ns()  # stamped before: the daemon may see it go at once
-                self.server.unplug()
-                if self.bus:
-                    self.bus.diag("sim", "unplugged", device="rlat-1", t_ns=t_ns)
-            if replug_at is not None and t >= replug_at:
-                self.server.plug()
-                replug_at = None
-                if self.bus:
-                    self.bus.diag("sim", "replugged", device="rlat-1", t_ns=_time.time_ns())
+            self.unplug.step(t, self.bus)
             self.server.poll()
             if t + 0.02 > t_done:
                 pending += self.net.events(t_done, t_done + 0.05)

@@ -10,6 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 from drivers.cricket import (ConfigLine, CricketDriver, CricketParseError, CricketReading, LineFramer,
                              ListenerState, parse_line, speed_of_sound)
+from lvmd.model import UNSTAMPED
 from lvmd.site import parse_site
 
 MANUAL_V3 = b"VR=2.0,ID=1:5e:3c:3c:a:0:0:ba,SP=MIT-0,DB=14,DR=423,TM=1045,TS=207040"
@@ -107,7 +108,7 @@ def test_converter_distance_from_tof_and_temperature(link):
     # A temperature reported by the unit (G CF) takes precedence over the site's fixed value.
     drv.handle_bytes(b"Local temperature value (Celsius): 25.0\r\n" + MANUAL_V3 + b"\r\n", LineFramer(), 124)
     assert link.obs[-1].raw["T_C"] == 25.0
-    assert link.obs[-1].seq == obs.seq + 1
+    assert link.obs[-1].seq == obs.seq == UNSTAMPED  # numbered by the publishing link (SeqStamper), not the driver
 
 
 def test_unknown_beacon_is_reported_not_dropped(link):

@@ -16,8 +16,9 @@ def add_parser(sub: Subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import drivers
     import sims
+    from lvmd.plugins import registry
 
-    for group, table in (("drivers", drivers.registry()), ("simulators", drivers.registry("lvmd.sims", sims.BUILTIN))):
+    for group, table in (("drivers", registry("lvmd.drivers")), ("simulators", registry("lvmd.sims"))):
         print(f"{group}:")
         for name, spec in sorted(table.items()):
             print(f"  {name:<14} {spec}")
