@@ -1,12 +1,12 @@
 """Recording and replay (issue 5 item 6; file format in docs/recording.md).
 
 `record` runs the daemon as `lvmd run` does, with every device's transport tapped
-(`drivers.io.RecordingIO`): DIR holds `site.toml` (the site as loaded), one `<device>.rec.jsonl`
-per device (a `lvm.rec/1` header naming device, driver, transport, settings and date, then every
+(`drivers.recording.RecordingIO`): DIR holds `site.toml` (the site as loaded), one `<device>.rec.jsonl`
+per device (a `lvm.rec/2` header naming device, driver, transport, settings and date, then every
 open, close, error and every chunk of bytes, CAN frame or HID report in both directions with its
 host time), and `observations.jsonl` (every observation as published).
 
-`replay` feeds a recording through the same drivers (`drivers.io.ReplayIO`: the recorded input at
+`replay` feeds a recording through the same drivers (`drivers.replay.ReplayIO`: the recorded input at
 its recorded times, a virtual clock) and the same device clocks. With `pace="fast"` each device is
 replayed in turn, the observations are merged in order of arrival and fused by the offline path of
 `lvmd fuse`: deterministic, so replaying twice gives identical points. With `pace="recorded"` the
@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import IO, Any
 
 from drivers import driver_class
-from drivers.io import SALVAGE_HINT, RecordingError, RecordingIO, RecordWriter, ReplayIO, read_recording
+from drivers.recording import SALVAGE_HINT, RecordingError, RecordingIO, RecordWriter, read_recording
+from drivers.replay import ReplayIO
 from lvmd import __version__
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
@@ -52,9 +53,11 @@ def _open_text(path: str | Path, mode: str) -> IO[str]:
     )
 
 
-def header_for(site: Site, device_id: str) -> dict[str, Any]:
-    """The `lvm.rec/1` header of one device (gpsd-log style: what, how, when, where)."""
+def header_for(site: Site, device_id: str, provenance: dict[str, str] | None = None) -> dict[str, Any]:
+    """The `lvm.rec/2` header of one device (gpsd-log style: what, how, when, where), with the
+    recording's `provenance` (scenario, seed, who made it: `lvmd record --provenance K=V`) if any."""
     d = site.devices[device_id]
+    extra = {"provenance": dict(provenance)} if provenance else {}
     return {
         "device": d.id,
         "driver": d.driver,
@@ -65,15 +68,23 @@ def header_for(site: Site, device_id: str) -> dict[str, Any]:
         "lvmd": __version__,
         "host": platform.node(),
         "python": platform.python_version(),
+        **extra,
     }
 
 
 class Recorder:
-    """A recording directory being written: the site file, one `lvm.rec/1` file per device of this
+    """A recording directory being written: the site file, one `lvm.rec/2` file per device of this
     node and the observations they gave (`lvmd record`, `lvmd run --record`). `close()` (on
     SIGTERM as on a normal stop) ends every file whole: each line is flushed as it is written."""
 
-    def __init__(self, site: Site, site_path: str | Path | None, out_dir: str | Path, compress: bool = False) -> None:
+    def __init__(
+        self,
+        site: Site,
+        site_path: str | Path | None,
+        out_dir: str | Path,
+        compress: bool = False,
+        provenance: dict[str, str] | None = None,
+    ) -> None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         if site_path is not None:
@@ -84,6 +95,7 @@ class Recorder:
             )
         self.site = site
         self.out = out
+        self.provenance = provenance
         self.suffix = REC_SUFFIXES[1] if compress else REC_SUFFIXES[0]
         #: One writer per device this node runs, made when the daemon asks for its transports.
         self.writers: dict[str, RecordWriter] = {}
@@ -93,7 +105,7 @@ class Recorder:
 
     def io_for(self, device_id: str) -> RecordingIO:
         w = self.writers[device_id] = RecordWriter(
-            _open_text(self.out / f"{device_id}{self.suffix}", "w"), header_for(self.site, device_id)
+            _open_text(self.out / f"{device_id}{self.suffix}", "w"), header_for(self.site, device_id, self.provenance)
         )
         return RecordingIO(w)
 
@@ -123,14 +135,20 @@ class Recorder:
 
 
 def record(
-    site_path: str, out_dir: str, duration_s: float | None, stop: threading.Event, compress: bool = False, on_point=None
+    site_path: str,
+    out_dir: str,
+    duration_s: float | None,
+    stop: threading.Event,
+    compress: bool = False,
+    on_point=None,
+    provenance: dict[str, str] | None = None,
 ) -> dict[str, int]:
     """`lvmd record`: run the site's devices (and fusion) with every transport tapped; returns the
     number of events written per device."""
     from lvmd.daemon import Daemon
 
     site = load_site(site_path)
-    rec = Recorder(site, site_path, out_dir, compress)
+    rec = Recorder(site, site_path, out_dir, compress, provenance)
     daemon = Daemon(site, on_point=on_point, io_for=rec.io_for)
     rec.attach(daemon)
     daemon.start()

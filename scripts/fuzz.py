@@ -40,7 +40,7 @@ from drivers.cia410 import CiA410Driver  # noqa: E402
 from drivers.cricket import CricketDriver, LineFramer  # noqa: E402
 from drivers.emscon import EmsconDriver, PacketFramer  # noqa: E402
 from drivers.geocom import GeoComError, parse_reply  # noqa: E402
-from drivers.io import RecordingError, read_recording  # noqa: E402
+from drivers.recording import RecordingError, chunk_bytes, read_recording  # noqa: E402
 from drivers.mm7 import MM7Driver  # noqa: E402
 from drivers.pixart import decode_extended  # noqa: E402
 from drivers.pixart_serial import FrameFramer  # noqa: E402
@@ -102,7 +102,7 @@ def _golden_events() -> dict[str, tuple[str, list[dict]]]:
 def _rx(events, driver: str) -> list:
     if driver in ("cia410", "mm7", "rlat-can"):
         return [(e["can"]["id"], bytes.fromhex(e["can"]["data"])) for e in events if e["ev"] == "rx" and "can" in e]
-    return [bytes.fromhex(e["data"]) for e in events if e["ev"] == "rx" and "data" in e]
+    return [chunk_bytes(e) for e in events if e["ev"] == "rx" and "can" not in e]
 
 
 def _can_bytes(frames) -> list[bytes]:
@@ -206,7 +206,7 @@ def targets() -> list[Target]:
             return          # the bus's JSON reader refuses these before the site parser sees them
         site_from_document(doc, "fuzz")
     out.append(Target("site", site_json, site, (SiteError,)))
-    rec_text = gzip.decompress((GOLDEN / "mscms1" / "cricket-A.rec.jsonl.gz").read_bytes())
+    rec_text = (GOLDEN / "mscms1" / "cricket-A.rec.jsonl").read_bytes()
     header, body = rec_text.split(b"\n", 1)
     chunks = [header + b"\n" + b"\n".join(body.split(b"\n")[i:i + 3]) for i in range(0, 60, 3)]
 

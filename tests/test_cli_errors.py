@@ -43,10 +43,10 @@ def files(tmp_path_factory):
     for name in ("cut", "cutgz"):
         (d / name).mkdir()
         shutil.copy(GOLDEN / "site.toml", d / name / "site.toml")
-        shutil.copy(GOLDEN / "cricket-B.rec.jsonl.gz", d / name / "cricket-B.rec.jsonl.gz")
-    text = gzip.decompress((GOLDEN / "cricket-A.rec.jsonl.gz").read_bytes())
+        shutil.copy(GOLDEN / "cricket-B.rec.jsonl", d / name / "cricket-B.rec.jsonl")
+    text = (GOLDEN / "cricket-A.rec.jsonl").read_bytes()
     (d / "cut" / "cricket-A.rec.jsonl").write_bytes(text[: len(text) // 2])
-    raw = (GOLDEN / "cricket-A.rec.jsonl.gz").read_bytes()
+    raw = gzip.compress(text)                   # the gzip form of a recording, cut mid-stream
     (d / "cutgz" / "cricket-A.rec.jsonl.gz").write_bytes(raw[: len(raw) // 2])
     return d
 

@@ -46,6 +46,22 @@ def test_the_golden_sessions_cover_every_driver():
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
+def test_the_golden_recordings_are_plain_text_with_their_provenance(name):
+    """Readable in a diff (issue 15 item 6): uncompressed lvm.rec/2, a text protocol's chunks as
+    text, and a header saying device, driver, scenario, seed, date and lvmd version."""
+    for dev, path in recordings(GOLDEN / name).items():
+        assert path.name == f"{dev}.rec.jsonl", path
+        lines = path.read_text(encoding="utf-8").splitlines()
+        head = json.loads(lines[0])
+        assert head["format"] == "lvm.rec/2" and head["device"] == dev
+        assert {"driver", "date", "lvmd"} <= head.keys()
+        assert head["provenance"]["scenario"] == name and head["provenance"]["seed"].isdigit()
+        if head["driver"] in ("cricket", "geocom"):          # ASCII protocols
+            chunks = [json.loads(x) for x in lines[1:] if '"ev":"rx"' in x]
+            assert chunks and all("text" in c for c in chunks), dev
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
 def test_replay_matches_the_golden_points_and_is_repeatable(name):
     outs = []
     for _ in range(2):

@@ -11,8 +11,10 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
-from drivers.io import ReplayEnded, ReplayIO, read_recording
+from drivers.recording import read_recording
+from drivers.replay import ReplayEnded, ReplayIO
 from lvmd.procs import stop_group
 from tests.conftest import free_port, start_lvmd
 
@@ -67,8 +69,46 @@ def test_a_bad_recording_is_refused_with_file_and_line(tmp_path):
     with pytest.raises(ValueError, match=r"d.rec.jsonl:3"):
         read_recording(str(p))
     p.write_text('{"format": "something else"}\n')
-    with pytest.raises(ValueError, match="lvm.rec/1 header"):
+    with pytest.raises(ValueError, match="lvm.rec/1 or lvm.rec/2 header"):
         read_recording(str(p))
+    p.write_text('{"format": "lvm.rec/1", "device": "d"}\n{"t": 1, "ev": "rx", "text": "G CF"}\n')
+    with pytest.raises(ValueError, match=r"d.rec.jsonl:2: \"text\" chunks are lvm.rec/2"):
+        read_recording(str(p))
+    p.write_text('{"format": "lvm.rec/2", "device": "d"}\n{"t": 1, "ev": "rx", "text": "caf\\u00e9"}\n')
+    with pytest.raises(ValueError, match=r"d.rec.jsonl:2: rx event without printable"):
+        read_recording(str(p))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=64))
+def test_a_chunk_is_stored_as_text_when_printable_and_read_back_byte_exact(data):
+    from drivers.recording import chunk_bytes, chunk_fields
+    fields = chunk_fields(data)
+    printable = bool(data) and all(b in b"\t\r\n" or 0x20 <= b < 0x7F for b in data)
+    assert ("text" in fields) == printable
+    assert chunk_bytes(fields) == data
+
+
+def test_a_text_recording_replays_like_its_hex_form():
+    """The same session as text and as hex chunks: the same bytes, the same in_waiting counts."""
+    from drivers.recording import chunk_fields
+    hexed = [{"t": T0, "ev": "open", "kind": "serial", "url": "x"},
+             {"t": T0 + 1000, "ev": "rx", "data": b"VR 3 ".hex()},
+             {"t": T0 + 2000, "ev": "rx", "data": b"\x01\x02".hex()},
+             {"t": T0 + 3000, "ev": "rx", "data": b"ok\r\n".hex()}]
+    texted = [dict(e) for e in hexed]
+    for e in texted[1:]:
+        e.pop("data")
+        e.update(chunk_fields(bytes.fromhex(next(h for h in hexed if h["t"] == e["t"])["data"])))
+    assert "text" in texted[1] and "data" in texted[2] and "text" in texted[3]
+    got = []
+    for events in (hexed, texted):
+        io = ReplayIO(events, threading.Event())
+        port = io.open("serial", None, "x", timeout=0.01)
+        io._advance(T0 + 3000)
+        waiting = port.in_waiting
+        got.append((waiting, port.read(waiting)))
+    assert got[0] == got[1] == (11, b"VR 3 \x01\x02ok\r\n")
 
 
 def _wait_for(path: Path, proc, seconds: float = 20.0) -> None:

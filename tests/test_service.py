@@ -173,7 +173,7 @@ def _check_service_run(r: dict) -> None:
     for dev in ("cricket-A", "cricket-B"):
         with gzip.open(rec / f"{dev}.rec.jsonl.gz", "rt") as f:
             lines = [json.loads(x) for x in f]
-        assert lines[0]["format"] == "lvm.rec/1" and sum(e.get("ev") == "rx" for e in lines) > 10
+        assert lines[0]["format"] == "lvm.rec/2" and sum(e.get("ev") == "rx" for e in lines) > 10
     obs = [json.loads(x) for x in (rec / "observations.jsonl").read_text().splitlines()]
     assert len(obs) > 20
     assert "recording" in r["out"] and "closed" in r["out"]

@@ -66,3 +66,14 @@ def in_file(path: str, flag: str) -> str:
     if p.is_dir():
         raise UsageError(f"{flag} {path}: is a directory, not a file")
     return path
+
+
+def key_values(specs: list[str], flag: str) -> dict[str, str]:
+    """`KEY=VALUE` arguments (repeatable flags) as a dict; anything else is a UsageError."""
+    out = {}
+    for s in specs:
+        key, eq, value = s.partition("=")
+        if not eq or not key.strip():
+            raise UsageError(f"{flag} {s!r}: expected KEY=VALUE, e.g. scenario=mscms1")
+        out[key.strip()] = value
+    return out
