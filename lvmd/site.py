@@ -229,8 +229,18 @@ def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
     return zen
 
 
+#: The top-level tables of a site file (DESIGN.md §7; `design` is what `lvmd design --site-out` says
+#: of the layout, kept for the reader).
+TOP_LEVEL = ("site", "zenoh", "diagnostics", "fusion", "sensor", "device", "probe", "design")
+
+
 def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
-    """Build a validated Site from a parsed TOML document (DESIGN.md §7)."""
+    """Build a validated Site from a parsed TOML document (DESIGN.md §7); a SiteError names the
+    file and key of the first problem. An unknown top-level key is one: a misspelt `[[sensors]]`
+    would otherwise give a site without sensors."""
+    unknown = sorted(set(doc) - set(TOP_LEVEL))
+    if unknown:
+        raise SiteError(source, unknown[0], f"unknown table or key; expected one of {', '.join(TOP_LEVEL)}")
     site_t = _get(doc, "site", "(root)", source, (dict,))
     name = _get(site_t, "name", "site", source, (str,))
     if not name or "/" in name or any(c in name for c in "*$?#@ "):
@@ -239,7 +249,26 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
 
     zen = parse_zenoh(_get(doc, "zenoh", "(root)", source, (dict,), {}), source)
 
-    d_t = _get(doc, "diagnostics", "(root)", source, (dict,), {})
+    diag = _diagnostics_settings(_get(doc, "diagnostics", "(root)", source, (dict,), {}), source)
+    fusion = _fusion_settings(_get(doc, "fusion", "(root)", source, (dict,), {}), source)
+    sensors, devices = _sensors(doc, source)
+    devices = _devices(doc, source, devices)
+    probes = _probes(doc, source)
+    return Site(
+        name=name,
+        epoch_window_s=window,
+        sensors=sensors,
+        devices=devices,
+        probes=probes,
+        zenoh=zen,
+        diagnostics=diag,
+        source=source,
+        document=doc,
+        fusion=fusion,
+    )
+
+
+def _diagnostics_settings(d_t: dict, source: str) -> DiagnosticsSettings:
     alpha = _num(d_t, "alpha", "diagnostics", source, 0.05, positive=True)
     if not alpha < 1:
         raise SiteError(source, "diagnostics.alpha", f"must be in (0, 1), got {alpha}")
@@ -267,8 +296,11 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
             "diagnostics.exclude_and_resolve",
             "exclude-and-resolve is an extension of the book: it cannot be combined with dof_mode = 'book'",
         )
-    fusion = _fusion_settings(_get(doc, "fusion", "(root)", source, (dict,), {}), source)
+    return diag
 
+
+def _sensors(doc: dict[str, Any], source: str) -> tuple[dict[str, SensorConfig], dict[str, DeviceConfig]]:
+    """`[[sensor]]` tables; a sensor with its own driver and transport is also a device."""
     sensors: dict[str, SensorConfig] = {}
     devices: dict[str, DeviceConfig] = {}
     for i, s in enumerate(_get(doc, "sensor", "(root)", source, (list,), [])):
@@ -307,6 +339,11 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
         if sensor.driver and sensor.transport:
             devices[sid] = DeviceConfig(sid, sensor.driver, sensor.transport, {"sensor": sid}, where)
 
+    return sensors, devices
+
+
+def _devices(doc: dict[str, Any], source: str, devices: dict[str, DeviceConfig]) -> dict[str, DeviceConfig]:
+    """`[[device]]` tables, after the sensors that are devices themselves."""
     for i, dv in enumerate(_get(doc, "device", "(root)", source, (list,), [])):
         where = f"device[{i}]"
         if not isinstance(dv, dict):
@@ -324,6 +361,11 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
             where=where,
         )
 
+    return devices
+
+
+def _probes(doc: dict[str, Any], source: str) -> dict[str, ProbeConfig]:
+    """`[[probe]]` tables: two targets, a tip, their distances (book eq. 3.6)."""
     probes: dict[str, ProbeConfig] = {}
     for i, p in enumerate(_get(doc, "probe", "(root)", source, (list,), [])):
         where = f"probe[{i}]"
@@ -347,18 +389,7 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
             sigma_d_AV=_num(p, "sigma_d_AV", where, source, 1e-5, nonneg=True),
             sigma_AB=sigma_AB,
         )
-    return Site(
-        name=name,
-        epoch_window_s=window,
-        sensors=sensors,
-        devices=devices,
-        probes=probes,
-        zenoh=zen,
-        diagnostics=diag,
-        source=source,
-        document=doc,
-        fusion=fusion,
-    )
+    return probes
 
 
 def _fusion_settings(f_t: dict, source: str) -> FusionSettings:

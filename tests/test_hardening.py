@@ -60,13 +60,13 @@ def test_hostile_samples_are_wire_errors(payload):
 
 
 SITE = {"site": {"name": "lab"},
-        "sensors": {"s1": {"type": "cricket", "position": [0.0, 0.0, 3.0], "sigma_d": 0.01}},
-        "devices": {"d1": {"driver": "cricket", "transport": "loop://", "sensors": ["s1"]}}}
+        "sensor": [{"id": "s1", "kind": "distance", "position": [0.0, 0.0, 3.0], "sigma": {"d": 0.01}}],
+        "device": [{"id": "d1", "driver": "cricket", "transport": "loop://", "target": "A"}]}
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from(["site", "sensors", "devices", "zenoh", "fusion", "diagnostics",
-                                           "probes"]),
+@given(st.lists(st.tuples(st.sampled_from(["site", "sensor", "device", "zenoh", "fusion", "diagnostics",
+                                           "probe", "sensors"]),
                           st.one_of(st.none(), st.text(max_size=6)), json_values), max_size=3))
 def test_any_site_document_is_a_site_or_a_site_error(changes):
     doc = copy.deepcopy(SITE)
@@ -75,6 +75,8 @@ def test_any_site_document_is_a_site_or_a_site_error(changes):
             doc[table] = value
         elif isinstance(doc.get(table), dict):
             doc[table][key] = value
+        elif isinstance(doc.get(table), list) and doc[table] and isinstance(doc[table][0], dict):  # first [[table]]
+            doc[table][0][key] = value
     try:
         parse_site(doc, "fuzz.toml")
     except SiteError as e:
@@ -199,3 +201,10 @@ def test_recent_observations_keep_only_their_window():
     assert got[0][1] == "p7999" and got[-1][1] == "p9999"
     now[0] = 20_000_000_000
     assert r.replies() == [] and len(r) == 0
+
+
+def test_a_misspelt_table_is_a_site_error_not_an_empty_site():
+    doc = copy.deepcopy(SITE)
+    doc["sensors"] = doc.pop("sensor")
+    with pytest.raises(SiteError, match=r"lab.toml: sensors: unknown table or key; expected one of site, zenoh"):
+        parse_site(doc, "lab.toml")
