@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
+
+from lvmd.errors import UsageError
 
 
 @dataclass
@@ -13,6 +16,165 @@ class Scenario:
     site: dict
     runner: Any  # .run(stop, duration_s=…, site=…), .stats
     transports: dict[str, str]
+
+
+@dataclass
+class Request:
+    """What `lvmd sim` asked for."""
+
+    name: str
+    directory: str
+    endpoint: str
+    seed: int = 7
+    clean: bool = False
+    unplug: list[tuple[str, float, float]] = field(default_factory=list)
+    site_in: str | None = None
+
+    def unplug_of(self, *devices: str) -> list[tuple[float, float]]:
+        """(at, for) of the unplug events naming any of `devices` (one transport serves them all)."""
+        return [(at, dur) for dev, at, dur in self.unplug if dev in devices]
+
+
+def _zenoh(endpoint: str) -> dict:
+    return {"mode": "peer", "listen": [endpoint], "connect": []}
+
+
+def _design(r: Request) -> Scenario:
+    import tomllib
+
+    from sims.design import build as build_design
+
+    if r.site_in is None:
+        raise UsageError("--scenario design needs --site-in FILE (from `lvmd design --site-out`)")
+    with open(r.site_in, "rb") as f:
+        doc = tomllib.load(f)
+    doc["zenoh"] = _zenoh(r.endpoint)
+    doc, runner, transports = build_design(doc, seed=r.seed)
+    return Scenario(r.name, doc, runner, transports)
+
+
+def _mscms1(r: Request) -> Scenario:
+    from sims.cricket import CricketSimulator, mscms1_world, site_document
+
+    world = mscms1_world(seed=r.seed, clean=r.clean)
+    sim = CricketSimulator(world, r.directory, unplug=r.unplug)
+    return Scenario(
+        r.name,
+        site_document(world, sim.transports(), endpoint=r.endpoint),
+        _CricketRunner(sim, world),
+        sim.transports(),
+    )
+
+
+def _geocom(r: Request) -> Scenario:
+    import numpy as np
+
+    from lvmd.geometry import rotation
+    from sims import geocom
+    from sims.transport import PtyPort
+
+    port = PtyPort(os.path.join(r.directory, "geocom-1"))
+    doc = geocom.site_document(port.link_path, r.endpoint)
+    s = doc["sensor"][0]
+    inst = geocom.GeoComInstrument(
+        np.array(s["position"], float),
+        rotation(*s["rotation"]),
+        geocom.circle_target(),
+        seed=r.seed,
+        faults=geocom.Faults() if r.clean else geocom.Faults.realistic(),
+    )
+    sim = geocom.GeoComSimulator(inst, port, unplug=r.unplug_of("geocom-1"))
+    return Scenario(r.name, doc, sim, {"geocom-1": port.link_path})
+
+
+def _emscon(r: Request) -> Scenario:
+    import numpy as np
+
+    from lvmd.geometry import rotation
+    from sims import emscon, geocom
+    from sims.transport import TcpPort
+
+    port = TcpPort()
+    port.plug()  # bind now, so the site file can name the port
+    doc = geocom.site_document(port.url, r.endpoint)
+    doc["site"]["name"] = "emscon"
+    dev = doc["device"][0]
+    dev.update(id="emscon-1", driver="emscon")
+    for k in ("full", "crc", "program"):
+        dev.pop(k, None)
+    s = doc["sensor"][0]
+    tracker = emscon.Tracker(
+        np.array(s["position"], float),
+        rotation(*s["rotation"]),
+        geocom.circle_target(),
+        seed=r.seed,
+        faults=emscon.TrackerFaults() if r.clean else emscon.TrackerFaults.realistic(),
+    )
+    return Scenario(r.name, doc, emscon.EmsconSimulator(tracker, port), {"emscon-1": port.url})
+
+
+def _tilt(r: Request) -> Scenario:
+    import math
+
+    from sims.inclinometers import TiltSimulator
+    from sims.socketcand import SocketcandServer
+
+    srv = SocketcandServer()
+    srv.plug()
+    doc = {
+        "site": {"name": "tilt", "epoch_window_s": 0.01},
+        "zenoh": _zenoh(r.endpoint),
+        "sensor": [
+            {
+                "id": "incl-1",
+                "system": "probe",
+                "kind": "tilt",
+                "position": [0.0, 0.0, 0.0],
+                "inclinometer": {"resolution_deg": 0.01, "sigma_rad": math.radians(0.01)},
+            },
+            {"id": "imu-1", "system": "probe", "kind": "tilt", "position": [0.0, 0.0, 0.0], "imu": {"sigma_g": 0.002}},
+        ],
+        "device": [
+            {"id": "cia410-1", "driver": "cia410", "transport": srv.url, "sensor": "incl-1", "node_id": 16},
+            {"id": "mm7-1", "driver": "mm7", "transport": srv.url, "sensor": "imu-1"},
+        ],
+    }
+    sim = TiltSimulator(srv, unplug=r.unplug_of("can", "cia410-1", "mm7-1"))
+    return Scenario(r.name, doc, sim, {"cia410-1": srv.url, "mm7-1": srv.url})
+
+
+def _rlat(r: Request) -> Scenario:
+    from sims.rlat import RlatSimulator, default_network
+    from sims.rlat import site_document as rlat_site
+    from sims.socketcand import SocketcandServer
+
+    srv = SocketcandServer()
+    srv.plug()
+    net = default_network(seed=r.seed, occlusion=0.0 if r.clean else 0.01)
+    sim = RlatSimulator(net, srv, unplug=r.unplug_of("rlat-1"))
+    return Scenario(r.name, rlat_site(net, srv.url, r.endpoint), sim, {"rlat-1": srv.url})
+
+
+def _workshop(r: Request) -> Scenario:
+    from sims.workshop import build as build_workshop
+
+    doc, runner, transports = build_workshop(
+        r.directory, r.endpoint, seed=r.seed, clean=r.clean, rates="full" if r.name == "workshop-full" else "book"
+    )
+    return Scenario(r.name, doc, runner, transports)
+
+
+#: scenario → (builder, the device names `--unplug` may pull)
+BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
+    "mscms1": (_mscms1, ("cricket-A", "cricket-B")),
+    "geocom": (_geocom, ("geocom-1",)),
+    "emscon": (_emscon, ()),
+    "tilt": (_tilt, ("can", "cia410-1", "mm7-1")),
+    "rlat": (_rlat, ("rlat-1",)),
+    "workshop": (_workshop, ()),
+    "workshop-full": (_workshop, ()),
+    "design": (_design, ()),
+}
 
 
 def build(
@@ -24,121 +186,16 @@ def build(
     unplug: list[tuple[str, float, float]] | None = None,
     site_in: str | None = None,
 ) -> Scenario:
-    unplug = unplug or []
-    if name == "design":
-        import tomllib
-
-        from sims.design import build as build_design
-
-        with open(site_in, "rb") as f:
-            doc = tomllib.load(f)
-        doc["zenoh"] = {"mode": "peer", "listen": [endpoint], "connect": []}
-        doc, runner, transports = build_design(doc, seed=seed)
-        return Scenario(name, doc, runner, transports)
-    if name == "mscms1":
-        from sims.cricket import CricketSimulator, mscms1_world, site_document
-
-        world = mscms1_world(seed=seed, clean=clean)
-        sim = CricketSimulator(world, directory, unplug=unplug)
-        return Scenario(
-            name,
-            site_document(world, sim.transports(), endpoint=endpoint),
-            _CricketRunner(sim, world),
-            sim.transports(),
-        )
-    if name == "geocom":
-        from lvmd.geometry import rotation
-        from sims import geocom
-        from sims.transport import PtyPort
-
-        port = PtyPort(os.path.join(directory, "geocom-1"))
-        doc = geocom.site_document(port.link_path, endpoint)
-        s = doc["sensor"][0]
-        inst = geocom.GeoComInstrument(
-            __import__("numpy").array(s["position"], float),
-            rotation(*s["rotation"]),
-            geocom.circle_target(),
-            seed=seed,
-            faults=geocom.Faults() if clean else geocom.Faults.realistic(),
-        )
-        sim = geocom.GeoComSimulator(inst, port, unplug=[(at, dur) for dev, at, dur in unplug if dev == "geocom-1"])
-        return Scenario(name, doc, sim, {"geocom-1": port.link_path})
-    if name == "emscon":
-        import numpy as np
-
-        from lvmd.geometry import rotation
-        from sims import emscon, geocom
-        from sims.transport import TcpPort
-
-        port = TcpPort()
-        port.plug()  # bind now, so the site file can name the port
-        doc = geocom.site_document(port.url, endpoint)
-        doc["site"]["name"] = "emscon"
-        dev = doc["device"][0]
-        dev.update(id="emscon-1", driver="emscon")
-        for k in ("full", "crc", "program"):
-            dev.pop(k, None)
-        s = doc["sensor"][0]
-        tracker = emscon.Tracker(
-            np.array(s["position"], float),
-            rotation(*s["rotation"]),
-            geocom.circle_target(),
-            seed=seed,
-            faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic(),
-        )
-        return Scenario(name, doc, emscon.EmsconSimulator(tracker, port), {"emscon-1": port.url})
-    if name == "tilt":
-        import math
-
-        from sims.inclinometers import TiltSimulator
-        from sims.socketcand import SocketcandServer
-
-        srv = SocketcandServer()
-        srv.plug()
-        doc = {
-            "site": {"name": "tilt", "epoch_window_s": 0.01},
-            "zenoh": {"mode": "peer", "listen": [endpoint], "connect": []},
-            "sensor": [
-                {
-                    "id": "incl-1",
-                    "system": "probe",
-                    "kind": "tilt",
-                    "position": [0.0, 0.0, 0.0],
-                    "inclinometer": {"resolution_deg": 0.01, "sigma_rad": math.radians(0.01)},
-                },
-                {
-                    "id": "imu-1",
-                    "system": "probe",
-                    "kind": "tilt",
-                    "position": [0.0, 0.0, 0.0],
-                    "imu": {"sigma_g": 0.002},
-                },
-            ],
-            "device": [
-                {"id": "cia410-1", "driver": "cia410", "transport": srv.url, "sensor": "incl-1", "node_id": 16},
-                {"id": "mm7-1", "driver": "mm7", "transport": srv.url, "sensor": "imu-1"},
-            ],
-        }
-        sim = TiltSimulator(srv, unplug=[(at, dur) for dev, at, dur in unplug if dev in ("can", "cia410-1", "mm7-1")])
-        return Scenario(name, doc, sim, {"cia410-1": srv.url, "mm7-1": srv.url})
-    if name == "rlat":
-        from sims.rlat import RlatSimulator, default_network
-        from sims.rlat import site_document as rlat_site
-        from sims.socketcand import SocketcandServer
-
-        srv = SocketcandServer()
-        srv.plug()
-        net = default_network(seed=seed, occlusion=0.0 if clean else 0.01)
-        sim = RlatSimulator(net, srv, unplug=[(at, dur) for dev, at, dur in unplug if dev == "rlat-1"])
-        return Scenario(name, rlat_site(net, srv.url, endpoint), sim, {"rlat-1": srv.url})
-    if name in ("workshop", "workshop-full"):
-        from sims.workshop import build as build_workshop
-
-        doc, runner, transports = build_workshop(
-            directory, endpoint, seed=seed, clean=clean, rates="full" if name == "workshop-full" else "book"
-        )
-        return Scenario(name, doc, runner, transports)
-    raise KeyError(name)
+    """The simulators of scenario `name` (sims.SCENARIOS) and their site document. An `unplug`
+    event naming a device the scenario cannot pull is a UsageError, not ignored."""
+    if name not in BUILDERS:
+        raise KeyError(name)
+    builder, pullable = BUILDERS[name]
+    wrong = sorted({dev for dev, _, _ in unplug or []} - set(pullable))
+    if wrong:
+        can = f"it can pull {', '.join(pullable)}" if pullable else "it has no device to pull"
+        raise UsageError(f"--unplug {', '.join(wrong)}: scenario {name} has no such device ({can})")
+    return builder(Request(name, directory, endpoint, seed, clean, list(unplug or []), site_in))
 
 
 class _CricketRunner:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -91,20 +92,44 @@ class WorkshopRunner:
 RATES = {"book": (20.0, 20.0, 50.0), "full": (100.0, 1000.0, 100.0)}
 
 
+@dataclass
+class _Build:
+    """What the parts of the workshop share while it is built: the site document, the simulators."""
+
+    directory: str
+    seed: int
+    clean: bool
+    motion: object
+    doc: dict
+    sims: list = field(default_factory=list)
+
+    def A(self, t: float) -> np.ndarray:
+        return self.motion.pose(t).A
+
+
 def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rates: str = "book"):
+    """The workshop's simulators and its site document (module docstring); `rates` of RATES."""
     r_geocom, r_emscon, r_camera = RATES[rates]
     world = mscms1_world(seed=seed, clean=clean)
-    motion = world.motion
-    A = lambda t: motion.pose(t).A  # noqa: E731
     cricket = CricketSimulator(world, directory)
     doc = cricket_site(world, cricket.transports(), name="workshop", endpoint=endpoint)
-    sims = [cricket]
+    b = _Build(directory, seed, clean, world.motion, doc, [cricket])
+    _laser_trackers(b, r_geocom, r_emscon)
+    _rotary_lasers(b)
+    _cameras(b, r_camera)
+    _inclinometers(b)
+    for s in doc["sensor"]:
+        s.setdefault("driver", "cricket")
+    transports = {d["id"]: d["transport"] for d in doc["device"]}
+    return doc, WorkshopRunner(b.sims, cricket), transports
 
+
+def _laser_trackers(b: _Build, r_geocom: float, r_emscon: float) -> None:
     # laser trackers: GeoCOM on a pty, emScon on TCP, both on the reflector at A
     for k, (pos, kappa) in enumerate((((-2.0, 2.5, 1.5), 0.0), ((8.0, 2.4, 1.6), math.pi))):
         sid = f"lt-{k + 1}"
         s_ang = 18e-6 / 2 / 5.0
-        doc["sensor"].append(
+        b.doc["sensor"].append(
             {
                 "id": sid,
                 "system": f"LT{k + 1}",
@@ -116,16 +141,16 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
             }
         )
         if k == 0:
-            port = PtyPort(os.path.join(directory, "geocom-1"))
+            port = PtyPort(os.path.join(b.directory, "geocom-1"))
             inst = geocom.GeoComInstrument(
                 np.array(pos),
                 rotation(0, 0, kappa),
-                A,
-                seed=seed + 11,
-                faults=geocom.Faults() if clean else geocom.Faults.realistic(),
+                b.A,
+                seed=b.seed + 11,
+                faults=geocom.Faults() if b.clean else geocom.Faults.realistic(),
             )
-            sims.append(geocom.GeoComSimulator(inst, port))
-            doc["device"].append(
+            b.sims.append(geocom.GeoComSimulator(inst, port))
+            b.doc["device"].append(
                 {
                     "id": "geocom-1",
                     "driver": "geocom",
@@ -143,12 +168,12 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
             tr = emscon.Tracker(
                 np.array(pos),
                 rotation(0, 0, kappa),
-                A,
-                seed=seed + 12,
-                faults=emscon.TrackerFaults() if clean else emscon.TrackerFaults.realistic(),
+                b.A,
+                seed=b.seed + 12,
+                faults=emscon.TrackerFaults() if b.clean else emscon.TrackerFaults.realistic(),
             )
-            sims.append(emscon.EmsconSimulator(tr, port))
-            doc["device"].append(
+            b.sims.append(emscon.EmsconSimulator(tr, port))
+            b.doc["device"].append(
                 {
                     "id": "emscon-1",
                     "driver": "emscon",
@@ -160,8 +185,10 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
                 }
             )
 
+
+def _rotary_lasers(b: _Build) -> None:
     # rotary lasers: four transmitters around the room, photodiodes at A and B
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(b.seed)
     txs = []
     for k, (pos, hz) in enumerate(
         zip(
@@ -185,17 +212,17 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
         txs,
         np.zeros(3),
         np.array([0, 0, 1.0]),
-        d_AB=motion.d_AB,
-        d_AV=motion.d_AV,
-        seed=seed,
-        occlusion=0.0 if clean else 0.01,
-        pose=lambda t: (motion.pose(t).A, motion.pose(t).axis),
+        d_AB=b.motion.d_AB,
+        d_AV=b.motion.d_AV,
+        seed=b.seed,
+        occlusion=0.0 if b.clean else 0.01,
+        pose=lambda t: (b.motion.pose(t).A, b.motion.pose(t).axis),
     )
     can1 = SocketcandServer()
     can1.plug()
-    sims.append(RlatSimulator(net, can1))
+    b.sims.append(RlatSimulator(net, can1))
     for tx in txs:
-        doc["sensor"].append(
+        b.doc["sensor"].append(
             {
                 "id": tx.sensor_id,
                 "system": tx.sensor_id,
@@ -207,7 +234,7 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
                 "rlat": {"rev_hz": tx.rev_hz, "tilt": list(tx.tilt), "beta": list(tx.gamma)},
             }
         )
-    doc["device"].append(
+    b.doc["device"].append(
         {
             "id": "rlat-1",
             "driver": "rlat-can",
@@ -218,6 +245,8 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
         }
     )
 
+
+def _cameras(b: _Build, r_camera: float) -> None:
     # IR cameras: 12 around the room at 2.8 m, looking at the middle of the working volume
     model = CameraModel.from_params(CAMERA)
     for k in range(12):
@@ -226,9 +255,9 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
         R = _look_at(C, [3.0, 2.5, 1.6])
         sid = f"cam-{k + 1:02d}"
         # 50 Hz, unsynchronised, as in the book's MScMS-II tests (book §3.3.4; the chip can do 100 Hz)
-        cam = WiimoteCamera(C, R, model, A, marker_diameter=0.040, rate_hz=r_camera, seed=seed + 100 + k)
+        cam = WiimoteCamera(C, R, model, b.A, marker_diameter=0.040, rate_hz=r_camera, seed=b.seed + 100 + k)
         driver = "pixart-serial" if k == 11 else "wiimote"
-        doc["sensor"].append(
+        b.doc["sensor"].append(
             {
                 "id": sid,
                 "system": "MScMS-II",
@@ -241,24 +270,26 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
             }
         )
         if k == 11:
-            port = PtyPort(os.path.join(directory, "pixart-1"))
-            sims.append(PixartSerialSimulator(cam, port))
-            doc["device"].append(
+            port = PtyPort(os.path.join(b.directory, "pixart-1"))
+            b.sims.append(PixartSerialSimulator(cam, port))
+            b.doc["device"].append(
                 {"id": "pixart-1", "driver": driver, "transport": port.link_path, "sensor": sid, "target": "A"}
             )
         else:
             sim = WiimoteSimulator(cam)
             sim.plug()
-            sims.append(sim)
-            doc["device"].append(
+            b.sims.append(sim)
+            b.doc["device"].append(
                 {"id": f"wii-{k + 1:02d}", "driver": driver, "transport": sim.url, "sensor": sid, "target": "A"}
             )
 
+
+def _inclinometers(b: _Build) -> None:
     # probe inclinometers on their own CAN bus
     can2 = SocketcandServer()
     can2.plug()
-    sims.append(TiltSimulator(can2, motion=_Tilt(motion)))
-    doc["sensor"] += [
+    b.sims.append(TiltSimulator(can2, motion=_Tilt(b.motion)))
+    b.doc["sensor"] += [
         {
             "id": "incl-1",
             "system": "probe",
@@ -276,11 +307,7 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
             "imu": {"sigma_g": 0.002},
         },
     ]
-    doc["device"] += [
+    b.doc["device"] += [
         {"id": "cia410-1", "driver": "cia410", "transport": can2.url, "sensor": "incl-1", "node_id": 16, "target": "A"},
         {"id": "mm7-1", "driver": "mm7", "transport": can2.url, "sensor": "imu-1", "target": "A"},
     ]
-    for s in doc["sensor"]:
-        s.setdefault("driver", "cricket")
-    transports = {d["id"]: d["transport"] for d in doc["device"]}
-    return doc, WorkshopRunner(sims, cricket), transports
