@@ -156,6 +156,59 @@ def _counts(shares, n: int) -> np.ndarray:
     return c
 
 
+def _batch(study: Study, idx, seen, kind, X0_hat, R_hat, spherical, sigmas, rng: np.random.Generator) -> gls.ObsBatch:
+    """The GLS batch of the covered points `idx`: each point's visible devices of each kind (stable
+    order, padded and masked), observing the true (d, θ, φ) plus their noise (seed 001 eqs. 3, 23),
+    weighted by the angles alone (eq. 18) or also the devices' calibration σ (`weighting = "pose"`)."""
+    d, th, ph = spherical
+    sig_loc, sig_ori, sig_ang, sig_dst = sigmas
+    rows = idx[:, None]
+    sel = {k: seen[idx] & (kind == k)[None] for k in ("distance", "angles", "hybrid")}
+    cnt = {k: v.sum(1) for k, v in sel.items()}
+    N = {k: int(v.max()) for k, v in cnt.items()}
+    # each point's visible devices of a kind first (stable order), padded and masked
+    cams = {k: np.argsort(~sel[k], axis=1, kind="stable")[:, : N[k]] for k in sel}
+    mask = {k: np.arange(N[k])[None] < cnt[k][:, None] for k in sel}
+    b = gls.ObsBatch.allocate(len(idx), N["distance"], N["angles"], N["hybrid"])
+    if N["angles"]:
+        c = cams["angles"]
+        b.a_pos[:] = X0_hat[c]
+        b.a_R[:] = R_hat[c]
+        sa = sig_ang[c]
+        b.a_val[..., 0] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
+        b.a_val[..., 1] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
+        if study.weighting == "pose":
+            b.a_cov[:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
+        else:
+            b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
+        b.a_mask[:] = mask["angles"]
+    if N["distance"]:
+        c = cams["distance"]
+        sd = sig_dst[c]
+        b.d_pos[:] = X0_hat[c]
+        b.d_val[:] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
+        b.d_var[:] = sd**2 + (sig_loc[c] ** 2 if study.weighting == "pose" else 0.0)
+        b.d_front[:] = R_hat[c][..., :, 2]
+        b.d_mask[:] = mask["distance"]
+    if N["hybrid"]:
+        c = cams["hybrid"]
+        sd, sa = sig_dst[c], sig_ang[c]
+        b.h_pos[:] = X0_hat[c]
+        b.h_R[:] = R_hat[c]
+        b.h_val[..., 0] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
+        b.h_val[..., 1] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
+        b.h_val[..., 2] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
+        cov = np.zeros((*sd.shape, 3, 3))
+        if study.weighting == "pose":
+            cov[..., 1:, 1:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
+            cov[..., 0, 0] = sd**2 + sig_loc[c] ** 2
+        else:
+            cov[..., 0, 0], cov[..., 1, 1], cov[..., 2, 2] = sd**2, sa**2, sa**2
+        b.h_cov[:] = np.where(mask["hybrid"][..., None, None], cov, np.eye(3))
+        b.h_mask[:] = mask["hybrid"]
+    return b
+
+
 def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator) -> Result:
     """One configuration: R repositionings × M points (see the module docstring). Devices of every
     kind observe what they see (angles, distances, or both) and each point is solved by the
@@ -211,50 +264,7 @@ def simulate(study: Study, config: int, s: float, mix, rng: np.random.Generator)
         if not ok.any():
             continue
         idx = np.nonzero(ok)[0]
-        rows = idx[:, None]
-        sel = {k: seen[idx] & (kind == k)[None] for k in ("distance", "angles", "hybrid")}
-        cnt = {k: v.sum(1) for k, v in sel.items()}
-        N = {k: int(v.max()) for k, v in cnt.items()}
-        # each point's visible devices of a kind first (stable order), padded and masked
-        cams = {k: np.argsort(~sel[k], axis=1, kind="stable")[:, : N[k]] for k in sel}
-        mask = {k: np.arange(N[k])[None] < cnt[k][:, None] for k in sel}
-        b = gls.ObsBatch.allocate(len(idx), N["distance"], N["angles"], N["hybrid"])
-        if N["angles"]:
-            c = cams["angles"]
-            b.a_pos[:] = X0_hat[c]
-            b.a_R[:] = R_hat[c]
-            sa = sig_ang[c]
-            b.a_val[..., 0] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
-            b.a_val[..., 1] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
-            if study.weighting == "pose":
-                b.a_cov[:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
-            else:
-                b.a_cov[:] = np.eye(2) * (sa**2)[..., None, None]
-            b.a_mask[:] = mask["angles"]
-        if N["distance"]:
-            c = cams["distance"]
-            sd = sig_dst[c]
-            b.d_pos[:] = X0_hat[c]
-            b.d_val[:] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
-            b.d_var[:] = sd**2 + (sig_loc[c] ** 2 if study.weighting == "pose" else 0.0)
-            b.d_front[:] = R_hat[c][..., :, 2]
-            b.d_mask[:] = mask["distance"]
-        if N["hybrid"]:
-            c = cams["hybrid"]
-            sd, sa = sig_dst[c], sig_ang[c]
-            b.h_pos[:] = X0_hat[c]
-            b.h_R[:] = R_hat[c]
-            b.h_val[..., 0] = d[rows, c] + rng.normal(0, 1, sd.shape) * sd
-            b.h_val[..., 1] = th[rows, c] + rng.normal(0, 1, sa.shape) * sa
-            b.h_val[..., 2] = ph[rows, c] + rng.normal(0, 1, sa.shape) * sa
-            cov = np.zeros((*sd.shape, 3, 3))
-            if study.weighting == "pose":
-                cov[..., 1:, 1:] = pose_angle_cov(sa, sig_loc[c], sig_ori[c], d[rows, c], ph[rows, c])
-                cov[..., 0, 0] = sd**2 + sig_loc[c] ** 2
-            else:
-                cov[..., 0, 0], cov[..., 1, 1], cov[..., 2, 2] = sd**2, sa**2, sa**2
-            b.h_cov[:] = np.where(mask["hybrid"][..., None, None], cov, np.eye(3))
-            b.h_mask[:] = mask["hybrid"]
+        b = _batch(study, idx, seen, kind, X0_hat, R_hat, (d, th, ph), (sig_loc, sig_ori, sig_ang, sig_dst), rng)
         sol = gls.solve(b)
         good = sol.ok
         X_est, X_true = sol.x[good], P[idx[good]]
