@@ -59,7 +59,7 @@ class CiA410Driver(CanDriver):
             float(p.get("sigma_rad", math.radians(0.01))) ** 2 + math.radians(self.resolution) ** 2 / 12.0
         )
         self.target = o["target"]
-        self.state = None
+        self.state: int | None = None
         self.bus = None
 
     def on_open(self, bus) -> None:

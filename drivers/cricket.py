@@ -21,7 +21,7 @@ import math
 import re
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -130,6 +130,10 @@ class LineFramer:
 _ID_RE = re.compile(r"^[0-9a-fA-F]{1,2}(:[0-9a-fA-F]{1,2}){7}$")
 
 
+@overload
+def _int_field(fields: dict[str, str], key: str, line: str, required: Literal[True] = True) -> int: ...
+@overload
+def _int_field(fields: dict[str, str], key: str, line: str, required: Literal[False]) -> int | None: ...
 def _int_field(fields: dict[str, str], key: str, line: str, required: bool = True) -> int | None:
     v = fields.get(key)
     if v is None:

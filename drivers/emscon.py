@@ -20,6 +20,7 @@ import math
 import struct
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -163,9 +164,9 @@ class EmsconDriver(Driver):
         self.period = 1.0 / o["rate_hz"]
         self.timeout = o["timeout_s"]
         self.status_every_s = o["status_every_s"]
-        self._status = None
+        self._status: dict[str, Any] | None = None
 
-    def handle(self, p: Packet, t_ns: int) -> tuple[str, object]:
+    def handle(self, p: Packet, t_ns: int) -> tuple[str, Any]:
         """Classify one packet: ('answer', (cmd, status)), ('meas', SingleMeas), ('status', code)
         or ('error', (cmd, status)); malformed packets are counted and reported as ('bad', msg)."""
         try:

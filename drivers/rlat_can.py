@@ -47,8 +47,8 @@ def decode_pulse(data: bytes) -> PulseEvent:
 class _Track:
     """One transmitter as seen by one photodiode."""
 
-    t_strobe: float | None = None
-    period: float | None = None
+    t_strobe: float  # the last strobe, node time (s)
+    period: float  # the revolution period, smoothed (s)
     pulses: list[tuple[float, float]] = field(default_factory=list)  # (ψ, t) this revolution
     lock: tuple[float, float] | None = None  # ψ of fan 1 and fan 2
     candidates: list[tuple[float, float, int]] = field(default_factory=list)
@@ -96,9 +96,9 @@ class RlatCanDriver(CanDriver):
         self.tracks: dict[tuple[int, str], _Track] = {}
         self.strobes: dict[int, list[float]] = {}
         self._wrap = 0
-        self._last_ticks = None
-        self._offset_ns = None
-        self._seq_expected = None
+        self._last_ticks: int | None = None
+        self._offset_ns: int | None = None
+        self._seq_expected: int | None = None
 
     # --- time -------------------------------------------------------------------------------
     def _node_time(self, ticks: int) -> float:
@@ -143,8 +143,8 @@ class RlatCanDriver(CanDriver):
         best, owner, revs = self.tol, None, 1
         for sid, tx in self.tx.items():
             tr = self.tracks.get((diode, sid))
-            fresh = tr is not None and tr.period and tr.t_strobe is not None and t - tr.t_strobe < 3.5 * tr.period
-            if fresh:
+            fresh = tr is not None and tr.period > 0 and t - tr.t_strobe < 3.5 * tr.period
+            if tr is not None and fresh:
                 n = max(1, round((t - tr.t_strobe) / tr.period))
                 r = abs(t - tr.t_strobe - n * tr.period)
                 # a tracked unit's strobe is predicted to within its jitter: a tight window keeps
@@ -160,9 +160,10 @@ class RlatCanDriver(CanDriver):
         self.strobes[diode] = recent
         if owner is None:
             return
-        tr = self.tracks.setdefault((diode, owner), _Track())
+        nominal = 1.0 / self.tx[owner].rev_hz
+        tr = self.tracks.setdefault((diode, owner), _Track(t_strobe=t, period=nominal))
         if revs == 0:  # (re)acquired: start from the nominal period, unlocked
-            tr.period, tr.lock, tr.candidates = 1.0 / self.tx[owner].rev_hz, None, []
+            tr.period, tr.lock, tr.candidates = nominal, None, []
         elif revs == 1:
             tr.period = 0.9 * tr.period + 0.1 * (t - tr.t_strobe)
             self._end_revolution(diode, owner, tr)
@@ -174,7 +175,7 @@ class RlatCanDriver(CanDriver):
     def _fan(self, diode: int, t: float) -> None:
         for sid in self.tx:
             tr = self.tracks.get((diode, sid))
-            if tr is None or tr.t_strobe is None or tr.period is None:
+            if tr is None:
                 continue
             dt = t - tr.t_strobe
             if 0 <= dt < tr.period:
@@ -191,11 +192,12 @@ class RlatCanDriver(CanDriver):
         """The revolution between the last two strobes of `sid` is complete: associate its fans."""
         pulses = tr.pulses
         if tr.lock is not None:
-            hits = [min(pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in tr.lock]
-            if (
-                all(h is not None and _dpsi(h[0], want) < self.track_rad for h, want in zip(hits, tr.lock, strict=True))
-                and hits[0] is not hits[1]
-            ):
+            lock = tr.lock
+            found = [min(pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in lock]
+            hits = [
+                h for h, want in zip(found, lock, strict=True) if h is not None and _dpsi(h[0], want) < self.track_rad
+            ]
+            if len(hits) == 2 and hits[0] is not hits[1]:
                 ang, cov, ok = self._angles(sid, tr, hits[0], hits[1])
                 if ok:
                     tr.lock, tr.misses = (hits[0][0], hits[1][0]), 0

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
@@ -128,6 +128,8 @@ def apply_security(
     if t.get("mtls"):
         cfg.insert_json5("transport/link/tls/enable_mtls", "true")
     if s.user is not None:
+        if s.password_file is None:
+            raise ValueError(f"zenoh user {s.user!r} needs a password_file")
         with open(s.password_file, encoding="utf-8") as f:
             password = f.read(MAX_PASSWORD_BYTES + 1).strip()
         if not password or len(password) > MAX_PASSWORD_BYTES:
@@ -235,7 +237,7 @@ class Bus:
 
         return self.session.declare_queryable(self.keys.config, handler)
 
-    def serve(self, key: str, replies: Callable[[], list[tuple[str, str | bytes]]]) -> Any:
+    def serve(self, key: str, replies: Callable[[], Sequence[tuple[str, str | bytes]]]) -> Any:
         """A queryable on `key` answering with `replies()` ((key, payload) pairs, each a reply);
         an exception in it is logged and the query gets no reply."""
 
@@ -254,8 +256,8 @@ class Bus:
         """(key, payload) of the replies to a query; replies over `max_bytes` are dropped and logged.
         `every_reply`: keep all replies (zenoh's default consolidation keeps the latest per key)."""
         out = []
-        kw = {"consolidation": zenoh.ConsolidationMode.NONE} if every_reply else {}
-        for reply in self.session.get(key, timeout=timeout_s, **kw):
+        consolidation = zenoh.ConsolidationMode.NONE if every_reply else None
+        for reply in self.session.get(key, timeout=timeout_s, consolidation=consolidation):
             if reply.ok is None:
                 continue
             payload = reply.ok.payload.to_bytes()

@@ -72,7 +72,7 @@ class ClockModel:
                 self._minima.append(self._block)
                 self._refit()
             self._block_start, self._block = t_dev, (t_dev, diff)
-        elif diff < self._block[1]:
+        elif self._block is None or diff < self._block[1]:
             self._block = (t_dev, diff)
         return event
 
@@ -112,6 +112,8 @@ class ClockModel:
 
     def to_site_ns(self, t_dev: float) -> tuple[int, float]:
         """Site time (ns) of a device time stamp and its standard uncertainty (s)."""
+        if self._fit is None or self._base_ns is None:
+            raise ValueError("clock model has no estimate yet")
         _t0, _drift, rms, cov = self._fit
         tm = getattr(self, "_tm", 0.0)
         g = np.array([1.0, t_dev - tm])

@@ -114,7 +114,7 @@ class Daemon:
                 except Exception:
                     log.debug("status publish failed", exc_info=True)
             if watchdog is not None:
-                if self.healthy():
+                if self.fusion is None or self.healthy():
                     service.notify("WATCHDOG=1")
                 else:
                     log.error(

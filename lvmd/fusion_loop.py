@@ -8,7 +8,7 @@ import logging
 import queue
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from typing import Any
 
@@ -66,10 +66,10 @@ class FusionLoop:
         #: Sequence gaps per sensor on the bus (lvmd.sequence): lost observations are reported.
         self.gaps = GapTracker(self._gap_report)
         #: Seconds spent per activity (in the status sample): where a loaded loop's time goes.
-        self.busy: Counter[str] = Counter()
+        self.busy: defaultdict[str, float] = defaultdict(float)
         self._not_fused: dict[str, float] = {}
         self._late_said = 0.0
-        self._q: queue.Queue[bytes | None] = queue.Queue(maxsize=100_000)
+        self._q: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=100_000)
         #: Rejected input is reported aggregated (first sample of each key and second, then a count),
         #: and bad samples are shed in the receive thread (lvmd.intake).
         self.reports = DiagAggregator(lambda event, fields: self.bus.diag("fusion", event, **fields))
@@ -253,7 +253,9 @@ class FusionLoop:
                 self.gaps.flush()
                 self.publish_status()
             closed = []
+            static_ready: int | None = None
             t, t1 = time.perf_counter(), None
+            item: tuple[str, bytes]
             try:
                 item = self._q.get(timeout=0.05)
                 t1 = time.perf_counter()
@@ -273,8 +275,7 @@ class FusionLoop:
                 closed += self.core.flush_epochs(now - grace_ns)
                 static_ready = now - grace_ns - 2 * self.core.window_ns
             else:
-                static_ready = None
-                self.busy["ingest_s"] += time.perf_counter() - t1
+                self.busy["ingest_s"] += time.perf_counter() - (t1 or t)
             try:
                 t2 = time.perf_counter()
                 self._publish(closed)

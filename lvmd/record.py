@@ -46,11 +46,9 @@ REC_SUFFIXES = (".rec.jsonl", ".rec.jsonl.gz")
 
 
 def _open_text(path: str | Path, mode: str) -> IO[str]:
-    return (
-        gzip.open(path, mode + "t", encoding="utf-8")
-        if str(path).endswith(".gz")
-        else open(path, mode, encoding="utf-8")
-    )
+    if str(path).endswith(".gz"):
+        return io.TextIOWrapper(gzip.GzipFile(path, mode + "b"), encoding="utf-8")  # gzip.open's text mode
+    return open(path, mode, encoding="utf-8")
 
 
 def header_for(site: Site, device_id: str, provenance: dict[str, str] | None = None) -> dict[str, Any]:
@@ -276,7 +274,7 @@ def replay(
     else:
         from lvmd.fusion_loop import FusionLoop
 
-        points = Counter()
+        points: Counter[str] = Counter()
 
         def on_point(p):
             points["n"] += 1

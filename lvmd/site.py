@@ -175,10 +175,7 @@ def _names(types: tuple) -> str:
 def _num(
     table: dict, key: str, where: str, source: str, default: Any = ..., positive: bool = False, nonneg: bool = False
 ) -> float:
-    v = _get(table, key, where, source, (int, float), default)
-    if v is None:
-        return v
-    v = float(v)
+    v = float(_get(table, key, where, source, (int, float), default))
     if not math.isfinite(v):
         raise SiteError(source, f"{where}.{key}", "not finite")
     if positive and v <= 0:
@@ -378,7 +375,7 @@ def _probes(doc: dict[str, Any], source: str) -> dict[str, ProbeConfig]:
             raise SiteError(source, f"{where}.targets", f"expected two distinct target ids, got {targets!r}")
         d_AB = _num(p, "d_AB", where, source, positive=True)
         d_AV = _num(p, "d_AV", where, source, positive=True)
-        sigma_AB = _num(p, "sigma_AB", where, source, None, positive=True)
+        sigma_AB = _num(p, "sigma_AB", where, source, positive=True) if "sigma_AB" in p else None
         probes[pid] = ProbeConfig(
             id=pid,
             targets=(targets[0], targets[1]),

@@ -38,7 +38,7 @@ class _Truth:
 class DesignRunner:
     def __init__(self, sims: list, truth: _Truth) -> None:
         self.sims, self.truth = sims, truth
-        self.stats = {}
+        self.stats: dict[str, int] = {}
 
     @property
     def bus(self):

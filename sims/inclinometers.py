@@ -11,10 +11,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from sims.unplug import UnplugSchedule
+
+
+class TiltSource(Protocol):
+    """Anything that says the probe's (roll, pitch) in rad at t (s): a TiltMotion, a probe's pose."""
+
+    def at(self, t: float) -> tuple[float, float]: ...
 
 
 @dataclass
@@ -38,7 +45,7 @@ class CiA410Node:
     rate_hz: float = 100.0
     seed: int = 1
     state: int = 0x7F
-    _rng: np.random.Generator = field(default=None, repr=False)
+    _rng: np.random.Generator = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -102,7 +109,7 @@ class TiltSimulator:
     def __init__(
         self,
         server,
-        motion: TiltMotion | None = None,
+        motion: TiltSource | None = None,
         cia: CiA410Node | None = None,
         mm7: MM7Node | None = None,
         unplug: list[tuple[float, float]] | None = None,

@@ -55,8 +55,8 @@ class SimTransmitter:
             hit = None
             for i in np.nonzero((vals[:-1] * vals[1:] <= 0) & (vals[:-1] != vals[1:]))[0]:
                 r = brentq(f, grid[i], grid[i + 1], xtol=1e-13)
-                a = r - gam
-                if math.cos(a) * s_local[0] + math.sin(a) * s_local[1] > 0:  # the emitting half
+                ar = r - gam
+                if math.cos(ar) * s_local[0] + math.sin(ar) * s_local[1] > 0:  # the emitting half
                     hit = r
                     break
             out.append(hit)
@@ -78,7 +78,7 @@ class RlatNetwork:
     pose: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = (
         None  # t → (A, axis); None: the probe stays at probe_A / probe_axis
     )
-    rng: np.random.Generator = field(default=None, repr=False)
+    rng: np.random.Generator = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)

@@ -114,6 +114,9 @@ class Listening:
 
     scheme = "tcp"
     backlog = 1
+    host: str
+    port: int
+    server: socket.socket | None
 
     @property
     def url(self) -> str:

@@ -4,7 +4,7 @@ schedule the simulators share, so every family is unplugged and announced the sa
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
 
@@ -22,7 +22,7 @@ class UnplugSchedule:
     def __init__(
         self,
         events: list[tuple[str, float, float]],
-        ports: dict[str, Pluggable],
+        ports: Mapping[str, Pluggable],
         on_unplug: Callable[[str], None] | None = None,
     ) -> None:
         unknown = sorted({dev for dev, _, _ in events} - set(ports))

@@ -12,6 +12,7 @@ report bytes (never imports the driver).
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -126,12 +127,12 @@ class WiimoteSimulator(Listening):
     def __init__(self, cam: WiimoteCamera, host: str = "127.0.0.1", port: int = 0, refuse_acks: bool = False) -> None:
         self.cam, self.refuse_acks = cam, refuse_acks
         self.host, self.port = host, port
-        self.server = None
-        self.client = None
+        self.server: socket.socket | None = None
+        self.client: socket.socket | None = None
         self.bus = None
         self.stats = {"reports": 0, "acks": 0}
         self._rx = bytearray()
-        self._mode = None
+        self._mode: int | None = None
 
     scheme = "hidstream"
 
@@ -143,6 +144,8 @@ class WiimoteSimulator(Listening):
         self._mode = None
 
     def _send(self, rep: bytes) -> None:
+        if self.client is None:
+            return
         try:
             self.client.sendall(bytes([len(rep)]) + rep)
         except OSError:
@@ -153,15 +156,17 @@ class WiimoteSimulator(Listening):
             return
         if self.client is None:
             try:
-                self.client, _ = self.server.accept()
-                self.client.setblocking(False)
+                client, _ = self.server.accept()
+                client.setblocking(False)
+                self.client = client
                 self._rx.clear()
                 self._mode = None
             except (BlockingIOError, OSError):
                 return
+        client = self.client
         try:
             while True:
-                chunk = self.client.recv(4096)
+                chunk = client.recv(4096)
                 if not chunk:
                     self.client, self._mode = None, None
                     return

@@ -29,6 +29,7 @@ from sims.rlat import RlatNetwork, RlatSimulator, SimTransmitter
 from sims.socketcand import SocketcandServer
 from sims.transport import PtyPort, TcpPort, run_all
 from sims.wiimote import WiimoteCamera, WiimoteSimulator
+from sims.world import ProbeMotion
 
 CAMERA = {
     "size": [1024, 768],
@@ -99,7 +100,7 @@ class _Build:
     directory: str
     seed: int
     clean: bool
-    motion: object
+    motion: ProbeMotion
     doc: dict
     sims: list = field(default_factory=list)
 
@@ -163,8 +164,8 @@ def _laser_trackers(b: _Build, r_geocom: float, r_emscon: float) -> None:
                 }
             )
         else:
-            port = TcpPort()
-            port.plug()
+            tcp = TcpPort()
+            tcp.plug()
             tr = emscon.Tracker(
                 np.array(pos),
                 rotation(0, 0, kappa),
@@ -172,12 +173,12 @@ def _laser_trackers(b: _Build, r_geocom: float, r_emscon: float) -> None:
                 seed=b.seed + 12,
                 faults=emscon.TrackerFaults() if b.clean else emscon.TrackerFaults.realistic(),
             )
-            b.sims.append(emscon.EmsconSimulator(tr, port))
+            b.sims.append(emscon.EmsconSimulator(tr, tcp))
             b.doc["device"].append(
                 {
                     "id": "emscon-1",
                     "driver": "emscon",
-                    "transport": port.url,
+                    "transport": tcp.url,
                     "sensor": sid,
                     "target": "A",
                     "rate_hz": r_emscon,

@@ -52,15 +52,16 @@ def format_point(p, truth=None) -> str:
         failed = ", ".join(f"{c.name}" for c in p.checks if not c.passed)
         return f"{ts}  {p.target:<3} no point            {p.n_obs:2d} obs  {p.verdict.upper()} ({failed})"
     x = p.x * 1000
-    U = p.expanded_uncertainty() * 1000
-    failed = [c.name for c in p.checks if not c.passed and "warning only" not in c.detail]
+    u = p.expanded_uncertainty()
+    U = float("nan") if u is None else u * 1000
+    errors = [c.name for c in p.checks if not c.passed and "warning only" not in c.detail]
     warned = [c.name for c in p.checks if not c.passed and "warning only" in c.detail]
     line = (
         f"{ts}  {p.target:<3} x={x[0]:8.1f} y={x[1]:8.1f} z={x[2]:8.1f} mm  U(k=2)={U:5.1f} mm  "
         f"{len(p.sensors):2d} sensors {p.n_obs:2d} obs  {p.verdict.upper()}"
     )
-    if failed:
-        line += f" ({', '.join(failed)})"
+    if errors:
+        line += f" ({', '.join(errors)})"
     if warned:
         line += f" [warning: {', '.join(warned)}]"
     return line

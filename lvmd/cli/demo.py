@@ -13,6 +13,7 @@ import time
 from lvmd.cli.args import Subparsers, positive_float
 from lvmd.cli.console import format_point, stop_on_signals
 from lvmd.errors import UsageError
+from lvmd.model import FusedPoint
 from lvmd.procs import stop_group
 from lvmd.site import DEFAULT_ENDPOINT
 from lvmd.siteload import load_site
@@ -74,7 +75,12 @@ def run(args: argparse.Namespace) -> int:
         )
         tips = {p.tip for p in site.probes.values()}
         print("Probe tips (book eq. 3.6)" if tips else "Fused points", "with U = 2·√tr Σ (book eq. 8.90):", flush=True)
-        daemon = Daemon(site, on_point=lambda p: (not tips or p.target in tips) and print(format_point(p), flush=True))
+
+        def show(p: FusedPoint) -> None:
+            if not tips or p.target in tips:
+                print(format_point(p), flush=True)
+
+        daemon = Daemon(site, on_point=show)
         daemon.start()
         stop.wait(args.duration)
     finally:

@@ -38,7 +38,7 @@ def _skew(v: np.ndarray) -> np.ndarray:
     )
 
 
-def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Generator) -> Result:
+def predict(study: Study, config: int, s: float, p_a: float | tuple[float, ...], rng: np.random.Generator) -> Result:
     """Like `seed001.simulate`, with σ_d and the position errors predicted (μ_P reported as the
     mean predicted RMS error √tr Σ_jj)."""
     if len(study.types) != 2 or any(t.kind != "angles" for t in study.types):
@@ -46,6 +46,8 @@ def predict(study: Study, config: int, s: float, p_a: float, rng: np.random.Gene
             "the analytic mode covers two types of angular devices (seed 001's networks); "
             "use the Monte Carlo for other mixes"
         )
+    if isinstance(p_a, tuple):
+        raise ValueError("the analytic mode takes p_a levels, not [study] shares; use the Monte Carlo")
     pos = grid(study, s)
     n_dev = len(pos)
     n_a = round(p_a * n_dev)

@@ -12,6 +12,7 @@ enable-bit encoding ([FLAG] in the digest): both are parameters here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -19,9 +20,15 @@ from lvmd.design.coverage import fitness, o1, o2_point, o3_point, pdop
 from lvmd.geometry import rotation
 
 
+class SensingModel(Protocol):
+    """A sensor's sensing model (lvmd.design.coverage): p(C, R, X) > 0 where X is seen."""
+
+    def p(self, C: np.ndarray, Rot: np.ndarray, X: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass
 class PlacementProblem:
-    model: object  # a sensing model with .p(C, R, X)
+    model: SensingModel
     bounds: np.ndarray  # (5, 2): x, y, z, ω, φ
     receivers_a: np.ndarray  # (m, 3) probe receiver A per measurement point
     receivers_b: np.ndarray  # (m, 3)

@@ -19,7 +19,7 @@ import tomllib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 
@@ -45,7 +45,7 @@ def load_spec(path: str) -> Study:
         raise ValueError(f"{path}: one [[type]] needs [study] shares = [[1.0]]")
     try:
         tt = tuple(DeviceType(**t) for t in types)
-        args = {
+        args: dict[str, Any] = {
             k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
             for k, v in st.items()
         }
@@ -69,7 +69,7 @@ def study_key(study: Study) -> dict:
     return json.loads(json.dumps(asdict(study)))
 
 
-def _one(study: Study, config: int, s: float, p_a: float) -> tuple[dict, float]:
+def _one(study: Study, config: int, s: float, p_a: float | tuple[float, ...]) -> tuple[dict, float]:
     """One configuration's result and the seconds its worker spent on it."""
     t0 = time.perf_counter()
     rng = np.random.default_rng([study.seed, config])

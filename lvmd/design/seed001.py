@@ -50,7 +50,7 @@ class Study:
     area_m: tuple[float, float] = (15.0, 15.0)
     height_m: float = 3.0  # points uniform in [0, height] above the floor
     mount_height_m: float = 4.5  # ceiling cameras, facing down
-    types: tuple[DeviceType, DeviceType] = ()
+    types: tuple[DeviceType, ...] = ()  # two, or more with `shares`
     spacings_m: tuple[float, ...] = ()
     p_a: tuple[float, ...] = ()  # share of type-A devices (first type), two types
     #: mix levels for any number of types: each a share per type summing to 1 (instead of p_a)
@@ -65,10 +65,12 @@ class Study:
     #: "mc": seed 001's Monte Carlo; "analytic": the law of propagation (`lvmd.design.analytic`)
     mode: str = "mc"
 
-    def configurations(self) -> list[tuple[int, float, float]]:
-        """(config no., s, p_A) in seed 001 Table A.1's order: δ descending, then p_A descending."""
+    def configurations(self) -> list[tuple[int, float, float | tuple[float, ...]]]:
+        """(config no., s, p_A or shares) in seed 001 Table A.1's order: δ descending, then p_A descending."""
         out, k = [], 1
-        mixes = [tuple(m) for m in self.shares] if self.shares else sorted(self.p_a, reverse=True)
+        mixes: list[float | tuple[float, ...]] = (
+            [tuple(m) for m in self.shares] if self.shares else sorted(self.p_a, reverse=True)
+        )
         for s in sorted(self.spacings_m):
             for p in mixes:
                 out.append((k, s, p))

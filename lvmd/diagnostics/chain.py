@@ -109,7 +109,7 @@ def sensor_physical(job: Sequence[Observation], d: DiagnosticsSettings) -> Check
     # every link is tested against its own σ: normalise so one threshold fits all
     eps = [(a.values["d"] - b.values["d"]) / np.sqrt(a.cov[0, 0] + b.cov[0, 0]) for a, b in pairs]
     c = transmitter_receiver_check(
-        eps, np.zeros(len(eps)), 1.0, d.alpha, [a.sensor for a, _ in pairs], sidak=d.per_link_alpha == "sidak"
+        eps, [0.0] * len(eps), 1.0, d.alpha, [a.sensor for a, _ in pairs], sidak=d.per_link_alpha == "sidak"
     )
     c.detail = f"{len(pairs)} link(s) measured both ways; statistic and threshold in σ of the difference"
     return c

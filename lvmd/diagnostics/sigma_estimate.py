@@ -95,7 +95,7 @@ class References:
             return None
         i = bisect.bisect_left(ts, t_ns)
         best = min((j for j in (i - 1, i) if 0 <= j < len(ts)), key=lambda j: abs(ts[j] - t_ns))
-        return self._x[target][best] if abs(ts[best] - t_ns) <= self.max_dt_ns else None
+        return self._x[target or ""][best] if abs(ts[best] - t_ns) <= self.max_dt_ns else None
 
 
 def residuals(site: Site, obs: Observation, X: np.ndarray) -> dict[str, float]:

@@ -222,6 +222,7 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
     sol = gls.solve(build_batch(site, sub_jobs)) if sub_jobs else None
     per_target: list[list[tuple[str, int, bool]]] = [[] for _ in targets]
     for j, (k, name) in enumerate(owner):
+        assert sol is not None  # owner is not empty: there were systems to solve
         ok = observability(sub_jobs[j], str(sol.status[j])).passed
         per_target[k].append((name, j, ok))
     out = []
@@ -262,6 +263,7 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
                 )
             )
             continue
+        assert sol is not None  # good is not empty: some system was solved
         xg, cg, chi2g, _ = gls.combine_competitive(
             sol.x[good][None], sol.cov[good][None], np.ones((1, len(good)), bool)
         )
@@ -308,7 +310,7 @@ def _unlabelled(site: Site, ep: Epoch, problems: list[str]) -> list[FusedPoint]:
         )
         index.append(obs)
     matches = match_blobs(views, alpha=site.diagnostics.alpha) if len(views) >= 2 else []
-    matches = sorted((m for m in matches if m.x is not None), key=lambda m: tuple(m.x))
+    matches = sorted((m for m in matches if m.x is not None), key=lambda m: tuple(m.x if m.x is not None else ()))
     out = []
     for k, m in enumerate(matches):
         obs = [index[vi][bj] for vi, bj in m.views]
@@ -358,7 +360,7 @@ def _tip_point(site: Site, probe, pa: FusedPoint, pb: FusedPoint, method: str) -
         "dof": pa.dof + pb.dof,
         "iterations": max(pa.iterations, pb.iterations),
     }
-    if pa.x is None or pb.x is None:
+    if pa.x is None or pb.x is None or pa.cov is None or pb.cov is None:
         missing = Check(
             "tip_inputs",
             None,

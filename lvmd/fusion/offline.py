@@ -99,5 +99,8 @@ def fuse_stream(
         if errors is not None:
             print(f"epoch at t_ns={t_ns}: {msg}", file=errors)
 
-    fuse_observations(site, _parsed(src), lambda p: dst.write(p.to_json() + "\n"), on_bad, on_problem, method, window_s)
+    def on_point(p: FusedPoint) -> None:
+        dst.write(p.to_json() + "\n")
+
+    fuse_observations(site, _parsed(src), on_point, on_bad, on_problem, method, window_s)
     return bad

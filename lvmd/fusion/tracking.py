@@ -160,9 +160,14 @@ class Tracker:
         return True
 
     def update(self, obs: Observation) -> list[FusedPoint]:
-        tr = self.tracks[obs.target]
+        """Update the track of `obs.target` (it has one: `has_track`) by `obs` at its own time;
+        returns the target's point (and its probe's tip) when the update was used."""
+        target = obs.target
+        if target is None:
+            raise ValueError("a tracked observation has a target")
+        tr = self.tracks[target]
         if (obs.t_ns - tr.t_ns) > MAX_SILENCE_S * 1e9:
-            del self.tracks[obs.target]  # silent too long: the motion model no longer holds
+            del self.tracks[target]  # silent too long: the motion model no longer holds
             self.counters["restarts"] += 1
             return []
         if obs.t_ns < tr.t_ns:
@@ -191,16 +196,16 @@ class Tracker:
         if len(tr.history) > MAX_REDO + 1:  # only the last few can be re-run exactly
             del tr.history[: -MAX_REDO - 1]
         if tr.gated_in_a_row >= MAX_GATED:
-            del self.tracks[obs.target]
+            del self.tracks[target]
             self.counters["restarts"] += 1
             return []
         if not ok:
             return []
-        if self.min_period_ns and tr.t_ns - self._last_point.get(obs.target, -1 << 62) < self.min_period_ns:
+        if self.min_period_ns and tr.t_ns - self._last_point.get(target, -1 << 62) < self.min_period_ns:
             return []
-        self._last_point[obs.target] = tr.t_ns
+        self._last_point[target] = tr.t_ns
         out = [self.point(tr, obs)]
-        tip = self._tip(obs.target, tr)
+        tip = self._tip(target, tr)
         if tip is not None:
             out.append(tip)
         return out
