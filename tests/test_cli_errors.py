@@ -1,7 +1,7 @@
 """Every verb, given bad input of every kind, exits non-zero with one clear line on stderr and no
 traceback (issue 16 §3): missing, unreadable, empty and wrong-type files, a directory where a file
 is expected, a port already in use, an endpoint that cannot be parsed, a recording cut in the
-middle, driver options that are wrong. Run in-process through `lvmd.cli.main` (the entry point of
+middle, driver options that are wrong. Run in-process through `lvmd.cli.main.main` (the entry point of
 the `lvmd` script); a few through a real process as well."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from lvmd.cli import main
+from lvmd.cli.main import main
 from lvmd.site import dump_site_toml
 from sims.cricket import mscms1_world, site_document
 
@@ -159,7 +159,7 @@ def test_bad_input_is_one_clear_line(command, says, files, busy_port, capsys):
 
 
 def test_every_verb_is_walked():
-    from lvmd.cli import build_parser
+    from lvmd.cli.main import build_parser
     verbs = set(build_parser()._subparsers._group_actions[0].choices)   # noqa: SLF001 - argparse keeps them there
     walked = {c.split()[0] for c, _ in CASES}
     assert verbs - {"drivers"} <= walked, verbs - walked
