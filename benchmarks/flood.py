@@ -9,7 +9,7 @@ nesting, NaN, a negative covariance, an unknown sensor and random bytes, as fast
 
 Prints, per phase: points/s and diag events/s by event; the flood's achieved rate; the time from
 the flood's end to the first point after it; the fusion loop's counters. `--json FILE` writes
-the figures (tests/test_flood.py runs a short flood and asserts on them).
+the figures (tests/e2e/test_flood.py runs a short flood and asserts on them).
 
     python benchmarks/flood.py [--seconds 10] [--rate 0] [--json out.json]
 """

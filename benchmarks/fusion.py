@@ -25,7 +25,7 @@ from lvmd.fusion import candidates  # noqa: E402
 from lvmd.fusion.gls import solve  # noqa: E402
 from lvmd.fusion.distances import solve_distances  # noqa: E402
 from lvmd.fusion.multilateration import DistanceBatch  # noqa: E402
-from tests.netsim import observe, random_sensors  # noqa: E402
+from sims.networks import observe, random_sensors  # noqa: E402
 
 
 def mixed(rng, n: int):

@@ -10,7 +10,7 @@ growth (RSS after the first 10 % against the end) and observations with non-fini
 
     python scripts/fuzz.py --frames 1000000 --parser all [--seed 1] [--time-limit 1.0]
 
-Exit status 1 if anything was found. CI runs a short budget of it (tests/test_fuzz_campaign.py).
+Exit status 1 if anything was found. CI runs a short budget of it (tests/unit/lvmd/test_fuzz_campaign.py).
 """
 
 from __future__ import annotations

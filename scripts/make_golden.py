@@ -1,7 +1,7 @@
 """Regenerate the golden recordings of tests/data/golden/: for each scenario, `lvmd sim` serves
 the simulated devices, `lvmd record` records them for a few seconds, and `lvmd replay` writes the
 expected lvm.point/1 output. Run it only when a driver or the fusion changes on purpose, and say
-why in the commit: tests/test_golden.py diffs every replay against these files.
+why in the commit: tests/unit/lvmd/test_golden.py diffs every replay against these files.
 
     .venv/bin/python scripts/make_golden.py [--only mscms1,workshop] [--points-only | --rewrite]
 

@@ -15,7 +15,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from lvmd.fusion.gls import competitive, solve  # noqa: E402
-from tests.netsim import observe, random_sensors  # noqa: E402
+from sims.networks import observe, random_sensors  # noqa: E402
 
 SIG_D = (0.0, 2.5e-6)            # eq. 37/39: 2.5·d·10⁻³ read as mm per m
 SIG_LT = np.radians(8e-4)        # eq. 37: degrees

@@ -21,7 +21,7 @@ def node_settings(args):
 
 def as_client(zen, endpoint: str) -> None:
     """Join `endpoint` as a zenoh client instead of listening: as a peer a node expects to reach the
-    other peers directly, which fails across hosts and namespaces (measured in tests/test_netns.py)."""
+    other peers directly, which fails across hosts and namespaces (measured in tests/e2e/test_netns.py)."""
     zen.mode, zen.connect, zen.listen = "client", [endpoint], []
 
 

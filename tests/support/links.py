@@ -1,0 +1,25 @@
+"""A DeviceLink (drivers.base) that keeps what a driver reports, for driver tests without a daemon."""
+
+from __future__ import annotations
+
+
+class RecordingLink:
+    """A DeviceLink that keeps what a driver reports."""
+
+    def __init__(self) -> None:
+        self.obs = []
+        self.diags = []
+        self.counters: dict[str, int] = {}
+        self.states = []
+
+    def observation(self, obs) -> None:
+        self.obs.append(obs)
+
+    def diag(self, event, **fields) -> None:
+        self.diags.append((event, fields))
+
+    def connected(self, up, reason="") -> None:
+        self.states.append((up, reason))
+
+    def count(self, counter, n=1) -> None:
+        self.counters[counter] = self.counters.get(counter, 0) + n
