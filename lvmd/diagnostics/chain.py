@@ -18,14 +18,8 @@ import numpy as np
 
 from lvmd.diagnostics.checks import chi2_quantile, energy_check, energy_dof, transmitter_receiver_check
 from lvmd.model import Check, Observation
-from lvmd.sensors.ultrasound import feasible
+from lvmd.sensors import domain
 from lvmd.site import DiagnosticsSettings, Site
-
-#: Observation flags that mean "outside the device's operating domain".
-DOMAIN_FLAGS = ("out_of_range", "extrapolated")
-#: Cricket cone (book ch. 3): no reception beyond 80° off the transducer axis or beyond 6 m.
-US_CONE_DEG = 80.0
-US_RANGE_M = 6.0
 
 
 def observability(job: Sequence[Observation], status: str) -> Check:
@@ -50,22 +44,12 @@ def operating_domain(site: Site, job: Sequence[Observation], x: np.ndarray) -> C
     worst = 0.0
     for o in job:
         s = site.sensors[o.sensor]
-        if any(f in DOMAIN_FLAGS for f in o.flags):
-            bad.append(o.sensor)
-            checked += 1
-            continue
-        dom = s.params.get("domain")
-        us = "ultrasound" in s.params
-        if dom is None and not us:
+        out = domain.outside(s, o.flags, x)
+        if out is None:
             continue
         checked += 1
-        v = x - s.position
-        r = float(np.linalg.norm(v))
-        ang = float(np.degrees(np.arccos(np.clip(v @ s.boresight / max(r, 1e-12), -1.0, 1.0))))
-        worst = max(worst, ang)
-        d_max = float(dom.get("d_max", np.inf)) if dom else US_RANGE_M
-        half = float(dom.get("half_angle_deg", 180.0)) if dom else US_CONE_DEG
-        out = r > d_max or ang > half or (us and not bool(feasible(r * 1000.0, ang)))
+        if not any(f in domain.DOMAIN_FLAGS for f in o.flags):
+            worst = max(worst, domain.off_axis_deg(s, x)[1])
         if out:
             bad.append(o.sensor)
     if not checked:
