@@ -4,14 +4,21 @@
 from __future__ import annotations
 
 import threading
+from typing import Any
 
 import can
+import numpy as np
 
 from drivers.base import Driver
 from drivers.transport import open_can
+from lvmd.model import UNSTAMPED, Observation
+from lvmd.site import SensorConfig
 
 
 class CanDriver(Driver):
+    #: A driver that publishes `tilt` sets these (publish_tilt): its sensor and the target it is on.
+    sensor: SensorConfig
+    target: str | None = None
     silence_s: float = 1.0
     open_errors = (can.CanError, OSError, ValueError)
     lost_errors = (can.CanError, OSError)
@@ -21,6 +28,35 @@ class CanDriver(Driver):
 
     def on_open(self, bus) -> None:
         """Hook after the bus is open (e.g. send NMT start)."""
+
+    def publish_tilt(
+        self,
+        msg: can.Message,
+        t_ns: int,
+        roll: float,
+        pitch: float,
+        cov: np.ndarray,
+        raw: dict[str, Any],
+        flags: list[str] | None = None,
+    ) -> None:
+        """One `tilt` observation of this device's sensor (the inclinometers' common form): the
+        interface's frame time stamp is the device time (docs/protocols/can-tilt.md)."""
+        self.link.observation(
+            Observation(
+                self.site.name,
+                self.sensor.id,
+                self.target,
+                t_ns,
+                UNSTAMPED,
+                "tilt",
+                {"roll": roll, "pitch": pitch},
+                cov,
+                {**raw, "device": self.device.id},
+                t_device=msg.timestamp,
+                t_host_ns=t_ns,
+                flags=flags or [],
+            )
+        )
 
     def open(self):
         return self.io.open("can", open_can, self.device.transport)

@@ -24,7 +24,6 @@ import numpy as np
 from drivers.base import OPTIONAL_TARGET, SENSOR
 from drivers.can_base import CanDriver
 from drivers.options import Option, in_range
-from lvmd.model import UNSTAMPED, Observation
 
 NMT_STATES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 
@@ -69,26 +68,18 @@ class CiA410Driver(CanDriver):
         cid, data = msg.arbitration_id, bytes(msg.data)
         if cid == 0x180 + self.node:
             lon, lat = decode_tpdo1(data, self.resolution)
-            self.link.observation(
-                Observation(
-                    self.site.name,
-                    self.sensor.id,
-                    self.target,
-                    t_ns,
-                    UNSTAMPED,
-                    "tilt",
-                    {"roll": lat, "pitch": lon},
-                    np.eye(2) * self.sigma**2,
-                    {
-                        "slope_long16": struct.unpack_from("<h", data)[0],
-                        "slope_lat16": struct.unpack_from("<h", data, 2)[0],
-                        "resolution_deg": self.resolution,
-                        "node_id": self.node,
-                        "device": self.device.id,
-                    },
-                    t_device=msg.timestamp,
-                    t_host_ns=t_ns,
-                )
+            self.publish_tilt(
+                msg,
+                t_ns,
+                lat,
+                lon,
+                np.eye(2) * self.sigma**2,
+                {
+                    "slope_long16": struct.unpack_from("<h", data)[0],
+                    "slope_lat16": struct.unpack_from("<h", data, 2)[0],
+                    "resolution_deg": self.resolution,
+                    "node_id": self.node,
+                },
             )
         elif cid == 0x700 + self.node:
             if len(data) < 1:

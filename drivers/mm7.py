@@ -23,7 +23,6 @@ import numpy as np
 
 from drivers.base import OPTIONAL_TARGET, SENSOR
 from drivers.can_base import CanDriver
-from lvmd.model import UNSTAMPED, Observation
 
 TX1, TX2, TX3 = 0x174, 0x178, 0x17C
 
@@ -101,26 +100,18 @@ class MM7Driver(CanDriver):
             flags.append("dynamic")
         if any(f["status1"] or f["status2"] for f in (f1, f2, f3)):
             flags.append("status")
-        self.link.observation(
-            Observation(
-                self.site.name,
-                self.sensor.id,
-                self.target,
-                t_ns,
-                UNSTAMPED,
-                "tilt",
-                {"roll": roll, "pitch": pitch},
-                cov,
-                {
-                    "acc_g": a.tolist(),
-                    "rates_dps": [f2["rate"], f3["rate"], f1["rate"]],
-                    "temp_C": f1["temp_C"],
-                    "counter": f1["counter"],
-                    "crc": [f1["crc"], f2["crc"], f3["crc"]],
-                    "device": self.device.id,
-                },
-                t_device=msg.timestamp,
-                t_host_ns=t_ns,
-                flags=flags,
-            )
+        self.publish_tilt(
+            msg,
+            t_ns,
+            roll,
+            pitch,
+            cov,
+            {
+                "acc_g": a.tolist(),
+                "rates_dps": [f2["rate"], f3["rate"], f1["rate"]],
+                "temp_C": f1["temp_C"],
+                "counter": f1["counter"],
+                "crc": [f1["crc"], f2["crc"], f3["crc"]],
+            },
+            flags,
         )
