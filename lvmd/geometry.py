@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 
-def rotation(omega: float, phi: float, kappa: float) -> np.ndarray:
+def rotation(omega: float | np.ndarray, phi: float | np.ndarray, kappa: float | np.ndarray) -> np.ndarray:
     """R(ω, φ, κ) of seed 000 eq. 6: counter-clockwise ω about x, then φ about the new y, then κ
-    about the new z. Columns are the local axes expressed in the global frame."""
+    about the new z. Columns are the local axes expressed in the global frame. Elementwise for
+    arrays of angles: then (3, 3, …)."""
     cw, sw = np.cos(omega), np.sin(omega)
     cp, sp = np.cos(phi), np.sin(phi)
     ck, sk = np.cos(kappa), np.sin(kappa)

@@ -206,19 +206,20 @@ def tilt_rows(val: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def observation_rows(
     kind: str, val: np.ndarray, cov: np.ndarray, X0: np.ndarray, R: np.ndarray, X: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One observation of a point linearised at X: residual r (m,), Jacobian C = ∂ĥ/∂X (m, 3) of
-    the predicted rows and their covariance (m, m), so r ≈ C δX + noise. The same row functions as
-    the batched `System` (distance_rows, angle_rows, hybrid_rows); for the tracker, which updates
-    once per observation. `val` in the kind's component order (DESIGN.md §5)."""
+    """Observations of one kind of points, linearised at X: residuals r (…, m), Jacobians
+    C = ∂ĥ/∂X (…, m, 3) of the predicted rows and their covariance (…, m, m), so r ≈ C δX + noise.
+    The same row functions as the batched `System` (distance_rows, angle_rows, hybrid_rows); for
+    the tracker (one observation) and the calibration (all of a kind at once). `val` (…, m) in the
+    kind's component order (DESIGN.md §5); any leading dimensions, shared by every argument."""
     if kind == "distance":
-        r, u = distance_rows(val[0], X0, X)
-        return np.array([r]), u[None], cov[:1, :1]
+        r, u = distance_rows(val[..., 0], X0, X)
+        return r[..., None], u[..., None, :], cov[..., :1, :1]
     if kind == "angles":
-        C, q = angle_rows(val[0], val[1], R, X0)
-        return q - C @ X, C, angle_row_cov(val[0], val[1], R, X0, cov, X)
+        C, q = angle_rows(val[..., 0], val[..., 1], R, X0)
+        return q - (C @ X[..., None])[..., 0], C, angle_row_cov(val[..., 0], val[..., 1], R, X0, cov, X)
     if kind == "hybrid":
         C, q, S = hybrid_rows(val, R, X0, cov)
-        return q - C @ X, C, S
+        return q - (C @ X[..., None])[..., 0], C, S
     raise ValueError(f"kind {kind!r} has no rows in a point (tilt observes a pose: tilt_rows)")
 
 

@@ -1,0 +1,363 @@
+"""Method `network` (seed 003): one GLS over every estimated sensor pose, every station's body
+pose and the bodies' target coordinates (with their CMM σ as prior), from the observations of the
+bodies' targets taken while each station held still.
+
+Assignment (issue 12 contract): an observation belongs to the station whose window holds its
+`t_ns`; its `target` is the label of a target of that station's body; every sample is an
+independent observation weighted by its own `cov`. Observations outside every window, of a sensor
+the site does not declare, of a label the body does not have, or of a kind this method does not use
+yet (tilt) are ignored and counted.
+
+Start: the estimated sensors' site-file poses (an installation drawing's); each station's body
+pose from its targets localised by the fusion's own GLS with those poses (a rigid fit, Kabsch),
+or the plan's `pose`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from lvmd.calibration.adjust import Linearized, Problem, Solution, solve
+from lvmd.calibration.plan import Plan
+from lvmd.calibration.rows import axes, body_rows, rotations
+from lvmd.errors import LvmdError
+from lvmd.fusion import gls
+from lvmd.fusion.admission import SUPPORTED_KINDS
+from lvmd.fusion.engine import build_batch
+from lvmd.model import Observation
+from lvmd.site import Site
+
+TOL_M, TOL_RAD = 1e-9, 1e-10
+
+
+class CalibrationError(LvmdError, ValueError):
+    """A calibration that cannot be set up or solved (says why)."""
+
+
+@dataclass
+class Layout:
+    """Where each block of unknowns is in x."""
+
+    sensors: list[str]  # estimated, in order
+    sensor_col: dict[str, int]  # first column of the sensor's block (pos, then angles if any)
+    stations: list[str]
+    station_col: dict[str, int]  # -1: a known pose (held)
+    targets: list[tuple[str, str]]  # (body, label) estimated with their prior
+    target_col: dict[tuple[str, str], int]
+    size: int = 0
+
+
+@dataclass
+class _Group:
+    """One kind's assigned observations as arrays, with what each one is of."""
+
+    val: np.ndarray  # (N, m)
+    cov: np.ndarray  # (N, m, m)
+    sensor: list[str]
+    station: list[str]
+    target: list[tuple[str, str]]  # (body, label)
+
+
+@dataclass
+class Assigned:
+    obs: list[tuple[Observation, str]]  # (observation, station id)
+    ignored: Counter = field(default_factory=Counter)
+    per_sensor: Counter = field(default_factory=Counter)  # scalar equations per sensor (m of eq. 8)
+
+
+def assign(site: Site, plan: Plan, observations) -> Assigned:
+    """Observations to stations (module docstring); the rest counted by reason."""
+    out = Assigned([])
+    for o in observations:
+        st = plan.station_at(o.t_ns)
+        if st is None:
+            out.ignored["outside_stations"] += 1
+        elif o.sensor not in site.sensors:
+            out.ignored["unknown_sensor"] += 1
+        elif o.kind not in SUPPORTED_KINDS:
+            out.ignored[f"kind_{o.kind}"] += 1
+        elif o.target not in plan.bodies[st.body].targets:
+            out.ignored["unknown_target"] += 1
+        else:
+            out.obs.append((o, st.id))
+            out.per_sensor[o.sensor] += len(o.components)
+    return out
+
+
+def dof_of(kind: str) -> int:
+    """Seed 003 eq. 8's dof: 3 for a distance sensor, 6 for angular and hybrid ones."""
+    return 3 if kind == "distance" else 6
+
+
+def _kabsch(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t with X ≈ R P + t (least squares); one point: R = I."""
+    if len(P) == 1:
+        return np.eye(3), X[0] - P[0]
+    cp, cx = P.mean(0), X.mean(0)
+    H = (P - cp).T @ (X - cx)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cx - R @ cp
+
+
+def angles_of(R: np.ndarray) -> np.ndarray:
+    """(ω, φ, κ) of R = Rx(ω) Ry(φ) Rz(κ) (seed 003 §2.2 [D]): φ = asin R13, ω = atan2(−R23, R33),
+    κ = atan2(−R12, R11); ω, κ in (−π, π], φ in [−π/2, π/2]."""
+    return np.array(
+        [np.arctan2(-R[1, 2], R[2, 2]), np.arcsin(np.clip(R[0, 2], -1.0, 1.0)), np.arctan2(-R[0, 1], R[0, 0])]
+    )
+
+
+class Network:
+    """The `network` problem for one site, plan and set of observations."""
+
+    def __init__(self, site: Site, plan: Plan, observations) -> None:
+        self.site, self.plan = site, plan
+        self.assigned = assign(site, plan, observations)
+        est = [s for s in plan.estimated(site.sensors) if site.sensors[s].kind in SUPPORTED_KINDS]
+        if not est:
+            raise CalibrationError(f"{plan.source}: calibration.estimate names no distance, angular or hybrid sensor")
+        seen = set(self.assigned.per_sensor)
+        blind = [s for s in est if s not in seen]
+        if blind:
+            raise CalibrationError(f"no observation of {', '.join(blind)} in any station: they cannot be estimated")
+        col = 0
+        sensor_col = {}
+        for s in est:
+            sensor_col[s] = col
+            col += dof_of(site.sensors[s].kind)
+        station_col = {}
+        for st in plan.stations:
+            station_col[st.id] = -1 if st.pose is not None else col
+            col += 0 if st.pose is not None else 6
+        targets, target_col = [], {}
+        for b in plan.bodies.values():
+            if b.sigma > 0:
+                for label in b.targets:
+                    targets.append((b.id, label))
+                    target_col[(b.id, label)] = col
+                    col += 3
+        self.layout = Layout(est, sensor_col, [s.id for s in plan.stations], station_col, targets, target_col, col)
+        self.held = [s for s in site.sensors if s not in sensor_col]
+        if plan.datum == "fixed" and not self.held and all(st.pose is None for st in plan.stations):
+            raise CalibrationError(
+                f"{plan.source}: datum = 'fixed' needs a held sensor or a station with a known pose; "
+                "every sensor is estimated (use datum = 'free')"
+            )
+        self._prepare()
+
+    # --- the observations as arrays, by kind --------------------------------------------------
+    def _prepare(self) -> None:
+        L, plan = self.layout, self.plan
+        self.groups: dict[str, _Group] = {}
+        for kind in SUPPORTED_KINDS:
+            items = [(o, st) for o, st in self.assigned.obs if o.kind == kind]
+            if not items:
+                continue
+            self.groups[kind] = _Group(
+                val=np.array([o.vector() for o, _ in items]),
+                cov=np.array([np.asarray(o.cov, float) for o, _ in items]),
+                sensor=[o.sensor for o, _ in items],
+                station=[st for _, st in items],
+                target=[(plan.station(st).body, o.target or "") for o, st in items],
+            )
+        self.n_rows = sum(g.val.size for g in self.groups.values())
+        self.n_rows += 3 * len(L.targets)
+
+    # --- parameters ---------------------------------------------------------------------------
+    def initial(self) -> np.ndarray:
+        """x0 (module docstring)."""
+        x = np.zeros(self.layout.size)
+        for s, c in self.layout.sensor_col.items():
+            cfg = self.site.sensors[s]
+            x[c : c + 3] = cfg.position
+            if cfg.kind != "distance":
+                x[c + 3 : c + 6] = cfg.rotation_angles
+        unknown = [st.id for st in self.plan.stations if self.layout.station_col[st.id] >= 0]
+        for sid, pose in zip(unknown, self._start_poses(unknown), strict=True):
+            c = self.layout.station_col[sid]
+            x[c : c + 6] = pose
+        for (b, label), c in self.layout.target_col.items():
+            x[c : c + 3] = self.plan.bodies[b].targets[label]
+        return x
+
+    def _start_poses(self, station_ids: list[str]) -> list[np.ndarray]:
+        """Each station's body pose from its targets, localised in one batched GLS with the site's
+        rough poses, then a rigid fit of the body's target coordinates to them."""
+        jobs, owner = [], []
+        for sid in station_ids:
+            by_label: dict[str, list[Observation]] = {}
+            for o, st in self.assigned.obs:
+                if st == sid:
+                    by_label.setdefault(o.target or "", []).append(o)
+            if not by_label:
+                raise CalibrationError(f"station {sid!r}: no observation of its body's targets")
+            for label, job in sorted(by_label.items()):
+                jobs.append(job)
+                owner.append((sid, label))
+        sol = gls.solve(build_batch(self.site, jobs))
+        out = []
+        for sid in station_ids:
+            body = self.plan.bodies[self.plan.station(sid).body]
+            ok = [i for i, (s, _) in enumerate(owner) if s == sid and sol.status[i] == "ok"]
+            if not ok:
+                raise CalibrationError(f"station {sid!r}: no target could be localised with the site's rough poses")
+            R, t = _kabsch(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
+            out.append(np.concatenate([t, angles_of(R)]))
+        return out
+
+    def unpack(self, x: np.ndarray):
+        """Every sensor's (position, angles), every station's (position, angles), every target's p."""
+        sensors = {}
+        for s, cfg in self.site.sensors.items():
+            c = self.layout.sensor_col.get(s)
+            if c is None:
+                sensors[s] = (cfg.position, cfg.rotation_angles)
+            else:
+                ang = x[c + 3 : c + 6] if cfg.kind != "distance" else cfg.rotation_angles
+                sensors[s] = (x[c : c + 3], ang)
+        stations = {}
+        for st in self.plan.stations:
+            c = self.layout.station_col[st.id]
+            pose = x[c : c + 6] if c >= 0 or st.pose is None else st.pose
+            stations[st.id] = (pose[:3], pose[3:])
+        targets = {}
+        for b in self.plan.bodies.values():
+            for label, p in b.targets.items():
+                c = self.layout.target_col.get((b.id, label))
+                targets[(b.id, label)] = p if c is None else x[c : c + 3]
+        return sensors, stations, targets
+
+    # --- linearisation ------------------------------------------------------------------------
+    def linearize(self, x: np.ndarray, whitening: dict | None = None) -> Linearized:
+        """Whitened residuals and Jacobian at x; `whitening` (Cholesky factors per kind, from an
+        earlier call) holds the weights instead of re-evaluating them at x."""
+        sensors, stations, targets = self.unpack(x)
+        used = {}
+        L = self.layout
+        rows_i, cols_i, vals, es = [], [], [], []
+        row0 = 0
+        for kind, g in self.groups.items():
+            X0 = np.array([sensors[s][0] for s in g.sensor])
+            sa = np.array([sensors[s][1] for s in g.sensor])
+            Xp = np.array([stations[s][0] for s in g.station])
+            pa = np.array([stations[s][1] for s in g.station])
+            p = np.array([targets[t] for t in g.target])
+            rows = body_rows(kind, g.val, g.cov, X0, sa, Xp, pa, p)
+            Lc = np.linalg.cholesky(rows.S) if whitening is None else whitening[kind]
+            used[kind] = Lc
+            N, m = rows.r.shape
+            es.append(np.linalg.solve(Lc, rows.r[..., None])[..., 0].ravel())
+            ridx = row0 + np.arange(N * m).reshape(N, m)
+            blocks = [
+                ([L.sensor_col.get(s, -1) for s in g.sensor], rows.d_sensor_pos, 0),
+                ([L.station_col[s] for s in g.station], rows.d_station_pos, 0),
+                ([L.station_col[s] for s in g.station], rows.d_station_ang, 3),
+                ([L.target_col.get(t, -1) for t in g.target], rows.d_target, 0),
+            ]
+            if kind != "distance":
+                blocks.append(([L.sensor_col.get(s, -1) for s in g.sensor], rows.d_sensor_ang, 3))
+            for first_cols, J, offset in blocks:
+                first = np.asarray(first_cols)
+                use = first >= 0
+                if not use.any():
+                    continue
+                Jw = np.linalg.solve(Lc[use], J[use])  # (n_use, m, 3), whitened
+                cols = first[use][:, None, None] + offset + np.arange(3)[None, None, :]
+                rws = np.broadcast_to(ridx[use][:, :, None], Jw.shape)
+                rows_i.append(rws.ravel())
+                cols_i.append(np.broadcast_to(cols, Jw.shape).ravel())
+                vals.append(Jw.ravel())
+            row0 += N * m
+        for (b, label), c in L.target_col.items():  # prior: the body's calibrated coordinates
+            sig = self.plan.bodies[b].sigma
+            es.append((self.plan.bodies[b].targets[label] - targets[(b, label)]) / sig)
+            rows_i.append(row0 + np.arange(3))
+            cols_i.append(c + np.arange(3))
+            vals.append(np.full(3, 1.0 / sig))
+            row0 += 3
+        A = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(row0, L.size)
+        )
+        return Linearized(np.concatenate(es), A, used)
+
+    # --- datum --------------------------------------------------------------------------------
+    def gauge(self, x: np.ndarray) -> np.ndarray:
+        """(u, 6): a common translation and an infinitesimal rotation (about the estimated sensors'
+        centroid) of every sensor and station; the bodies' target coordinates do not move."""
+        L = self.layout
+        G = np.zeros((L.size, 6))
+        pos = np.array([x[c : c + 3] for c in L.sensor_col.values()])
+        centre = pos.mean(0)
+
+        def block(c: int, position: np.ndarray, angles: np.ndarray | None) -> None:
+            G[c : c + 3, :3] = np.eye(3)
+            v = position - centre
+            G[c : c + 3, 3:] = -np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])  # θ × v
+            if angles is not None:
+                G[c + 3 : c + 6, 3:] = np.linalg.solve(axes(angles), np.eye(3))
+
+        for s, c in L.sensor_col.items():
+            distance = self.site.sensors[s].kind == "distance"
+            block(c, x[c : c + 3], None if distance else x[c + 3 : c + 6])
+        for c in L.station_col.values():
+            if c >= 0:
+                block(c, x[c : c + 3], x[c + 3 : c + 6])
+        return G
+
+    def constraints(self, x: np.ndarray) -> np.ndarray | None:
+        """Inner constraints for datum = 'free' on the gauge directions the data leave free,
+        applied to the estimated sensors' blocks (minimum norm of their changes). None if fixed."""
+        if self.plan.datum == "fixed":
+            return None
+        G = self.gauge(x)
+        A = self.linearize(x).A
+        scale = np.sqrt((A.multiply(A)).sum(axis=0)).A1
+        free = []
+        for j in range(G.shape[1]):
+            g = G[:, j]
+            if np.linalg.norm(A @ g) <= 1e-7 * np.linalg.norm(scale * g):
+                free.append(j)
+        if not free:
+            return None
+        Gc = G[:, free].copy()
+        sensor_rows = np.zeros(self.layout.size, bool)
+        for s, c in self.layout.sensor_col.items():
+            sensor_rows[c : c + dof_of(self.site.sensors[s].kind)] = True
+        Gc[~sensor_rows] = 0.0
+        return Gc
+
+    def problem(self) -> Problem:
+        tol = np.full(self.layout.size, TOL_M)
+        for s, c in self.layout.sensor_col.items():
+            if self.site.sensors[s].kind != "distance":
+                tol[c + 3 : c + 6] = TOL_RAD
+        for c in self.layout.station_col.values():
+            if c >= 0:
+                tol[c + 3 : c + 6] = TOL_RAD
+        return Problem(self.initial(), self.linearize, self.constraints, tol)
+
+    def solve(self, max_iter: int = 50) -> Solution:
+        sol = solve(self.problem(), max_iter=max_iter)
+        if self.plan.datum == "fixed":
+            G = self.gauge(sol.x)
+            A = self.linearize(sol.x).A
+            scale = np.sqrt((A.multiply(A)).sum(axis=0)).A1
+            free = [j for j in range(6) if np.linalg.norm(A @ G[:, j]) <= 1e-7 * np.linalg.norm(scale * G[:, j])]
+            if free:
+                names = ["x", "y", "z", "rotation about x", "rotation about y", "rotation about z"]
+                raise CalibrationError(
+                    "the held sensors do not fix the frame: free "
+                    + ", ".join(names[j] for j in free)
+                    + " (hold more sensors, or use datum = 'free')"
+                )
+        return sol
+
+
+def rotation_of(angles: np.ndarray) -> np.ndarray:
+    return rotations(np.asarray(angles)[None])[0]

@@ -1,0 +1,156 @@
+"""The calibration plan (TOML, docs/calibration.md): method, which sensors to estimate, the datum,
+the rigid bodies moved through the stations, and the stations' time windows (issue 12 contract)."""
+
+from __future__ import annotations
+
+import fnmatch
+import itertools
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lvmd.errors import SiteError
+
+METHODS = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras")
+#: Methods this version solves; the others are named in the contract and refused clearly.
+IMPLEMENTED = ("network",)
+DATUMS = ("fixed", "free")
+
+
+@dataclass
+class Body:
+    """A rigid body (artefact, probe, bar): target label → coordinates in the body frame (m)."""
+
+    id: str
+    targets: dict[str, np.ndarray]
+    sigma: float = 0.0  # σ of each target coordinate (CMM), m
+    tilt: str | None = None
+
+
+@dataclass
+class Station:
+    """The body held still from t_start_ns to t_end_ns; `pose` (x, y, z, ω, φ, κ) if known."""
+
+    id: str
+    body: str
+    t_start_ns: int
+    t_end_ns: int
+    pose: np.ndarray | None = None
+
+
+@dataclass
+class Plan:
+    method: str
+    estimate: list[str]
+    datum: str
+    bodies: dict[str, Body]
+    stations: list[Station]
+    source: str = "<plan>"
+    id: str = "calibration"
+    document: dict[str, Any] = field(default_factory=dict)
+
+    def estimated(self, sensor_ids) -> list[str]:
+        """The sensor ids (of `sensor_ids`) the plan estimates: ids or globs in `estimate`."""
+        return [s for s in sensor_ids if any(fnmatch.fnmatchcase(s, pat) for pat in self.estimate)]
+
+    def station(self, station_id: str) -> Station:
+        return next(s for s in self.stations if s.id == station_id)
+
+    def station_at(self, t_ns: int) -> Station | None:
+        """The station whose window holds t_ns (windows do not overlap: checked at load)."""
+        for st in self.stations:
+            if st.t_start_ns <= t_ns <= st.t_end_ns:
+                return st
+        return None
+
+
+def _need(t: dict, key: str, where: str, source: str, types: tuple, default: Any = ...) -> Any:
+    if key not in t:
+        if default is ...:
+            raise SiteError(source, f"{where}.{key}", "missing")
+        return default
+    v = t[key]
+    if (isinstance(v, bool) and bool not in types) or not isinstance(v, types):
+        raise SiteError(source, f"{where}.{key}", f"expected {' or '.join(x.__name__ for x in types)}, got {v!r}")
+    return v
+
+
+def _vec(v: Any, n: int, where: str, source: str) -> np.ndarray:
+    numbers = isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+    if not numbers or len(v) != n:
+        raise SiteError(source, where, f"expected {n} numbers, got {v!r}")
+    a = np.array(v, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise SiteError(source, where, "not finite")
+    return a
+
+
+def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
+    """A validated Plan from a parsed TOML document; a SiteError names the file and key."""
+    cal = _need(doc, "calibration", "(root)", source, (dict,))
+    method = _need(cal, "method", "calibration", source, (str,), "network")
+    if method not in METHODS:
+        raise SiteError(source, "calibration.method", f"expected one of {', '.join(METHODS)}, got {method!r}")
+    estimate = _need(cal, "estimate", "calibration", source, (list,))
+    if not estimate or not all(isinstance(x, str) and x for x in estimate):
+        raise SiteError(source, "calibration.estimate", "expected a list of sensor ids or globs")
+    datum = _need(cal, "datum", "calibration", source, (str,), "fixed")
+    if datum not in DATUMS:
+        raise SiteError(source, "calibration.datum", f"expected one of {', '.join(DATUMS)}, got {datum!r}")
+    bodies: dict[str, Body] = {}
+    for i, b in enumerate(_need(cal, "body", "calibration", source, (list,))):
+        where = f"calibration.body[{i}]"
+        if not isinstance(b, dict):
+            raise SiteError(source, where, "expected a table")
+        bid = _need(b, "id", where, source, (str,))
+        if bid in bodies:
+            raise SiteError(source, f"{where}.id", f"duplicate body id {bid!r}")
+        tt = _need(b, "targets", where, source, (dict,))
+        if not tt:
+            raise SiteError(source, f"{where}.targets", "a body needs at least one target")
+        targets = {k: _vec(v, 3, f"{where}.targets.{k}", source) for k, v in tt.items()}
+        sigma = float(_need(b, "sigma", where, source, (int, float), 0.0))
+        if not (math.isfinite(sigma) and sigma >= 0):
+            raise SiteError(source, f"{where}.sigma", f"must be ≥ 0, got {sigma}")
+        bodies[bid] = Body(bid, targets, sigma, _need(b, "tilt", where, source, (str,), None))
+    stations: list[Station] = []
+    for i, s in enumerate(_need(cal, "station", "calibration", source, (list,))):
+        where = f"calibration.station[{i}]"
+        if not isinstance(s, dict):
+            raise SiteError(source, where, "expected a table")
+        sid = _need(s, "id", where, source, (str,))
+        body = _need(s, "body", where, source, (str,))
+        if body not in bodies:
+            raise SiteError(source, f"{where}.body", f"no body {body!r} (bodies: {', '.join(bodies)})")
+        t0 = _need(s, "t_start_ns", where, source, (int,))
+        t1 = _need(s, "t_end_ns", where, source, (int,))
+        if t1 < t0:
+            raise SiteError(source, f"{where}.t_end_ns", f"ends before it starts ({t1} < {t0})")
+        pose = _vec(s["pose"], 6, f"{where}.pose", source) if "pose" in s else None
+        stations.append(Station(sid, body, t0, t1, pose))
+    if not stations:
+        raise SiteError(source, "calibration.station", "a plan needs at least one station")
+    ordered = sorted(stations, key=lambda s: s.t_start_ns)
+    for a, b in itertools.pairwise(ordered):
+        if b.t_start_ns <= a.t_end_ns:
+            raise SiteError(source, "calibration.station", f"stations {a.id!r} and {b.id!r} overlap in time")
+    if len({s.id for s in stations}) != len(stations):
+        raise SiteError(source, "calibration.station", "duplicate station ids")
+    return Plan(method, list(estimate), datum, bodies, stations, source, str(cal.get("id", "calibration")), doc)
+
+
+def load_plan(path: str | Path) -> Plan:
+    """Read and validate a plan file; every problem is a SiteError naming the file and key."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise SiteError(str(path), "(file)", f"cannot read: {getattr(e, 'strerror', None) or e}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SiteError(str(path), "(file)", f"not valid TOML: {e}") from None
+    return parse_plan(doc, str(path))

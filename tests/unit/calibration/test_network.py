@@ -1,0 +1,181 @@
+"""Calibration, method `network` (seed 003; issue 12): the rows against central differences of
+the measurement functions, noise-free recovery from installation-drawing poses, the datum, and a
+Monte Carlo whose NEES and σ̂0 follow their χ² laws (seed 003 §6.5 tests 2–5)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from lvmd.calibration.network import CalibrationError, Network, angles_of
+from lvmd.calibration.plan import parse_plan
+from lvmd.calibration.rows import body_rows, rotations
+from lvmd.errors import SiteError
+from lvmd.fusion.equations import observation_rows
+from lvmd.geometry import rotation
+from lvmd.site import parse_site
+from tests.support import calsim
+
+
+def _num_jac(f, x, h=1e-6):
+    cols = []
+    for k in range(len(x)):
+        e = np.zeros(len(x))
+        e[k] = h
+        cols.append((f(x + e) - f(x - e)) / (2 * h))
+    return np.stack(cols, -1)
+
+
+@pytest.mark.parametrize("kind", ["distance", "angles", "hybrid"])
+def test_the_rows_jacobians_are_the_derivatives_of_the_prediction(kind):
+    """Every block of body_rows against central differences of the residual itself."""
+    rng = np.random.default_rng(3)
+    m = {"distance": 1, "angles": 2, "hybrid": 3}[kind]
+    for _ in range(20):
+        X0, sa = rng.uniform(-3, 3, 3), rng.uniform(-1, 1, 3)
+        Xp, pa, p = rng.uniform(-1, 1, 3) + [4, 0, 0], rng.uniform(-1, 1, 3), rng.uniform(-0.3, 0.3, 3)
+        val = np.array([3.0, 0.2, 0.1])[-m:] if kind != "hybrid" else np.array([3.0, 0.2, 0.1])
+        val = val if kind != "distance" else np.array([3.0])
+        cov = np.eye(m) * 1e-6
+
+        def r(X0=X0, sa=sa, Xp=Xp, pa=pa, p=p):
+            return body_rows(kind, val[None], cov[None], X0[None], sa[None], Xp[None], pa[None], p[None]).r[0]
+
+        rows = body_rows(kind, val[None], cov[None], X0[None], sa[None], Xp[None], pa[None], p[None])
+        # r = observed − predicted: its derivative is minus the prediction's
+        for name, got, f, x in (
+            ("sensor position", rows.d_sensor_pos, lambda v: r(X0=v), X0),
+            ("sensor angles", rows.d_sensor_ang, lambda v: r(sa=v), sa),
+            ("station position", rows.d_station_pos, lambda v: r(Xp=v), Xp),
+            ("station angles", rows.d_station_ang, lambda v: r(pa=v), pa),
+            ("target", rows.d_target, lambda v: r(p=v), p),
+        ):
+            np.testing.assert_allclose(got[0], -_num_jac(f, x), rtol=1e-5, atol=1e-8, err_msg=name)
+
+
+def test_angles_of_inverts_the_rotation_and_rotations_is_batched():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        a = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-1.5, 1.5), rng.uniform(-np.pi, np.pi)])
+        np.testing.assert_allclose(angles_of(rotation(*a)), a, atol=1e-12)
+    A = rng.uniform(-1, 1, (4, 3))
+    np.testing.assert_allclose(rotations(A)[2], rotation(*A[2]))
+
+
+def _session(rng, perturb=(0.05, np.radians(2)), noise=True, datum="fixed", held=("lt-1",), sensors=None,
+             n_stations=12, samples=3):
+    sensors = sensors or calsim.network(rng)
+    poses = calsim.stations(rng, n_stations)
+    obs = calsim.observe(rng, sensors, poses, samples=samples, noise=noise)
+    site = parse_site(calsim.site_document(sensors, rng, *perturb, held=held), "cal.toml")
+    est = [s["id"] for s in sensors if s["id"] not in held]
+    plan = parse_plan(calsim.plan_document(est, datum=datum, n_stations=n_stations), "plan.toml")
+    return sensors, poses, Network(site, plan, obs)
+
+
+def test_noise_free_observations_give_the_truth_back_from_drawing_poses():
+    """±50 mm, ±2° starts (the issue's default installation-drawing error): the truth to 1e-9."""
+    rng = np.random.default_rng(4)
+    sensors, poses, net = _session(rng, noise=False)
+    sol = net.solve()
+    assert sol.converged and sol.chi2 < 1e-12
+    sens, st, _ = net.unpack(sol.x)
+    for s in sensors:
+        p, a = sens[s["id"]]
+        assert np.linalg.norm(p - s["position"]) < 1e-9, s["id"]
+        if s["kind"] != "distance":
+            R = rotation(*a)
+            assert np.abs(R - rotation(*s["angles"])).max() < 1e-9, s["id"]
+    for k, (Xp, _) in enumerate(poses):
+        assert np.linalg.norm(st[f"s{k + 1}"][0] - Xp) < 1e-9
+
+
+def test_a_free_datum_solves_a_network_with_nothing_held_up_to_its_frame():
+    """datum = 'free' with every sensor estimated (the contract: also distance-only): the shape is
+    the truth's, the frame the inner constraints choose (its distances between sensors are exact)."""
+    rng = np.random.default_rng(6)
+    sensors = [s for s in calsim.network(rng, n_hybrid=0, n_angles=0, n_distance=8)]
+    for s in sensors:
+        s["position"][2] = rng.uniform(2.2, 3.2)   # not coplanar: no mirror twin
+    sensors, _, net = _session(rng, noise=False, datum="free", held=(), sensors=sensors, samples=1)
+    sol = net.solve()
+    assert sol.converged and sol.chi2 < 1e-12 and sol.datum_defect == 6
+    sens, _, _ = net.unpack(sol.x)
+    P = np.array([sens[s["id"]][0] for s in sensors])
+    T = np.array([s["position"] for s in sensors])
+    D = np.linalg.norm(P[:, None] - P[None], axis=-1) - np.linalg.norm(T[:, None] - T[None], axis=-1)
+    assert np.abs(D).max() < 1e-8
+    assert np.linalg.matrix_rank(sol.Q[:24, :24], tol=1e-12 * np.abs(sol.Q).max()) == 24 - 6
+
+
+def test_a_fixed_datum_with_nothing_held_is_refused():
+    rng = np.random.default_rng(2)
+    with pytest.raises(CalibrationError, match="needs a held sensor"):
+        _session(rng, held=())
+
+
+def test_the_calibration_is_honest_nees_and_s0_follow_their_chi2_laws():
+    """200 noisy sessions of one layout (seed 003 §6.5 test 4): each estimated sensor's pose error
+    against its own covariance is χ²(6) (cameras) or χ²(3) (beacons); σ̂0² ~ χ²(dof)/dof.
+    Bands: the mean of 200 χ²(k) is k ± 3√(2k/200)."""
+    rng = np.random.default_rng(1507)
+    sensors = calsim.network(rng, n_hybrid=1, n_angles=3, n_distance=3)
+    poses = calsim.stations(rng, 8)
+    site = parse_site(calsim.site_document(sensors, rng, 0.05, np.radians(2), held=["lt-1"]), "cal.toml")
+    est = [s["id"] for s in sensors if s["id"] != "lt-1"]
+    plan = parse_plan(calsim.plan_document(est, n_stations=8), "plan.toml")
+    runs = 200
+    nees: dict[str, list[float]] = {s: [] for s in est}
+    s0sq = []
+    for _ in range(runs):
+        net = Network(site, plan, calsim.observe(rng, sensors, poses, samples=1))
+        sol = net.solve()
+        assert sol.converged
+        s0sq.append(sol.s0**2)
+        for s in sensors:
+            if s["id"] == "lt-1":
+                continue
+            c = net.layout.sensor_col[s["id"]]
+            k = 3 if s["kind"] == "distance" else 6
+            truth = np.concatenate([s["position"], s["angles"]])[:k]
+            e = sol.x[c : c + k] - truth
+            e[3:] = (e[3:] + np.pi) % (2 * np.pi) - np.pi
+            nees[s["id"]].append(float(e @ np.linalg.solve(sol.Q[c : c + k, c : c + k], e)))
+    for sid, v in nees.items():
+        k = 3 if sid.startswith("us") else 6
+        band = 3 * np.sqrt(2 * k / runs)
+        assert abs(np.mean(v) - k) < band, (sid, np.mean(v))
+        # the 95 % quantile of χ²(k): about 95 % of runs below it (binomial 3σ: ± 4.6 %)
+        assert abs(np.mean(np.array(v) <= chi2.ppf(0.95, k)) - 0.95) < 0.046, sid
+    dof = sol.dof
+    assert abs(np.mean(s0sq) - 1) < 3 * np.sqrt(2 / dof / runs)
+
+
+def test_a_plan_names_the_key_it_cannot_use():
+    good = calsim.plan_document(["cam-*"])
+    parse_plan(good, "p.toml")
+    bad = calsim.plan_document(["cam-*"])
+    bad["calibration"]["station"][1]["t_start_ns"] = bad["calibration"]["station"][0]["t_end_ns"]
+    with pytest.raises(SiteError, match=r"p.toml: calibration.station: stations 's1' and 's2' overlap"):
+        parse_plan(bad, "p.toml")
+    bad = calsim.plan_document(["cam-*"])
+    bad["calibration"]["method"] = "magic"
+    with pytest.raises(SiteError, match=r"calibration.method: expected one of network"):
+        parse_plan(bad, "p.toml")
+    bad = calsim.plan_document(["cam-*"])
+    bad["calibration"]["station"][0]["body"] = "bar"
+    with pytest.raises(SiteError, match=r"calibration.station\[0\].body: no body 'bar'"):
+        parse_plan(bad, "p.toml")
+
+
+def test_observation_rows_batched_equal_one_at_a_time():
+    rng = np.random.default_rng(9)
+    val = rng.uniform(-1, 1, (5, 2))
+    cov = np.array([np.eye(2) * 1e-6] * 5)
+    X0, R, X = rng.uniform(-1, 1, (5, 3)), rotations(rng.uniform(-1, 1, (5, 3))), rng.uniform(2, 3, (5, 3))
+    batch = observation_rows("angles", val, cov, X0, R, X)
+    for i in range(5):
+        one = observation_rows("angles", val[i], cov[i], X0[i], R[i], X[i])
+        for b, o in zip(batch, one, strict=True):
+            np.testing.assert_allclose(b[i], o)
