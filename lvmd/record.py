@@ -249,6 +249,25 @@ def replay_device(
     return link
 
 
+def merged_observations(site: Site, recs: dict[str, tuple[dict, list]], bus=None) -> tuple[list[Observation], dict]:
+    """Every device replayed in turn (fast), its observations merged in the order the live loop saw
+    them: arrival time, then device, then the driver's order. Also the links, per device."""
+    links = {dev: replay_device(site, dev, events, "fast", bus) for dev, (_, events) in recs.items()}
+    keyed = sorted(
+        (o.t_host_ns if o.t_host_ns is not None else o.t_ns, di, k, o)
+        for di, dev in enumerate(sorted(links))
+        for k, o in enumerate(links[dev].obs)
+    )
+    return [o for *_, o in keyed], links
+
+
+def replayed_observations(directory: str, salvage: bool = False) -> tuple[Site, list[Observation]]:
+    """The site of a recording and its observations as a fast replay makes them (`lvmd calibrate
+    --replay`)."""
+    site, recs = _load(directory, salvage)
+    return site, merged_observations(site, recs)[0]
+
+
 def replay(
     directory: str,
     pace: str = "fast",
@@ -262,14 +281,7 @@ def replay(
     site, recs = _load(directory, salvage)
     summary: dict[str, Any] = {"devices": {}, "points": 0}
     if pace == "fast":
-        links = {dev: replay_device(site, dev, events, "fast", bus) for dev, (_, events) in recs.items()}
-        # the order the live loop saw them in: arrival time, then device, then the driver's order
-        keyed = sorted(
-            (o.t_host_ns if o.t_host_ns is not None else o.t_ns, di, k, o)
-            for di, dev in enumerate(sorted(links))
-            for k, o in enumerate(links[dev].obs)
-        )
-        merged = [o for *_, o in keyed]
+        merged, links = merged_observations(site, recs, bus)
         summary["points"] = _fuse(site, merged, points_out, bus, method, errors)
     else:
         from lvmd.fusion_loop import FusionLoop

@@ -53,6 +53,10 @@ class SensorConfig:
     driver: str | None = None
     transport: str | None = None
     params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: the pose's covariance from a calibration (x, y, z, ω, φ, κ; 3×3 for a distance sensor), SI
+    pose_cov: np.ndarray | None = None
+    #: the calibration that gave the pose (its id), if any
+    calibration: str | None = None
 
     @cached_property
     def R(self) -> np.ndarray:
@@ -195,6 +199,26 @@ def _vec3(table: dict, key: str, where: str, source: str, default: Any = ...) ->
     return arr
 
 
+def _pose_cov(s: dict, kind: str, where: str, source: str) -> np.ndarray | None:
+    """`pose_cov`: 6×6 (x, y, z, ω, φ, κ) or 3×3 for a distance sensor, symmetric, positive
+    semi-definite (a free datum's covariance may be singular), SI units."""
+    if "pose_cov" not in s:
+        return None
+    n = 3 if kind == "distance" else 6
+    v = s["pose_cov"]
+    ok = isinstance(v, list) and len(v) == n and all(isinstance(r, list) and len(r) == n for r in v)
+    ok = ok and all(isinstance(a, (int, float)) and not isinstance(a, bool) for r in v for a in r)
+    if not ok:
+        raise SiteError(source, f"{where}.pose_cov", f"expected a {n}×{n} table of numbers for a {kind} sensor")
+    m = np.array(v, dtype=float)
+    scale = max(float(np.abs(m).max()), 1e-300)
+    if not np.all(np.isfinite(m)) or np.abs(m - m.T).max() > 1e-9 * scale:
+        raise SiteError(source, f"{where}.pose_cov", "not a finite symmetric matrix")
+    if np.linalg.eigvalsh(m).min() < -1e-9 * scale:
+        raise SiteError(source, f"{where}.pose_cov", "not positive semi-definite")
+    return m
+
+
 def _str_list(table: dict, key: str, where: str, source: str, default: Any = ...) -> list[str]:
     v = _get(table, key, where, source, (list,), default)
     if not all(isinstance(s, str) for s in v):
@@ -331,6 +355,8 @@ def _sensors(doc: dict[str, Any], source: str) -> tuple[dict[str, SensorConfig],
             driver=_get(s, "driver", where, source, (str,), None),
             transport=_get(s, "transport", where, source, (str,), None),
             params=params,
+            pose_cov=_pose_cov(s, kind, where, source),
+            calibration=_get(s, "calibration", where, source, (str,), None),
         )
         sensors[sid] = sensor
         if sensor.driver and sensor.transport:

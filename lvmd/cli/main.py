@@ -7,14 +7,29 @@ import logging
 import sys
 
 from lvmd import __version__
-from lvmd.cli import certs, demo, design, devices, drivers, fuse, record, replay, router, run, sigma, sim, watch
+from lvmd.cli import (
+    calibrate,
+    certs,
+    demo,
+    design,
+    devices,
+    drivers,
+    fuse,
+    record,
+    replay,
+    router,
+    run,
+    sigma,
+    sim,
+    watch,
+)
 from lvmd.cli.console import setup_logging
 from lvmd.errors import LvmdError
 
 log = logging.getLogger("lvmd")
 
 # The order of `lvmd --help`.
-VERBS = (run, sim, demo, watch, devices, fuse, record, replay, sigma, design, router, certs, drivers)
+VERBS = (run, sim, demo, watch, devices, fuse, record, replay, sigma, calibrate, design, router, certs, drivers)
 
 
 def build_parser() -> argparse.ArgumentParser:

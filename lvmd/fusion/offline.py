@@ -64,7 +64,8 @@ def fuse_observations(
         on_point(p)
 
 
-def _parsed(src: IO[str]):
+def parsed_lines(src: IO[str]):
+    """(line number, Observation or why the line is not one) of a JSONL stream; blank lines skipped."""
     for lineno, line in bounded_lines(src):
         if line is None:
             yield lineno, f"line longer than {MAX_SAMPLE_BYTES} bytes"
@@ -102,5 +103,5 @@ def fuse_stream(
     def on_point(p: FusedPoint) -> None:
         dst.write(p.to_json() + "\n")
 
-    fuse_observations(site, _parsed(src), on_point, on_bad, on_problem, method, window_s)
+    fuse_observations(site, parsed_lines(src), on_point, on_bad, on_problem, method, window_s)
     return bad

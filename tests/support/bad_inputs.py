@@ -28,6 +28,12 @@ def make_bad_inputs(d: Path) -> Path:
     (d / "no_target.toml").write_text(good.replace('\ntarget = "A"', '', 1))
     (d / "typo_option.toml").write_text(good.replace('\ntarget = "A"', '\ntraget = "A"', 1))
     (d / "file.txt").write_text("not a directory\n")
+    plan = {"calibration": {"method": "network", "estimate": ["us-*"],
+                            "body": [{"id": "probe", "targets": {"A": [0.0, 0.0, 0.0]}}],
+                            "station": [{"id": "s1", "body": "probe", "t_start_ns": 0, "t_end_ns": 10}]}}
+    (d / "plan.toml").write_text(dump_site_toml(plan))
+    plan["calibration"]["method"] = "cameras"
+    (d / "magic_plan.toml").write_text(dump_site_toml(plan))
     (d / "adir").mkdir()
     # recordings cut in the middle: a plain one mid-line, a gzip one mid-stream
     for name in ("cut", "cutgz"):
