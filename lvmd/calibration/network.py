@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from lvmd.calibration.adjust import Linearized, Problem, Solution, solve
+from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, hat_diagonal, solve
 from lvmd.calibration.plan import Plan
 from lvmd.calibration.rows import axes, body_rows, rotations
 from lvmd.errors import LvmdError
@@ -168,6 +168,8 @@ class Network:
             )
         self.n_rows = sum(g.val.size for g in self.groups.values())
         self.n_rows += 3 * len(L.targets)
+        #: per row, 1 or 0: observations set aside by the robust solve (data snooping)
+        self.row_weight = np.ones(self.n_rows)
 
     # --- parameters ---------------------------------------------------------------------------
     def initial(self) -> np.ndarray:
@@ -190,21 +192,24 @@ class Network:
         """Each station's body pose from its targets, localised in one batched GLS with the site's
         rough poses, then a rigid fit of the body's target coordinates to them."""
         jobs, owner = [], []
+        at: dict[str, dict[str, list[Observation]]] = {}
+        for o, st in self.assigned.obs:
+            at.setdefault(st, {}).setdefault(o.target or "", []).append(o)
         for sid in station_ids:
-            by_label: dict[str, list[Observation]] = {}
-            for o, st in self.assigned.obs:
-                if st == sid:
-                    by_label.setdefault(o.target or "", []).append(o)
+            by_label = at.get(sid, {})
             if not by_label:
                 raise CalibrationError(f"station {sid!r}: no observation of its body's targets")
             for label, job in sorted(by_label.items()):
                 jobs.append(job)
                 owner.append((sid, label))
-        sol = gls.solve(build_batch(self.site, jobs))
+        sol = gls.solve(build_batch(self.site, jobs), multistart=False)  # rough poses: a large χ² is expected
         out = []
+        rows_of: dict[str, list[int]] = {}
+        for i, (s, _) in enumerate(owner):
+            rows_of.setdefault(s, []).append(i)
         for sid in station_ids:
             body = self.plan.bodies[self.plan.station(sid).body]
-            ok = [i for i, (s, _) in enumerate(owner) if s == sid and sol.status[i] == "ok"]
+            ok = [i for i in rows_of[sid] if sol.status[i] == "ok"]
             if not ok:
                 raise CalibrationError(f"station {sid!r}: no target could be localised with the site's rough poses")
             R, t = _kabsch(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
@@ -284,7 +289,11 @@ class Network:
         A = sp.csr_matrix(
             (np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(row0, L.size)
         )
-        return Linearized(np.concatenate(es), A, used)
+        e = np.concatenate(es)
+        if not np.all(self.row_weight == 1.0):
+            e = e * self.row_weight
+            A = sp.diags(self.row_weight) @ A
+        return Linearized(e, A.tocsr(), used)
 
     # --- datum --------------------------------------------------------------------------------
     def gauge(self, x: np.ndarray) -> np.ndarray:
@@ -342,21 +351,71 @@ class Network:
                 tol[c + 3 : c + 6] = TOL_RAD
         return Problem(self.initial(), self.linearize, self.constraints, tol)
 
-    def solve(self, max_iter: int = 50) -> Solution:
-        sol = solve(self.problem(), max_iter=max_iter)
-        if self.plan.datum == "fixed":
-            G = self.gauge(sol.x)
-            A = self.linearize(sol.x).A
-            scale = np.sqrt((A.multiply(A)).sum(axis=0)).A1
-            free = [j for j in range(6) if np.linalg.norm(A @ G[:, j]) <= 1e-7 * np.linalg.norm(scale * G[:, j])]
-            if free:
-                names = ["x", "y", "z", "rotation about x", "rotation about y", "rotation about z"]
-                raise CalibrationError(
-                    "the held sensors do not fix the frame: free "
-                    + ", ".join(names[j] for j in free)
-                    + " (hold more sensors, or use datum = 'free')"
-                )
+    def solve(self, max_iter: int = 50, robust: bool = False, max_rounds: int = 10) -> Solution:
+        """The adjustment (lvmd.calibration.adjust). `robust`: iterated data snooping — the
+        observations whose w-test fails are set aside and the network solved again, until the set
+        no longer changes; a set-aside observation is judged by its predicted residual,
+        w = e/√(1 + a Q aᵀ), and is readmitted when that passes."""
+        problem = self.problem()
+        sol = solve(problem, max_iter=max_iter)
+        self._check_frame(sol)
+        if not robust:
+            return sol
+        obs_rows = self._observation_rows()
+        out = np.zeros(len(obs_rows), bool)
+        for _ in range(max_rounds):
+            w = self._all_w(sol)
+            flagged = np.array([np.any(np.abs(w[r]) > W_CRIT) for r in obs_rows])
+            if np.array_equal(flagged, out):
+                break
+            out = flagged
+            self.row_weight[:] = 1.0
+            for k in np.nonzero(out)[0]:
+                self.row_weight[obs_rows[k]] = 0.0
+            problem.x0 = sol.x
+            sol = solve(problem, max_iter=max_iter)
+        sol.w = self._all_w(sol)
+        sol.dof -= int(np.sum(self.row_weight == 0.0))
+        sol.s0 = float(np.sqrt(sol.chi2 / sol.dof)) if sol.dof > 0 else float("nan")
         return sol
+
+    def _observation_rows(self) -> list[slice]:
+        """The rows of each observation, in the order of the groups."""
+        out, row = [], 0
+        for g in self.groups.values():
+            m = g.val.shape[1]
+            for _ in range(len(g.val)):
+                out.append(slice(row, row + m))
+                row += m
+        return out
+
+    def _all_w(self, sol: Solution) -> np.ndarray:
+        """w of every row: the solver's where the row is used, the predicted residual's where not."""
+        w = sol.w.copy()
+        off = self.row_weight == 0.0
+        if off.any():
+            keep = self.row_weight.copy()
+            self.row_weight[:] = 1.0
+            full = self.linearize(sol.x)
+            self.row_weight[:] = keep
+            h = hat_diagonal(full.A[np.nonzero(off)[0]], sol.Q)
+            w[off] = full.e[off] / np.sqrt(1.0 + h)
+        return w
+
+    def _check_frame(self, sol: Solution) -> None:
+        if self.plan.datum != "fixed":
+            return
+        G = self.gauge(sol.x)
+        A = self.linearize(sol.x).A
+        scale = np.sqrt((A.multiply(A)).sum(axis=0)).A1
+        free = [j for j in range(6) if np.linalg.norm(A @ G[:, j]) <= 1e-7 * np.linalg.norm(scale * G[:, j])]
+        if free:
+            names = ["x", "y", "z", "rotation about x", "rotation about y", "rotation about z"]
+            raise CalibrationError(
+                "the held sensors do not fix the frame: free "
+                + ", ".join(names[j] for j in free)
+                + " (hold more sensors, or use datum = 'free')"
+            )
 
 
 def rotation_of(angles: np.ndarray) -> np.ndarray:

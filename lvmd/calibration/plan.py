@@ -3,6 +3,7 @@ the rigid bodies moved through the stations, and the stations' time windows (iss
 
 from __future__ import annotations
 
+import bisect
 import fnmatch
 import itertools
 import math
@@ -57,14 +58,19 @@ class Plan:
         """The sensor ids (of `sensor_ids`) the plan estimates: ids or globs in `estimate`."""
         return [s for s in sensor_ids if any(fnmatch.fnmatchcase(s, pat) for pat in self.estimate)]
 
+    def __post_init__(self) -> None:
+        self._by_id = {s.id: s for s in self.stations}
+        self._ordered = sorted(self.stations, key=lambda s: s.t_start_ns)
+        self._starts = [s.t_start_ns for s in self._ordered]
+
     def station(self, station_id: str) -> Station:
-        return next(s for s in self.stations if s.id == station_id)
+        return self._by_id[station_id]
 
     def station_at(self, t_ns: int) -> Station | None:
         """The station whose window holds t_ns (windows do not overlap: checked at load)."""
-        for st in self.stations:
-            if st.t_start_ns <= t_ns <= st.t_end_ns:
-                return st
+        i = bisect.bisect_right(self._starts, t_ns) - 1
+        if i >= 0 and t_ns <= self._ordered[i].t_end_ns:
+            return self._ordered[i]
         return None
 
 

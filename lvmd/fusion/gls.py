@@ -129,13 +129,16 @@ def initial_guess(b: ObsBatch, frame: tuple | None = None) -> tuple[np.ndarray, 
     return x, have, ambiguous
 
 
-def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9) -> Solution:
+def solve(
+    b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9, multistart: bool = True
+) -> Solution:
     """Cooperative GLS of every epoch in `b` (seed 000 eq. 36, iterated); see the module docstring.
 
     The solution is the candidate minimum with the lowest χ² (`candidates.choose`). Candidates: the start of
     `initial_guess` (or `x0`); for distance-only epochs on (near-)planar networks, also the other
     side of the sensors' plane (book_ch1-3 §4.2.3); and, where the best χ² still fails the energy
-    test by orders of magnitude (`MULTISTART_FACTOR`), a deterministic multi-start."""
+    test by orders of magnitude (`MULTISTART_FACTOR`), a deterministic multi-start (`multistart=False`:
+    not, for callers whose χ² is large because the sensor poses are rough, e.g. a calibration's start)."""
     B = b.B
     sysm = System(b)
     n_eq = b.n_equations()
@@ -151,7 +154,8 @@ def solve(b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: 
     x, iters, conv = levenberg_marquardt(sysm, x, active, max_iter, tol_m)
     cands = cand.Candidates(x, sysm.cost(x, sysm.angle_weights(x)), conv, iters)
     cand.mirror_candidates(b, cands, active, frame, max_iter, tol_m)
-    cand.multistart_candidates(b, cands, active & (n_eq > 3), max_iter, tol_m)
+    if multistart:
+        cand.multistart_candidates(b, cands, active & (n_eq > 3), max_iter, tol_m)
     x, conv, iters, tie = cand.choose(b, cands)
     ambiguous |= tie
 

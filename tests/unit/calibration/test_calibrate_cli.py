@@ -10,7 +10,7 @@ import numpy as np
 
 from lvmd.cli.main import main
 from lvmd.site import dump_site_toml, load_site
-from tests.support import calsim
+from sims import calsession as calsim
 
 
 def test_calibrate_writes_a_calibrated_site_and_its_report(tmp_path, capsys):

@@ -15,7 +15,7 @@ from lvmd.errors import SiteError
 from lvmd.fusion.equations import observation_rows
 from lvmd.geometry import rotation
 from lvmd.site import parse_site
-from tests.support import calsim
+from sims import calsession as calsim
 
 
 def _num_jac(f, x, h=1e-6):
@@ -179,3 +179,48 @@ def test_observation_rows_batched_equal_one_at_a_time():
         one = observation_rows("angles", val[i], cov[i], X0[i], R[i], X[i])
         for b, o in zip(batch, one, strict=True):
             np.testing.assert_allclose(b[i], o)
+
+
+def test_blunders_are_found_and_do_not_pull_the_poses():
+    """5 % of the observations with a 10σ blunder on one component (issue 12): the robust solve
+    (iterated data snooping) flags ≥ 95 % of them and ≤ 1 % of the others, and the poses stay within
+    1.2 × the clean run's error."""
+    rng = np.random.default_rng(77)
+    sensors = calsim.network(rng)
+    poses = calsim.stations(rng, 12)
+    site = parse_site(calsim.site_document(sensors, rng, 0.05, np.radians(2), held=["lt-1"]), "cal.toml")
+    est = [s["id"] for s in sensors if s["id"] != "lt-1"]
+    plan = parse_plan(calsim.plan_document(est, n_stations=12), "plan.toml")
+    clean = calsim.observe(rng, sensors, poses, samples=2)
+    bad = set(rng.choice(len(clean), size=len(clean) // 20, replace=False).tolist())
+    dirty = []
+    for i, o in enumerate(clean):
+        if i in bad:
+            c = rng.integers(len(o.components))
+            name = o.components[c]
+            vals = dict(o.values)
+            vals[name] += rng.choice([-1, 1]) * 10 * np.sqrt(o.cov[c, c])
+            o = type(o)(o.site, o.sensor, o.target, o.t_ns, o.seq, o.kind, vals, o.cov, {})
+        dirty.append(o)
+
+    def worst(net, sol):
+        sens, _, _ = net.unpack(sol.x)
+        return max(np.linalg.norm(sens[s["id"]][0] - s["position"]) for s in sensors)
+
+    ref_net = Network(site, plan, clean)
+    ref = worst(ref_net, ref_net.solve())
+    net = Network(site, plan, dirty)
+    sol = net.solve(robust=True)
+    assert sol.converged
+    # which observation each row belongs to, in the network's order
+    order = [o for kind in net.groups for o, _ in net.assigned.obs if o.kind == kind]
+    index = {id(o): i for i, o in enumerate(dirty)}
+    flagged = set()
+    for k, rows in enumerate(net._observation_rows()):
+        if np.any(np.abs(sol.w[rows]) > 3.29):
+            flagged.add(index[id(order[k])])
+    found = len(flagged & bad) / len(bad)
+    false = len(flagged - bad) / (len(dirty) - len(bad))
+    assert found >= 0.95 and false <= 0.01, (found, false)
+    assert worst(net, sol) <= 1.2 * ref, (worst(net, sol), ref)
+    assert 0.85 < sol.s0 < 1.15

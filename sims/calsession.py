@@ -1,7 +1,8 @@
 """A simulated calibration session, straight into observations: a mixed network (hybrid trackers,
 cameras, rotary lasers, distance beacons), a rigid multi-target body moved through stations, and
 each sensor's noisy view of each visible target (the forward model, DESIGN.md §4; noise from each
-observation's own covariance). For tests of lvmd.calibration, not through drivers."""
+observation's own covariance). For lvmd.calibration's tests and benchmarks/calibration.py, not
+through drivers."""
 
 from __future__ import annotations
 
@@ -19,47 +20,93 @@ def network(rng, n_hybrid=1, n_angles=4, n_distance=4):
     """Sensor dicts: id, kind, position, angles (their truth), around a 10 × 8 m room."""
     out = []
     for i in range(n_hybrid):
-        out.append({"id": f"lt-{i + 1}", "kind": "hybrid", "position": np.array([-2.0 - i, 1.0 + 3 * i, 1.4]),
-                    "angles": np.array([0.02, -0.01, rng.uniform(-1, 1)])})
+        out.append(
+            {
+                "id": f"lt-{i + 1}",
+                "kind": "hybrid",
+                "position": np.array([-2.0 - i, 1.0 + 3 * i, 1.4]),
+                "angles": np.array([0.02, -0.01, rng.uniform(-1, 1)]),
+            }
+        )
     for i in range(n_angles):
         a = 2 * np.pi * i / n_angles
         C = np.array([4 + 5 * np.cos(a), 3 + 4 * np.sin(a), 2.8])
         # look at the room's middle: ω = π (down) then tilt toward the centre
-        out.append({"id": f"cam-{i + 1}", "kind": "angles", "position": C,
-                    "angles": np.array([np.pi - 0.5 * np.sin(a), -0.5 * np.cos(a), rng.uniform(-np.pi, np.pi)])})
+        out.append(
+            {
+                "id": f"cam-{i + 1}",
+                "kind": "angles",
+                "position": C,
+                "angles": np.array([np.pi - 0.5 * np.sin(a), -0.5 * np.cos(a), rng.uniform(-np.pi, np.pi)]),
+            }
+        )
     for i in range(n_distance):
-        out.append({"id": f"us-{i + 1}", "kind": "distance",
-                    "position": np.array([rng.uniform(1, 7), rng.uniform(1, 5), 3.0]), "angles": np.array([np.pi, 0, 0])})
+        out.append(
+            {
+                "id": f"us-{i + 1}",
+                "kind": "distance",
+                "position": np.array([rng.uniform(1, 7), rng.uniform(1, 5), 3.0]),
+                "angles": np.array([np.pi, 0, 0]),
+            }
+        )
     return out
 
 
 def site_document(sensors, rng=None, perturb_m=0.0, perturb_rad=0.0, held=()):
     """A site document with these sensors' poses, perturbed like an installation drawing (up to
     ±perturb_m, ±perturb_rad, uniform) except the `held` ones, which keep their true pose."""
-    doc = {"site": {"name": "cal", "epoch_window_s": 0.05}, "sensor": []}
+    tables: list[dict] = []
+    doc = {"site": {"name": "cal", "epoch_window_s": 0.05}, "sensor": tables}
     for s in sensors:
         moved = rng is not None and s["id"] not in held
         pos = s["position"] + (rng.uniform(-1, 1, 3) * perturb_m if moved else 0)
         ang = s["angles"] + (rng.uniform(-1, 1, 3) * perturb_rad if moved else 0)
-        sig = {"distance": {"d": SIGMA["distance"]}, "angles": {"theta": SIGMA["angles"], "phi": SIGMA["angles"]},
-               "hybrid": {"d": SIGMA["hybrid_d"], "theta": SIGMA["hybrid_a"], "phi": SIGMA["hybrid_a"]}}[s["kind"]]
-        doc["sensor"].append({"id": s["id"], "kind": s["kind"], "position": [float(v) for v in pos],
-                              "rotation": [float(v) for v in ang], "sigma": sig})
+        sig = {
+            "distance": {"d": SIGMA["distance"]},
+            "angles": {"theta": SIGMA["angles"], "phi": SIGMA["angles"]},
+            "hybrid": {"d": SIGMA["hybrid_d"], "theta": SIGMA["hybrid_a"], "phi": SIGMA["hybrid_a"]},
+        }[s["kind"]]
+        tables.append(
+            {
+                "id": s["id"],
+                "kind": s["kind"],
+                "position": [float(v) for v in pos],
+                "rotation": [float(v) for v in ang],
+                "sigma": sig,
+            }
+        )
     return doc
 
 
 def stations(rng, n=12):
     """(position, angles) of the body at n stations spread over the floor at 0.8–1.6 m."""
-    return [(np.array([rng.uniform(1.5, 6.5), rng.uniform(1, 5), rng.uniform(0.8, 1.6)]),
-             np.array([rng.normal(0, 0.2), rng.normal(0, 0.2), rng.uniform(-np.pi, np.pi)])) for _ in range(n)]
+    return [
+        (
+            np.array([rng.uniform(1.5, 6.5), rng.uniform(1, 5), rng.uniform(0.8, 1.6)]),
+            np.array([rng.normal(0, 0.2), rng.normal(0, 0.2), rng.uniform(-np.pi, np.pi)]),
+        )
+        for _ in range(n)
+    ]
 
 
 def plan_document(estimate, datum="fixed", n_stations=12, sigma=0.0, window_ns=10**9):
-    return {"calibration": {
-        "method": "network", "estimate": estimate, "datum": datum,
-        "body": [{"id": "probe", "targets": {k: list(v) for k, v in BODY.items()}, "sigma": sigma}],
-        "station": [{"id": f"s{k + 1}", "body": "probe", "t_start_ns": T0 + 2 * k * window_ns,
-                     "t_end_ns": T0 + (2 * k + 1) * window_ns} for k in range(n_stations)]}}
+    return {
+        "calibration": {
+            "method": "network",
+            "estimate": estimate,
+            "datum": datum,
+            "body": [{"id": "probe", "targets": {k: list(v) for k, v in BODY.items()}, "sigma": sigma}],
+            "station": [
+                {
+                    "id": f"s{k + 1}",
+                    "body": "probe",
+                    "t_start_ns": T0 + 2 * k * window_ns,
+                    "t_end_ns": T0 + (2 * k + 1) * window_ns,
+                }
+                for k in range(n_stations)
+            ],
+        }
+    }
 
 
 def observe(rng, sensors, poses, samples=3, noise=True, window_ns=10**9):
