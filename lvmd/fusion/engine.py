@@ -20,6 +20,7 @@ from lvmd.fusion import gls
 from lvmd.fusion.admission import SUPPORTED_KINDS, refusal
 from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
+from lvmd.fusion.pose_uncertainty import has_pose_uncertainty, inflated
 from lvmd.fusion.probe import joint_cov, probe_tip
 from lvmd.model import Check, FusedPoint, Observation, mean_ns
 from lvmd.site import Site
@@ -124,11 +125,27 @@ def _cooperative(site: Site, targets) -> list[FusedPoint]:
     jobs = [obs for _, _, obs, _ in targets]
     if not jobs:
         return []
-    sol = gls.solve(build_batch(site, jobs))
+    sol = _solve_with_poses(site, jobs)
     out = [_point(site, target, job, t0, sol, b) for b, (_, target, job, t0) in enumerate(targets)]
     if site.diagnostics.exclude_and_resolve:
         _exclude_and_resolve(site, targets, sol, out)
     return out
+
+
+def _solve_with_poses(site: Site, jobs: list[list[Observation]]) -> gls.Solution:
+    """The batched GLS of `jobs`; on a calibrated site (sensors with `pose_cov`) solved again from
+    that solution with the pose uncertainty in every observation's covariance (pose_uncertainty)."""
+    b = build_batch(site, jobs)
+    sol = gls.solve(b)
+    if not has_pose_uncertainty(site):
+        return sol
+    x = np.where(np.isfinite(sol.x), sol.x, 0.0)
+    again = gls.solve(inflated(site, jobs, b, x), x0=x)
+    keep = ~sol.ok  # an epoch the first solve could not localise keeps that verdict
+    if keep.any():
+        for name in ("x", "cov", "chi2", "dof", "iterations", "status", "d_res", "a_res", "h_res"):
+            getattr(again, name)[keep] = getattr(sol, name)[keep]
+    return again
 
 
 def _point(site: Site, target: str, job: list[Observation], t0: int, sol: gls.Solution, b: int) -> FusedPoint:
@@ -219,7 +236,7 @@ def _competitive(site: Site, targets) -> list[FusedPoint]:
         for name, obs in sorted(systems.items()):
             sub_jobs.append(obs)
             owner.append((k, name))
-    sol = gls.solve(build_batch(site, sub_jobs)) if sub_jobs else None
+    sol = _solve_with_poses(site, sub_jobs) if sub_jobs else None
     per_target: list[list[tuple[str, int, bool]]] = [[] for _ in targets]
     for j, (k, name) in enumerate(owner):
         assert sol is not None  # owner is not empty: there were systems to solve
