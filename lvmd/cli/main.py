@@ -8,6 +8,7 @@ import sys
 
 from lvmd import __version__
 from lvmd.cli import (
+    align,
     calibrate,
     certs,
     demo,
@@ -29,7 +30,7 @@ from lvmd.errors import LvmdError
 log = logging.getLogger("lvmd")
 
 # The order of `lvmd --help`.
-VERBS = (run, sim, demo, watch, devices, fuse, record, replay, sigma, calibrate, design, router, certs, drivers)
+VERBS = (run, sim, demo, watch, devices, fuse, record, replay, sigma, calibrate, align, design, router, certs, drivers)
 
 
 def build_parser() -> argparse.ArgumentParser:
