@@ -12,6 +12,7 @@ import numpy as np
 
 from lvmd import __version__
 from lvmd.calibration.adjust import W_CRIT, Solution
+from lvmd.calibration.guidance import Guidance
 from lvmd.calibration.network import Network, angles_of, dof_of
 from lvmd.calibration.rows import rotations
 
@@ -107,6 +108,16 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
         for j in range(i + 1, len(cols))
         if abs(corr[i, j]) > CORRELATION_REPORTED
     ]
+    guide = Guidance({s: net.site.sensors[s].kind for s in L.sensor_col})
+    determined_after = None
+    by_station: dict[str, list] = {}
+    for o, station_id in net.assigned.obs:
+        by_station.setdefault(station_id, []).append(o)
+    for station in sorted(net.plan.stations, key=lambda s: s.t_start_ns):
+        for o in by_station.get(station.id, []):
+            guide.add(o.sensor, len(o.components))
+        if determined_after is None and guide.determined():
+            determined_after = station.id
     return {
         "schema": "lvm.calibration/1",
         "calibration": net.plan.id,
@@ -126,6 +137,12 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
         "outliers": sum(o["outlier"] for o in observations),
         "correlations_above_0_9": strong,
         "ignored": dict(net.assigned.ignored),
+        "guidance": {
+            "t": guide.t,
+            "missing": guide.missing(),
+            "determined_after_station": determined_after,
+            "line": guide.line(),
+        },
         "log": sol.log,
         "lvmd": __version__,
         "date": datetime.now(UTC).isoformat(timespec="seconds"),

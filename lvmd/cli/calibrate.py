@@ -90,6 +90,11 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.report:
         Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
+    print(
+        f"lvmd calibrate: {rep['guidance']['line']} (seed 003 eq. 8, t = {rep['guidance']['t']:g}; "
+        f"enough after station {rep['guidance']['determined_after_station']})",
+        file=sys.stderr,
+    )
     test = rep["global_test"]
     print(
         f"lvmd calibrate: {'converged' if sol.converged else 'NOT converged'} in {sol.iterations} iteration(s); "

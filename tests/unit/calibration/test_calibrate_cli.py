@@ -31,6 +31,7 @@ def test_calibrate_writes_a_calibrated_site_and_its_report(tmp_path, capsys):
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["method"] == "network" and rep["datum"] == "fixed" and rep["converged"]
     assert rep["bad_lines"] == 1 and rep["held_sensors"] == ["lt-1"]
+    assert rep["guidance"]["missing"] == [] and rep["guidance"]["determined_after_station"] is not None
     assert 0.8 < rep["s0"] < 1.2 and rep["global_test"]["passed"]
     assert len(rep["observations"]) == len(obs) and rep["outliers"] <= 0.005 * len(obs) * 3 + 1
     cal = load_site(tmp_path / "cal.toml")
