@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from lvmd.procs import free_port, stop_group  # noqa: E402
-from lvmd.site import dump_site_toml  # noqa: E402
+from lvmd.tables import dump_site_toml  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 #: Driver counters that count observations the device made and lvmd did not get.

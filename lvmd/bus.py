@@ -45,6 +45,9 @@ class Keys:
     def point(self, target: str = "*") -> str:
         return f"{self.base}/point/{target}"
 
+    def pose(self, body: str = "*") -> str:
+        return f"{self.base}/pose/{body}"
+
     def diag(self, scope: str = "**") -> str:
         return f"{self.base}/diag/{scope}"
 

@@ -235,6 +235,9 @@ class FusionLoop:
         for report in self.core.fuse(epochs):
             for problem in report.problems:
                 self.bus.diag("fusion", "unusable_observation", error=problem)
+            for pose in report.poses:
+                self.counters[f"poses:{pose.verdict}"] += 1
+                self.bus.put(self.bus.keys.pose(pose.body), pose.to_json())
             self._emit(report.points)
 
     def _main(self) -> None:

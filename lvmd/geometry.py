@@ -26,6 +26,14 @@ def rotation(omega: float | np.ndarray, phi: float | np.ndarray, kappa: float | 
     )
 
 
+def angles_of(R: np.ndarray) -> np.ndarray:
+    """(ω, φ, κ) of R = Rx(ω) Ry(φ) Rz(κ) (seed 003 §2.2 [D]): φ = asin R13, ω = atan2(−R23, R33),
+    κ = atan2(−R12, R11); ω, κ in (−π, π], φ in [−π/2, π/2]."""
+    return np.array(
+        [np.arctan2(-R[1, 2], R[2, 2]), np.arcsin(np.clip(R[0, 2], -1.0, 1.0)), np.arctan2(-R[0, 1], R[0, 0])]
+    )
+
+
 def to_global(R: np.ndarray, X0: np.ndarray, x_local: np.ndarray) -> np.ndarray:
     """X = R x + X0 (seed 000 eq. 5); x_local may be (..., 3)."""
     return np.asarray(x_local) @ np.asarray(R).T + np.asarray(X0)

@@ -35,8 +35,9 @@ from lvmd import __version__
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
 from lvmd.sequence import SeqStamper
-from lvmd.site import Site, dump_site_toml
+from lvmd.site import Site
 from lvmd.siteload import load_site
+from lvmd.tables import dump_site_toml
 
 log = logging.getLogger("lvmd.record")
 

@@ -11,7 +11,6 @@ on the probe hears many ceiling beacons; each beacon is a sensor). A `[[sensor]]
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -20,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from lvmd import tables
 from lvmd.errors import SiteError
 from lvmd.geometry import rotation
 from lvmd.model import KIND_COMPONENTS
@@ -93,6 +93,19 @@ class ProbeConfig:
 
 
 @dataclass
+class BodyConfig:
+    """A rigid body with several targets (coordinates in the body frame, m), an optional tip and an
+    optional inclinometer mounted on it: the fusion solves its 6-DoF pose per epoch (docs/fusion-modes.md)."""
+
+    id: str
+    targets: dict[str, np.ndarray]
+    tip: str | None = None
+    tip_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    tilt: str | None = None  # the inclinometer's sensor id (kind tilt)
+    tilt_rotation: np.ndarray = field(default_factory=lambda: np.zeros(3))  # its frame in the body's (ω, φ, κ)
+
+
+@dataclass
 class ZenohSettings:
     mode: str = "peer"
     listen: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
@@ -147,6 +160,21 @@ class Site:
     source: str = "<site>"
     fusion: FusionSettings = field(default_factory=FusionSettings)
     document: dict[str, Any] = field(default_factory=dict)
+    bodies: dict[str, BodyConfig] = field(default_factory=dict)
+
+    def body_of(self, target: str | None) -> BodyConfig | None:
+        """The rigid body this target is on, if any."""
+        for b in self.bodies.values():
+            if target in b.targets:
+                return b
+        return None
+
+    def body_of_tilt(self, sensor: str) -> BodyConfig | None:
+        """The rigid body this inclinometer is mounted on, if any."""
+        for b in self.bodies.values():
+            if b.tilt == sensor:
+                return b
+        return None
 
     def probe_of(self, target: str) -> ProbeConfig | None:
         for p in self.probes.values():
@@ -159,89 +187,22 @@ class Site:
         return self.document
 
 
-def _get(table: dict, key: str, where: str, source: str, types: tuple, default: Any = ...) -> Any:
-    if key not in table:
-        if default is ...:
-            raise SiteError(source, f"{where}.{key}", "missing")
-        return default
-    v = table[key]
-    if isinstance(v, bool) and bool not in types:
-        raise SiteError(source, f"{where}.{key}", f"expected {_names(types)}, got {v!r}")
-    if not isinstance(v, types):
-        raise SiteError(source, f"{where}.{key}", f"expected {_names(types)}, got {v!r}")
-    return v
-
-
-def _names(types: tuple) -> str:
-    return " or ".join(t.__name__ for t in types)
-
-
-def _num(
-    table: dict, key: str, where: str, source: str, default: Any = ..., positive: bool = False, nonneg: bool = False
-) -> float:
-    v = float(_get(table, key, where, source, (int, float), default))
-    if not math.isfinite(v):
-        raise SiteError(source, f"{where}.{key}", "not finite")
-    if positive and v <= 0:
-        raise SiteError(source, f"{where}.{key}", f"must be > 0, got {v}")
-    if nonneg and v < 0:
-        raise SiteError(source, f"{where}.{key}", f"must be >= 0, got {v}")
-    return v
-
-
-def _vec3(table: dict, key: str, where: str, source: str, default: Any = ...) -> np.ndarray:
-    v = _get(table, key, where, source, (list,), default)
-    if len(v) != 3 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in v):
-        raise SiteError(source, f"{where}.{key}", f"expected 3 numbers, got {v!r}")
-    arr = np.array(v, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise SiteError(source, f"{where}.{key}", "not finite")
-    return arr
-
-
-def _pose_cov(s: dict, kind: str, where: str, source: str) -> np.ndarray | None:
-    """`pose_cov`: 6×6 (x, y, z, ω, φ, κ) or 3×3 for a distance sensor, symmetric, positive
-    semi-definite (a free datum's covariance may be singular), SI units."""
-    if "pose_cov" not in s:
-        return None
-    n = 3 if kind == "distance" else 6
-    v = s["pose_cov"]
-    ok = isinstance(v, list) and len(v) == n and all(isinstance(r, list) and len(r) == n for r in v)
-    ok = ok and all(isinstance(a, (int, float)) and not isinstance(a, bool) for r in v for a in r)
-    if not ok:
-        raise SiteError(source, f"{where}.pose_cov", f"expected a {n}×{n} table of numbers for a {kind} sensor")
-    m = np.array(v, dtype=float)
-    scale = max(float(np.abs(m).max()), 1e-300)
-    if not np.all(np.isfinite(m)) or np.abs(m - m.T).max() > 1e-9 * scale:
-        raise SiteError(source, f"{where}.pose_cov", "not a finite symmetric matrix")
-    if np.linalg.eigvalsh(m).min() < -1e-9 * scale:
-        raise SiteError(source, f"{where}.pose_cov", "not positive semi-definite")
-    return m
-
-
-def _str_list(table: dict, key: str, where: str, source: str, default: Any = ...) -> list[str]:
-    v = _get(table, key, where, source, (list,), default)
-    if not all(isinstance(s, str) for s in v):
-        raise SiteError(source, f"{where}.{key}", f"expected a list of strings, got {v!r}")
-    return list(v)
-
-
 def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
     """The `[zenoh]` table of a site file (or of a node file given with --zenoh-config)."""
-    mode = _get(z_t, "mode", "zenoh", source, (str,), "peer")
+    mode = tables.get(z_t, "mode", "zenoh", source, (str,), "peer")
     if mode not in ZENOH_MODES:
         raise SiteError(source, "zenoh.mode", f"expected one of {ZENOH_MODES}, got {mode!r}")
-    tls = _get(z_t, "tls", "zenoh", source, (dict,), {})
+    tls = tables.get(z_t, "tls", "zenoh", source, (dict,), {})
     for k in tls:
         if k not in ("root_ca", "certificate", "private_key", "mtls"):
             raise SiteError(source, f"zenoh.tls.{k}", "unknown key; expected root_ca, certificate, private_key, mtls")
     zen = ZenohSettings(
         mode=mode,
-        listen=_str_list(z_t, "listen", "zenoh", source, [DEFAULT_ENDPOINT] if mode != "client" else []),
-        connect=_str_list(z_t, "connect", "zenoh", source, []),
+        listen=tables.str_list(z_t, "listen", "zenoh", source, [DEFAULT_ENDPOINT] if mode != "client" else []),
+        connect=tables.str_list(z_t, "connect", "zenoh", source, []),
         tls=dict(tls),
-        user=_get(z_t, "user", "zenoh", source, (str,), None),
-        password_file=_get(z_t, "password_file", "zenoh", source, (str,), None),
+        user=tables.get(z_t, "user", "zenoh", source, (str,), None),
+        password_file=tables.get(z_t, "password_file", "zenoh", source, (str,), None),
     )
     if (zen.user is None) != (zen.password_file is None):
         raise SiteError(
@@ -252,7 +213,7 @@ def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
 
 #: The top-level tables of a site file (DESIGN.md §7; `design` is what `lvmd design --site-out` says
 #: of the layout, kept for the reader).
-TOP_LEVEL = ("site", "zenoh", "diagnostics", "fusion", "sensor", "device", "probe", "design")
+TOP_LEVEL = ("site", "zenoh", "diagnostics", "fusion", "sensor", "device", "probe", "body", "design")
 
 
 def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
@@ -262,19 +223,20 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
     unknown = sorted(set(doc) - set(TOP_LEVEL))
     if unknown:
         raise SiteError(source, unknown[0], f"unknown table or key; expected one of {', '.join(TOP_LEVEL)}")
-    site_t = _get(doc, "site", "(root)", source, (dict,))
-    name = _get(site_t, "name", "site", source, (str,))
+    site_t = tables.get(doc, "site", "(root)", source, (dict,))
+    name = tables.get(site_t, "name", "site", source, (str,))
     if not name or "/" in name or any(c in name for c in "*$?#@ "):
         raise SiteError(source, "site.name", f"must be one zenoh key chunk without */$?#@ or spaces: {name!r}")
-    window = _num(site_t, "epoch_window_s", "site", source, 0.005, positive=True)
+    window = tables.number(site_t, "epoch_window_s", "site", source, 0.005, positive=True)
 
-    zen = parse_zenoh(_get(doc, "zenoh", "(root)", source, (dict,), {}), source)
+    zen = parse_zenoh(tables.get(doc, "zenoh", "(root)", source, (dict,), {}), source)
 
-    diag = _diagnostics_settings(_get(doc, "diagnostics", "(root)", source, (dict,), {}), source)
-    fusion = _fusion_settings(_get(doc, "fusion", "(root)", source, (dict,), {}), source)
+    diag = _diagnostics_settings(tables.get(doc, "diagnostics", "(root)", source, (dict,), {}), source)
+    fusion = _fusion_settings(tables.get(doc, "fusion", "(root)", source, (dict,), {}), source)
     sensors, devices = _sensors(doc, source)
     devices = _devices(doc, source, devices)
     probes = _probes(doc, source)
+    bodies = _bodies(doc, source, sensors, probes)
     return Site(
         name=name,
         epoch_window_s=window,
@@ -286,14 +248,51 @@ def parse_site(doc: dict[str, Any], source: str = "<site>") -> Site:
         source=source,
         document=doc,
         fusion=fusion,
+        bodies=bodies,
     )
 
 
+def _bodies(
+    doc: dict[str, Any], source: str, sensors: dict[str, SensorConfig], probes: dict[str, ProbeConfig]
+) -> dict[str, BodyConfig]:
+    """`[[body]]` tables: targets (label → body-frame coordinates), tip, tilt sensor."""
+    bodies: dict[str, BodyConfig] = {}
+    taken = {t for p in probes.values() for t in p.targets}
+    for i, b in enumerate(tables.get(doc, "body", "(root)", source, (list,), [])):
+        where = f"body[{i}]"
+        if not isinstance(b, dict):
+            raise SiteError(source, where, "expected a table")
+        bid = tables.get(b, "id", where, source, (str,))
+        where = f"body[{i}] (id={bid!r})"
+        if bid in bodies or bid in probes:
+            raise SiteError(source, f"{where}.id", "duplicate body or probe id")
+        tt = tables.get(b, "targets", where, source, (dict,))
+        if not tt:
+            raise SiteError(source, f"{where}.targets", "a body needs targets")
+        targets = {k: tables.vec3(tt, k, f"{where}.targets", source) for k in tt}
+        clash = sorted(set(targets) & taken)
+        if clash:
+            raise SiteError(source, f"{where}.targets", f"{', '.join(clash)} already on another body or probe")
+        taken |= set(targets)
+        tilt = tables.get(b, "tilt", where, source, (str,), None)
+        if tilt is not None and (tilt not in sensors or sensors[tilt].kind != "tilt"):
+            raise SiteError(source, f"{where}.tilt", f"{tilt!r} is not a tilt sensor of the site")
+        bodies[bid] = BodyConfig(
+            id=bid,
+            targets=targets,
+            tip=tables.get(b, "tip", where, source, (str,), None),
+            tip_offset=tables.vec3(b, "tip_offset", where, source, [0.0, 0.0, 0.0]),
+            tilt=tilt,
+            tilt_rotation=tables.vec3(b, "tilt_rotation", where, source, [0.0, 0.0, 0.0]),
+        )
+    return bodies
+
+
 def _diagnostics_settings(d_t: dict, source: str) -> DiagnosticsSettings:
-    alpha = _num(d_t, "alpha", "diagnostics", source, 0.05, positive=True)
+    alpha = tables.number(d_t, "alpha", "diagnostics", source, 0.05, positive=True)
     if not alpha < 1:
         raise SiteError(source, "diagnostics.alpha", f"must be in (0, 1), got {alpha}")
-    dof_mode = _get(d_t, "dof_mode", "diagnostics", source, (str,), "redundancy")
+    dof_mode = tables.get(d_t, "dof_mode", "diagnostics", source, (str,), "redundancy")
     if dof_mode not in ("redundancy", "book"):
         raise SiteError(source, "diagnostics.dof_mode", f"expected 'redundancy' or 'book', got {dof_mode!r}")
     choices = {}
@@ -302,13 +301,13 @@ def _diagnostics_settings(d_t: dict, source: str) -> DiagnosticsSettings:
         ("domain", ("warn", "reject")),
         ("sigma_test", ("warn", "reject")),
     ):
-        choices[key] = _get(d_t, key, "diagnostics", source, (str,), allowed[0])
+        choices[key] = tables.get(d_t, key, "diagnostics", source, (str,), allowed[0])
         if choices[key] not in allowed:
             raise SiteError(source, f"diagnostics.{key}", f"expected one of {allowed}, got {choices[key]!r}")
     diag = DiagnosticsSettings(
         alpha=alpha,
         dof_mode=dof_mode,
-        exclude_and_resolve=_get(d_t, "exclude_and_resolve", "diagnostics", source, (bool,), False),
+        exclude_and_resolve=tables.get(d_t, "exclude_and_resolve", "diagnostics", source, (bool,), False),
         **choices,
     )
     if diag.exclude_and_resolve and diag.dof_mode == "book":
@@ -324,39 +323,39 @@ def _sensors(doc: dict[str, Any], source: str) -> tuple[dict[str, SensorConfig],
     """`[[sensor]]` tables; a sensor with its own driver and transport is also a device."""
     sensors: dict[str, SensorConfig] = {}
     devices: dict[str, DeviceConfig] = {}
-    for i, s in enumerate(_get(doc, "sensor", "(root)", source, (list,), [])):
+    for i, s in enumerate(tables.get(doc, "sensor", "(root)", source, (list,), [])):
         where = f"sensor[{i}]"
         if not isinstance(s, dict):
             raise SiteError(source, where, "expected a table")
-        sid = _get(s, "id", where, source, (str,))
+        sid = tables.get(s, "id", where, source, (str,))
         where = f"sensor[{i}] (id={sid!r})"
         if sid in sensors:
             raise SiteError(source, f"{where}.id", "duplicate sensor id")
-        kind = _get(s, "kind", where, source, (str,))
+        kind = tables.get(s, "kind", where, source, (str,))
         if kind not in KIND_COMPONENTS:
             raise SiteError(source, f"{where}.kind", f"expected one of {sorted(KIND_COMPONENTS)}, got {kind!r}")
-        sig_t = _get(s, "sigma", where, source, (dict,), {})
+        sig_t = tables.get(s, "sigma", where, source, (dict,), {})
         sigma = Sigma(
-            d=_num(sig_t, "d", f"{where}.sigma", source, 0.0, nonneg=True),
-            d_rel=_num(sig_t, "d_rel", f"{where}.sigma", source, 0.0, nonneg=True),
-            theta=_num(sig_t, "theta", f"{where}.sigma", source, 0.0, nonneg=True),
-            phi=_num(sig_t, "phi", f"{where}.sigma", source, 0.0, nonneg=True),
+            d=tables.number(sig_t, "d", f"{where}.sigma", source, 0.0, nonneg=True),
+            d_rel=tables.number(sig_t, "d_rel", f"{where}.sigma", source, 0.0, nonneg=True),
+            theta=tables.number(sig_t, "theta", f"{where}.sigma", source, 0.0, nonneg=True),
+            phi=tables.number(sig_t, "phi", f"{where}.sigma", source, 0.0, nonneg=True),
         )
         if kind in ("distance", "hybrid") and sigma.d <= 0 and sigma.d_rel <= 0:
             raise SiteError(source, f"{where}.sigma.d", "a distance sensor needs sigma.d or sigma.d_rel > 0")
         params = {k: v for k, v in s.items() if isinstance(v, dict) and k != "sigma"}
         sensor = SensorConfig(
             id=sid,
-            system=_get(s, "system", where, source, (str,), sid),
+            system=tables.get(s, "system", where, source, (str,), sid),
             kind=kind,
-            position=_vec3(s, "position", where, source),
-            rotation_angles=_vec3(s, "rotation", where, source, [0.0, 0.0, 0.0]),
+            position=tables.vec3(s, "position", where, source),
+            rotation_angles=tables.vec3(s, "rotation", where, source, [0.0, 0.0, 0.0]),
             sigma=sigma,
-            driver=_get(s, "driver", where, source, (str,), None),
-            transport=_get(s, "transport", where, source, (str,), None),
+            driver=tables.get(s, "driver", where, source, (str,), None),
+            transport=tables.get(s, "transport", where, source, (str,), None),
             params=params,
-            pose_cov=_pose_cov(s, kind, where, source),
-            calibration=_get(s, "calibration", where, source, (str,), None),
+            pose_cov=tables.pose_cov(s, kind, where, source),
+            calibration=tables.get(s, "calibration", where, source, (str,), None),
         )
         sensors[sid] = sensor
         if sensor.driver and sensor.transport:
@@ -367,19 +366,19 @@ def _sensors(doc: dict[str, Any], source: str) -> tuple[dict[str, SensorConfig],
 
 def _devices(doc: dict[str, Any], source: str, devices: dict[str, DeviceConfig]) -> dict[str, DeviceConfig]:
     """`[[device]]` tables, after the sensors that are devices themselves."""
-    for i, dv in enumerate(_get(doc, "device", "(root)", source, (list,), [])):
+    for i, dv in enumerate(tables.get(doc, "device", "(root)", source, (list,), [])):
         where = f"device[{i}]"
         if not isinstance(dv, dict):
             raise SiteError(source, where, "expected a table")
-        did = _get(dv, "id", where, source, (str,))
+        did = tables.get(dv, "id", where, source, (str,))
         where = f"device[{i}] (id={did!r})"
         if did in devices:
             raise SiteError(source, f"{where}.id", "duplicate device id")
         opts = {k: v for k, v in dv.items() if k not in ("id", "driver", "transport")}
         devices[did] = DeviceConfig(
             id=did,
-            driver=_get(dv, "driver", where, source, (str,)),
-            transport=_get(dv, "transport", where, source, (str,)),
+            driver=tables.get(dv, "driver", where, source, (str,)),
+            transport=tables.get(dv, "transport", where, source, (str,)),
             options=opts,
             where=where,
         )
@@ -390,47 +389,47 @@ def _devices(doc: dict[str, Any], source: str, devices: dict[str, DeviceConfig])
 def _probes(doc: dict[str, Any], source: str) -> dict[str, ProbeConfig]:
     """`[[probe]]` tables: two targets, a tip, their distances (book eq. 3.6)."""
     probes: dict[str, ProbeConfig] = {}
-    for i, p in enumerate(_get(doc, "probe", "(root)", source, (list,), [])):
+    for i, p in enumerate(tables.get(doc, "probe", "(root)", source, (list,), [])):
         where = f"probe[{i}]"
         if not isinstance(p, dict):
             raise SiteError(source, where, "expected a table")
-        pid = _get(p, "id", where, source, (str,))
+        pid = tables.get(p, "id", where, source, (str,))
         where = f"probe[{i}] (id={pid!r})"
-        targets = _str_list(p, "targets", where, source)
+        targets = tables.str_list(p, "targets", where, source)
         if len(targets) != 2 or targets[0] == targets[1]:
             raise SiteError(source, f"{where}.targets", f"expected two distinct target ids, got {targets!r}")
-        d_AB = _num(p, "d_AB", where, source, positive=True)
-        d_AV = _num(p, "d_AV", where, source, positive=True)
-        sigma_AB = _num(p, "sigma_AB", where, source, positive=True) if "sigma_AB" in p else None
+        d_AB = tables.number(p, "d_AB", where, source, positive=True)
+        d_AV = tables.number(p, "d_AV", where, source, positive=True)
+        sigma_AB = tables.number(p, "sigma_AB", where, source, positive=True) if "sigma_AB" in p else None
         probes[pid] = ProbeConfig(
             id=pid,
             targets=(targets[0], targets[1]),
-            tip=_get(p, "tip", where, source, (str,)),
+            tip=tables.get(p, "tip", where, source, (str,)),
             d_AB=d_AB,
             d_AV=d_AV,
-            sigma_d_AB=_num(p, "sigma_d_AB", where, source, 1e-5, nonneg=True),
-            sigma_d_AV=_num(p, "sigma_d_AV", where, source, 1e-5, nonneg=True),
+            sigma_d_AB=tables.number(p, "sigma_d_AB", where, source, 1e-5, nonneg=True),
+            sigma_d_AV=tables.number(p, "sigma_d_AV", where, source, 1e-5, nonneg=True),
             sigma_AB=sigma_AB,
         )
     return probes
 
 
 def _fusion_settings(f_t: dict, source: str) -> FusionSettings:
-    mode = _get(f_t, "mode", "fusion", source, (str,), "epoch")
+    mode = tables.get(f_t, "mode", "fusion", source, (str,), "epoch")
     if mode not in FUSION_MODES:
         raise SiteError(source, "fusion.mode", f"expected one of {FUSION_MODES}, got {mode!r}")
-    targets = _get(f_t, "targets", "fusion", source, (dict,), {})
+    targets = tables.get(f_t, "targets", "fusion", source, (dict,), {})
     for t, m in targets.items():
         if m not in FUSION_MODES:
             raise SiteError(source, f"fusion.targets.{t}", f"expected one of {FUSION_MODES}, got {m!r}")
     return FusionSettings(
         mode=mode,
         targets=dict(targets),
-        static_period_s=_num(f_t, "static_period_s", "fusion", source, 1.0, positive=True),
-        dynamic_accel=_num(f_t, "dynamic_accel", "fusion", source, 1.0, positive=True),
-        dynamic_history_s=_num(f_t, "dynamic_history_s", "fusion", source, 0.5, positive=True),
-        dynamic_rate_hz=_num(f_t, "dynamic_rate_hz", "fusion", source, 0.0, nonneg=True),
-        dynamic_gate_alpha=_num(f_t, "dynamic_gate_alpha", "fusion", source, 0.001, positive=True),
+        static_period_s=tables.number(f_t, "static_period_s", "fusion", source, 1.0, positive=True),
+        dynamic_accel=tables.number(f_t, "dynamic_accel", "fusion", source, 1.0, positive=True),
+        dynamic_history_s=tables.number(f_t, "dynamic_history_s", "fusion", source, 0.5, positive=True),
+        dynamic_rate_hz=tables.number(f_t, "dynamic_rate_hz", "fusion", source, 0.0, nonneg=True),
+        dynamic_gate_alpha=tables.number(f_t, "dynamic_gate_alpha", "fusion", source, 0.001, positive=True),
     )
 
 
@@ -462,7 +461,7 @@ def load_zenoh_file(path: str | Path) -> ZenohSettings:
     """The `[zenoh]` table of a TOML file (a node file, or any site file): how this node joins the
     bus when its site comes from the config queryable (`lvmd run --site-from-bus`)."""
     doc, source = _read_toml(path)
-    return parse_zenoh(_get(doc, "zenoh", "(root)", source, (dict,)), source)
+    return parse_zenoh(tables.get(doc, "zenoh", "(root)", source, (dict,)), source)
 
 
 def site_from_document(doc: Any, source: str) -> Site:
@@ -470,40 +469,3 @@ def site_from_document(doc: Any, source: str) -> Site:
     if not isinstance(doc, dict):
         raise SiteError(source, "(document)", f"expected a JSON object, got {type(doc).__name__}")
     return parse_site(doc, source)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        if not math.isfinite(f):
-            raise ValueError(f"cannot write non-finite {f} to TOML")
-        return repr(f)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_toml_value(a) for a in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(a)}" for k, a in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def dump_site_toml(doc: dict[str, Any], header: str = "") -> str:
-    """Write a site document as TOML with `[table]` and `[[array]]` headers, values inline.
-
-    Small on purpose: site documents are tables of scalars, lists and inline tables."""
-    out = [f"# {line}" for line in header.splitlines()]
-    for key, val in doc.items():
-        if isinstance(val, dict):
-            out.append(f"\n[{key}]")
-            out += [f"{k} = {_toml_value(v)}" for k, v in val.items()]
-        elif isinstance(val, list) and val and all(isinstance(x, dict) for x in val):
-            for item in val:
-                out.append(f"\n[[{key}]]")
-                out += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
-        else:
-            out.insert(len(header.splitlines()), f"{key} = {_toml_value(val)}")
-    return "\n".join(out) + "\n"

@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
-from lvmd.calibration.network import angles_of
-from lvmd.calibration.rows import axes
-from lvmd.geometry import rotation
+from lvmd.fusion.rigid import axes
+from lvmd.geometry import angles_of, rotation
 
 OUTLIER_CHI2_3 = float(chi2_dist.ppf(0.999, 3))
 

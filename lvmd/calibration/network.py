@@ -23,11 +23,12 @@ import scipy.sparse as sp
 
 from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, hat_diagonal, solve
 from lvmd.calibration.plan import Plan
-from lvmd.calibration.rows import axes, body_rows, rotations
 from lvmd.errors import LvmdError
 from lvmd.fusion import gls
 from lvmd.fusion.admission import SUPPORTED_KINDS
-from lvmd.fusion.engine import build_batch
+from lvmd.fusion.batch import build_batch
+from lvmd.fusion.rigid import axes, body_rows, rotations
+from lvmd.geometry import angles_of
 from lvmd.model import Observation
 from lvmd.site import Site
 
@@ -103,14 +104,6 @@ def _kabsch(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     return R, cx - R @ cp
-
-
-def angles_of(R: np.ndarray) -> np.ndarray:
-    """(ω, φ, κ) of R = Rx(ω) Ry(φ) Rz(κ) (seed 003 §2.2 [D]): φ = asin R13, ω = atan2(−R23, R33),
-    κ = atan2(−R12, R11); ω, κ in (−π, π], φ in [−π/2, π/2]."""
-    return np.array(
-        [np.arctan2(-R[1, 2], R[2, 2]), np.arcsin(np.clip(R[0, 2], -1.0, 1.0)), np.arctan2(-R[0, 1], R[0, 0])]
-    )
 
 
 class Network:

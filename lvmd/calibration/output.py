@@ -13,8 +13,9 @@ import numpy as np
 from lvmd import __version__
 from lvmd.calibration.adjust import W_CRIT, Solution
 from lvmd.calibration.guidance import Guidance
-from lvmd.calibration.network import Network, angles_of, dof_of
-from lvmd.calibration.rows import rotations
+from lvmd.calibration.network import Network, dof_of
+from lvmd.fusion.rigid import rotations
+from lvmd.geometry import angles_of
 
 #: correlations between estimated sensor parameters reported above this
 CORRELATION_REPORTED = 0.9
@@ -73,51 +74,9 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
             "pose_cov": [[float(v) for v in row] for row in sol.Q[c : c + 6, c : c + 6]],
             "known": False,
         }
-    observations = []
-    row = 0
-    for kind, g in net.groups.items():
-        m = g.val.shape[1]
-        for i in range(len(g.val)):
-            w = sol.w[row : row + m]
-            observations.append(
-                {
-                    "sensor": g.sensor[i],
-                    "station": g.station[i],
-                    "target": g.target[i][1],
-                    "kind": kind,
-                    "w": [round(float(v), 4) for v in w],
-                    "redundancy": [round(float(v), 4) for v in sol.redundancy[row : row + m]],
-                    "mdb_sigma": [round(float(v), 3) for v in sol.mdb_sigma[row : row + m]],
-                    "outlier": bool(np.any(np.abs(w) > W_CRIT)),
-                }
-            )
-            row += m
-    cols = [(sid, j) for sid, c in L.sensor_col.items() for j in range(dof_of(net.site.sensors[sid].kind))]
-    idx = [L.sensor_col[sid] + j for sid, j in cols]
-    Qs = sol.Q[np.ix_(idx, idx)]
-    d = np.sqrt(np.maximum(np.diag(Qs), 1e-300))
-    corr = Qs / np.outer(d, d)
-    names = ["x", "y", "z", "omega", "phi", "kappa"]
-    strong = [
-        {
-            "a": f"{cols[i][0]}.{names[cols[i][1]]}",
-            "b": f"{cols[j][0]}.{names[cols[j][1]]}",
-            "r": round(float(corr[i, j]), 4),
-        }
-        for i in range(len(cols))
-        for j in range(i + 1, len(cols))
-        if abs(corr[i, j]) > CORRELATION_REPORTED
-    ]
-    guide = Guidance({s: net.site.sensors[s].kind for s in L.sensor_col})
-    determined_after = None
-    by_station: dict[str, list] = {}
-    for o, station_id in net.assigned.obs:
-        by_station.setdefault(station_id, []).append(o)
-    for station in sorted(net.plan.stations, key=lambda s: s.t_start_ns):
-        for o in by_station.get(station.id, []):
-            guide.add(o.sensor, len(o.components))
-        if determined_after is None and guide.determined():
-            determined_after = station.id
+    observations = _observation_table(net, sol)
+    strong = _correlations(net, sol)
+    guidance = _guidance(net)
     return {
         "schema": "lvm.calibration/1",
         "calibration": net.plan.id,
@@ -137,13 +96,75 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
         "outliers": sum(o["outlier"] for o in observations),
         "correlations_above_0_9": strong,
         "ignored": dict(net.assigned.ignored),
-        "guidance": {
-            "t": guide.t,
-            "missing": guide.missing(),
-            "determined_after_station": determined_after,
-            "line": guide.line(),
-        },
+        "guidance": guidance,
         "log": sol.log,
         "lvmd": __version__,
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _observation_table(net: Network, sol: Solution) -> list[dict[str, Any]]:
+    """Per observation: its rows' w, redundancy numbers and MDB, and whether it is an outlier."""
+    observations = []
+    row = 0
+    for kind, g in net.groups.items():
+        m = g.val.shape[1]
+        for i in range(len(g.val)):
+            w = sol.w[row : row + m]
+            observations.append(
+                {
+                    "sensor": g.sensor[i],
+                    "station": g.station[i],
+                    "target": g.target[i][1],
+                    "kind": kind,
+                    "w": [round(float(v), 4) for v in w],
+                    "redundancy": [round(float(v), 4) for v in sol.redundancy[row : row + m]],
+                    "mdb_sigma": [round(float(v), 3) for v in sol.mdb_sigma[row : row + m]],
+                    "outlier": bool(np.any(np.abs(w) > W_CRIT)),
+                }
+            )
+            row += m
+    return observations
+
+
+def _correlations(net: Network, sol: Solution) -> list[dict[str, Any]]:
+    """Pairs of estimated sensor parameters correlated above CORRELATION_REPORTED."""
+    L = net.layout
+    cols = [(sid, j) for sid, c in L.sensor_col.items() for j in range(dof_of(net.site.sensors[sid].kind))]
+    idx = [L.sensor_col[sid] + j for sid, j in cols]
+    Qs = sol.Q[np.ix_(idx, idx)]
+    d = np.sqrt(np.maximum(np.diag(Qs), 1e-300))
+    corr = Qs / np.outer(d, d)
+    names = ["x", "y", "z", "omega", "phi", "kappa"]
+    strong = [
+        {
+            "a": f"{cols[i][0]}.{names[cols[i][1]]}",
+            "b": f"{cols[j][0]}.{names[cols[j][1]]}",
+            "r": round(float(corr[i, j]), 4),
+        }
+        for i in range(len(cols))
+        for j in range(i + 1, len(cols))
+        if abs(corr[i, j]) > CORRELATION_REPORTED
+    ]
+    return strong
+
+
+def _guidance(net: Network) -> dict[str, Any]:
+    """Seed 003 eq. 8's counters at the end, and the first station after which they sufficed."""
+    L = net.layout
+    guide = Guidance({s: net.site.sensors[s].kind for s in L.sensor_col})
+    determined_after = None
+    by_station: dict[str, list] = {}
+    for o, station_id in net.assigned.obs:
+        by_station.setdefault(station_id, []).append(o)
+    for station in sorted(net.plan.stations, key=lambda s: s.t_start_ns):
+        for o in by_station.get(station.id, []):
+            guide.add(o.sensor, len(o.components))
+        if determined_after is None and guide.determined():
+            determined_after = station.id
+    return {
+        "t": guide.t,
+        "missing": guide.missing(),
+        "determined_after_station": determined_after,
+        "line": guide.line(),
     }

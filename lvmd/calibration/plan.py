@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from lvmd import tables
 from lvmd.errors import SiteError
 
 METHODS = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras")
@@ -74,17 +75,6 @@ class Plan:
         return None
 
 
-def _need(t: dict, key: str, where: str, source: str, types: tuple, default: Any = ...) -> Any:
-    if key not in t:
-        if default is ...:
-            raise SiteError(source, f"{where}.{key}", "missing")
-        return default
-    v = t[key]
-    if (isinstance(v, bool) and bool not in types) or not isinstance(v, types):
-        raise SiteError(source, f"{where}.{key}", f"expected {' or '.join(x.__name__ for x in types)}, got {v!r}")
-    return v
-
-
 def _vec(v: Any, n: int, where: str, source: str) -> np.ndarray:
     numbers = isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
     if not numbers or len(v) != n:
@@ -97,43 +87,43 @@ def _vec(v: Any, n: int, where: str, source: str) -> np.ndarray:
 
 def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
     """A validated Plan from a parsed TOML document; a SiteError names the file and key."""
-    cal = _need(doc, "calibration", "(root)", source, (dict,))
-    method = _need(cal, "method", "calibration", source, (str,), "network")
+    cal = tables.get(doc, "calibration", "(root)", source, (dict,))
+    method = tables.get(cal, "method", "calibration", source, (str,), "network")
     if method not in METHODS:
         raise SiteError(source, "calibration.method", f"expected one of {', '.join(METHODS)}, got {method!r}")
-    estimate = _need(cal, "estimate", "calibration", source, (list,))
+    estimate = tables.get(cal, "estimate", "calibration", source, (list,))
     if not estimate or not all(isinstance(x, str) and x for x in estimate):
         raise SiteError(source, "calibration.estimate", "expected a list of sensor ids or globs")
-    datum = _need(cal, "datum", "calibration", source, (str,), "fixed")
+    datum = tables.get(cal, "datum", "calibration", source, (str,), "fixed")
     if datum not in DATUMS:
         raise SiteError(source, "calibration.datum", f"expected one of {', '.join(DATUMS)}, got {datum!r}")
     bodies: dict[str, Body] = {}
-    for i, b in enumerate(_need(cal, "body", "calibration", source, (list,))):
+    for i, b in enumerate(tables.get(cal, "body", "calibration", source, (list,))):
         where = f"calibration.body[{i}]"
         if not isinstance(b, dict):
             raise SiteError(source, where, "expected a table")
-        bid = _need(b, "id", where, source, (str,))
+        bid = tables.get(b, "id", where, source, (str,))
         if bid in bodies:
             raise SiteError(source, f"{where}.id", f"duplicate body id {bid!r}")
-        tt = _need(b, "targets", where, source, (dict,))
+        tt = tables.get(b, "targets", where, source, (dict,))
         if not tt:
             raise SiteError(source, f"{where}.targets", "a body needs at least one target")
         targets = {k: _vec(v, 3, f"{where}.targets.{k}", source) for k, v in tt.items()}
-        sigma = float(_need(b, "sigma", where, source, (int, float), 0.0))
+        sigma = float(tables.get(b, "sigma", where, source, (int, float), 0.0))
         if not (math.isfinite(sigma) and sigma >= 0):
             raise SiteError(source, f"{where}.sigma", f"must be ≥ 0, got {sigma}")
-        bodies[bid] = Body(bid, targets, sigma, _need(b, "tilt", where, source, (str,), None))
+        bodies[bid] = Body(bid, targets, sigma, tables.get(b, "tilt", where, source, (str,), None))
     stations: list[Station] = []
-    for i, s in enumerate(_need(cal, "station", "calibration", source, (list,))):
+    for i, s in enumerate(tables.get(cal, "station", "calibration", source, (list,))):
         where = f"calibration.station[{i}]"
         if not isinstance(s, dict):
             raise SiteError(source, where, "expected a table")
-        sid = _need(s, "id", where, source, (str,))
-        body = _need(s, "body", where, source, (str,))
+        sid = tables.get(s, "id", where, source, (str,))
+        body = tables.get(s, "body", where, source, (str,))
         if body not in bodies:
             raise SiteError(source, f"{where}.body", f"no body {body!r} (bodies: {', '.join(bodies)})")
-        t0 = _need(s, "t_start_ns", where, source, (int,))
-        t1 = _need(s, "t_end_ns", where, source, (int,))
+        t0 = tables.get(s, "t_start_ns", where, source, (int,))
+        t1 = tables.get(s, "t_end_ns", where, source, (int,))
         if t1 < t0:
             raise SiteError(source, f"{where}.t_end_ns", f"ends before it starts ({t1} < {t0})")
         pose = _vec(s["pose"], 6, f"{where}.pose", source) if "pose" in s else None

@@ -12,8 +12,8 @@ import numpy as np
 
 from lvmd.cli.args import Subparsers, in_file, out_file
 from lvmd.errors import UsageError, WireError
-from lvmd.site import dump_site_toml
 from lvmd.siteload import load_site
+from lvmd.tables import dump_site_toml
 
 
 def add_parser(sub: Subparsers) -> None:

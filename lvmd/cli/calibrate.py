@@ -9,8 +9,8 @@ from pathlib import Path
 
 from lvmd.cli.args import Subparsers, in_file, out_file
 from lvmd.errors import UsageError
-from lvmd.site import dump_site_toml
 from lvmd.siteload import load_site
+from lvmd.tables import dump_site_toml
 
 
 def add_parser(sub: Subparsers) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from lvmd.cli.args import Subparsers, in_file, out_dir, positive_int
 from lvmd.errors import UsageError
-from lvmd.site import dump_site_toml
+from lvmd.tables import dump_site_toml
 
 
 def add_parser(sub: Subparsers) -> None:

@@ -15,7 +15,8 @@ from lvmd.cli.args import Subparsers, out_dir, out_file, positive_float
 from lvmd.cli.console import stop_on_signals
 from lvmd.cli.sessions import node_settings, open_bus
 from lvmd.errors import UsageError
-from lvmd.site import DEFAULT_ENDPOINT, dump_site_toml
+from lvmd.site import DEFAULT_ENDPOINT
+from lvmd.tables import dump_site_toml
 
 
 def _parse_unplug(specs: list[str]) -> list[tuple[str, float, float]]:

@@ -4,8 +4,9 @@
 What is checked, in this order:
 - site: the observation names this site;
 - sensor: declared in the site file (its pose and model come from there);
-- kind: one fusion uses (`SUPPORTED_KINDS`); other kinds (tilt, ...) are valid on the wire and
-  published for every subscriber, but not fused: a `not_fused` refusal, not a bad sample;
+- kind: one fusion uses (`SUPPORTED_KINDS`, and `tilt` from an inclinometer on a `[[body]]`); other
+  kinds are valid on the wire and published for every subscriber, but not fused: a `not_fused`
+  refusal, not a bad sample;
 - target: null only for angular observations (a camera blob labelled by correspondence);
 - covariance: one row per component of the kind, symmetric positive definite (`check_covariance`);
   `Observation.from_json` checks it already, observations made in-process are checked here.
@@ -50,7 +51,9 @@ def refusal(site: Site, obs: Observation, check_cov: bool = True) -> Refusal | N
         return Refusal("wrong_site", f"site {obs.site!r} is not {site.name!r}")
     if obs.sensor not in site.sensors:
         return Refusal("unknown_sensor", f"sensor {obs.sensor!r} is not declared in {site.source}")
-    if obs.kind not in SUPPORTED_KINDS:
+    if obs.kind == "tilt" and site.body_of_tilt(obs.sensor) is not None:
+        pass  # an inclinometer on a rigid body: fused with the body's pose (lvmd.fusion.bodies)
+    elif obs.kind not in SUPPORTED_KINDS:
         return Refusal("not_fused", f"sensor {obs.sensor!r}: kind {obs.kind!r} is not fused by this engine version")
     if obs.target is None and obs.kind != "angles":
         return Refusal("no_target", "field 'target': null is only meaningful for angular (camera) observations")

@@ -17,7 +17,9 @@ import numpy as np
 from lvmd.diagnostics.chain import advisory, chain_verdict, observability, run_chain, suspect
 from lvmd.diagnostics.checks import energy_check, probe_length_check, propagated_sigma_AB
 from lvmd.fusion import gls
-from lvmd.fusion.admission import SUPPORTED_KINDS, refusal
+from lvmd.fusion.admission import refusal
+from lvmd.fusion.batch import build_batch
+from lvmd.fusion.bodies import BodyPose, solve_bodies
 from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
 from lvmd.fusion.pose_uncertainty import has_pose_uncertainty, inflated
@@ -35,6 +37,8 @@ class FuseReport:
     epoch: Epoch
     points: list[FusedPoint]
     problems: list[str] = field(default_factory=list)
+    #: a rigid body's epoch: its pose (lvm.pose/1, lvmd.fusion.bodies)
+    poses: list[BodyPose] = field(default_factory=list)
 
 
 def _usable(site: Site, obs_list: list[Observation], problems: list[str]) -> list[Observation]:
@@ -48,33 +52,6 @@ def _usable(site: Site, obs_list: list[Observation], problems: list[str]) -> lis
         else:
             problems.append(r.error)
     return out
-
-
-def build_batch(site: Site, jobs: list[list[Observation]]) -> gls.ObsBatch:
-    """One ObsBatch row-set per job (a target's observations in one epoch), from the site geometry
-    and each observation's own value and covariance."""
-    counts = [[sum(o.kind == k for o in job) for k in SUPPORTED_KINDS] for job in jobs]
-    Nd, Na, Nh = (max([c[i] for c in counts], default=0) for i in range(3))
-    b = gls.ObsBatch.allocate(len(jobs), Nd, Na, Nh)
-    for i, job in enumerate(jobs):
-        kd = ka = kh = 0
-        for o in job:
-            s = site.sensors[o.sensor]
-            if o.kind == "distance":
-                b.d_pos[i, kd], b.d_val[i, kd], b.d_var[i, kd] = s.position, o.values["d"], o.cov[0, 0]
-                b.d_front[i, kd], b.d_mask[i, kd] = s.boresight, True
-                kd += 1
-            elif o.kind == "angles":
-                b.a_pos[i, ka], b.a_R[i, ka] = s.position, s.R
-                b.a_val[i, ka] = (o.values["theta"], o.values["phi"])
-                b.a_cov[i, ka], b.a_mask[i, ka] = o.cov, True
-                ka += 1
-            else:
-                b.h_pos[i, kh], b.h_R[i, kh] = s.position, s.R
-                b.h_val[i, kh] = (o.values["d"], o.values["theta"], o.values["phi"])
-                b.h_cov[i, kh], b.h_mask[i, kh] = o.cov, True
-                kh += 1
-    return b
 
 
 def _row_residuals(sol: gls.Solution, i: int, job: list[Observation]) -> list[float]:
@@ -100,7 +77,13 @@ def fuse_epochs(site: Site, epochs: list[Epoch], method: str = "cooperative") ->
         raise ValueError(f"method {method!r}: expected one of {METHODS}")
     reports = [FuseReport(e, []) for e in epochs]
     targets: list[tuple[int, str, list[Observation], int]] = []
+    body_epochs = [i for i, ep in enumerate(epochs) if ep.group in site.bodies]
+    for i, (pose, pts) in zip(body_epochs, solve_bodies(site, [epochs[i] for i in body_epochs]), strict=True):
+        reports[i].points += pts
+        reports[i].poses.append(pose)
     for i, ep in enumerate(epochs):
+        if ep.group in site.bodies:
+            continue
         if ep.group == UNLABELLED:
             reports[i].points += _unlabelled(site, ep, reports[i].problems)
             continue
@@ -113,7 +96,7 @@ def fuse_epochs(site: Site, epochs: list[Epoch], method: str = "cooperative") ->
         reports[i].points.append(p)
         solved[(i, target)] = p
     for i, ep in enumerate(epochs):
-        probe = site.probe_of(ep.targets[0]) if len(ep.targets) == 2 else None
+        probe = site.probe_of(ep.targets[0]) if len(ep.targets) == 2 and ep.group not in site.bodies else None
         if probe is not None:
             reports[i].points.append(
                 _tip_point(site, probe, solved[(i, probe.targets[0])], solved[(i, probe.targets[1])], method)

@@ -51,11 +51,21 @@ class EpochBuilder:
         probe = self.site.probe_of(target) if self.probes else None
         if probe is not None:
             return probe.id, probe.targets
+        body = self.site.body_of(target) if self.site.bodies else None
+        if body is not None:
+            return body.id, tuple(body.targets)
         return target, (target,)
+
+    def _group(self, obs: Observation) -> tuple[str, tuple[str, ...]]:
+        if obs.kind == "tilt" and self.site.bodies:
+            body = self.site.body_of_tilt(obs.sensor)
+            if body is not None:
+                return body.id, tuple(body.targets)
+        return self.group_of(obs.target)
 
     def add(self, obs: Observation) -> list[Epoch]:
         """Place `obs`; returns the epochs of its group that can no longer grow."""
-        group, targets = self.group_of(obs.target)
+        group, targets = self._group(obs)
         eps = self._open.setdefault(group, [])
         for ep in eps:
             if abs(obs.t_ns - ep.t_first_ns) <= self.window_ns:
@@ -70,7 +80,7 @@ class EpochBuilder:
 
     def would_join(self, obs: Observation) -> bool:
         """True when an open epoch of the observation's group would take it."""
-        group, _ = self.group_of(obs.target)
+        group, _ = self._group(obs)
         return any(abs(obs.t_ns - e.t_first_ns) <= self.window_ns for e in self._open.get(group, []))
 
     def oldest_open_seq(self) -> int | None:

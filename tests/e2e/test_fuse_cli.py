@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 from lvmd.model import FusedPoint
-from lvmd.site import dump_site_toml
+from lvmd.tables import dump_site_toml
 from sims.cricket import mscms1_world, site_document
 from tests.support.pipeline import observations_from_world
 

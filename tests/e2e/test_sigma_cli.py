@@ -10,7 +10,7 @@ import sys
 import numpy as np
 from scipy import stats
 
-from lvmd.site import dump_site_toml
+from lvmd.tables import dump_site_toml
 from tests.support.sigma_data import SITE, TRUE, sigma_data
 
 

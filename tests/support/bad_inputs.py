@@ -7,7 +7,7 @@ import gzip
 import shutil
 from pathlib import Path
 
-from lvmd.site import dump_site_toml
+from lvmd.tables import dump_site_toml
 from sims.cricket import mscms1_world, site_document
 from tests.support import GOLDEN as GOLDEN_DIR
 

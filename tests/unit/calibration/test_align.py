@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from lvmd.calibration.align import helmert, transform_pose, transform_pose_cov
-from lvmd.calibration.network import angles_of
+from lvmd.geometry import angles_of
 from lvmd.geometry import rotation
 
 
@@ -65,7 +65,8 @@ def test_lvmd_align_fits_and_carries_a_site_across(tmp_path, capsys):
 
     from lvmd.cli.main import main
     from lvmd.model import FusedPoint
-    from lvmd.site import dump_site_toml, load_site
+    from lvmd.site import load_site
+    from lvmd.tables import dump_site_toml
 
     rng = np.random.default_rng(8)
     X, Y, S, R, t, s = _data(rng, n=8, sigma=1e-4)

@@ -9,7 +9,8 @@ import json
 import numpy as np
 
 from lvmd.cli.main import main
-from lvmd.site import dump_site_toml, load_site
+from lvmd.site import load_site
+from lvmd.tables import dump_site_toml
 from sims import calsession as calsim
 
 

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lvmd.calibration.network import CalibrationError, Network, angles_of
+from lvmd.calibration.network import CalibrationError, Network
+from lvmd.geometry import angles_of
 from lvmd.calibration.plan import parse_plan
-from lvmd.calibration.rows import body_rows, rotations
+from lvmd.fusion.rigid import body_rows, rotations
 from lvmd.errors import SiteError
 from lvmd.fusion.equations import observation_rows
 from lvmd.geometry import rotation

@@ -9,7 +9,8 @@ import pytest
 
 from lvmd.errors import SiteError, WireError
 from lvmd.model import FusedPoint, Observation
-from lvmd.site import dump_site_toml, load_site, parse_site
+from lvmd.site import load_site, parse_site
+from lvmd.tables import dump_site_toml
 from tests.support.examples import DESIGN_EXAMPLE
 
 

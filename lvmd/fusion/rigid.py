@@ -1,4 +1,4 @@
-"""The calibration's rows: the fusion's observation model (`lvmd.fusion.equations`) with the
+"""Targets on a rigid body: the fusion's observation model (`lvmd.fusion.equations`) at the
 point X = R_P p_k + X_P on a rigid body (seed 003 eq. 18), differentiated with respect to the
 sensor's pose, the body's pose and the target's body coordinates (seed 003 §3.7, digest [D]).
 
