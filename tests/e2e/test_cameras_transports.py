@@ -17,7 +17,7 @@ from lvmd.site import parse_site
 from sims.pixart_serial import PixartSerialSimulator
 from sims.transport import PtyPort
 from sims.wiimote import WiimoteCamera, WiimoteSimulator
-from tests.support.links import RecordingLink
+from tests.support.links import RecordingLink, run_driver
 
 
 def test_wiimote_replug():
@@ -80,15 +80,6 @@ def _site(transport, driver="wiimote", target="M", mode="extended"):
     return parse_site(doc), C, R
 
 
-def _run(drv, seconds):
-    stop = threading.Event()
-    th = threading.Thread(target=drv.run, args=(stop,), daemon=True)
-    th.start()
-    time.sleep(seconds)
-    stop.set()
-    th.join(5)
-
-
 def _honest(link, site, C, R, M):
     s = site.sensors["cam-1"]
     loc = s.R.T @ (M - C)
@@ -109,7 +100,7 @@ def test_wiimote_initialises_with_acks_and_is_honest():
         th.start()
         site.devices["wii-1"].transport = sim.url
         link = RecordingLink()
-        _run(WiimoteDriver(site.devices["wii-1"], site, link), 2.5)
+        run_driver(WiimoteDriver(site.devices["wii-1"], site, link), 2.5)
         stop.set()
         th.join(3)
         assert sim.stats["acks"] == 8 and link.states[0][0]
@@ -123,7 +114,7 @@ def test_wiimote_initialises_with_acks_and_is_honest():
 def test_wiimote_says_why_it_cannot_be_used():
     site, C, R = _site("hidstream://127.0.0.1:1")
     link = RecordingLink()
-    _run(WiimoteDriver(site.devices["wii-1"], site, link), 1.0)
+    run_driver(WiimoteDriver(site.devices["wii-1"], site, link), 1.0)
     assert link.diags and link.diags[0][0] == "not_found"
     cam = WiimoteCamera(C, R, CameraModel.from_params(CAM_P), lambda t: np.zeros(3), seed=1)
     sim = WiimoteSimulator(cam, refuse_acks=True)
@@ -132,7 +123,7 @@ def test_wiimote_says_why_it_cannot_be_used():
     threading.Thread(target=sim.run, args=(stop,), kwargs={"duration_s": 5}, daemon=True).start()
     site.devices["wii-1"].transport = sim.url
     link = RecordingLink()
-    _run(WiimoteDriver(site.devices["wii-1"], site, link), 2.5)
+    run_driver(WiimoteDriver(site.devices["wii-1"], site, link), 2.5)
     stop.set()
     assert any(e == "ack_failed" for e, _ in link.diags) and not any(up for up, _ in link.states)
     # acknowledged but the marker is out of view: no IR reports are ever produced
@@ -144,7 +135,7 @@ def test_wiimote_says_why_it_cannot_be_used():
     stop2 = threading.Event()
     threading.Thread(target=sim2.run, args=(stop2,), kwargs={"duration_s": 5}, daemon=True).start()
     site2.devices["wii-1"].transport = sim2.url
-    _run(WiimoteDriver(site2.devices["wii-1"], site2, link2), 3.0)
+    run_driver(WiimoteDriver(site2.devices["wii-1"], site2, link2), 3.0)
     stop2.set()
     assert link2.obs == [] and link2.counters.get("ir_reports", 0) > 0   # reports, but no blob in them
 

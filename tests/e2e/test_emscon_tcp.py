@@ -4,7 +4,6 @@ bytes and framer fuzzing: tests/unit/drivers/test_emscon.py)."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 
@@ -17,7 +16,7 @@ from sims.emscon import EmsconSimulator, Tracker, TrackerFaults
 from sims.geocom import site_document
 from sims.transport import TcpPort
 from tests.support.emscon_site import as_emscon
-from tests.support.links import RecordingLink
+from tests.support.links import RecordingLink, run_driver
 
 
 def _setup(faults, seed, X=np.array([4.0, 3.0, 1.2])):
@@ -36,18 +35,9 @@ def _setup(faults, seed, X=np.array([4.0, 3.0, 1.2])):
     return stop, th, drv, link, sim, (pos, R, X)
 
 
-def _run(drv, seconds):
-    stop = threading.Event()
-    th = threading.Thread(target=drv.run, args=(stop,), daemon=True)
-    th.start()
-    time.sleep(seconds)
-    stop.set()
-    th.join(3)
-
-
 def test_driver_against_simulator_is_honest():
     stop, th, drv, link, _, (pos, R, X) = _setup(TrackerFaults(), 5)
-    _run(drv, 4.0)
+    run_driver(drv, 4.0)
     stop.set()
     th.join(3)
     assert link.states[0][0] is True
@@ -64,7 +54,7 @@ def test_driver_against_simulator_is_honest():
 def test_driver_survives_faults():
     f = TrackerFaults(busy=0.1, truncated=0.05, garbage=0.05, drop=0.03, unsolicited=0.1)
     stop, th, drv, link, sim, _ = _setup(f, 6)
-    _run(drv, 8.0)
+    run_driver(drv, 8.0)
     stop.set()
     th.join(3)
     c = link.counters

@@ -13,7 +13,7 @@ from lvmd.geometry import rotation
 from lvmd.site import parse_site
 from sims.geocom import Faults, GeoComInstrument, GeoComSimulator, site_document
 from sims.transport import TcpPort
-from tests.support.links import RecordingLink
+from tests.support.links import RecordingLink, run_driver
 
 
 def _driver(link, **opts):
@@ -30,15 +30,6 @@ def _serve(instrument, port, seconds):
     return stop, th, sim
 
 
-def _run_driver(drv, seconds):
-    stop = threading.Event()
-    th = threading.Thread(target=drv.run, args=(stop,), daemon=True)
-    th.start()
-    time.sleep(seconds)
-    stop.set()
-    th.join(3)
-
-
 def test_driver_against_simulator_static_target_is_honest():
     """A still reflector 5 m away, 20 Hz over TCP: every observation within its stated σ
     (mean NEES of (d, θ, φ) ≈ 3, ±0.4 for ~100 samples: SE √(6/100) = 0.25)."""
@@ -53,7 +44,7 @@ def test_driver_against_simulator_static_target_is_honest():
     link = RecordingLink()
     drv, site = _driver(link, rate_hz=25.0)
     drv.device.transport = port.url
-    _run_driver(drv, 5.0)
+    run_driver(drv, 5.0)
     stop.set()
     th.join(3)
     assert link.states[0][0] is True
@@ -82,7 +73,7 @@ def test_driver_survives_injected_faults():
     link = RecordingLink()
     drv, _ = _driver(link, rate_hz=50.0, timeout_s=0.3, crc=True)
     drv.device.transport = port.url
-    _run_driver(drv, 10.0)
+    run_driver(drv, 10.0)
     stop.set()
     th.join(3)
     c = link.counters

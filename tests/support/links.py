@@ -23,3 +23,17 @@ class RecordingLink:
 
     def count(self, counter, n=1) -> None:
         self.counters[counter] = self.counters.get(counter, 0) + n
+
+
+def run_driver(drv, seconds: float, join_s: float = 5.0) -> None:
+    """Run a driver in its own thread for `seconds` of wall time, then stop it (as the daemon's
+    supervisor would) and wait up to `join_s` for it to end."""
+    import threading
+    import time
+
+    stop = threading.Event()
+    th = threading.Thread(target=drv.run, args=(stop,), daemon=True)
+    th.start()
+    time.sleep(seconds)
+    stop.set()
+    th.join(join_s)

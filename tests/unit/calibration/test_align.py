@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from lvmd.calibration.align import helmert, transform_pose, transform_pose_cov
-from lvmd.geometry import angles_of
-from lvmd.geometry import rotation
+from lvmd.geometry import angles_of, rotation
 
 
 def _data(rng, n=12, sigma=1e-3):

@@ -9,12 +9,11 @@ import pytest
 from scipy.stats import chi2
 
 from lvmd.calibration.network import CalibrationError, Network
-from lvmd.geometry import angles_of
 from lvmd.calibration.plan import parse_plan
-from lvmd.fusion.rigid import body_rows, rotations
 from lvmd.errors import SiteError
 from lvmd.fusion.equations import observation_rows
-from lvmd.geometry import rotation
+from lvmd.fusion.rigid import body_rows, rotations
+from lvmd.geometry import angles_of, rotation
 from lvmd.site import parse_site
 from sims import calsession as calsim
 
