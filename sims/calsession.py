@@ -52,10 +52,10 @@ def network(rng, n_hybrid=1, n_angles=4, n_distance=4):
     return out
 
 
-def site_document(sensors, rng=None, perturb_m=0.0, perturb_rad=0.0, held=()):
+def site_document(sensors, rng=None, perturb_m=0.0, perturb_rad=0.0, held=(), tilt=False):
     """A site document with these sensors' poses, perturbed like an installation drawing (up to
     ±perturb_m, ±perturb_rad, uniform) except the `held` ones, which keep their true pose."""
-    tables: list[dict] = []
+    tables: list[dict] = [{"id": "incl-1", "kind": "tilt", "position": [0.0, 0.0, 0.0]}] if tilt else []
     doc = {"site": {"name": "cal", "epoch_window_s": 0.05}, "sensor": tables}
     for s in sensors:
         moved = rng is not None and s["id"] not in held
@@ -89,13 +89,23 @@ def stations(rng, n=12):
     ]
 
 
-def plan_document(estimate, datum="fixed", n_stations=12, sigma=0.0, window_ns=10**9):
+MOUNT = [0.0, 0.0, 0.4]  # the inclinometer's frame in the body's
+
+
+def plan_document(estimate, datum="fixed", n_stations=12, sigma=0.0, window_ns=10**9, tilt=False):
     return {
         "calibration": {
             "method": "network",
             "estimate": estimate,
             "datum": datum,
-            "body": [{"id": "probe", "targets": {k: list(v) for k, v in BODY.items()}, "sigma": sigma}],
+            "body": [
+                {
+                    "id": "probe",
+                    "targets": {k: list(v) for k, v in BODY.items()},
+                    "sigma": sigma,
+                    **({"tilt": "incl-1", "tilt_rotation": MOUNT} if tilt else {}),
+                }
+            ],
             "station": [
                 {
                     "id": f"s{k + 1}",
@@ -141,4 +151,30 @@ def observe(rng, sensors, poses, samples=3, noise=True, window_ns=10**9):
                         val = {"d": d + e[0], "theta": th + e[1], "phi": ph + e[2]}
                         cov = np.diag([sd * sd, sa * sa, sa * sa])
                     out.append(Observation("cal", s["id"], label, t, seq, s["kind"], val, cov, {}))
+    return out
+
+
+def observe_tilt(rng, poses, sigma=1e-4, samples=3, noise=True, window_ns=10**9):
+    """The body's inclinometer (sensor incl-1, mounted at MOUNT) at each station."""
+    from lvmd.fusion.equations import tilt_of
+
+    out = []
+    for k, (_, ang) in enumerate(poses):
+        roll, pitch = tilt_of(rotation(*ang) @ rotation(*MOUNT))
+        for j in range(samples):
+            t = T0 + 2 * k * window_ns + (j + 1) * window_ns // (samples + 2)
+            e = rng.normal(0, sigma, 2) if noise else np.zeros(2)
+            out.append(
+                Observation(
+                    "cal",
+                    "incl-1",
+                    "probe",
+                    t,
+                    0,
+                    "tilt",
+                    {"roll": float(roll + e[0]), "pitch": float(pitch + e[1])},
+                    np.eye(2) * sigma * sigma,
+                    {},
+                )
+            )
     return out

@@ -4,9 +4,10 @@ bodies' targets taken while each station held still.
 
 Assignment (issue 12 contract): an observation belongs to the station whose window holds its
 `t_ns`; its `target` is the label of a target of that station's body; every sample is an
-independent observation weighted by its own `cov`. Observations outside every window, of a sensor
-the site does not declare, of a label the body does not have, or of a kind this method does not use
-yet (tilt) are ignored and counted.
+independent observation weighted by its own `cov`; a tilt observation counts when its sensor is the
+`tilt` of the station's body (its rows: the body's orientation, `equations.tilt_rows`). Observations
+outside every window, of a sensor the site does not declare, of a label the body does not have, or
+of a kind the method does not use are ignored and counted.
 
 Start: the estimated sensors' site-file poses (an installation drawing's); each station's body
 pose from its targets localised by the fusion's own GLS with those poses (a rigid fit, Kabsch),
@@ -27,6 +28,7 @@ from lvmd.errors import LvmdError
 from lvmd.fusion import gls
 from lvmd.fusion.admission import SUPPORTED_KINDS
 from lvmd.fusion.batch import build_batch
+from lvmd.fusion.equations import tilt_rows
 from lvmd.fusion.rigid import axes, body_rows, rotations
 from lvmd.geometry import angles_of
 from lvmd.model import Observation
@@ -79,6 +81,11 @@ def assign(site: Site, plan: Plan, observations) -> Assigned:
             out.ignored["outside_stations"] += 1
         elif o.sensor not in site.sensors:
             out.ignored["unknown_sensor"] += 1
+        elif o.kind == "tilt":
+            if plan.bodies[st.body].tilt == o.sensor:
+                out.obs.append((o, st.id))
+            else:
+                out.ignored["tilt_not_on_the_body"] += 1
         elif o.kind not in SUPPORTED_KINDS:
             out.ignored[f"kind_{o.kind}"] += 1
         elif o.target not in plan.bodies[st.body].targets:
@@ -148,7 +155,7 @@ class Network:
     def _prepare(self) -> None:
         L, plan = self.layout, self.plan
         self.groups: dict[str, _Group] = {}
-        for kind in SUPPORTED_KINDS:
+        for kind in (*SUPPORTED_KINDS, "tilt"):
             items = [(o, st) for o, st in self.assigned.obs if o.kind == kind]
             if not items:
                 continue
@@ -187,7 +194,8 @@ class Network:
         jobs, owner = [], []
         at: dict[str, dict[str, list[Observation]]] = {}
         for o, st in self.assigned.obs:
-            at.setdefault(st, {}).setdefault(o.target or "", []).append(o)
+            if o.kind in SUPPORTED_KINDS:  # the targets' observations (not the inclinometer's)
+                at.setdefault(st, {}).setdefault(o.target or "", []).append(o)
         for sid in station_ids:
             by_label = at.get(sid, {})
             if not by_label:
@@ -236,11 +244,17 @@ class Network:
         """Whitened residuals and Jacobian at x; `whitening` (Cholesky factors per kind, from an
         earlier call) holds the weights instead of re-evaluating them at x."""
         sensors, stations, targets = self.unpack(x)
-        used = {}
+        used: dict[str, np.ndarray] = {}
         L = self.layout
-        rows_i, cols_i, vals, es = [], [], [], []
+        rows_i: list[np.ndarray] = []
+        cols_i: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+        es: list[np.ndarray] = []
         row0 = 0
         for kind, g in self.groups.items():
+            if kind == "tilt":
+                row0 = self._tilt_rows(g, stations, whitening, used, rows_i, cols_i, vals, es, row0)
+                continue
             X0 = np.array([sensors[s][0] for s in g.sensor])
             sa = np.array([sensors[s][1] for s in g.sensor])
             Xp = np.array([stations[s][0] for s in g.station])
@@ -287,6 +301,31 @@ class Network:
             e = e * self.row_weight
             A = sp.diags(self.row_weight) @ A
         return Linearized(e, A.tocsr(), used)
+
+    def _tilt_rows(self, g: _Group, stations, whitening, used, rows_i, cols_i, vals, es, row0: int) -> int:
+        """The inclinometer's (roll, pitch) of its frame R_P R_mount at each station (tilt_rows):
+        rows on the station's orientation only (a rotation θ = W(α) δα of the body in global axes is
+        δ = R_sᵀ θ in the sensor's)."""
+        L = self.layout
+        pa = np.array([stations[s][1] for s in g.station])
+        mount = np.array([self.plan.bodies[b].tilt_rotation for b, _ in g.target])
+        Rs = rotations(pa) @ rotations(mount)
+        r, d_local = tilt_rows(g.val, Rs)
+        J = -d_local @ np.swapaxes(Rs, -1, -2) @ axes(pa)  # ∂(predicted)/∂α_P, (N, 2, 3)
+        Lc = np.linalg.cholesky(g.cov) if whitening is None else whitening["tilt"]
+        used["tilt"] = Lc
+        N = len(r)
+        es.append(np.linalg.solve(Lc, r[..., None])[..., 0].ravel())
+        first = np.array([L.station_col[s] for s in g.station])
+        use = first >= 0
+        ridx = row0 + np.arange(N * 2).reshape(N, 2)
+        if use.any():
+            Jw = np.linalg.solve(Lc[use], J[use])
+            cols = first[use][:, None, None] + 3 + np.arange(3)[None, None, :]
+            rows_i.append(np.broadcast_to(ridx[use][:, :, None], Jw.shape).ravel())
+            cols_i.append(np.broadcast_to(cols, Jw.shape).ravel())
+            vals.append(Jw.ravel())
+        return row0 + N * 2
 
     # --- datum --------------------------------------------------------------------------------
     def gauge(self, x: np.ndarray) -> np.ndarray:

@@ -30,7 +30,8 @@ class Body:
     id: str
     targets: dict[str, np.ndarray]
     sigma: float = 0.0  # σ of each target coordinate (CMM), m
-    tilt: str | None = None
+    tilt: str | None = None  # an inclinometer on the body (its sensor id)
+    tilt_rotation: np.ndarray = field(default_factory=lambda: np.zeros(3))  # its frame in the body's
 
 
 @dataclass
@@ -112,7 +113,10 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
         sigma = float(tables.get(b, "sigma", where, source, (int, float), 0.0))
         if not (math.isfinite(sigma) and sigma >= 0):
             raise SiteError(source, f"{where}.sigma", f"must be ≥ 0, got {sigma}")
-        bodies[bid] = Body(bid, targets, sigma, tables.get(b, "tilt", where, source, (str,), None))
+        tilt_rotation = (
+            _vec(b["tilt_rotation"], 3, f"{where}.tilt_rotation", source) if "tilt_rotation" in b else np.zeros(3)
+        )
+        bodies[bid] = Body(bid, targets, sigma, tables.get(b, "tilt", where, source, (str,), None), tilt_rotation)
     stations: list[Station] = []
     for i, s in enumerate(tables.get(cal, "station", "calibration", source, (list,))):
         where = f"calibration.station[{i}]"

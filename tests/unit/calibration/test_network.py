@@ -224,3 +224,48 @@ def test_blunders_are_found_and_do_not_pull_the_poses():
     assert found >= 0.95 and false <= 0.01, (found, false)
     assert worst(net, sol) <= 1.2 * ref, (worst(net, sol), ref)
     assert 0.85 < sol.s0 < 1.15
+
+
+def test_an_inclinometer_on_the_body_fixes_the_vertical_of_a_free_network():
+    """Distance-only network, datum free (seed 003 §6.5 test 5): without tilt the gauge is 6
+    (translation, rotation); with the body's inclinometer the data fix the two horizontal rotation
+    axes, the defect is 4, and the solution is the truth up to a translation and a turn about z:
+    distances and height differences exact."""
+    rng = np.random.default_rng(10)
+    sensors = calsim.network(rng, n_hybrid=0, n_angles=0, n_distance=8)
+    for s in sensors:
+        s["position"][2] = rng.uniform(2.2, 3.2)
+    poses = calsim.stations(rng, 12)
+    obs = calsim.observe(rng, sensors, poses, samples=1, noise=False) + calsim.observe_tilt(rng, poses, noise=False)
+    site = parse_site(calsim.site_document(sensors, rng, 0.05, 0.0, tilt=True), "cal.toml")
+    plan = parse_plan(calsim.plan_document([s["id"] for s in sensors], datum="free", tilt=True), "plan.toml")
+    net = Network(site, plan, obs)
+    sol = net.solve()
+    assert sol.converged and sol.chi2 < 1e-12 and sol.datum_defect == 4
+    assert net.assigned.ignored == {} and sum(o.kind == "tilt" for o, _ in net.assigned.obs) == 12 * 3
+    sens, _, _ = net.unpack(sol.x)
+    P = np.array([sens[s["id"]][0] for s in sensors])
+    T = np.array([s["position"] for s in sensors])
+    dz = (P[:, 2:] - P[:, 2:].T) - (T[:, 2:] - T[:, 2:].T)
+    assert np.abs(dz).max() < 1e-8
+    D = np.linalg.norm(P[:, None] - P[None], axis=-1) - np.linalg.norm(T[:, None] - T[None], axis=-1)
+    assert np.abs(D).max() < 1e-8
+
+
+def test_the_inclinometer_sharpens_the_stations_orientation():
+    rng = np.random.default_rng(11)
+    sensors = calsim.network(rng)
+    poses = calsim.stations(rng, 8)
+    base = calsim.observe(rng, sensors, poses, samples=2)
+    tilt = calsim.observe_tilt(rng, poses, sigma=5e-5, samples=2)
+    site = parse_site(calsim.site_document(sensors, rng, 0.05, np.radians(2), held=["lt-1"], tilt=True), "c.toml")
+    est = [s["id"] for s in sensors if s["id"] != "lt-1"]
+    sig = {}
+    for name, use_tilt in (("without", False), ("with", True)):
+        plan = parse_plan(calsim.plan_document(est, n_stations=8, tilt=use_tilt), "p.toml")
+        net = Network(site, plan, base + (tilt if use_tilt else []))
+        sol = net.solve()
+        c = net.layout.station_col["s1"]
+        sig[name] = np.sqrt(np.diag(sol.Q)[c + 3 : c + 5])
+        assert sol.converged and 0.8 < sol.s0 < 1.2
+    assert np.all(sig["with"] < sig["without"]), sig
