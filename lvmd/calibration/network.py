@@ -167,7 +167,7 @@ class Network:
                 target=[(plan.station(st).body, o.target or "") for o, st in items],
             )
         self.n_rows = sum(g.val.size for g in self.groups.values())
-        self.n_rows += 3 * len(L.targets)
+        self.n_rows += 3 * len(L.targets) + len(plan.lengths)
         #: per row, 1 or 0: observations set aside by the robust solve (data snooping)
         self.row_weight = np.ones(self.n_rows)
 
@@ -293,6 +293,19 @@ class Network:
             cols_i.append(c + np.arange(3))
             vals.append(np.full(3, 1.0 / sig))
             row0 += 3
+        for ln in self.plan.lengths:  # calibrated distances between two stations' body origins
+            (Xa, _), (Xb, _) = stations[ln.a], stations[ln.b]
+            v = Xa - Xb
+            dist = float(np.linalg.norm(v))
+            es.append(np.array([(ln.d - dist) / ln.sigma]))
+            u = v / max(dist, 1e-300) / ln.sigma
+            for sid, sign in ((ln.a, 1.0), (ln.b, -1.0)):
+                c = L.station_col[sid]
+                if c >= 0:
+                    rows_i.append(np.full(3, row0))
+                    cols_i.append(c + np.arange(3))
+                    vals.append(sign * u)
+            row0 += 1
         A = sp.csr_matrix(
             (np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(row0, L.size)
         )

@@ -46,6 +46,17 @@ class Station:
 
 
 @dataclass
+class Length:
+    """A calibrated distance between the body origins (the tips) of two stations: a bar's two ends,
+    or two seats of an artefact plate (seed 003 eqs. 30–31), with its σ (m)."""
+
+    a: str
+    b: str
+    d: float
+    sigma: float
+
+
+@dataclass
 class Plan:
     method: str
     estimate: list[str]
@@ -55,6 +66,7 @@ class Plan:
     source: str = "<plan>"
     id: str = "calibration"
     document: dict[str, Any] = field(default_factory=dict)
+    lengths: list[Length] = field(default_factory=list)
 
     def estimated(self, sensor_ids) -> list[str]:
         """The sensor ids (of `sensor_ids`) the plan estimates: ids or globs in `estimate`."""
@@ -140,7 +152,29 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
             raise SiteError(source, "calibration.station", f"stations {a.id!r} and {b.id!r} overlap in time")
     if len({s.id for s in stations}) != len(stations):
         raise SiteError(source, "calibration.station", "duplicate station ids")
-    return Plan(method, list(estimate), datum, bodies, stations, source, str(cal.get("id", "calibration")), doc)
+    lengths = []
+    ids = {s.id for s in stations}
+    for i, ln in enumerate(tables.get(cal, "length", "calibration", source, (list,), [])):
+        where = f"calibration.length[{i}]"
+        if not isinstance(ln, dict):
+            raise SiteError(source, where, "expected a table")
+        a, b = (tables.get(ln, k, where, source, (str,)) for k in ("a", "b"))
+        for k, sid in (("a", a), ("b", b)):
+            if sid not in ids:
+                raise SiteError(source, f"{where}.{k}", f"no station {sid!r}")
+        if a == b:
+            raise SiteError(source, where, "a length needs two different stations")
+        lengths.append(
+            Length(
+                a,
+                b,
+                tables.number(ln, "d", where, source, positive=True),
+                tables.number(ln, "sigma", where, source, positive=True),
+            )
+        )
+    plan = Plan(method, list(estimate), datum, bodies, stations, source, str(cal.get("id", "calibration")), doc)
+    plan.lengths = lengths
+    return plan
 
 
 def load_plan(path: str | Path) -> Plan:

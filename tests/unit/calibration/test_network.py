@@ -269,3 +269,35 @@ def test_the_inclinometer_sharpens_the_stations_orientation():
         sig[name] = np.sqrt(np.diag(sol.Q)[c + 3 : c + 5])
         assert sol.converged and 0.8 < sol.s0 < 1.2
     assert np.all(sig["with"] < sig["without"]), sig
+
+
+def test_a_calibrated_length_between_stations_fixes_the_scale():
+    """Seed 003 eqs. 30–31 (and book §5.6's bar): cameras only, a body whose coordinates are known
+    to 1 mm only, so the network's scale is weak; a 0.202 m and a 2.0 m bar between two stations'
+    tips (σ 3 µm) each shrink the σ of a camera-to-camera distance, the longer bar most, and each
+    bar's length is the fitted tips' distance within its σ."""
+    rng = np.random.default_rng(13)
+    sensors = calsim.network(rng, n_hybrid=0, n_angles=6, n_distance=0)
+    poses = calsim.stations(rng, 10)
+    poses[1] = (poses[0][0] + np.array([0.202, 0.0, 0.0]), poses[1][1])
+    poses[3] = (poses[2][0] + np.array([0.0, 2.0, 0.0]), poses[3][1])
+    obs = calsim.observe(rng, sensors, poses, samples=2)
+    site = parse_site(calsim.site_document(sensors, rng, 0.02, np.radians(1), held=["cam-1"]), "c.toml")
+    est = [s["id"] for s in sensors if s["id"] != "cam-1"]
+    sigma_of = {}
+    for name, lengths in (("none", []), ("short", [("s1", "s2", 0.202)]), ("long", [("s3", "s4", 2.0)])):
+        doc = calsim.plan_document(est, n_stations=10, sigma=1e-3)
+        doc["calibration"]["length"] = [{"a": a, "b": b, "d": d, "sigma": 3e-6} for a, b, d in lengths]
+        net = Network(site, parse_plan(doc, "p.toml"), obs)
+        sol = net.solve()
+        assert sol.converged and 0.8 < sol.s0 < 1.2
+        ca, cb = net.layout.sensor_col["cam-2"], net.layout.sensor_col["cam-5"]
+        v = sol.x[ca : ca + 3] - sol.x[cb : cb + 3]
+        u = v / np.linalg.norm(v)
+        J = np.zeros(len(sol.x))
+        J[ca : ca + 3], J[cb : cb + 3] = u, -u
+        sigma_of[name] = float(np.sqrt(J @ sol.Q @ J))
+        _, st, _ = net.unpack(sol.x)
+        for a, b, d in lengths:
+            assert abs(np.linalg.norm(st[a][0] - st[b][0]) - d) < 3 * 3e-6
+    assert sigma_of["long"] < sigma_of["short"] < sigma_of["none"], sigma_of
