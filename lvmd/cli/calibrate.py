@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from lvmd.cli.args import Subparsers, in_file, out_file
+from lvmd.cli.args import Subparsers, in_file, out_file, positive_float
 from lvmd.errors import UsageError
 from lvmd.siteload import load_site
 from lvmd.tables import dump_site_toml
@@ -28,6 +28,14 @@ def add_parser(sub: Subparsers) -> None:
     src = c.add_mutually_exclusive_group(required=True)
     src.add_argument("--obs", metavar="FILE", help="lvm.obs/1 JSONL observations ('-' for stdin)")
     src.add_argument("--replay", metavar="DIR", help="a recording directory (its site.toml unless --site)")
+    src.add_argument(
+        "--live",
+        action="store_true",
+        help="take the observations from the bus while the stations are made (needs --site; --connect)",
+    )
+    c.add_argument("--connect", help="with --live: the zenoh endpoint of the running site (default the site's)")
+    c.add_argument("--zenoh-config", metavar="FILE", help="with --live: a [zenoh] table (TLS, user) to join with")
+    c.add_argument("--duration", type=positive_float, help="with --live: stop after this many seconds")
     c.add_argument("--site-out", required=True, help="where to write the calibrated site file")
     c.add_argument("--report", help="where to write the JSON report")
     c.set_defaults(func=run)
@@ -47,6 +55,33 @@ def _observations(path: str, errors):
     return out, bad
 
 
+def _live(args: argparse.Namespace, plan):
+    import threading
+
+    from lvmd.calibration.live import LiveSession
+    from lvmd.cli.console import stop_on_signals
+    from lvmd.cli.sessions import client_bus
+
+    if not args.site:
+        raise UsageError("--live needs --site FILE (the running site, with the poses to start from)")
+    site = load_site(args.site)
+    if not args.connect and not args.zenoh_config:
+        endpoints = site.zenoh.listen or site.zenoh.connect
+        args.connect = endpoints[0] if endpoints else None
+    bus = client_bus(args, site.name)
+    session = LiveSession(site, plan, lambda line: print(f"lvmd calibrate: {line}", file=sys.stderr, flush=True))
+    sub = bus.subscribe(bus.keys.obs("*"), session.on_sample)
+    stop = threading.Event()
+    stop_on_signals(stop)
+    print(f"lvmd calibrate: live on {bus.keys.obs('*')}, {len(plan.stations)} station(s); Ctrl-C ends", file=sys.stderr)
+    try:
+        observations = session.run(stop, args.duration)
+    finally:
+        sub.undeclare()
+        bus.close()
+    return observations, session.bad, site
+
+
 def run(args: argparse.Namespace) -> int:
     from lvmd.calibration.network import Network
     from lvmd.calibration.output import calibrated_site, report
@@ -60,7 +95,9 @@ def run(args: argparse.Namespace) -> int:
     if plan.method != "network":
         raise UsageError(f"--plan {args.plan}: method {plan.method!r} is not implemented yet (this version: network)")
     bad = 0
-    if args.replay:
+    if args.live:
+        observations, bad, site = _live(args, plan)
+    elif args.replay:
         from lvmd.record import replayed_observations
 
         if not Path(args.replay).is_dir():

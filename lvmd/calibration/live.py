@@ -1,0 +1,94 @@
+"""`lvmd calibrate --live`: the observations of a running site taken from the bus while the
+operator moves the body through the plan's stations (issue 12's user story).
+
+Every lvm.obs/1 sample on `obs/*` is kept. Once a second the operator is told where the plan
+stands: which station is on ("hold still", seconds left), and, when a station's window has ended,
+"captured" with its observations and seed 003 eq. 8's m/dof per sensor; then the network is solved
+again on the stations captured so far (when it can be: every sensor to estimate seen), and its s0
+and largest U said. After the last station's window (or Ctrl-C, or --duration) the calibration is
+solved once more, on everything, and written as offline."""
+
+from __future__ import annotations
+
+import copy
+import threading
+import time
+from collections.abc import Callable
+
+from lvmd.calibration.guidance import Guidance
+from lvmd.calibration.network import CalibrationError, Network, assign
+from lvmd.calibration.plan import Plan
+from lvmd.errors import WireError
+from lvmd.model import Observation
+from lvmd.site import Site
+
+#: after the last window, how long to wait for observations still on their way (s)
+GRACE_S = 1.0
+
+
+class LiveSession:
+    def __init__(self, site: Site, plan: Plan, say: Callable[[str], None], now_ns: Callable[[], int] = time.time_ns):
+        self.site, self.plan, self.say, self.now_ns = site, plan, say, now_ns
+        self.observations: list[Observation] = []
+        self.bad = 0
+        self._lock = threading.Lock()
+        self._captured: set[str] = set()
+
+    def on_sample(self, key: str, payload: bytes) -> None:
+        """The bus callback: keep every observation that decodes; count the rest."""
+        try:
+            obs = Observation.from_json(payload)
+        except WireError:
+            with self._lock:
+                self.bad += 1
+            return
+        with self._lock:
+            self.observations.append(obs)
+
+    def _snapshot(self) -> list[Observation]:
+        with self._lock:
+            return list(self.observations)
+
+    def step(self) -> bool:
+        """Tell the operator where the plan stands; True once every station's window is over."""
+        now = self.now_ns()
+        current = self.plan.station_at(now)
+        if current is not None:
+            left = (current.t_end_ns - now) / 1e9
+            self.say(f"station {current.id}: hold the {current.body} still ({left:.0f} s left)")
+        ended = [s for s in self.plan.stations if s.t_end_ns < now and s.id not in self._captured]
+        for st in sorted(ended, key=lambda s: s.t_end_ns):
+            self._captured.add(st.id)
+            self._report_captured(st.id)
+        return all(s.t_end_ns + GRACE_S * 1e9 < now for s in self.plan.stations)
+
+    def _report_captured(self, station_id: str) -> None:
+        obs = self._snapshot()
+        done = [s for s in self.plan.stations if s.id in self._captured]
+        sub = copy.copy(self.plan)
+        sub.stations = done
+        sub.__post_init__()
+        assigned = assign(self.site, sub, obs)
+        n_here = sum(1 for _, st in assigned.obs if st == station_id)
+        guide = Guidance({s: self.site.sensors[s].kind for s in sub.estimated(self.site.sensors)})
+        for o, _ in assigned.obs:
+            guide.add(o.sensor, len(o.components))
+        self.say(f"captured {station_id}: {n_here} observation(s); {guide.line()}")
+        try:
+            sol = Network(self.site, sub, obs).solve()
+        except (CalibrationError, ValueError, RuntimeError) as e:
+            self.say(f"  not solvable yet: {e}")
+            return
+        self.say(
+            f"  re-solved on {len(done)} station(s): s0 = {sol.s0:.3f}, "
+            f"{'determined' if guide.determined() else 'not yet determined by the counts'}"
+        )
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> list[Observation]:
+        """Step once a second until every window is over, `stop` is set or `duration_s` passed."""
+        t_end = time.monotonic() + duration_s if duration_s else None
+        while not stop.is_set():
+            if self.step() or (t_end is not None and time.monotonic() > t_end):
+                break
+            stop.wait(1.0)
+        return self._snapshot()
