@@ -96,6 +96,28 @@ def assign(site: Site, plan: Plan, observations) -> Assigned:
     return out
 
 
+SPIN_SIGMA_RAD = 1.0
+
+
+def _spins(body) -> bool:
+    """A body whose targets lie on one line and that has no inclinometer: its pose has 5 DoF. The
+    line must be the body's z axis (x = y = 0), so the free spin is its κ (R = Rx Ry Rz)."""
+    P = np.array(list(body.targets.values()))
+    if len(P) == 1:
+        raise CalibrationError(
+            f"body {body.id!r} has one target: its orientation at a station is not determined "
+            "(give it more targets, or the stations' poses)"
+        )
+    if body.tilt is not None or np.linalg.matrix_rank(P - P.mean(0), tol=1e-9) >= 2:
+        return False
+    if np.abs(P[:, :2]).max() > 1e-12:
+        raise CalibrationError(
+            f"body {body.id!r}: its targets are collinear but not on its z axis (x = y = 0); put them "
+            "there, or give the body an inclinometer, so its spin can be held"
+        )
+    return True
+
+
 def dof_of(kind: str) -> int:
     """Seed 003 eq. 8's dof: 3 for a distance sensor, 6 for angular and hybrid ones."""
     return 3 if kind == "distance" else 6
@@ -118,6 +140,9 @@ class Network:
 
     def __init__(self, site: Site, plan: Plan, observations) -> None:
         self.site, self.plan = site, plan
+        for st in plan.stations:  # a body whose pose the targets cannot give is refused at once
+            if st.pose is None:
+                _spins(plan.bodies[st.body])
         self.assigned = assign(site, plan, observations)
         est = [s for s in plan.estimated(site.sensors) if site.sensors[s].kind in SUPPORTED_KINDS]
         if not est:
@@ -143,6 +168,9 @@ class Network:
                     target_col[(b.id, label)] = col
                     col += 3
         self.layout = Layout(est, sensor_col, [s.id for s in plan.stations], station_col, targets, target_col, col)
+        #: stations whose body spins freely about its line of targets (collinear, no inclinometer):
+        #: their κ is held near its start by a weak prior (the data say nothing of it)
+        self.spin_held = [st.id for st in plan.stations if station_col[st.id] >= 0 and _spins(plan.bodies[st.body])]
         self.held = [s for s in site.sensors if s not in sensor_col]
         if plan.datum == "fixed" and not self.held and all(st.pose is None for st in plan.stations):
             raise CalibrationError(
@@ -167,7 +195,7 @@ class Network:
                 target=[(plan.station(st).body, o.target or "") for o, st in items],
             )
         self.n_rows = sum(g.val.size for g in self.groups.values())
-        self.n_rows += 3 * len(L.targets) + len(plan.lengths)
+        self.n_rows += 3 * len(L.targets) + len(plan.lengths) + len(self.spin_held)
         #: per row, 1 or 0: observations set aside by the robust solve (data snooping)
         self.row_weight = np.ones(self.n_rows)
 
@@ -306,6 +334,13 @@ class Network:
                     cols_i.append(c + np.arange(3))
                     vals.append(sign * u)
             row0 += 1
+        for sid in self.spin_held:  # a collinear body's free spin: held near its start
+            c = L.station_col[sid] + 5
+            es.append(np.array([(self._spin0[sid] - x[c]) / SPIN_SIGMA_RAD]))
+            rows_i.append(np.array([row0]))
+            cols_i.append(np.array([c]))
+            vals.append(np.array([1.0 / SPIN_SIGMA_RAD]))
+            row0 += 1
         A = sp.csr_matrix(
             (np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(row0, L.size)
         )
@@ -385,6 +420,13 @@ class Network:
             sensor_rows[c : c + dof_of(self.site.sensors[s].kind)] = True
         Gc[~sensor_rows] = 0.0
         return Gc
+
+    @property
+    def _spin0(self) -> dict[str, float]:
+        if not hasattr(self, "_spin0_cache"):
+            x0 = self.initial()
+            self._spin0_cache = {s: float(x0[self.layout.station_col[s] + 5]) for s in self.spin_held}
+        return self._spin0_cache
 
     def problem(self) -> Problem:
         tol = np.full(self.layout.size, TOL_M)

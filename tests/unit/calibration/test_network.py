@@ -301,3 +301,45 @@ def test_a_calibrated_length_between_stations_fixes_the_scale():
         for a, b, d in lengths:
             assert abs(np.linalg.norm(st[a][0] - st[b][0]) - d) < 3 * 3e-6
     assert sigma_of["long"] < sigma_of["short"] < sigma_of["none"], sigma_of
+
+
+def test_a_two_target_probe_has_five_dof_stations():
+    """A body with its targets on its z axis (the MScMS-I probe's listeners A, B): the spin about
+    the axis is not observed; it is held by a weak prior, the rest is solved (noise-free: exact)."""
+    rng = np.random.default_rng(14)
+    sensors = [s for s in calsim.network(rng, n_hybrid=0, n_angles=0, n_distance=10)]
+    for s in sensors:
+        s["position"][2] = rng.uniform(2.6, 3.2)
+    body = {"A": [0.0, 0.0, 0.54], "B": [0.0, 0.0, 0.09]}
+    old = dict(calsim.BODY)
+    calsim.BODY.clear()
+    calsim.BODY.update(body)
+    try:
+        poses = calsim.stations(rng, 14)
+        obs = calsim.observe(rng, sensors, poses, samples=1, noise=False)
+        plan_doc = calsim.plan_document([s["id"] for s in sensors[3:]], n_stations=14)
+    finally:
+        calsim.BODY.clear()
+        calsim.BODY.update(old)
+    site = parse_site(calsim.site_document(sensors, rng, 0.05, 0.0, held=[s["id"] for s in sensors[:3]]), "c.toml")
+    net = Network(site, parse_plan(plan_doc, "p.toml"), obs)
+    assert len(net.spin_held) == 14
+    sol = net.solve()
+    assert sol.converged and sol.chi2 < 1e-12
+    sens, st, _ = net.unpack(sol.x)
+    for s in sensors:
+        assert np.linalg.norm(sens[s["id"]][0] - s["position"]) < 1e-8, s["id"]
+    for k, (Xp, ang) in enumerate(poses):
+        axis = rotation(*st[f"s{k + 1}"][1])[:, 2]
+        assert np.linalg.norm(st[f"s{k + 1}"][0] - Xp) < 1e-8
+        assert np.linalg.norm(axis - rotation(*ang)[:, 2]) < 1e-8
+
+
+def test_a_one_target_body_is_refused():
+    rng = np.random.default_rng(15)
+    doc = calsim.plan_document(["us-*"])
+    doc["calibration"]["body"][0]["targets"] = {"P1": [0.0, 0.0, 0.2]}
+    sensors = calsim.network(rng)
+    site = parse_site(calsim.site_document(sensors), "c.toml")
+    with pytest.raises(CalibrationError, match="has one target"):
+        Network(site, parse_plan(doc, "p.toml"), [])
