@@ -13,6 +13,8 @@ SCENARIOS = {
     "workshop": "every family around one probe: 16 Cricket beacons, 2 laser trackers (GeoCOM, emScon), "
     "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
     "design": "the cameras of a site file from `lvmd design --site-out` (needs --site-in FILE)",
+    "mscms1-cal": "a calibration session of MScMS-I: beacons off like a drawing's, the probe held at stations "
+    "(--plan-out, --truth-out; then `lvmd calibrate --live`)",
     "workshop-full": "the workshop at the devices' full rates: emScon 1 kHz, GeoCOM 100 Hz, cameras 100 Hz "
     "(benchmarks/pipeline.py)",
 }

@@ -29,6 +29,8 @@ class Request:
     clean: bool = False
     unplug: list[tuple[str, float, float]] = field(default_factory=list)
     site_in: str | None = None
+    plan_out: str | None = None
+    truth_out: str | None = None
 
     def unplug_of(self, *devices: str) -> list[tuple[float, float]]:
         """(at, for) of the unplug events naming any of `devices` (one transport serves them all)."""
@@ -155,6 +157,13 @@ def _rlat(r: Request) -> Scenario:
     return Scenario(r.name, rlat_site(net, srv.url, r.endpoint), sim, {"rlat-1": srv.url})
 
 
+def _mscms1_cal(r: Request) -> Scenario:
+    from sims.mscms1_cal import build as build_cal
+
+    doc, runner, transports = build_cal(r.directory, r.endpoint, r.seed, r.clean, r.plan_out, r.truth_out)
+    return Scenario(r.name, doc, runner, transports)
+
+
 def _workshop(r: Request) -> Scenario:
     from sims.workshop import build as build_workshop
 
@@ -174,7 +183,11 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "workshop": (_workshop, ()),
     "workshop-full": (_workshop, ()),
     "design": (_design, ()),
+    "mscms1-cal": (_mscms1_cal, ()),
 }
+
+#: scenarios that write a calibration plan and its truth (--plan-out, --truth-out)
+CALIBRATION_SCENARIOS = ("mscms1-cal",)
 
 
 def build(
@@ -185,9 +198,12 @@ def build(
     clean: bool = False,
     unplug: list[tuple[str, float, float]] | None = None,
     site_in: str | None = None,
+    plan_out: str | None = None,
+    truth_out: str | None = None,
 ) -> Scenario:
     """The simulators of scenario `name` (sims.SCENARIOS) and their site document. An `unplug`
-    event naming a device the scenario cannot pull is a UsageError, not ignored."""
+    event naming a device the scenario cannot pull is a UsageError, not ignored; so is a plan or
+    truth asked of a scenario that has none."""
     if name not in BUILDERS:
         raise KeyError(name)
     builder, pullable = BUILDERS[name]
@@ -195,7 +211,11 @@ def build(
     if wrong:
         can = f"it can pull {', '.join(pullable)}" if pullable else "it has no device to pull"
         raise UsageError(f"--unplug {', '.join(wrong)}: scenario {name} has no such device ({can})")
-    return builder(Request(name, directory, endpoint, seed, clean, list(unplug or []), site_in))
+    if (plan_out or truth_out) and name not in CALIBRATION_SCENARIOS:
+        raise UsageError(
+            f"--plan-out/--truth-out: scenario {name} is no calibration session ({', '.join(CALIBRATION_SCENARIOS)})"
+        )
+    return builder(Request(name, directory, endpoint, seed, clean, list(unplug or []), site_in, plan_out, truth_out))
 
 
 class _CricketRunner:

@@ -31,9 +31,12 @@ def add_parser(sub: Subparsers) -> None:
     src.add_argument(
         "--live",
         action="store_true",
-        help="take the observations from the bus while the stations are made (needs --site; --connect)",
+        help="take the observations while the stations are made: from this node's devices (the site's "
+        "drivers, run here), or with --connect from a running site's bus (needs --site)",
     )
-    c.add_argument("--connect", help="with --live: the zenoh endpoint of the running site (default the site's)")
+    c.add_argument(
+        "--connect", help="with --live: join this running site's zenoh endpoint instead of running the devices"
+    )
     c.add_argument("--zenoh-config", metavar="FILE", help="with --live: a [zenoh] table (TLS, user) to join with")
     c.add_argument("--duration", type=positive_float, help="with --live: stop after this many seconds")
     c.add_argument("--site-out", required=True, help="where to write the calibrated site file")
@@ -65,20 +68,34 @@ def _live(args: argparse.Namespace, plan):
     if not args.site:
         raise UsageError("--live needs --site FILE (the running site, with the poses to start from)")
     site = load_site(args.site)
-    if not args.connect and not args.zenoh_config:
-        endpoints = site.zenoh.listen or site.zenoh.connect
-        args.connect = endpoints[0] if endpoints else None
-    bus = client_bus(args, site.name)
     session = LiveSession(site, plan, lambda line: print(f"lvmd calibrate: {line}", file=sys.stderr, flush=True))
+    daemon = None
+    if args.connect or args.zenoh_config:  # join a running site
+        bus = client_bus(args, site.name)
+    else:  # run the site's devices here, as `lvmd run --role acquire` would
+        from lvmd.daemon import Daemon
+
+        daemon = Daemon(site, role="acquire")
+        bus = daemon.bus
     sub = bus.subscribe(bus.keys.obs("*"), session.on_sample)
+    if daemon is not None:
+        daemon.start()
     stop = threading.Event()
     stop_on_signals(stop)
-    print(f"lvmd calibrate: live on {bus.keys.obs('*')}, {len(plan.stations)} station(s); Ctrl-C ends", file=sys.stderr)
+    where = "this node's devices" if daemon is not None else args.connect or "the bus"
+    print(
+        f"lvmd calibrate: live, {bus.keys.obs('*')} from {where}, {len(plan.stations)} station(s); Ctrl-C ends",
+        file=sys.stderr,
+        flush=True,
+    )
     try:
         observations = session.run(stop, args.duration)
     finally:
         sub.undeclare()
-        bus.close()
+        if daemon is not None:
+            daemon.stop()
+        else:
+            bus.close()
     return observations, session.bad, site
 
 

@@ -39,6 +39,8 @@ def add_parser(sub: Subparsers) -> None:
     )
     s.add_argument("--scenario", default="mscms1", help="scenario name (see `lvmd drivers`); default mscms1")
     s.add_argument("--site-in", help="with --scenario design: the site file of `lvmd design --site-out`")
+    s.add_argument("--plan-out", metavar="FILE", help="with a calibration scenario (mscms1-cal): write its plan here")
+    s.add_argument("--truth-out", metavar="FILE", help="with a calibration scenario: write the true poses here")
     s.add_argument("--site-out", required=True, help="where to write the site file")
     s.add_argument("--dir", help="directory for the device links (default: a new temporary directory)")
     s.add_argument(
@@ -74,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"lvmd sim: unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}", file=sys.stderr)
         return 2
     out_file(args.site_out, "--site-out")
+    for flag, path in (("--plan-out", args.plan_out), ("--truth-out", args.truth_out)):
+        if path:
+            out_file(path, flag)
     directory = out_dir(args.dir, "--dir") if args.dir else tempfile.mkdtemp(prefix="lvmd-sim-")
     os.makedirs(directory, exist_ok=True)
     if args.scenario == "design" and not args.site_in:
@@ -87,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
         clean=args.clean,
         site_in=args.site_in,
         unplug=_parse_unplug(args.unplug),
+        plan_out=args.plan_out,
+        truth_out=args.truth_out,
     )
     doc = sc.site
     check_devices(parse_site(doc, "<generated>"))  # the simulator never writes a site the daemon would refuse

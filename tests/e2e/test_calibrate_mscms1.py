@@ -1,0 +1,66 @@
+"""The calibration user story through the real Cricket protocol (issue 12): `lvmd sim --scenario
+mscms1-cal` serves the listeners over ptys with beacons off like a drawing's and writes the plan
+and the truth; `lvmd calibrate --live` runs the site's drivers itself, guides through the stations
+and writes the calibrated site; every estimated beacon lands within its own covariance of the
+truth (χ²₃ at 99.9 %), the adjustment's global test passes, and `lvmd run` accepts the calibrated
+site. (Twelve 2-second stations at one height leave U(k=2) ≈ 6–13 cm: honest, and no better than
+the drawing's ±5 cm; the counts of seed 003 eq. 8 say "enough" all the same — docs/calibration.md.)"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import tomllib
+
+import numpy as np
+import pytest
+
+from lvmd.procs import free_port, stop_group
+from lvmd.site import load_site
+from tests.support.procs import start_lvmd
+
+pytestmark = pytest.mark.e2e
+
+
+def _wait(path, proc, seconds=20.0):
+    t_end = time.monotonic() + seconds
+    while not path.exists():
+        if proc.poll() is not None or time.monotonic() > t_end:
+            raise AssertionError(f"{path.name} never appeared: {proc.stdout.read() if proc.stdout else ''}")
+        time.sleep(0.1)
+
+
+def test_sim_calibrate_live_run(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
+    sim = start_lvmd("sim", "--scenario", "mscms1-cal", "--clean", "--seed", "5", "--site-out", str(site),
+                     "--plan-out", str(plan), "--truth-out", str(truth), "--dir", str(tmp_path / "dev"),
+                     "--zenoh", ep, "--duration", "75")
+    try:
+        _wait(plan, sim)
+        cal = subprocess.run([sys.executable, "-m", "lvmd.cli", "calibrate", "--site", str(site), "--plan", str(plan),
+                              "--live", "--site-out", str(tmp_path / "cal.toml"), "--report", str(tmp_path / "r.json"),
+                              "--duration", "72"], capture_output=True, text=True, timeout=120)
+    finally:
+        stop_group(sim)
+    assert cal.returncode == 0, cal.stderr[-3000:]
+    assert "captured s1" in cal.stderr and "hold the probe still" in cal.stderr
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["converged"] and rep["held_sensors"] == ["us-01", "us-04", "us-13"]
+    assert rep["global_test"]["passed"] and rep["guidance"]["missing"] == []
+    true = {s["id"]: np.array(s["position"]) for s in tomllib.loads(truth.read_text())["sensor"]}
+    calibrated = load_site(tmp_path / "cal.toml")
+    nees = []
+    for sid, s in calibrated.sensors.items():
+        if sid in rep["held_sensors"]:
+            continue
+        e = s.position - true[sid]
+        nees.append(float(e @ np.linalg.solve(s.pose_cov, e)))
+        assert nees[-1] < 16.27, (sid, e)
+    assert len(nees) == 13
+    check = subprocess.run([sys.executable, "-m", "lvmd.cli", "run", "--site", str(tmp_path / "cal.toml"),
+                            "--role", "fuse", "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "1"],
+                           capture_output=True, text=True, timeout=60)
+    assert check.returncode == 0, check.stderr
