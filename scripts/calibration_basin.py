@@ -15,7 +15,8 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from lvmd.calibration.network import CalibrationError, Network  # noqa: E402
+from lvmd.calibration.network import Network  # noqa: E402
+from lvmd.calibration.stations import CalibrationError  # noqa: E402
 from lvmd.calibration.plan import parse_plan  # noqa: E402
 from lvmd.site import parse_site  # noqa: E402
 from sims import calsession  # noqa: E402

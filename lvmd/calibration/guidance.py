@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from lvmd.calibration.network import dof_of
+from lvmd.calibration.stations import dof_of
 
 #: seed 003 §3: "In a later example, t will be set to 2."
 DEFAULT_T = 2.0

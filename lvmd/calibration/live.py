@@ -16,8 +16,9 @@ import time
 from collections.abc import Callable
 
 from lvmd.calibration.guidance import Guidance
-from lvmd.calibration.network import CalibrationError, Network, assign
+from lvmd.calibration.network import Network
 from lvmd.calibration.plan import Plan
+from lvmd.calibration.stations import CalibrationError, assign
 from lvmd.errors import WireError
 from lvmd.model import Observation
 from lvmd.site import Site

@@ -16,15 +16,21 @@ or the plan's `pose`.
 
 from __future__ import annotations
 
-from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
 from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, hat_diagonal, solve
 from lvmd.calibration.plan import Plan
-from lvmd.errors import LvmdError
+from lvmd.calibration.stations import (
+    SPIN_SIGMA_RAD,
+    CalibrationError,
+    assign,
+    dof_of,
+    kabsch,
+    spins,
+)
 from lvmd.fusion import gls
 from lvmd.fusion.admission import SUPPORTED_KINDS
 from lvmd.fusion.batch import build_batch
@@ -35,10 +41,6 @@ from lvmd.model import Observation
 from lvmd.site import Site
 
 TOL_M, TOL_RAD = 1e-9, 1e-10
-
-
-class CalibrationError(LvmdError, ValueError):
-    """A calibration that cannot be set up or solved (says why)."""
 
 
 @dataclass
@@ -65,76 +67,6 @@ class _Group:
     target: list[tuple[str, str]]  # (body, label)
 
 
-@dataclass
-class Assigned:
-    obs: list[tuple[Observation, str]]  # (observation, station id)
-    ignored: Counter = field(default_factory=Counter)
-    per_sensor: Counter = field(default_factory=Counter)  # scalar equations per sensor (m of eq. 8)
-
-
-def assign(site: Site, plan: Plan, observations) -> Assigned:
-    """Observations to stations (module docstring); the rest counted by reason."""
-    out = Assigned([])
-    for o in observations:
-        st = plan.station_at(o.t_ns)
-        if st is None:
-            out.ignored["outside_stations"] += 1
-        elif o.sensor not in site.sensors:
-            out.ignored["unknown_sensor"] += 1
-        elif o.kind == "tilt":
-            if plan.bodies[st.body].tilt == o.sensor:
-                out.obs.append((o, st.id))
-            else:
-                out.ignored["tilt_not_on_the_body"] += 1
-        elif o.kind not in SUPPORTED_KINDS:
-            out.ignored[f"kind_{o.kind}"] += 1
-        elif o.target not in plan.bodies[st.body].targets:
-            out.ignored["unknown_target"] += 1
-        else:
-            out.obs.append((o, st.id))
-            out.per_sensor[o.sensor] += len(o.components)
-    return out
-
-
-SPIN_SIGMA_RAD = 1.0
-
-
-def _spins(body) -> bool:
-    """A body whose targets lie on one line and that has no inclinometer: its pose has 5 DoF. The
-    line must be the body's z axis (x = y = 0), so the free spin is its κ (R = Rx Ry Rz)."""
-    P = np.array(list(body.targets.values()))
-    if len(P) == 1:
-        raise CalibrationError(
-            f"body {body.id!r} has one target: its orientation at a station is not determined "
-            "(give it more targets, or the stations' poses)"
-        )
-    if body.tilt is not None or np.linalg.matrix_rank(P - P.mean(0), tol=1e-9) >= 2:
-        return False
-    if np.abs(P[:, :2]).max() > 1e-12:
-        raise CalibrationError(
-            f"body {body.id!r}: its targets are collinear but not on its z axis (x = y = 0); put them "
-            "there, or give the body an inclinometer, so its spin can be held"
-        )
-    return True
-
-
-def dof_of(kind: str) -> int:
-    """Seed 003 eq. 8's dof: 3 for a distance sensor, 6 for angular and hybrid ones."""
-    return 3 if kind == "distance" else 6
-
-
-def _kabsch(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t with X ≈ R P + t (least squares); one point: R = I."""
-    if len(P) == 1:
-        return np.eye(3), X[0] - P[0]
-    cp, cx = P.mean(0), X.mean(0)
-    H = (P - cp).T @ (X - cx)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cx - R @ cp
-
-
 class Network:
     """The `network` problem for one site, plan and set of observations."""
 
@@ -142,7 +74,7 @@ class Network:
         self.site, self.plan = site, plan
         for st in plan.stations:  # a body whose pose the targets cannot give is refused at once
             if st.pose is None:
-                _spins(plan.bodies[st.body])
+                spins(plan.bodies[st.body])
         self.assigned = assign(site, plan, observations)
         est = [s for s in plan.estimated(site.sensors) if site.sensors[s].kind in SUPPORTED_KINDS]
         if not est:
@@ -170,7 +102,7 @@ class Network:
         self.layout = Layout(est, sensor_col, [s.id for s in plan.stations], station_col, targets, target_col, col)
         #: stations whose body spins freely about its line of targets (collinear, no inclinometer):
         #: their κ is held near its start by a weak prior (the data say nothing of it)
-        self.spin_held = [st.id for st in plan.stations if station_col[st.id] >= 0 and _spins(plan.bodies[st.body])]
+        self.spin_held = [st.id for st in plan.stations if station_col[st.id] >= 0 and spins(plan.bodies[st.body])]
         self.held = [s for s in site.sensors if s not in sensor_col]
         if plan.datum == "fixed" and not self.held and all(st.pose is None for st in plan.stations):
             raise CalibrationError(
@@ -241,7 +173,7 @@ class Network:
             ok = [i for i in rows_of[sid] if sol.status[i] == "ok"]
             if not ok:
                 raise CalibrationError(f"station {sid!r}: no target could be localised with the site's rough poses")
-            R, t = _kabsch(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
+            R, t = kabsch(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
             out.append(np.concatenate([t, angles_of(R)]))
         return out
 
@@ -503,7 +435,3 @@ class Network:
                 + ", ".join(names[j] for j in free)
                 + " (hold more sensors, or use datum = 'free')"
             )
-
-
-def rotation_of(angles: np.ndarray) -> np.ndarray:
-    return rotations(np.asarray(angles)[None])[0]

@@ -13,7 +13,8 @@ import numpy as np
 from lvmd import __version__
 from lvmd.calibration.adjust import W_CRIT, Solution
 from lvmd.calibration.guidance import Guidance
-from lvmd.calibration.network import Network, dof_of
+from lvmd.calibration.network import Network
+from lvmd.calibration.stations import dof_of
 from lvmd.fusion.rigid import rotations
 from lvmd.geometry import angles_of
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lvmd.calibration.network import CalibrationError, Network
+from lvmd.calibration.network import Network
+from lvmd.calibration.stations import CalibrationError
 from lvmd.calibration.plan import parse_plan
 from lvmd.errors import SiteError
 from lvmd.fusion.equations import observation_rows
