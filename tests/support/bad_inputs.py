@@ -29,11 +29,14 @@ def make_bad_inputs(d: Path) -> Path:
     (d / "typo_option.toml").write_text(good.replace('\ntarget = "A"', '\ntraget = "A"', 1))
     (d / "file.txt").write_text("not a directory\n")
     plan = {"calibration": {"method": "network", "estimate": ["us-*"],
-                            "body": [{"id": "probe", "targets": {"A": [0.0, 0.0, 0.0]}}],
+                            "body": [{"id": "probe", "targets": {"A": [0.0, 0.0, 0.54], "B": [0.0, 0.0, 0.09]}}],
                             "station": [{"id": "s1", "body": "probe", "t_start_ns": 0, "t_end_ns": 10}]}}
     (d / "plan.toml").write_text(dump_site_toml(plan))
     plan["calibration"]["method"] = "cameras"
     (d / "magic_plan.toml").write_text(dump_site_toml(plan))
+    plan["calibration"]["method"] = "network"
+    plan["calibration"]["body"][0]["targets"] = {"A": [0.0, 0.0, 0.54]}
+    (d / "one_target_plan.toml").write_text(dump_site_toml(plan))
     (d / "adir").mkdir()
     # recordings cut in the middle: a plain one mid-line, a gzip one mid-stream
     for name in ("cut", "cutgz"):

@@ -104,6 +104,8 @@ CASES = [
      r"--obs needs --site FILE"),
     ("calibrate --plan {d}/plan.toml --obs {d}/empty.toml --site {d}/good.toml --site-out {d}/c.toml",
      r"no observation of .* in any station"),
+    ("calibrate --plan {d}/one_target_plan.toml --obs {d}/empty.toml --site {d}/good.toml --site-out {d}/c.toml",
+     r"body 'probe' has one target"),
     ("demo --duration 0", r"--duration: '0': expected a number > 0"),
     ("watch --connect notanendpoint --duration 1", r"cannot open the zenoh session .*Endpoints must"),
     ("watch --zenoh-config {d}/missing.toml --duration 1", r"missing\.toml: \(file\): cannot read"),
