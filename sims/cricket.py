@@ -314,3 +314,25 @@ class CricketSimulator:
             stop.wait(0.001)
         for port in self.ports.values():
             port.unplug()
+
+
+class CricketRunner:
+    """The scenario runner of a Cricket simulation: its bus, its world's stats, run."""
+
+    def __init__(self, sim, world) -> None:
+        self.sim, self.world = sim, world
+
+    @property
+    def bus(self):
+        return self.sim.bus
+
+    @bus.setter
+    def bus(self, b) -> None:
+        self.sim.bus = b
+
+    @property
+    def stats(self):
+        return self.world.stats
+
+    def run(self, stop, duration_s=None, site="mscms1") -> None:
+        self.sim.run(stop, duration_s=duration_s, site=site)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from lvmd.tables import dump_site_toml
-from sims.cricket import CricketSimulator, mscms1_world, site_document
+from sims.cricket import CricketRunner, CricketSimulator, mscms1_world, site_document
 from sims.world import ProbeMotion
 
 HELD = ("us-01", "us-04", "us-13")
@@ -51,24 +51,13 @@ def _angles_of_axis(axis: np.ndarray) -> list[float]:
     return [omega, phi, 0.0]
 
 
-class CalRunner:
+class CalRunner(CricketRunner):
     """Runs the Cricket simulator and, as it starts, writes the plan and the truth."""
 
     def __init__(self, sim: CricketSimulator, world, truth_doc: dict, plan_out: str | None, truth_out: str | None):
-        self.sim, self.world, self.truth_doc = sim, world, truth_doc
+        super().__init__(sim, world)
+        self.truth_doc = truth_doc
         self.plan_out, self.truth_out = plan_out, truth_out
-
-    @property
-    def bus(self):
-        return self.sim.bus
-
-    @bus.setter
-    def bus(self, b) -> None:
-        self.sim.bus = b
-
-    @property
-    def stats(self):
-        return self.world.stats
 
     def stations(self, t0_ns: int, duration_s: float) -> list[dict]:
         m = self.world.motion

@@ -56,14 +56,14 @@ def _design(r: Request) -> Scenario:
 
 
 def _mscms1(r: Request) -> Scenario:
-    from sims.cricket import CricketSimulator, mscms1_world, site_document
+    from sims.cricket import CricketRunner, CricketSimulator, mscms1_world, site_document
 
     world = mscms1_world(seed=r.seed, clean=r.clean)
     sim = CricketSimulator(world, r.directory, unplug=r.unplug)
     return Scenario(
         r.name,
         site_document(world, sim.transports(), endpoint=r.endpoint),
-        _CricketRunner(sim, world),
+        CricketRunner(sim, world),
         sim.transports(),
     )
 
@@ -216,23 +216,3 @@ def build(
             f"--plan-out/--truth-out: scenario {name} is no calibration session ({', '.join(CALIBRATION_SCENARIOS)})"
         )
     return builder(Request(name, directory, endpoint, seed, clean, list(unplug or []), site_in, plan_out, truth_out))
-
-
-class _CricketRunner:
-    def __init__(self, sim, world) -> None:
-        self.sim, self.world = sim, world
-
-    @property
-    def bus(self):
-        return self.sim.bus
-
-    @bus.setter
-    def bus(self, b) -> None:
-        self.sim.bus = b
-
-    @property
-    def stats(self):
-        return self.world.stats
-
-    def run(self, stop, duration_s=None, site="mscms1") -> None:
-        self.sim.run(stop, duration_s=duration_s, site=site)
