@@ -66,3 +66,16 @@ def off_axis_angle(boresight: np.ndarray, direction: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(direction, axis=-1)
     cosang = np.sum(direction * np.asarray(boresight), axis=-1) / np.where(n > 0, n, 1.0)
     return np.arccos(np.clip(cosang, -1.0, 1.0))
+
+
+def rigid_fit(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t with X ≈ R P + t in least squares (Kabsch: the SVD of the centred cross-covariance,
+    a reflection excluded); one point: R = I, t = X − P."""
+    P, X = np.asarray(P, float), np.asarray(X, float)
+    if len(P) == 1:
+        return np.eye(3), X[0] - P[0]
+    cp, cx = P.mean(0), X.mean(0)
+    U, _, Vt = np.linalg.svd((P - cp).T @ (X - cx))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cx - R @ cp

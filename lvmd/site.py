@@ -162,6 +162,11 @@ class Site:
     document: dict[str, Any] = field(default_factory=dict)
     bodies: dict[str, BodyConfig] = field(default_factory=dict)
 
+    @cached_property
+    def has_pose_cov(self) -> bool:
+        """Whether any sensor has a calibrated pose covariance (the fusion then carries it)."""
+        return any(s.pose_cov is not None for s in self.sensors.values())
+
     def body_of(self, target: str | None) -> BodyConfig | None:
         """The rigid body this target is on, if any."""
         for b in self.bodies.values():

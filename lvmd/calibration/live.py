@@ -10,10 +10,10 @@ solved once more, on everything, and written as offline."""
 
 from __future__ import annotations
 
-import copy
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 from lvmd.calibration.guidance import Guidance
 from lvmd.calibration.network import Network
@@ -66,9 +66,7 @@ class LiveSession:
     def _report_captured(self, station_id: str) -> None:
         obs = self._snapshot()
         done = [s for s in self.plan.stations if s.id in self._captured]
-        sub = copy.copy(self.plan)
-        sub.stations = done
-        sub.__post_init__()
+        sub = replace(self.plan, stations=done, lengths=[x for x in self.plan.lengths if {x.a, x.b} <= self._captured])
         assigned = assign(self.site, sub, obs)
         n_here = sum(1 for _, st in assigned.obs if st == station_id)
         guide = Guidance({s: self.site.sensors[s].kind for s in sub.estimated(self.site.sensors)})

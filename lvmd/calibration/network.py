@@ -17,6 +17,7 @@ or the plan's `pose`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -28,7 +29,6 @@ from lvmd.calibration.stations import (
     CalibrationError,
     assign,
     dof_of,
-    kabsch,
     spins,
 )
 from lvmd.fusion import gls
@@ -36,7 +36,7 @@ from lvmd.fusion.admission import SUPPORTED_KINDS
 from lvmd.fusion.batch import build_batch
 from lvmd.fusion.equations import tilt_rows
 from lvmd.fusion.rigid import axes, body_rows, rotations
-from lvmd.geometry import angles_of
+from lvmd.geometry import angles_of, rigid_fit
 from lvmd.model import Observation
 from lvmd.site import Site
 
@@ -173,7 +173,7 @@ class Network:
             ok = [i for i in rows_of[sid] if sol.status[i] == "ok"]
             if not ok:
                 raise CalibrationError(f"station {sid!r}: no target could be localised with the site's rough poses")
-            R, t = kabsch(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
+            R, t = rigid_fit(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
             out.append(np.concatenate([t, angles_of(R)]))
         return out
 
@@ -353,12 +353,14 @@ class Network:
         Gc[~sensor_rows] = 0.0
         return Gc
 
+    @cached_property
+    def x0(self) -> np.ndarray:
+        """The start (`initial`), computed once: the spin priors hold κ at it, the solve starts there."""
+        return self.initial()
+
     @property
     def _spin0(self) -> dict[str, float]:
-        if not hasattr(self, "_spin0_cache"):
-            x0 = self.initial()
-            self._spin0_cache = {s: float(x0[self.layout.station_col[s] + 5]) for s in self.spin_held}
-        return self._spin0_cache
+        return {s: float(self.x0[self.layout.station_col[s] + 5]) for s in self.spin_held}
 
     def problem(self) -> Problem:
         tol = np.full(self.layout.size, TOL_M)
@@ -368,7 +370,7 @@ class Network:
         for c in self.layout.station_col.values():
             if c >= 0:
                 tol[c + 3 : c + 6] = TOL_RAD
-        return Problem(self.initial(), self.linearize, self.constraints, tol)
+        return Problem(self.x0.copy(), self.linearize, self.constraints, tol)
 
     def solve(self, max_iter: int = 50, robust: bool = False, max_rounds: int = 10) -> Solution:
         """The adjustment (lvmd.calibration.adjust). `robust`: iterated data snooping — the

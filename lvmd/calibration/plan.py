@@ -172,9 +172,9 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
                 tables.number(ln, "sigma", where, source, positive=True),
             )
         )
-    plan = Plan(method, list(estimate), datum, bodies, stations, source, str(cal.get("id", "calibration")), doc)
-    plan.lengths = lengths
-    return plan
+    return Plan(
+        method, list(estimate), datum, bodies, stations, source, str(cal.get("id", "calibration")), doc, lengths
+    )
 
 
 def load_plan(path: str | Path) -> Plan:

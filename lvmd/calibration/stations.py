@@ -76,15 +76,3 @@ def spins(body) -> bool:
 def dof_of(kind: str) -> int:
     """Seed 003 eq. 8's dof: 3 for a distance sensor, 6 for angular and hybrid ones."""
     return 3 if kind == "distance" else 6
-
-
-def kabsch(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t with X ≈ R P + t (least squares); one point: R = I."""
-    if len(P) == 1:
-        return np.eye(3), X[0] - P[0]
-    cp, cx = P.mean(0), X.mean(0)
-    H = (P - cp).T @ (X - cx)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cx - R @ cp

@@ -26,7 +26,7 @@ from lvmd.fusion.batch import build_batch
 from lvmd.fusion.epochs import Epoch
 from lvmd.fusion.equations import tilt_rows
 from lvmd.fusion.rigid import axes, body_rows, rotations
-from lvmd.geometry import angles_of
+from lvmd.geometry import angles_of, rigid_fit
 from lvmd.model import Check, FusedPoint, Observation, mean_ns
 from lvmd.site import BodyConfig, Site
 
@@ -75,15 +75,10 @@ class BodyPose:
         return json.dumps(self.to_dict(), separators=(",", ":"))
 
 
-def _kabsch(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+def _pose_of_fit(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     """(x, y, z, ω, φ, κ) of the rigid motion taking body coordinates P onto points X."""
-    if len(P) == 1:
-        return np.concatenate([X[0] - P[0], np.zeros(3)])
-    cp, cx = P.mean(0), X.mean(0)
-    U, _, Vt = np.linalg.svd((P - cp).T @ (X - cx))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return np.concatenate([cx - R @ cp, angles_of(R)])
+    R, t = rigid_fit(P, X)
+    return np.concatenate([t, angles_of(R) if len(P) > 1 else np.zeros(3)])
 
 
 def _start(site: Site, bodies: list[BodyConfig], epochs: list[Epoch]) -> tuple[np.ndarray, np.ndarray]:
@@ -104,7 +99,7 @@ def _start(site: Site, bodies: list[BodyConfig], epochs: list[Epoch]) -> tuple[n
         ok = [k for k, (e, _) in enumerate(owner) if e == i and sol.ok[k]]
         if ok:
             P = np.array([bodies[i].targets[owner[k][1]] for k in ok])
-            x0[i], have[i] = _kabsch(P, sol.x[ok]), True
+            x0[i], have[i] = _pose_of_fit(P, sol.x[ok]), True
     return x0, have
 
 

@@ -22,7 +22,7 @@ from lvmd.fusion.batch import build_batch
 from lvmd.fusion.bodies import BodyPose, solve_bodies
 from lvmd.fusion.correspondence import View, match_blobs
 from lvmd.fusion.epochs import UNLABELLED, Epoch
-from lvmd.fusion.pose_uncertainty import has_pose_uncertainty, inflated
+from lvmd.fusion.pose_uncertainty import inflated
 from lvmd.fusion.probe import joint_cov, probe_tip
 from lvmd.model import Check, FusedPoint, Observation, mean_ns
 from lvmd.site import Site
@@ -120,7 +120,7 @@ def _solve_with_poses(site: Site, jobs: list[list[Observation]]) -> gls.Solution
     that solution with the pose uncertainty in every observation's covariance (pose_uncertainty)."""
     b = build_batch(site, jobs)
     sol = gls.solve(b)
-    if not has_pose_uncertainty(site):
+    if not site.has_pose_cov:
         return sol
     x = np.where(np.isfinite(sol.x), sol.x, 0.0)
     again = gls.solve(inflated(site, jobs, b, x), x0=x)

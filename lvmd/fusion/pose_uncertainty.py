@@ -21,10 +21,6 @@ from lvmd.model import Observation
 from lvmd.site import Site
 
 
-def has_pose_uncertainty(site: Site) -> bool:
-    return any(s.pose_cov is not None for s in site.sensors.values())
-
-
 def _axes_of(R: np.ndarray) -> np.ndarray:
     """(…, 3, 3): columns w_ω, w_φ, w_κ (module docstring) from R itself."""
     omega = np.arctan2(-R[..., 1, 2], R[..., 2, 2])
