@@ -13,8 +13,11 @@ SCENARIOS = {
     "workshop": "every family around one probe: 16 Cricket beacons, 2 laser trackers (GeoCOM, emScon), "
     "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
     "design": "the cameras of a site file from `lvmd design --site-out` (needs --site-in FILE)",
-    "mscms1-cal": "a calibration session of MScMS-I: beacons off like a drawing's, the probe held at stations "
-    "(--plan-out, --truth-out; then `lvmd calibrate --live`)",
+    "mscms1-cal": "book §5.5.4's MScMS-I calibration: --nodes beacons at random on the ceiling, off like a drawing's, "
+    "the 700 mm artefact's 5 listeners at 7 floor placements (--hold s each; --rough: not level); "
+    "--plan-out, --truth-out, then `lvmd calibrate --live`",
+    "mscms1-probe-cal": "a calibration session of MScMS-I by the network method: 16 beacons off like a drawing's, the "
+    "probe held at 12 stations (--plan-out, --truth-out)",
     "workshop-full": "the workshop at the devices' full rates: emScon 1 kHz, GeoCOM 100 Hz, cameras 100 Hz "
     "(benchmarks/pipeline.py)",
 }

@@ -34,6 +34,10 @@ LAMBDA_D = (0.0, 1.5, 3.5, 6.0)
 LAMBDA_DEG = (60.0, 60.0, 45.0, 40.0)
 
 
+def _unit_clip(c: float) -> float:
+    return -1.0 if c < -1.0 else 1.0 if c > 1.0 else c
+
+
 def half_angle_rad(d: float) -> float:
     """λ(d), the ultrasound link's half-angle at range d (see module docstring)."""
     return math.radians(float(np.interp(d, LAMBDA_D, LAMBDA_DEG)))
@@ -137,12 +141,12 @@ class CricketWorld:
         for lst in self.listeners:
             p = self._listener_pos(pose, lst.target)
             v = p - beacon.position
-            d = float(np.linalg.norm(v))
+            d = math.sqrt(float(v @ v))
             if d > m.d_max or d <= 0:
                 continue
             lam = half_angle_rad(d)
-            ang_b = math.acos(np.clip(v @ beacon.boresight / d, -1, 1))
-            ang_l = math.acos(np.clip(-v @ pose.axis / d, -1, 1))
+            ang_b = math.acos(_unit_clip(float(v @ beacon.boresight) / d))
+            ang_l = math.acos(_unit_clip(-float(v @ pose.axis) / d))
             if max(ang_b, ang_l) > lam:
                 continue
             tof_us = d / c * 1e6 + self.rng.normal(0.0, m.sigma_us)
@@ -224,7 +228,9 @@ def site_document(
         "diagnostics": {"alpha": 0.01, "dof_mode": "redundancy"},
         "sensor": [],
         "device": [],
-        "probe": [
+    }
+    if isinstance(world.motion, ProbeMotion):  # the hand-held probe (an artefact has no tip)
+        doc["probe"] = [
             {
                 "id": "probe-1",
                 "targets": ["A", "B"],
@@ -234,8 +240,7 @@ def site_document(
                 "sigma_d_AB": 1e-5,
                 "sigma_d_AV": 1e-5,
             }
-        ],
-    }
+        ]
     for b in world.beacons:
         doc["sensor"].append(
             {
@@ -281,7 +286,8 @@ class CricketSimulator:
 
     def _truth(self, t: float, t_ns: int, site: str) -> None:
         pose = self.world.motion.pose(t)
-        for target, x in (("A", pose.A), ("B", pose.B), ("V", pose.V)):
+        points = getattr(pose, "points", None) or {"A": pose.A, "B": pose.B, "V": pose.V}  # an artefact's, a probe's
+        for target, x in points.items():
             publish_truth(self.bus, site, target, x, t_ns, moving=pose.moving)
 
     def run(self, stop, duration_s: float | None = None, site: str = "mscms1", t0_ns: int | None = None) -> None:

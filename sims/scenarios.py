@@ -31,6 +31,9 @@ class Request:
     site_in: str | None = None
     plan_out: str | None = None
     truth_out: str | None = None
+    nodes: int = 16  # mscms1-cal: the topology (book §5.5.4: 8, 16, 20, 24)
+    hold_s: float = 30.0  # mscms1-cal: seconds at each placement
+    rough: bool = False  # mscms1-cal: a support that is not level (breaks procedure 3)
 
     def unplug_of(self, *devices: str) -> list[tuple[float, float]]:
         """(at, for) of the unplug events naming any of `devices` (one transport serves them all)."""
@@ -157,10 +160,19 @@ def _rlat(r: Request) -> Scenario:
     return Scenario(r.name, rlat_site(net, srv.url, r.endpoint), sim, {"rlat-1": srv.url})
 
 
+def _mscms1_probe_cal(r: Request) -> Scenario:
+    from sims.mscms1_probe_cal import build as build_cal
+
+    doc, runner, transports = build_cal(r.directory, r.endpoint, r.seed, r.clean, r.plan_out, r.truth_out)
+    return Scenario(r.name, doc, runner, transports)
+
+
 def _mscms1_cal(r: Request) -> Scenario:
     from sims.mscms1_cal import build as build_cal
 
-    doc, runner, transports = build_cal(r.directory, r.endpoint, r.seed, r.clean, r.plan_out, r.truth_out)
+    doc, runner, transports = build_cal(
+        r.directory, r.endpoint, r.seed, r.clean, r.plan_out, r.truth_out, r.nodes, r.hold_s, not r.rough
+    )
     return Scenario(r.name, doc, runner, transports)
 
 
@@ -184,10 +196,11 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "workshop-full": (_workshop, ()),
     "design": (_design, ()),
     "mscms1-cal": (_mscms1_cal, ()),
+    "mscms1-probe-cal": (_mscms1_probe_cal, ()),
 }
 
 #: scenarios that write a calibration plan and its truth (--plan-out, --truth-out)
-CALIBRATION_SCENARIOS = ("mscms1-cal",)
+CALIBRATION_SCENARIOS = ("mscms1-cal", "mscms1-probe-cal")
 
 
 def build(
@@ -200,6 +213,9 @@ def build(
     site_in: str | None = None,
     plan_out: str | None = None,
     truth_out: str | None = None,
+    nodes: int = 16,
+    hold_s: float = 30.0,
+    rough: bool = False,
 ) -> Scenario:
     """The simulators of scenario `name` (sims.SCENARIOS) and their site document. An `unplug`
     event naming a device the scenario cannot pull is a UsageError, not ignored; so is a plan or
@@ -215,4 +231,7 @@ def build(
         raise UsageError(
             f"--plan-out/--truth-out: scenario {name} is no calibration session ({', '.join(CALIBRATION_SCENARIOS)})"
         )
-    return builder(Request(name, directory, endpoint, seed, clean, list(unplug or []), site_in, plan_out, truth_out))
+    request = Request(
+        name, directory, endpoint, seed, clean, list(unplug or []), site_in, plan_out, truth_out, nodes, hold_s, rough
+    )
+    return builder(request)

@@ -66,15 +66,13 @@ class Solution:
     log: list[dict]
 
     def global_test(self, alpha: float = 0.05) -> dict:
-        """χ² of the adjustment against its two-sided χ²(dof) interval at α."""
-        lo, hi = (float(chi2_dist.ppf(q, self.dof)) for q in (alpha / 2, 1 - alpha / 2)) if self.dof else (0.0, 0.0)
-        return {
-            "chi2": self.chi2,
-            "dof": self.dof,
-            "alpha": alpha,
-            "interval": [lo, hi],
-            "passed": lo <= self.chi2 <= hi,
-        }
+        return global_test(self.chi2, self.dof, alpha)
+
+
+def global_test(chi2: float, dof: int, alpha: float = 0.05) -> dict:
+    """χ² of an adjustment against its two-sided χ²(dof) interval at α."""
+    lo, hi = (float(chi2_dist.ppf(q, dof)) for q in (alpha / 2, 1 - alpha / 2)) if dof > 0 else (0.0, 0.0)
+    return {"chi2": chi2, "dof": dof, "alpha": alpha, "interval": [lo, hi], "passed": lo <= chi2 <= hi}
 
 
 def _bordered(M: sp.spmatrix, G: np.ndarray | None) -> sp.csc_matrix:
@@ -123,7 +121,8 @@ def hat_diagonal(A: sp.csr_matrix, Q: np.ndarray) -> np.ndarray:
 
 def solve(problem: Problem, max_iter: int = 50, lam0: float = 1e-3) -> Solution:
     """Levenberg–Marquardt from problem.x0 (module docstring). Converged when an accepted step is
-    below 1e-4 of every parameter's σ (or below problem.tol), or χ² no longer falls (1e-14)."""
+    below 1e-4 of every parameter's σ (or below problem.tol), or χ² no longer falls (by 1e-14 of
+    itself, or by 1e-6)."""
     x = problem.x0.copy()
     lin = problem.linearize(x)
     cost = float(lin.e @ lin.e)
@@ -154,12 +153,15 @@ def solve(problem: Problem, max_iter: int = 50, lam0: float = 1e-3) -> Solution:
             converged = first is not None and bool(np.all(np.abs(first) <= nil))
             break
         rel = (cost - cost_new) / max(cost, 1e-300)
+        cost_prev = cost
         x, lin = x_new, problem.linearize(x_new)
         cost = float(lin.e @ lin.e)
         small = bool(np.all(np.abs(delta) <= nil))
         log.append({"iteration": it, "chi2": cost, "lambda": lam, "max_step": float(np.max(np.abs(delta)))})
         lam = max(lam / 3.0, 1e-12)
-        if small or 0 <= rel < 1e-14:
+        # χ² falling by < 1e-6 is six orders below its own spread (√(2 dof)): a crawl along a
+        # nearly flat direction (a planar network's fold) is over
+        if small or 0 <= rel < 1e-14 or 0 <= cost_prev - cost < 1e-6:
             converged = True
             break
     G = problem.constraints(x)

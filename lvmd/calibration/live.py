@@ -15,7 +15,10 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+import numpy as np
+
 from lvmd.calibration.guidance import Guidance
+from lvmd.calibration.mscms1 import Mscms1
 from lvmd.calibration.network import Network
 from lvmd.calibration.plan import Plan
 from lvmd.calibration.stations import CalibrationError, assign
@@ -74,12 +77,19 @@ class LiveSession:
             guide.add(o.sensor, len(o.components))
         self.say(f"captured {station_id}: {n_here} observation(s); {guide.line()}")
         try:
-            sol = Network(self.site, sub, obs).solve()
-        except (CalibrationError, ValueError, RuntimeError) as e:
+            if sub.method == "network":
+                s0, waiting = Network(self.site, sub, obs).solve().s0, ""
+            else:  # an MScMS-I procedure: the nodes its necessary conditions still leave out
+                res = Mscms1(self.site, sub, obs).solve()
+                s0 = res.s0
+                waiting = (
+                    f", {len(res.rejected)} node(s) not yet localised" if res.rejected else ", every node localised"
+                )
+        except (CalibrationError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             self.say(f"  not solvable yet: {e}")
             return
         self.say(
-            f"  re-solved on {len(done)} station(s): s0 = {sol.s0:.3f}, "
+            f"  re-solved on {len(done)} station(s): s0 = {s0:.3f}{waiting}, "
             f"{'determined' if guide.determined() else 'not yet determined by the counts'}"
         )
 

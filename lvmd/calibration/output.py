@@ -4,6 +4,7 @@ estimated sensor's new pose, its `pose_cov` and the calibration's id, and the JS
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 from datetime import UTC, datetime
 from typing import Any
@@ -11,8 +12,9 @@ from typing import Any
 import numpy as np
 
 from lvmd import __version__
-from lvmd.calibration.adjust import W_CRIT, Solution
+from lvmd.calibration.adjust import W_CRIT, Solution, global_test
 from lvmd.calibration.guidance import Guidance
+from lvmd.calibration.mscms1 import Mscms1, Result
 from lvmd.calibration.network import Network
 from lvmd.calibration.stations import dof_of
 from lvmd.fusion.rigid import rotations
@@ -27,23 +29,114 @@ def _norm_angles(a: np.ndarray) -> list[float]:
     return [float(v) for v in angles_of(rotations(np.asarray(a)[None])[0])]
 
 
+def _write_poses(site_document: dict[str, Any], poses: dict[str, tuple], calibration_id: str) -> dict[str, Any]:
+    """A copy of the site document with each sensor of `poses` (id → position, rotation or None,
+    pose_cov) given its new pose, its pose_cov and the calibration's id."""
+    doc = copy.deepcopy(site_document)
+    for table in doc.get("sensor", []):
+        got = poses.get(table.get("id"))
+        if got is None:
+            continue
+        position, rot, cov = got
+        table["position"] = [float(v) for v in position]
+        if rot is not None:
+            table["rotation"] = _norm_angles(rot)
+        table["pose_cov"] = [[float(v) for v in row] for row in cov]
+        table["calibration"] = calibration_id
+    return doc
+
+
 def calibrated_site(net: Network, sol: Solution) -> dict[str, Any]:
     """The site document with every estimated sensor's `position`, `rotation`, `pose_cov` and
     `calibration`; a distance sensor keeps its rotation (it only says where the sensor faces)."""
-    doc = copy.deepcopy(net.site.document)
-    L = net.layout
-    for table in doc.get("sensor", []):
-        sid = table.get("id")
-        c = L.sensor_col.get(sid)
-        if c is None:
-            continue
+    poses = {}
+    for sid, c in net.layout.sensor_col.items():
         k = dof_of(net.site.sensors[sid].kind)
-        table["position"] = [float(v) for v in sol.x[c : c + 3]]
-        if k == 6:
-            table["rotation"] = _norm_angles(sol.x[c + 3 : c + 6])
-        table["pose_cov"] = [[float(v) for v in row] for row in sol.Q[c : c + k, c : c + k]]
-        table["calibration"] = net.plan.id
-    return doc
+        poses[sid] = (sol.x[c : c + 3], sol.x[c + 3 : c + 6] if k == 6 else None, sol.Q[c : c + k, c : c + k])
+    return _write_poses(net.site.document, poses, net.plan.id)
+
+
+def mscms1_site(m: Mscms1, res: Result) -> dict[str, Any]:
+    """The site document with every localised node's position, 3×3 pose_cov and calibration id."""
+    return _write_poses(m.site.document, {s: (res.positions[s], None, res.cov[s]) for s in res.positions}, m.plan.id)
+
+
+def _header(
+    plan, converged: bool, iterations: int, s0: float, chi2: float, dof: int, defect: int, alpha: float
+) -> dict:
+    return {
+        "schema": "lvm.calibration/1",
+        "calibration": plan.id,
+        "method": plan.method,
+        "datum": plan.datum,
+        "datum_defect": defect,
+        "converged": converged,
+        "iterations": iterations,
+        "s0": s0,
+        "chi2": chi2,
+        "dof": dof,
+        "global_test": global_test(chi2, dof, alpha),
+    }
+
+
+def _stamp() -> dict:
+    return {"lvmd": __version__, "date": datetime.now(UTC).isoformat(timespec="seconds")}
+
+
+def mscms1_report(m: Mscms1, res: Result, alpha: float = 0.05) -> dict[str, Any]:
+    """The report of an MScMS-I procedure: the contract's keys, with the averaged rows the
+    procedure adjusted as its observations, the nodes rejected by the necessary conditions and
+    the procedure's diagnostics (for mscms1-planar the local-z spread: the flatness check)."""
+    sensors = {}
+    for sid, X in res.positions.items():
+        Q = res.cov[sid]
+        sensors[sid] = {
+            "position": [float(v) for v in X],
+            "rotation": None,
+            "U_position_k2_m": float(2 * math.sqrt(max(np.trace(Q), 0.0))),
+            "sigma_angles_rad": [],
+            "m": int(m.assigned.per_sensor[sid]),
+            "dof": 3,
+            "m_per_dof": m.assigned.per_sensor[sid] / 3,
+            "connections": res.connections.get(sid, 0),
+        }
+    defect = sum(s.datum_defect for s in res.solutions)
+    stations = {
+        st.id: {"pose": [float(v) for v in st.pose], "known": True}
+        for st in m.plan.stations
+        if st.pose is not None and m.plan.method == "mscms1-anchored"
+    }
+    return (
+        _header(m.plan, res.converged, res.iterations, res.s0, res.chi2, res.dof, defect, alpha)
+        | {
+            "held_sensors": m.held,
+            "sensors": sensors,
+            "rejected": res.rejected,
+            "stations": stations,
+            "observations": res.rows,
+            "outliers": sum(r["outlier"] for r in res.rows),
+            "correlations_above_0_9": [],
+            "ignored": dict(m.assigned.ignored),
+            "guidance": _guidance(m.site, m.plan, m.assigned, m.estimated),
+            "diagnostics": res.diagnostics,
+            "timing": _timing(m.plan),
+            "log": [s.log[-1] for s in res.solutions][:1],
+        }
+        | _stamp()
+    )
+
+
+def _timing(plan) -> dict:
+    """The session's timing as the plan's windows say it (book Table 5.1's quantities)."""
+    st = sorted(plan.stations, key=lambda s: s.t_start_ns)
+    dwell = [(s.t_end_ns - s.t_start_ns) / 1e9 for s in st]
+    gaps = [(b.t_start_ns - a.t_end_ns) / 1e9 for a, b in itertools.pairwise(st)]
+    return {
+        "stations": len(st),
+        "dwell_s": float(np.mean(dwell)),
+        "handling_s": float(np.mean(gaps)) if gaps else 0.0,
+        "acquisition_min": (st[-1].t_end_ns - st[0].t_start_ns) / 60e9,
+    }
 
 
 def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
@@ -77,31 +170,22 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
         }
     observations = _observation_table(net, sol)
     strong = _correlations(net, sol)
-    guidance = _guidance(net)
-    return {
-        "schema": "lvm.calibration/1",
-        "calibration": net.plan.id,
-        "method": net.plan.method,
-        "datum": net.plan.datum,
-        "datum_defect": sol.datum_defect,
-        "converged": sol.converged,
-        "iterations": sol.iterations,
-        "s0": sol.s0,
-        "chi2": sol.chi2,
-        "dof": sol.dof,
-        "global_test": sol.global_test(alpha),
-        "held_sensors": net.held,
-        "sensors": sensors,
-        "stations": stations,
-        "observations": observations,
-        "outliers": sum(o["outlier"] for o in observations),
-        "correlations_above_0_9": strong,
-        "ignored": dict(net.assigned.ignored),
-        "guidance": guidance,
-        "log": sol.log,
-        "lvmd": __version__,
-        "date": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
+    guidance = _guidance(net.site, net.plan, net.assigned, list(net.layout.sensor_col))
+    return (
+        _header(net.plan, sol.converged, sol.iterations, sol.s0, sol.chi2, sol.dof, sol.datum_defect, alpha)
+        | {
+            "held_sensors": net.held,
+            "sensors": sensors,
+            "stations": stations,
+            "observations": observations,
+            "outliers": sum(o["outlier"] for o in observations),
+            "correlations_above_0_9": strong,
+            "ignored": dict(net.assigned.ignored),
+            "guidance": guidance,
+            "log": sol.log,
+        }
+        | _stamp()
+    )
 
 
 def _observation_table(net: Network, sol: Solution) -> list[dict[str, Any]]:
@@ -150,15 +234,14 @@ def _correlations(net: Network, sol: Solution) -> list[dict[str, Any]]:
     return strong
 
 
-def _guidance(net: Network) -> dict[str, Any]:
+def _guidance(site, plan, assigned, estimated: list[str]) -> dict[str, Any]:
     """Seed 003 eq. 8's counters at the end, and the first station after which they sufficed."""
-    L = net.layout
-    guide = Guidance({s: net.site.sensors[s].kind for s in L.sensor_col})
+    guide = Guidance({s: site.sensors[s].kind for s in estimated})
     determined_after = None
     by_station: dict[str, list] = {}
-    for o, station_id in net.assigned.obs:
+    for o, station_id in assigned.obs:
         by_station.setdefault(station_id, []).append(o)
-    for station in sorted(net.plan.stations, key=lambda s: s.t_start_ns):
+    for station in sorted(plan.stations, key=lambda s: s.t_start_ns):
         for o in by_station.get(station.id, []):
             guide.add(o.sensor, len(o.components))
         if determined_after is None and guide.determined():

@@ -19,8 +19,10 @@ from lvmd.errors import SiteError
 
 METHODS = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras")
 #: Methods this version solves; the others are named in the contract and refused clearly.
-IMPLEMENTED = ("network",)
+IMPLEMENTED = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar")
 DATUMS = ("fixed", "free")
+#: how an MScMS-I procedure averages a station's samples of one distance (extension of the contract)
+AVERAGES = ("median", "mean")
 
 
 @dataclass
@@ -67,6 +69,7 @@ class Plan:
     id: str = "calibration"
     document: dict[str, Any] = field(default_factory=dict)
     lengths: list[Length] = field(default_factory=list)
+    average: str = "median"
 
     def estimated(self, sensor_ids) -> list[str]:
         """The sensor ids (of `sensor_ids`) the plan estimates: ids or globs in `estimate`."""
@@ -110,6 +113,9 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
     datum = tables.get(cal, "datum", "calibration", source, (str,), "fixed")
     if datum not in DATUMS:
         raise SiteError(source, "calibration.datum", f"expected one of {', '.join(DATUMS)}, got {datum!r}")
+    average = tables.get(cal, "average", "calibration", source, (str,), "median")
+    if average not in AVERAGES:
+        raise SiteError(source, "calibration.average", f"expected one of {', '.join(AVERAGES)}, got {average!r}")
     bodies: dict[str, Body] = {}
     for i, b in enumerate(tables.get(cal, "body", "calibration", source, (list,))):
         where = f"calibration.body[{i}]"
@@ -173,7 +179,16 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
             )
         )
     return Plan(
-        method, list(estimate), datum, bodies, stations, source, str(cal.get("id", "calibration")), doc, lengths
+        method,
+        list(estimate),
+        datum,
+        bodies,
+        stations,
+        source,
+        str(cal.get("id", "calibration")),
+        doc,
+        lengths,
+        average,
     )
 
 

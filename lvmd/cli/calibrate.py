@@ -16,12 +16,13 @@ from lvmd.tables import dump_site_toml
 def add_parser(sub: Subparsers) -> None:
     c = sub.add_parser(
         "calibrate",
-        help="calibrate the site's sensor poses from stations of a rigid body (seed 003's network method)",
+        help="calibrate the site's sensor poses from stations of a rigid body (seed 003; book §5.5)",
         description="Estimate the poses of the plan's sensors (and every station's body pose) in one "
         "adjustment of all observations of the bodies' targets; write the calibrated site file "
         "(position, rotation, pose_cov, calibration) and a JSON report (s0, global test, "
         "residuals, outliers). Observations from --obs (lvm.obs/1 JSONL, as `lvmd record` "
-        "writes them) or --replay DIR (a recording, through its drivers).",
+        "writes them) or --replay DIR (a recording, through its drivers). Methods: network "
+        "(seed 003), mscms1-anchored, mscms1-free, mscms1-planar (book §5.5 procedures 1–3).",
     )
     c.add_argument("--site", help="site file with the poses to start from (an installation drawing's)")
     c.add_argument("--plan", required=True, help="calibration plan (TOML, docs/calibration.md)")
@@ -39,6 +40,12 @@ def add_parser(sub: Subparsers) -> None:
     )
     c.add_argument("--zenoh-config", metavar="FILE", help="with --live: a [zenoh] table (TLS, user) to join with")
     c.add_argument("--duration", type=positive_float, help="with --live: stop after this many seconds")
+    c.add_argument(
+        "--method",
+        choices=("network", "mscms1-anchored", "mscms1-free", "mscms1-planar"),
+        help="solve with this method instead of the plan's (the same data through every procedure, as "
+        "book §5.5.4 did); mscms1-anchored also sets datum = 'fixed'",
+    )
     c.add_argument("--site-out", required=True, help="where to write the calibrated site file")
     c.add_argument("--report", help="where to write the JSON report")
     c.set_defaults(func=run)
@@ -99,65 +106,104 @@ def _live(args: argparse.Namespace, plan):
     return observations, session.bad, site
 
 
-def run(args: argparse.Namespace) -> int:
-    from lvmd.calibration.network import Network
-    from lvmd.calibration.output import calibrated_site, report
-    from lvmd.calibration.plan import load_plan
+def _plan(args: argparse.Namespace):
+    from dataclasses import replace
 
-    in_file(args.plan, "--plan")
-    out_file(args.site_out, "--site-out")
-    if args.report:
-        out_file(args.report, "--report")
+    from lvmd.calibration.plan import IMPLEMENTED, load_plan
+
     plan = load_plan(args.plan)
-    if plan.method != "network":
-        raise UsageError(f"--plan {args.plan}: method {plan.method!r} is not implemented yet (this version: network)")
-    bad = 0
+    if args.method:
+        datum = "fixed" if args.method == "mscms1-anchored" else plan.datum
+        plan = replace(plan, method=args.method, datum=datum)
+    if plan.method not in IMPLEMENTED:
+        raise UsageError(
+            f"--plan {args.plan}: method {plan.method!r} is not implemented yet "
+            f"(this version: {', '.join(IMPLEMENTED)})"
+        )
+    return plan
+
+
+def _inputs(args: argparse.Namespace, plan):
+    """(observations, bad lines, site) from --live, --replay or --obs."""
     if args.live:
-        observations, bad, site = _live(args, plan)
-    elif args.replay:
+        return _live(args, plan)
+    if args.replay:
         from lvmd.record import replayed_observations
 
         if not Path(args.replay).is_dir():
             raise UsageError(f"--replay {args.replay}: not a recording directory")
         rec_site, observations = replayed_observations(args.replay)
-        site = load_site(args.site) if args.site else rec_site
-    else:
-        if not args.site:
-            raise UsageError("--obs needs --site FILE (the poses to start from)")
-        site = load_site(args.site)
-        if args.obs != "-":
-            in_file(args.obs, "--obs")
-        observations, bad = _observations(args.obs, sys.stderr)
+        return observations, 0, load_site(args.site) if args.site else rec_site
+    if not args.site:
+        raise UsageError("--obs needs --site FILE (the poses to start from)")
+    site = load_site(args.site)
+    if args.obs != "-":
+        in_file(args.obs, "--obs")
+    observations, bad = _observations(args.obs, sys.stderr)
+    return observations, bad, site
+
+
+def _say(line: str) -> None:
+    print(f"lvmd calibrate: {line}", file=sys.stderr, flush=True)
+
+
+def _network(site, plan, observations):
+    from lvmd.calibration.network import Network
+    from lvmd.calibration.output import calibrated_site, report
+
     net = Network(site, plan, observations)
-    print(
-        f"lvmd calibrate: {len(net.assigned.obs)} observation(s) in {len(plan.stations)} station(s), "
-        f"{len(net.layout.sensors)} sensor(s) to estimate, {len(net.held)} held; ignored {dict(net.assigned.ignored)}",
-        file=sys.stderr,
-        flush=True,
+    _say(
+        f"{len(net.assigned.obs)} observation(s) in {len(plan.stations)} station(s), "
+        f"{len(net.layout.sensors)} sensor(s) to estimate, {len(net.held)} held; ignored {dict(net.assigned.ignored)}"
     )
     sol = net.solve()
-    rep = report(net, sol)
+    return report(net, sol), calibrated_site(net, sol)
+
+
+def _mscms1(site, plan, observations):
+    from lvmd.calibration.mscms1 import Mscms1
+    from lvmd.calibration.output import mscms1_report, mscms1_site
+
+    m = Mscms1(site, plan, observations)
+    _say(
+        f"{plan.method}: {len(m.assigned.obs)} observation(s) in {len(plan.stations)} station(s) averaged into "
+        f"{len(m.means)} (node, station, device) means; {len(m.estimated)} node(s) to locate, {len(m.held)} held; "
+        f"ignored {dict(m.assigned.ignored)}"
+    )
+    res = m.solve()
+    for sid, why in sorted(res.rejected.items()):
+        _say(f"  {sid} not localised: {why}")
+    return mscms1_report(m, res), mscms1_site(m, res)
+
+
+def run(args: argparse.Namespace) -> int:
+    in_file(args.plan, "--plan")
+    out_file(args.site_out, "--site-out")
+    if args.report:
+        out_file(args.report, "--report")
+    plan = _plan(args)
+    observations, bad, site = _inputs(args, plan)
+    rep, doc = (_network if plan.method == "network" else _mscms1)(site, plan, observations)
     rep["bad_lines"] = bad
-    doc = calibrated_site(net, sol)
     Path(args.site_out).write_text(
-        dump_site_toml(doc, f"Calibrated by `lvmd calibrate` ({plan.method}, datum {plan.datum}, s0 = {sol.s0:.3f})")
+        dump_site_toml(doc, f"Calibrated by `lvmd calibrate` ({plan.method}, datum {plan.datum}, s0 = {rep['s0']:.3f})")
     )
     if args.report:
         Path(args.report).write_text(json.dumps(rep, indent=1) + "\n")
-    print(
-        f"lvmd calibrate: {rep['guidance']['line']} (seed 003 eq. 8, t = {rep['guidance']['t']:g}; "
-        f"enough after station {rep['guidance']['determined_after_station']})",
-        file=sys.stderr,
-    )
+    g = rep["guidance"]
+    _say(f"{g['line']} (seed 003 eq. 8, t = {g['t']:g}; enough after station {g['determined_after_station']})")
     test = rep["global_test"]
-    print(
-        f"lvmd calibrate: {'converged' if sol.converged else 'NOT converged'} in {sol.iterations} iteration(s); "
-        f"s0 = {sol.s0:.3f}, χ² = {sol.chi2:.1f} for {sol.dof} dof "
-        f"(global test {'passed' if test['passed'] else 'FAILED'}), {rep['outliers']} outlier(s); {args.site_out}",
-        file=sys.stderr,
+    _say(
+        f"{'converged' if rep['converged'] else 'NOT converged'} in {rep['iterations']} iteration(s); "
+        f"s0 = {rep['s0']:.3f}, χ² = {rep['chi2']:.1f} for {rep['dof']} dof "
+        f"(global test {'passed' if test['passed'] else 'FAILED'}), {rep['outliers']} outlier(s); {args.site_out}"
     )
     for sid, s in rep["sensors"].items():
         print(
             f"  {sid:<12} U(k=2) = {1000 * s['U_position_k2_m']:.2f} mm   m/dof = {s['m_per_dof']:.1f}", file=sys.stderr
         )
-    return 0 if sol.converged else 1
+    if rep.get("rejected"):
+        missing = ", ".join(sorted(rep["rejected"]))
+        _say(f"{len(rep['rejected'])} node(s) not localised (the procedure's necessary conditions): {missing}")
+        return 1
+    return 0 if rep["converged"] else 1

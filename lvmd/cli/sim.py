@@ -39,7 +39,11 @@ def add_parser(sub: Subparsers) -> None:
     )
     s.add_argument("--scenario", default="mscms1", help="scenario name (see `lvmd drivers`); default mscms1")
     s.add_argument("--site-in", help="with --scenario design: the site file of `lvmd design --site-out`")
-    s.add_argument("--plan-out", metavar="FILE", help="with a calibration scenario (mscms1-cal): write its plan here")
+    s.add_argument(
+        "--plan-out",
+        metavar="FILE",
+        help="with a calibration scenario (mscms1-cal, mscms1-probe-cal): write its plan here",
+    )
     s.add_argument("--truth-out", metavar="FILE", help="with a calibration scenario: write the true poses here")
     s.add_argument("--site-out", required=True, help="where to write the site file")
     s.add_argument("--dir", help="directory for the device links (default: a new temporary directory)")
@@ -52,6 +56,23 @@ def add_parser(sub: Subparsers) -> None:
         metavar="FILE",
         help="a [zenoh] table for publishing ground truth (a secured site's `sim` user); "
         "the site file written still names --zenoh",
+    )
+    s.add_argument(
+        "--nodes",
+        type=int,
+        choices=(8, 16, 20, 24),
+        default=16,
+        help="with --scenario mscms1-cal: the topology, beacons at random over the 30 m² ceiling (default 16)",
+    )
+    s.add_argument(
+        "--hold",
+        type=positive_float,
+        default=30.0,
+        metavar="S",
+        help="with --scenario mscms1-cal: seconds the artefact is held at each placement (default 30, the book's)",
+    )
+    s.add_argument(
+        "--rough", action="store_true", help="with --scenario mscms1-cal: the placements are not level (not planar)"
     )
     s.add_argument("--clean", action="store_true", help="no late-cycle errors and no reflection outliers")
     s.add_argument("--duration", type=positive_float, help="stop after this many seconds")
@@ -94,6 +115,9 @@ def run(args: argparse.Namespace) -> int:
         unplug=_parse_unplug(args.unplug),
         plan_out=args.plan_out,
         truth_out=args.truth_out,
+        nodes=args.nodes,
+        hold_s=args.hold,
+        rough=args.rough,
     )
     doc = sc.site
     check_devices(parse_site(doc, "<generated>"))  # the simulator never writes a site the daemon would refuse

@@ -1,5 +1,5 @@
 """The calibration user story through the real Cricket protocol (issue 12): `lvmd sim --scenario
-mscms1-cal` serves the listeners over ptys with beacons off like a drawing's and writes the plan
+mscms1-probe-cal` serves the listeners over ptys with beacons off like a drawing's and writes the plan
 and the truth; `lvmd calibrate --live` runs the site's drivers itself, guides through the stations
 and writes the calibrated site; every estimated beacon lands within its own covariance of the
 truth (χ²₃ at 99.9 %), the adjustment's global test passes, and `lvmd run` accepts the calibrated
@@ -35,7 +35,7 @@ def _wait(path, proc, seconds=20.0):
 def test_sim_calibrate_live_run(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
-    sim = start_lvmd("sim", "--scenario", "mscms1-cal", "--clean", "--seed", "5", "--site-out", str(site),
+    sim = start_lvmd("sim", "--scenario", "mscms1-probe-cal", "--clean", "--seed", "5", "--site-out", str(site),
                      "--plan-out", str(plan), "--truth-out", str(truth), "--dir", str(tmp_path / "dev"),
                      "--zenoh", ep, "--duration", "75")
     try:
