@@ -18,6 +18,8 @@ SCENARIOS = {
     "--plan-out, --truth-out, then `lvmd calibrate --live`",
     "mscms1-probe-cal": "a calibration session of MScMS-I by the network method: 16 beacons off like a drawing's, the "
     "probe held at 12 stations (--plan-out, --truth-out)",
+    "workshop-cal": "seed 003 §4's acquisition in the workshop: every family's poses off like a drawing's but "
+    "lt-1's, the probe's tip on a 4-seat plate at 3 locations (12 stations; --plan-out, --truth-out)",
     "workshop-full": "the workshop at the devices' full rates: emScon 1 kHz, GeoCOM 100 Hz, cameras 100 Hz "
     "(benchmarks/pipeline.py)",
 }

@@ -133,6 +133,18 @@ class CricketWorld:
         out.sort(key=lambda r: r.t)
         return out
 
+    def link(self, beacon: Beacon, p: np.ndarray, axis: np.ndarray) -> tuple[float, float, float, float] | None:
+        """(d, λ(d), off-axis angle at the beacon, at the listener) if the ultrasound gets from the
+        beacon to a listener at p facing `axis` (module docstring), else None."""
+        v = p - beacon.position
+        d = math.sqrt(float(v @ v))
+        if d > self.model.d_max or d <= 0:
+            return None
+        lam = half_angle_rad(d)
+        ang_b = math.acos(_unit_clip(float(v @ beacon.boresight) / d))
+        ang_l = math.acos(_unit_clip(-float(v @ axis) / d))
+        return None if max(ang_b, ang_l) > lam else (d, lam, ang_b, ang_l)
+
     def _range(self, beacon: Beacon, t: float) -> list[RangeLine]:
         m = self.model
         c = sound_speed_air(m.T_C)
@@ -140,15 +152,10 @@ class CricketWorld:
         lines = []
         for lst in self.listeners:
             p = self._listener_pos(pose, lst.target)
-            v = p - beacon.position
-            d = math.sqrt(float(v @ v))
-            if d > m.d_max or d <= 0:
+            link = self.link(beacon, p, pose.axis)
+            if link is None:
                 continue
-            lam = half_angle_rad(d)
-            ang_b = math.acos(_unit_clip(float(v @ beacon.boresight) / d))
-            ang_l = math.acos(_unit_clip(-float(v @ pose.axis) / d))
-            if max(ang_b, ang_l) > lam:
-                continue
+            d, lam, ang_b, ang_l = link
             tof_us = d / c * 1e6 + self.rng.normal(0.0, m.sigma_us)
             if m.late_cycle:
                 attenuation = (d / m.d_max) * (max(ang_b, ang_l) / lam)

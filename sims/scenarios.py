@@ -176,10 +176,17 @@ def _mscms1_cal(r: Request) -> Scenario:
     return Scenario(r.name, doc, runner, transports)
 
 
+def _workshop_cal(r: Request) -> Scenario:
+    from sims.workshop_cal import build as build_cal
+
+    doc, runner, transports = build_cal(r.directory, r.endpoint, r.seed, r.clean, r.plan_out, r.truth_out)
+    return Scenario(r.name, doc, runner, transports)
+
+
 def _workshop(r: Request) -> Scenario:
     from sims.workshop import build as build_workshop
 
-    doc, runner, transports = build_workshop(
+    doc, runner, transports, _ = build_workshop(
         r.directory, r.endpoint, seed=r.seed, clean=r.clean, rates="full" if r.name == "workshop-full" else "book"
     )
     return Scenario(r.name, doc, runner, transports)
@@ -197,10 +204,11 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "design": (_design, ()),
     "mscms1-cal": (_mscms1_cal, ()),
     "mscms1-probe-cal": (_mscms1_probe_cal, ()),
+    "workshop-cal": (_workshop_cal, ()),
 }
 
 #: scenarios that write a calibration plan and its truth (--plan-out, --truth-out)
-CALIBRATION_SCENARIOS = ("mscms1-cal", "mscms1-probe-cal")
+CALIBRATION_SCENARIOS = ("mscms1-cal", "mscms1-probe-cal", "workshop-cal")
 
 
 def build(

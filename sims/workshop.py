@@ -108,12 +108,15 @@ class _Build:
         return self.motion.pose(t).A
 
 
-def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rates: str = "book"):
-    """The workshop's simulators and its site document (module docstring); `rates` of RATES."""
+def build(
+    directory: str, endpoint: str, seed: int = 7, clean: bool = False, rates: str = "book", motion=None, name="workshop"
+):
+    """The workshop's simulators and its site document (module docstring); `rates` of RATES;
+    `motion`: how the probe moves (a ProbeMotion; default a random walk of holds)."""
     r_geocom, r_emscon, r_camera = RATES[rates]
-    world = mscms1_world(seed=seed, clean=clean)
+    world = mscms1_world(seed=seed, clean=clean, motion=motion)
     cricket = CricketSimulator(world, directory)
-    doc = cricket_site(world, cricket.transports(), name="workshop", endpoint=endpoint)
+    doc = cricket_site(world, cricket.transports(), name=name, endpoint=endpoint)
     b = _Build(directory, seed, clean, world.motion, doc, [cricket])
     _laser_trackers(b, r_geocom, r_emscon)
     _rotary_lasers(b)
@@ -122,7 +125,7 @@ def build(directory: str, endpoint: str, seed: int = 7, clean: bool = False, rat
     for s in doc["sensor"]:
         s.setdefault("driver", "cricket")
     transports = {d["id"]: d["transport"] for d in doc["device"]}
-    return doc, WorkshopRunner(b.sims, cricket), transports
+    return doc, WorkshopRunner(b.sims, cricket), transports, b
 
 
 def _laser_trackers(b: _Build, r_geocom: float, r_emscon: float) -> None:

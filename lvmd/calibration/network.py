@@ -24,6 +24,7 @@ import scipy.sparse as sp
 
 from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, hat_diagonal, solve
 from lvmd.calibration.plan import Plan
+from lvmd.calibration.starts import distance_cost, resection_pose
 from lvmd.calibration.stations import (
     SPIN_SIGMA_RAD,
     CalibrationError,
@@ -171,11 +172,28 @@ class Network:
         for sid in station_ids:
             body = self.plan.bodies[self.plan.station(sid).body]
             ok = [i for i in rows_of[sid] if sol.status[i] == "ok"]
-            if not ok:
+            pose = None
+            if ok:
+                R, t = rigid_fit(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
+                pose = np.concatenate([t, angles_of(R)])
+            pose = self._better_start(body, pose, at.get(sid, {}))
+            if pose is None:
                 raise CalibrationError(f"station {sid!r}: no target could be localised with the site's rough poses")
-            R, t = rigid_fit(np.array([body.targets[owner[i][1]] for i in ok]), sol.x[ok])
-            out.append(np.concatenate([t, angles_of(R)]))
+            out.append(pose)
         return out
+
+    def _better_start(self, body, pose: np.ndarray | None, by_label: dict[str, list[Observation]]) -> np.ndarray | None:
+        """At a station seen by distance sensors only, the resection start (lvmd.calibration.starts)
+        where its distances fit better than the targets' localisation's (or where that failed)."""
+        obs = [o for v in by_label.values() for o in v]
+        if not obs or any(o.kind != "distance" for o in obs):
+            return pose
+        drawing = {s: cfg.position for s, cfg in self.site.sensors.items()}
+        other = resection_pose(body.targets, obs, drawing)
+        if other is None or pose is None:
+            return other if other is not None else pose
+        better = distance_cost(other, body.targets, obs, drawing) < distance_cost(pose, body.targets, obs, drawing)
+        return other if better else pose
 
     def unpack(self, x: np.ndarray):
         """Every sensor's (position, angles), every station's (position, angles), every target's p."""

@@ -304,3 +304,29 @@ def test_the_timing_plan_is_table_5_1s():
     for method, minutes, setup_min in (("mscms1-anchored", 14, 120), ("mscms1-free", 7, 1), ("mscms1-planar", 7, 1)):
         plan = timing_plan(method)
         assert plan.acquisition_s / 60 == pytest.approx(minutes) and plan.setup_s / 60 == pytest.approx(setup_min)
+
+
+def test_network_solves_the_books_anchor_free_sessions_honestly():
+    """Seed 003's `network` on book §5.5.4's data, nothing held (datum free, the stations' poses
+    unknown): the resection start (lvmd.calibration.starts) leads it to the truth. The layout's
+    error after the rigid fit the free datum leaves open, against the joint covariance (its
+    pseudo-inverse: the 6 gauge directions carry none), is χ²(3N − 6) — summed over 3 clean
+    16-node sessions, inside the 99.9 % band."""
+    from lvmd.calibration.network import Network
+
+    total, dof = 0.0, 0
+    for seed in range(3):
+        s = session(16, seed=seed, clean=True)
+        plan = replace(s.plan, method="network", datum="free", stations=[replace(st, pose=None) for st in s.plan.stations])
+        net = Network(s.site, plan, s.observations)
+        sol = net.solve()
+        assert sol.converged and 0.8 < sol.s0 < 1.2
+        ids = list(net.layout.sensor_col)
+        cols = np.concatenate([net.layout.sensor_col[i] + np.arange(3) for i in ids])
+        X = sol.x[cols].reshape(-1, 3)
+        Y = np.array([s.truth[i] for i in ids])
+        R, t = weighted_rigid_fit(X, Y, np.ones(len(ids)))
+        e = ((Y - (X @ R.T + t)) @ R).ravel()            # back in the solution's axes
+        total += float(e @ np.linalg.pinv(sol.Q[np.ix_(cols, cols)], rcond=1e-10) @ e)
+        dof += 3 * len(ids) - 6
+    assert chi2.ppf(0.0005, dof) < total < chi2.ppf(0.9995, dof), (total, dof)
