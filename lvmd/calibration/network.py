@@ -355,7 +355,7 @@ class Network:
         if self.plan.datum == "fixed":
             return None
         G = self.gauge(x)
-        A = self.linearize(x).A
+        A = self._data_rows(x)
         scale = np.sqrt((A.multiply(A)).sum(axis=0)).A1
         free = []
         for j in range(G.shape[1]):
@@ -370,6 +370,13 @@ class Network:
             sensor_rows[c : c + dof_of(self.site.sensors[s].kind)] = True
         Gc[~sensor_rows] = 0.0
         return Gc
+
+    def _data_rows(self, x: np.ndarray):
+        """The Jacobian without the spin priors' rows (the last ones): those hold a 5-DoF body's
+        free spin where the start put it, not the frame — a rotation of the whole network would
+        change the Euler κ they hold, and would look determined by them (weakly, σ 1 rad)."""
+        A = self.linearize(x).A
+        return A[: A.shape[0] - len(self.spin_held)]
 
     @cached_property
     def x0(self) -> np.ndarray:
@@ -390,7 +397,7 @@ class Network:
                 tol[c + 3 : c + 6] = TOL_RAD
         return Problem(self.x0.copy(), self.linearize, self.constraints, tol)
 
-    def solve(self, max_iter: int = 50, robust: bool = False, max_rounds: int = 10) -> Solution:
+    def solve(self, max_iter: int = 100, robust: bool = False, max_rounds: int = 10) -> Solution:
         """The adjustment (lvmd.calibration.adjust). `robust`: iterated data snooping — the
         observations whose w-test fails are set aside and the network solved again, until the set
         no longer changes; a set-aside observation is judged by its predicted residual,
@@ -445,7 +452,7 @@ class Network:
         if self.plan.datum != "fixed":
             return
         G = self.gauge(sol.x)
-        A = self.linearize(sol.x).A
+        A = self._data_rows(sol.x)
         scale = np.sqrt((A.multiply(A)).sum(axis=0)).A1
         free = [j for j in range(6) if np.linalg.norm(A @ G[:, j]) <= 1e-7 * np.linalg.norm(scale * G[:, j])]
         if free:
