@@ -13,6 +13,7 @@ import numpy as np
 
 from lvmd import __version__
 from lvmd.calibration.adjust import W_CRIT, Solution, global_test
+from lvmd.calibration.cameras import NAMES, Cameras
 from lvmd.calibration.guidance import Guidance
 from lvmd.calibration.mscms1 import Mscms1, Result
 from lvmd.calibration.network import Network
@@ -59,6 +60,74 @@ def calibrated_site(net: Network, sol: Solution) -> dict[str, Any]:
 def mscms1_site(m: Mscms1, res: Result) -> dict[str, Any]:
     """The site document with every localised node's position, 3×3 pose_cov and calibration id."""
     return _write_poses(m.site.document, {s: (res.positions[s], None, res.cov[s]) for s in res.positions}, m.plan.id)
+
+
+def cameras_site(cal: Cameras, sol: Solution) -> dict[str, Any]:
+    """The site document with every camera's new pose, 6×6 pose_cov, calibration id and its
+    `camera` table's f, c, skew and k replaced by the estimates (the aspect ratio kept)."""
+    poses = {
+        s: (sol.x[c : c + 3], sol.x[c + 3 : c + 6], sol.Q[c : c + 6, c : c + 6])
+        for s, c in cal.layout.camera_col.items()
+    }
+    doc = _write_poses(cal.site.document, poses, cal.plan.id)
+    for table in doc.get("sensor", []):
+        c = cal.layout.camera_col.get(table.get("id"))
+        if c is None:
+            continue
+        cam = dict(table["camera"])
+        f, cu, cv, skew = (float(v) for v in sol.x[c + 6 : c + 10])
+        aspect = float(cam["f"][1]) / float(cam["f"][0])
+        cam.update(f=[f, f * aspect], c=[cu, cv], skew=skew, k=[float(v) for v in sol.x[c + 10 : c + 15]])
+        table["camera"] = cam
+    return doc
+
+
+def cameras_report(cal: Cameras, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
+    """The report of method cameras: the contract's keys, and per camera its 9 internal
+    parameters with their σ (NAMES' order)."""
+    sensors = {}
+    for sid, c in cal.layout.camera_col.items():
+        Q = sol.Q[c : c + 15, c : c + 15]
+        sig = np.sqrt(np.maximum(np.diag(Q), 0.0))
+        m = int(cal.assigned.per_sensor[sid])
+        sensors[sid] = {
+            "position": [float(v) for v in sol.x[c : c + 3]],
+            "rotation": _norm_angles(sol.x[c + 3 : c + 6]),
+            "U_position_k2_m": float(2 * math.sqrt(max(np.trace(Q[:3, :3]), 0.0))),
+            "sigma_angles_rad": [float(v) for v in sig[3:6]],
+            "internal": {n: float(sol.x[c + j]) for j, n in enumerate(NAMES) if j >= 6},
+            "sigma_internal": {n: float(sig[j]) for j, n in enumerate(NAMES) if j >= 6},
+            "m": m,
+            "dof": 15,
+            "m_per_dof": m / 15,
+        }
+    w = np.abs(cal._w(sol)).max(axis=1)
+    rows = [
+        {
+            "sensor": o.sensor,
+            "station": st,
+            "kind": "pixels",
+            "w": round(float(w[i]), 4),
+            "outlier": bool(cal.outliers[i]),
+        }
+        for i, (o, st) in enumerate(cal.obs)
+    ]
+    return (
+        _header(cal.plan, sol.converged, sol.iterations, sol.s0, sol.chi2, sol.dof, 0, alpha)
+        | {
+            "held_sensors": cal.held,
+            "sensors": sensors,
+            "stations": {},
+            "dropped_stations": cal.dropped_stations,
+            "observations": rows,
+            "outliers": int(cal.outliers.sum()),
+            "correlations_above_0_9": [],
+            "ignored": dict(cal.assigned.ignored),
+            "guidance": _guidance(cal.site, cal.plan, cal.assigned, cal.layout.cameras),
+            "log": sol.log,
+        }
+        | _stamp()
+    )
 
 
 def _header(

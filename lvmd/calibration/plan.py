@@ -19,7 +19,7 @@ from lvmd.errors import SiteError
 
 METHODS = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras")
 #: Methods this version solves; the others are named in the contract and refused clearly.
-IMPLEMENTED = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar")
+IMPLEMENTED = ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras")
 DATUMS = ("fixed", "free")
 #: how an MScMS-I procedure averages a station's samples of one distance (extension of the contract)
 AVERAGES = ("median", "mean")

@@ -22,7 +22,8 @@ def add_parser(sub: Subparsers) -> None:
         "(position, rotation, pose_cov, calibration) and a JSON report (s0, global test, "
         "residuals, outliers). Observations from --obs (lvm.obs/1 JSONL, as `lvmd record` "
         "writes them) or --replay DIR (a recording, through its drivers). Methods: network "
-        "(seed 003), mscms1-anchored, mscms1-free, mscms1-planar (book §5.5 procedures 1–3).",
+        "(seed 003), mscms1-anchored, mscms1-free, mscms1-planar (book §5.5 procedures 1–3), cameras "
+        "(book §5.6: single-marker self-calibration, 15 parameters per camera).",
     )
     c.add_argument("--site", help="site file with the poses to start from (an installation drawing's)")
     c.add_argument("--plan", required=True, help="calibration plan (TOML, docs/calibration.md)")
@@ -42,7 +43,7 @@ def add_parser(sub: Subparsers) -> None:
     c.add_argument("--duration", type=positive_float, help="with --live: stop after this many seconds")
     c.add_argument(
         "--method",
-        choices=("network", "mscms1-anchored", "mscms1-free", "mscms1-planar"),
+        choices=("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras"),
         help="solve with this method instead of the plan's (the same data through every procedure, as "
         "book §5.5.4 did); mscms1-anchored also sets datum = 'fixed'",
     )
@@ -176,6 +177,22 @@ def _mscms1(site, plan, observations):
     return mscms1_report(m, res), mscms1_site(m, res)
 
 
+def _cameras(site, plan, observations):
+    from lvmd.calibration.cameras import Cameras
+    from lvmd.calibration.output import cameras_report, cameras_site
+
+    cal = Cameras(site, plan, observations)
+    _say(
+        f"cameras: {len(cal.obs)} marker view(s) in {len(plan.stations) - len(cal.dropped_stations)} station(s), "
+        f"{len(cal.layout.cameras)} camera(s) × 15 parameters; ignored {dict(cal.assigned.ignored)}"
+    )
+    sol = cal.solve()
+    return cameras_report(cal, sol), cameras_site(cal, sol)
+
+
+SOLVERS = {"network": _network, "cameras": _cameras}
+
+
 def run(args: argparse.Namespace) -> int:
     in_file(args.plan, "--plan")
     out_file(args.site_out, "--site-out")
@@ -183,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
         out_file(args.report, "--report")
     plan = _plan(args)
     observations, bad, site = _inputs(args, plan)
-    rep, doc = (_network if plan.method == "network" else _mscms1)(site, plan, observations)
+    rep, doc = SOLVERS.get(plan.method, _mscms1)(site, plan, observations)
     rep["bad_lines"] = bad
     Path(args.site_out).write_text(
         dump_site_toml(doc, f"Calibrated by `lvmd calibrate` ({plan.method}, datum {plan.datum}, s0 = {rep['s0']:.3f})")

@@ -306,6 +306,7 @@ def test_the_timing_plan_is_table_5_1s():
         assert plan.acquisition_s / 60 == pytest.approx(minutes) and plan.setup_s / 60 == pytest.approx(setup_min)
 
 
+@pytest.mark.slow
 def test_network_solves_the_books_anchor_free_sessions_honestly():
     """Seed 003's `network` on book §5.5.4's data, nothing held (datum free, the stations' poses
     unknown): the resection start (lvmd.calibration.starts) leads it to the truth. The layout's
