@@ -20,6 +20,8 @@ SCENARIOS = {
     "probe held at 12 stations (--plan-out, --truth-out)",
     "workshop-cal": "seed 003 §4's acquisition in the workshop: every family's poses off like a drawing's but "
     "lt-1's, the probe's tip on a 4-seat plate at 3 locations (12 stations; --plan-out, --truth-out)",
+    "cameras-cal": "book §5.6's marker walk: 12 IR cameras (Wii Remote HID, PixArt pty) with their own lenses, "
+    "the site's nominal lens and drawing poses; the artefact's 3 markers, then 60 marker positions",
     "workshop-full": "the workshop at the devices' full rates: emScon 1 kHz, GeoCOM 100 Hz, cameras 100 Hz "
     "(benchmarks/pipeline.py)",
 }

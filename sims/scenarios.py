@@ -183,6 +183,13 @@ def _workshop_cal(r: Request) -> Scenario:
     return Scenario(r.name, doc, runner, transports)
 
 
+def _cameras_cal(r: Request) -> Scenario:
+    from sims.cameras_cal import build as build_cal
+
+    doc, runner, transports = build_cal(r.directory, r.endpoint, r.seed, r.clean, r.plan_out, r.truth_out)
+    return Scenario(r.name, doc, runner, transports)
+
+
 def _workshop(r: Request) -> Scenario:
     from sims.workshop import build as build_workshop
 
@@ -205,10 +212,11 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "mscms1-cal": (_mscms1_cal, ()),
     "mscms1-probe-cal": (_mscms1_probe_cal, ()),
     "workshop-cal": (_workshop_cal, ()),
+    "cameras-cal": (_cameras_cal, ()),
 }
 
 #: scenarios that write a calibration plan and its truth (--plan-out, --truth-out)
-CALIBRATION_SCENARIOS = ("mscms1-cal", "mscms1-probe-cal", "workshop-cal")
+CALIBRATION_SCENARIOS = ("mscms1-cal", "mscms1-probe-cal", "workshop-cal", "cameras-cal")
 
 
 def build(
