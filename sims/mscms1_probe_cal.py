@@ -80,7 +80,8 @@ class CalRunner(CricketRunner):
 
     def run(self, stop, duration_s=None, site="mscms1-probe-cal") -> None:
         t0_ns = time.time_ns()
-        stations = self.stations(t0_ns, duration_s or 60.0)
+        # one station per position of the walk; the holds after it are for measuring on the result
+        stations = self.stations(t0_ns, duration_s or 60.0)[: len(STATION_XY)]
         m = self.world.motion
         plan = {
             "calibration": {

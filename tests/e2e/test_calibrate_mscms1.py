@@ -2,8 +2,9 @@
 mscms1-probe-cal` serves the listeners over ptys with beacons off like a drawing's and writes the plan
 and the truth; `lvmd calibrate --live` runs the site's drivers itself, guides through the stations
 and writes the calibrated site; every estimated beacon lands within its own covariance of the
-truth (χ²₃ at 99.9 %), the adjustment's global test passes, and `lvmd run` accepts the calibrated
-site. (Twelve 2-second stations at one height leave U(k=2) ≈ 6–13 cm: honest, and no better than
+truth (χ²₃ at 99.9 %), the adjustment's global test passes, and `lvmd run` on the calibrated site,
+with the simulator going on, fuses tips whose covariance carries the calibration's: ≥ 90 % of the
+tips held still within χ²₃'s 99 % of the truth. (Twelve 2-second stations at one height leave U(k=2) ≈ 6–13 cm: honest, and no better than
 the drawing's ±5 cm; the counts of seed 003 eq. 8 say "enough" all the same — docs/calibration.md.)"""
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from lvmd.procs import free_port, stop_group
 from lvmd.site import load_site
@@ -37,12 +39,14 @@ def test_sim_calibrate_live_run(tmp_path):
     site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
     sim = start_lvmd("sim", "--scenario", "mscms1-probe-cal", "--clean", "--seed", "5", "--site-out", str(site),
                      "--plan-out", str(plan), "--truth-out", str(truth), "--dir", str(tmp_path / "dev"),
-                     "--zenoh", ep, "--duration", "75")
+                     "--zenoh", ep, "--duration", "115")
     try:
         _wait(plan, sim)
         cal = subprocess.run([sys.executable, "-m", "lvmd.cli", "calibrate", "--site", str(site), "--plan", str(plan),
                               "--live", "--site-out", str(tmp_path / "cal.toml"), "--report", str(tmp_path / "r.json"),
                               "--duration", "72"], capture_output=True, text=True, timeout=120)
+        assert cal.returncode == 0, cal.stderr[-3000:]
+        tips, truth_v, run_out = _measure_on(tmp_path / "cal.toml", ep, seconds=25.0)
     finally:
         stop_group(sim)
     assert cal.returncode == 0, cal.stderr[-3000:]
@@ -60,7 +64,48 @@ def test_sim_calibrate_live_run(tmp_path):
         nees.append(float(e @ np.linalg.solve(s.pose_cov, e)))
         assert nees[-1] < 16.27, (sid, e)
     assert len(nees) == 13
-    check = subprocess.run([sys.executable, "-m", "lvmd.cli", "run", "--site", str(tmp_path / "cal.toml"),
-                            "--role", "fuse", "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "1"],
-                           capture_output=True, text=True, timeout=60)
-    assert check.returncode == 0, check.stderr
+    # then measuring on the calibrated site, its poses' covariance carried into every tip: the tips
+    # held still against the truth, as tests/e2e/test_e2e.py judges them on the true site
+    tt = np.array([t for t, _, _ in truth_v])
+    d2 = []
+    for p in tips:
+        if p.x is None or p.verdict != "accepted":
+            continue
+        near = [(x, m) for t, x, m in truth_v if abs(t - p.t_ns) < 0.5e9]
+        if not near or any(m for _, m in near) or np.ptp([x for x, _ in near], axis=0).max() > 1e-9:
+            continue
+        e = p.x - truth_v[int(np.argmin(np.abs(tt - p.t_ns)))][1]
+        d2.append(float(e @ np.linalg.solve(p.cov, e)))
+    assert len(d2) >= 10, run_out[-3000:]
+    inside = np.mean(np.array(d2) <= chi2.ppf(0.99, 3))
+    assert inside >= 0.9, (inside, d2)
+
+
+def _measure_on(site, ep: str, seconds: float):
+    """`lvmd run` on `site` for `seconds` while the simulator goes on: its tips V and the truth of V."""
+    import threading
+
+    from lvmd.bus import Bus, client_settings
+    from lvmd.model import FusedPoint
+
+    run = start_lvmd("run", "--site", str(site))
+    bus = Bus(load_site(site).name, client_settings(ep))
+    rec: dict[str, list] = {"points": [], "truth": []}
+    lock = threading.Lock()
+
+    def keep(kind):
+        def cb(key, payload):
+            with lock:
+                rec[kind].append(json.loads(payload))
+        return cb
+
+    subs = [bus.subscribe(bus.keys.point("V"), keep("points")), bus.subscribe(bus.keys.truth("V"), keep("truth"))]
+    time.sleep(seconds)
+    for sub in subs:
+        sub.undeclare()
+    bus.close()
+    stop_group(run)
+    out = run.stdout.read() if run.stdout else ""
+    tips = [FusedPoint.from_dict(p) for p in rec["points"]]
+    truth_v = sorted((p["t_ns"], np.array(p["x"]), p["moving"]) for p in rec["truth"])
+    return tips, truth_v, out

@@ -18,12 +18,16 @@ from sims import calsession as calsim
 pytestmark = pytest.mark.slow
 RUNS = 40
 T_999 = 3.56  # Student t, 39 dof, two-sided 99.9 %
+#: cameras only, cam-1 held: the scale then comes from the probe's calibrated geometry and the
+#: artefact alone — the factors under test (a tracker or beacons would fix it themselves)
+HELD = "cam-1"
+PROBE_SIGMA = 1e-5  # the baseline probe calibration (CMM), m
 
 
 def _config(n_stations: int, artefact: bool, probe_sigma: float):
     """(predicted mean σ² of the sensors' positions, NEES per run) over RUNS noisy sessions."""
     rng = np.random.default_rng(77)
-    sensors = calsim.network(rng, n_hybrid=1, n_angles=4, n_distance=4)
+    sensors = calsim.network(rng, n_hybrid=0, n_angles=6, n_distance=0)
     poses = calsim.stations(rng, n_stations)
     # a plate's seats: station 2k+1's tip 0.4 m from station 2k's (in every configuration, so that
     # the artefact's is the same geometry; only with `artefact` is the length known, to 10 µm)
@@ -31,8 +35,8 @@ def _config(n_stations: int, artefact: bool, probe_sigma: float):
         poses[k + 1] = (poses[k][0] + np.array([0.4, 0.0, 0.0]), poses[k + 1][1])
     # the body as the probe's calibration gave it: its true coordinates off by probe_sigma
     true_body = {k: np.array(v) for k, v in calsim.BODY.items()}
-    site = parse_site(calsim.site_document(sensors, rng, 0.05, np.radians(2), held=["lt-1"]), "site.toml")
-    est = [s["id"] for s in sensors if s["id"] != "lt-1"]
+    site = parse_site(calsim.site_document(sensors, rng, 0.05, np.radians(2), held=[HELD]), "site.toml")
+    est = [s["id"] for s in sensors if s["id"] != HELD]
     predicted, nees = [], []
     for _ in range(RUNS):
         doc = calsim.plan_document(est, n_stations=n_stations, sigma=probe_sigma)
@@ -47,7 +51,7 @@ def _config(n_stations: int, artefact: bool, probe_sigma: float):
         assert sol.converged
         total, var = 0.0, 0.0
         for s in sensors:
-            if s["id"] == "lt-1":
+            if s["id"] == HELD:
                 continue
             c = net.layout.sensor_col[s["id"]]
             Q = sol.Q[c : c + 3, c : c + 3]
@@ -64,17 +68,18 @@ def _consistent(nees: np.ndarray, expected: float) -> bool:
 
 
 def test_more_acquisitions_the_artefact_and_a_better_probe_each_shrink_the_uncertainty_honestly():
+    """(Measured figures in the session note / docs/calibration.md.)"""
     pred = {}
     for name, args in {
-        "6 stations": (6, False, 1e-5),
-        "12 stations": (12, False, 1e-5),
-        "24 stations": (24, False, 1e-5),
-        "12 + artefact": (12, True, 1e-5),
-        "12, probe σ 1 mm": (12, False, 1e-3),
+        "6 stations": (6, False, PROBE_SIGMA),
+        "12 stations": (12, False, PROBE_SIGMA),
+        "24 stations": (24, False, PROBE_SIGMA),
+        "12 + artefact": (12, True, PROBE_SIGMA),
+        "12, probe σ 100 µm": (12, False, 1e-4),
     }.items():
         p, nees, k = _config(*args)
         assert _consistent(nees, k), (name, nees.mean(), k)
         pred[name] = p
     assert pred["24 stations"] < pred["12 stations"] < pred["6 stations"], pred
     assert pred["12 + artefact"] < pred["12 stations"], pred
-    assert pred["12, probe σ 1 mm"] > pred["12 stations"], pred
+    assert pred["12, probe σ 100 µm"] > pred["12 stations"], pred
