@@ -16,7 +16,7 @@ or the plan's `pose`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -77,6 +77,7 @@ class Network:
             if st.pose is None:
                 spins(plan.bodies[st.body])
         self.assigned = assign(site, plan, observations)
+        plan = self._set_aside_unlocatable(plan, observations)
         est = [s for s in plan.estimated(site.sensors) if site.sensors[s].kind in SUPPORTED_KINDS]
         if not est:
             raise CalibrationError(f"{plan.source}: calibration.estimate names no distance, angular or hybrid sensor")
@@ -132,6 +133,27 @@ class Network:
         #: per row, 1 or 0: observations set aside by the robust solve (data snooping)
         self.row_weight = np.ones(self.n_rows)
 
+    def _set_aside_unlocatable(self, plan: Plan, observations) -> Plan:
+        """Stations whose body pose cannot be started (no observation of its targets, or none the
+        rough poses localise) are set aside with their observations, named in `dropped_stations`
+        and counted as ignored; the rest is solved (a live session's first station may have begun
+        before the drivers were up)."""
+        unknown = [st.id for st in plan.stations if st.pose is None]
+        self._starts, self.dropped_stations = self._start_poses(unknown)
+        if not self.dropped_stations:
+            return plan
+        if len(self.dropped_stations) == len(plan.stations):
+            raise CalibrationError("; ".join(f"station {k!r}: {v}" for k, v in self.dropped_stations.items()))
+        n_before = len(self.assigned.obs)
+        kept = [st for st in plan.stations if st.id not in self.dropped_stations]
+        lengths = [ln for ln in plan.lengths if ln.a not in self.dropped_stations and ln.b not in self.dropped_stations]
+        plan = replace(plan, stations=kept, lengths=lengths)
+        self.plan = plan
+        self.assigned = assign(self.site, plan, observations)
+        self.assigned.ignored["outside_stations"] -= n_before - len(self.assigned.obs)
+        self.assigned.ignored["station_set_aside"] += n_before - len(self.assigned.obs)
+        return plan
+
     # --- parameters ---------------------------------------------------------------------------
     def initial(self) -> np.ndarray:
         """x0 (module docstring)."""
@@ -141,35 +163,41 @@ class Network:
             x[c : c + 3] = cfg.position
             if cfg.kind != "distance":
                 x[c + 3 : c + 6] = cfg.rotation_angles
-        unknown = [st.id for st in self.plan.stations if self.layout.station_col[st.id] >= 0]
-        for sid, pose in zip(unknown, self._start_poses(unknown), strict=True):
-            c = self.layout.station_col[sid]
-            x[c : c + 6] = pose
+        for sid, pose in self._starts.items():
+            c = self.layout.station_col.get(sid, -1)
+            if c >= 0:
+                x[c : c + 6] = pose
         for (b, label), c in self.layout.target_col.items():
             x[c : c + 3] = self.plan.bodies[b].targets[label]
         return x
 
-    def _start_poses(self, station_ids: list[str]) -> list[np.ndarray]:
+    def _start_poses(self, station_ids: list[str]) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         """Each station's body pose from its targets, localised in one batched GLS with the site's
-        rough poses, then a rigid fit of the body's target coordinates to them."""
+        rough poses, then a rigid fit of the body's target coordinates to them; and the stations
+        it cannot start, with why."""
         jobs, owner = [], []
         at: dict[str, dict[str, list[Observation]]] = {}
         for o, st in self.assigned.obs:
             if o.kind in SUPPORTED_KINDS:  # the targets' observations (not the inclinometer's)
                 at.setdefault(st, {}).setdefault(o.target or "", []).append(o)
+        failed: dict[str, str] = {}
         for sid in station_ids:
             by_label = at.get(sid, {})
             if not by_label:
-                raise CalibrationError(f"station {sid!r}: no observation of its body's targets")
+                failed[sid] = "no observation of its body's targets"
             for label, job in sorted(by_label.items()):
                 jobs.append(job)
                 owner.append((sid, label))
+        out: dict[str, np.ndarray] = {}
+        if not jobs:
+            return out, failed
         sol = gls.solve(build_batch(self.site, jobs), multistart=False)  # rough poses: a large χ² is expected
-        out = []
         rows_of: dict[str, list[int]] = {}
         for i, (s, _) in enumerate(owner):
             rows_of.setdefault(s, []).append(i)
         for sid in station_ids:
+            if sid in failed:
+                continue
             body = self.plan.bodies[self.plan.station(sid).body]
             ok = [i for i in rows_of[sid] if sol.status[i] == "ok"]
             pose = None
@@ -178,9 +206,10 @@ class Network:
                 pose = np.concatenate([t, angles_of(R)])
             pose = self._better_start(body, pose, at.get(sid, {}))
             if pose is None:
-                raise CalibrationError(f"station {sid!r}: no target could be localised with the site's rough poses")
-            out.append(pose)
-        return out
+                failed[sid] = "no target could be localised with the site's rough poses"
+            else:
+                out[sid] = pose
+        return out, failed
 
     def _better_start(self, body, pose: np.ndarray | None, by_label: dict[str, list[Observation]]) -> np.ndarray | None:
         """At a station seen by distance sensors only, the resection start (lvmd.calibration.starts)

@@ -244,6 +244,7 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
         _header(net.plan, sol.converged, sol.iterations, sol.s0, sol.chi2, sol.dof, sol.datum_defect, alpha)
         | {
             "held_sensors": net.held,
+            "dropped_stations": net.dropped_stations,
             "sensors": sensors,
             "stations": stations,
             "observations": observations,

@@ -157,6 +157,8 @@ def _network(site, plan, observations):
         f"{len(net.assigned.obs)} observation(s) in {len(plan.stations)} station(s), "
         f"{len(net.layout.sensors)} sensor(s) to estimate, {len(net.held)} held; ignored {dict(net.assigned.ignored)}"
     )
+    for sid, why in net.dropped_stations.items():
+        _say(f"  station {sid} set aside: {why}")
     sol = net.solve()
     return report(net, sol), calibrated_site(net, sol)
 

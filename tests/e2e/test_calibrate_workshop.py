@@ -37,6 +37,7 @@ def test_workshop_cal_sim_calibrate_live_run(tmp_path):
                               "--duration", "100"], capture_output=True, text=True, timeout=240)
     finally:
         stop_group(sim)
+    assert cal.returncode == 0, cal.stderr[-3000:]
     assert "captured s12" in cal.stderr and "hold the probe still" in cal.stderr, cal.stderr[-3000:]
     rep = json.loads((tmp_path / "r.json").read_text())
     t = tomllib.loads(truth.read_text())

@@ -344,3 +344,18 @@ def test_a_one_target_body_is_refused():
     site = parse_site(calsim.site_document(sensors), "c.toml")
     with pytest.raises(CalibrationError, match="has one target"):
         Network(site, parse_plan(doc, "p.toml"), [])
+
+
+def test_a_station_that_cannot_be_started_is_set_aside_and_named():
+    """A station without any observation of its body (a live session's first, begun before the
+    drivers were up) is set aside, named and counted; the others are solved. All of them: refused."""
+    rng = np.random.default_rng(8)
+    sensors, poses, net = _session(rng)
+    obs = [o for o, st in net.assigned.obs if st != "s3"]
+    again = Network(net.site, net.plan, obs)
+    assert again.dropped_stations == {"s3": "no observation of its body's targets"}
+    assert "s3" not in again.layout.station_col
+    sol = again.solve()
+    assert sol.converged
+    with pytest.raises(CalibrationError, match="station 's1'"):
+        Network(net.site, net.plan, [])
