@@ -14,13 +14,12 @@ from __future__ import annotations
 import math
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 
 from lvmd.sensors.camera import CameraModel
-from lvmd.tables import dump_site_toml
 from sims.pixart_serial import PixartSerialSimulator
+from sims.session_files import write_session_files
 from sims.transport import PtyPort, run_all
 from sims.wiimote import WiimoteCamera, WiimoteSimulator
 from sims.workshop import CAMERA, _angles_of, _look_at
@@ -65,14 +64,7 @@ class CamerasCalRunner:
 
     def run(self, stop, duration_s=None, site="cameras-cal") -> None:
         t0_ns = time.time_ns()
-        for path, doc, what in (
-            (self.plan_out, self.plan_of(t0_ns), "calibration plan"),
-            (self.truth_out, self.truth, "truth"),
-        ):
-            if path:
-                tmp = Path(path + ".tmp")
-                tmp.write_text(dump_site_toml(doc, f"{what} written by `lvmd sim --scenario cameras-cal`"))
-                tmp.replace(path)
+        write_session_files("cameras-cal", self.plan_out, self.plan_of(t0_ns), self.truth_out, self.truth)
         run_all(self.sims, stop, duration_s or self.walk.duration_s, site)
 
 

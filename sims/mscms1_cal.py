@@ -12,11 +12,10 @@ written when the simulation starts: the windows are wall-clock times."""
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
-from lvmd.tables import dump_site_toml
 from sims.cricket import CricketRunner, CricketSimulator
 from sims.mscms1_book import ArtefactMotion, book_world, plan_document, site_document
+from sims.session_files import write_session_files
 
 MOVE_S = 3.0
 LEAD_S = 3.0  # the daemon's drivers open their ptys and read `G CF` before the first hold
@@ -39,11 +38,7 @@ class BookCalRunner(CricketRunner):
                 {"id": f"s{k + 1}", "pose": [float(v) for v in p]} for k, p in enumerate(self.world.motion.poses)
             ],
         }
-        for path, doc, what in ((self.plan_out, plan, "calibration plan"), (self.truth_out, truth, "truth")):
-            if path:
-                tmp = Path(path + ".tmp")
-                tmp.write_text(dump_site_toml(doc, f"{what} written by `lvmd sim --scenario mscms1-cal`"))
-                tmp.replace(path)
+        write_session_files("mscms1-cal", self.plan_out, plan, self.truth_out, truth)
         self.sim.run(stop, duration_s=duration_s or self.world.motion.duration_s, site=site, t0_ns=t0_ns)
 
 

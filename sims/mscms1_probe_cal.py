@@ -14,12 +14,11 @@ from __future__ import annotations
 import copy
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
-from lvmd.tables import dump_site_toml
 from sims.cricket import CricketRunner, CricketSimulator, mscms1_world, site_document
+from sims.session_files import write_session_files
 from sims.world import ProbeMotion
 
 HELD = ("us-01", "us-04", "us-13")
@@ -98,11 +97,7 @@ class CalRunner(CricketRunner):
             "sensor": [{"id": b.sensor_id, "position": [float(v) for v in b.position]} for b in self.world.beacons],
             "station": [{"id": s["id"], "pose": s["truth"]} for s in stations],
         }
-        for path, doc, what in ((self.plan_out, plan, "calibration plan"), (self.truth_out, truth, "truth")):
-            if path:
-                tmp = Path(path + ".tmp")
-                tmp.write_text(dump_site_toml(doc, f"{what} written by `lvmd sim --scenario mscms1-probe-cal`"))
-                tmp.replace(path)
+        write_session_files("mscms1-probe-cal", self.plan_out, plan, self.truth_out, truth)
         self.sim.run(stop, duration_s=duration_s, site=site, t0_ns=t0_ns)
 
 

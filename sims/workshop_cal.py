@@ -19,11 +19,10 @@ from __future__ import annotations
 import copy
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
-from lvmd.tables import dump_site_toml
+from sims.session_files import write_session_files
 from sims.workshop import build as build_workshop
 from sims.world import ProbeMotion
 
@@ -119,14 +118,7 @@ class WorkshopCalRunner:
 
     def run(self, stop, duration_s=None, site="workshop-cal") -> None:
         t0_ns = time.time_ns()
-        for path, doc, what in (
-            (self.plan_out, self.plan_doc_of(t0_ns), "calibration plan"),
-            (self.truth_out, self.truth_doc, "truth"),
-        ):
-            if path:
-                tmp = Path(path + ".tmp")
-                tmp.write_text(dump_site_toml(doc, f"{what} written by `lvmd sim --scenario workshop-cal`"))
-                tmp.replace(path)
+        write_session_files("workshop-cal", self.plan_out, self.plan_doc_of(t0_ns), self.truth_out, self.truth_doc)
         self.workshop.run(stop, duration_s=duration_s or self.duration_s, site=site)
 
     @property

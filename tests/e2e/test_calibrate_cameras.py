@@ -9,40 +9,26 @@ within 4σ of its true value."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tomllib
 
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lvmd.procs import free_port, stop_group
 from lvmd.sensors.camera import CameraModel
 from lvmd.site import load_site
-from tests.e2e.test_calibrate_mscms1 import _wait
-from tests.support.procs import start_lvmd
+from tests.support.calibration_e2e import run_accepts, sim_and_calibrate
 
 pytestmark = pytest.mark.e2e
 
 
 def test_cameras_cal_sim_calibrate_live_run(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
-    sim = start_lvmd("sim", "--scenario", "cameras-cal", "--clean", "--seed", "3", "--site-out", str(site),
-                     "--plan-out", str(plan), "--truth-out", str(truth), "--dir", str(tmp_path / "dev"), "--zenoh", ep)
-    try:
-        _wait(plan, sim, seconds=40.0)
-        cal = subprocess.run([sys.executable, "-m", "lvmd.cli", "calibrate", "--site", str(site), "--plan", str(plan),
-                              "--live", "--site-out", str(tmp_path / "cal.toml"), "--report", str(tmp_path / "r.json"),
-                              "--duration", "110"], capture_output=True, text=True, timeout=240)
-    finally:
-        stop_group(sim)
+    cal, _ = sim_and_calibrate(tmp_path, "cameras-cal", ("--clean", "--seed", "3"), duration_s=110.0)
     assert cal.returncode == 0, cal.stderr[-3000:]
     assert "captured s63" in cal.stderr
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["method"] == "cameras" and rep["converged"]
-    true = {s["id"]: s for s in tomllib.loads(truth.read_text())["sensor"]}
+    true = {s["id"]: s for s in tomllib.loads((tmp_path / "truth.toml").read_text())["sensor"]}
     out = load_site(tmp_path / "cal.toml")
     nees = 0.0
     for sid, t in true.items():
@@ -53,7 +39,5 @@ def test_cameras_cal_sim_calibrate_live_run(tmp_path):
         assert abs(lens.f[0] - t["f"]) < 4 * sig["f"], (sid, lens.f[0], t["f"], sig["f"])
         assert abs(lens.c[0] - t["c"][0]) < 4 * sig["cu"] and abs(lens.c[1] - t["c"][1]) < 4 * sig["cv"], sid
     assert nees < chi2.ppf(0.999, 36), (nees, rep["s0"])
-    check = subprocess.run([sys.executable, "-m", "lvmd.cli", "run", "--site", str(tmp_path / "cal.toml"),
-                            "--role", "fuse", "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "1"],
-                           capture_output=True, text=True, timeout=60)
+    check = run_accepts(tmp_path / "cal.toml")
     assert check.returncode == 0, check.stderr

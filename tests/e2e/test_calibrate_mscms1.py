@@ -10,8 +10,6 @@ the drawing's ±5 cm; the counts of seed 003 eq. 8 say "enough" all the same —
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 import tomllib
 
@@ -19,42 +17,23 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lvmd.procs import free_port, stop_group
+from lvmd.procs import stop_group
 from lvmd.site import load_site
+from tests.support.calibration_e2e import sim_and_calibrate, still_tip_nees
 from tests.support.procs import start_lvmd
 
 pytestmark = pytest.mark.e2e
 
 
-def _wait(path, proc, seconds=20.0):
-    t_end = time.monotonic() + seconds
-    while not path.exists():
-        if proc.poll() is not None or time.monotonic() > t_end:
-            raise AssertionError(f"{path.name} never appeared: {proc.stdout.read() if proc.stdout else ''}")
-        time.sleep(0.1)
-
-
 def test_sim_calibrate_live_run(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
-    sim = start_lvmd("sim", "--scenario", "mscms1-probe-cal", "--clean", "--seed", "5", "--site-out", str(site),
-                     "--plan-out", str(plan), "--truth-out", str(truth), "--dir", str(tmp_path / "dev"),
-                     "--zenoh", ep, "--duration", "115")
-    try:
-        _wait(plan, sim)
-        cal = subprocess.run([sys.executable, "-m", "lvmd.cli", "calibrate", "--site", str(site), "--plan", str(plan),
-                              "--live", "--site-out", str(tmp_path / "cal.toml"), "--report", str(tmp_path / "r.json"),
-                              "--duration", "72"], capture_output=True, text=True, timeout=120)
-        assert cal.returncode == 0, cal.stderr[-3000:]
-        tips, truth_v, run_out = _measure_on(tmp_path / "cal.toml", ep, seconds=25.0)
-    finally:
-        stop_group(sim)
+    cal, measured = sim_and_calibrate(tmp_path, "mscms1-probe-cal", ("--clean", "--seed", "5", "--duration", "115"),
+                                      duration_s=72.0, then=lambda ep: _measure_on(tmp_path / "cal.toml", ep, 25.0))
     assert cal.returncode == 0, cal.stderr[-3000:]
     assert "captured s1" in cal.stderr and "hold the probe still" in cal.stderr
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["converged"] and rep["held_sensors"] == ["us-01", "us-04", "us-13"]
     assert rep["global_test"]["passed"] and rep["guidance"]["missing"] == []
-    true = {s["id"]: np.array(s["position"]) for s in tomllib.loads(truth.read_text())["sensor"]}
+    true = {s["id"]: np.array(s["position"]) for s in tomllib.loads((tmp_path / "truth.toml").read_text())["sensor"]}
     calibrated = load_site(tmp_path / "cal.toml")
     nees = []
     for sid, s in calibrated.sensors.items():
@@ -66,16 +45,8 @@ def test_sim_calibrate_live_run(tmp_path):
     assert len(nees) == 13
     # then measuring on the calibrated site, its poses' covariance carried into every tip: the tips
     # held still against the truth, as tests/e2e/test_e2e.py judges them on the true site
-    tt = np.array([t for t, _, _ in truth_v])
-    d2 = []
-    for p in tips:
-        if p.x is None or p.verdict != "accepted":
-            continue
-        near = [(x, m) for t, x, m in truth_v if abs(t - p.t_ns) < 0.5e9]
-        if not near or any(m for _, m in near) or np.ptp([x for x, _ in near], axis=0).max() > 1e-9:
-            continue
-        e = p.x - truth_v[int(np.argmin(np.abs(tt - p.t_ns)))][1]
-        d2.append(float(e @ np.linalg.solve(p.cov, e)))
+    tips, truth_v, run_out = measured
+    d2 = still_tip_nees(tips, truth_v)
     assert len(d2) >= 10, run_out[-3000:]
     inside = np.mean(np.array(d2) <= chi2.ppf(0.99, 3))
     assert inside >= 0.9, (inside, d2)

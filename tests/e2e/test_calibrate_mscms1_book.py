@@ -10,105 +10,33 @@ docs/calibration.md), and `lvmd run` accepts the calibrated site. The plan's own
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tomllib
 
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lvmd.procs import free_port, stop_group
 from lvmd.site import load_site
-from tests.e2e.test_calibrate_mscms1 import _wait
-from tests.support.procs import start_lvmd
+from tests.support.calibration_e2e import run_accepts, sim_and_calibrate
 
 pytestmark = pytest.mark.e2e
 
 
 def test_sim_book_session_calibrate_live_planar_then_run(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
-    sim = start_lvmd(
-        "sim",
-        "--scenario",
-        "mscms1-cal",
-        "--nodes",
-        "8",
-        "--hold",
-        "5",
-        "--seed",
-        "3",
-        "--clean",
-        "--site-out",
-        str(site),
-        "--plan-out",
-        str(plan),
-        "--truth-out",
-        str(truth),
-        "--dir",
-        str(tmp_path / "dev"),
-        "--zenoh",
-        ep,
-    )
-    try:
-        _wait(plan, sim)
-        cal = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "lvmd.cli",
-                "calibrate",
-                "--site",
-                str(site),
-                "--plan",
-                str(plan),
-                "--live",
-                "--method",
-                "mscms1-anchored",
-                "--site-out",
-                str(tmp_path / "cal.toml"),
-                "--report",
-                str(tmp_path / "r.json"),
-                "--duration",
-                "90",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=150,
-        )
-    finally:
-        stop_group(sim)
+    cal, _ = sim_and_calibrate(tmp_path, "mscms1-cal", ("--nodes", "8", "--hold", "5", "--seed", "3", "--clean"),
+                               ("--method", "mscms1-anchored"), duration_s=90.0)
     assert cal.returncode == 0, cal.stderr[-3000:]
     assert "hold the artefact still" in cal.stderr and "captured s7" in cal.stderr
     assert "every node localised" in cal.stderr
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["method"] == "mscms1-anchored" and rep["datum"] == "fixed" and rep["converged"]
     assert rep["rejected"] == {} and len(rep["sensors"]) == 8 and rep["global_test"]["passed"], rep["s0"]
-    true = {s["id"]: np.array(s["position"]) for s in tomllib.loads(truth.read_text())["sensor"]}
+    true = {s["id"]: np.array(s["position"]) for s in tomllib.loads((tmp_path / "truth.toml").read_text())["sensor"]}
     calibrated = load_site(tmp_path / "cal.toml")
     nees = 0.0
     for sid, x in true.items():
         e = calibrated.sensors[sid].position - x
         nees += float(e @ np.linalg.solve(calibrated.sensors[sid].pose_cov, e))
     assert chi2.ppf(0.0005, 24) < nees < chi2.ppf(0.9995, 24), nees
-    check = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "lvmd.cli",
-            "run",
-            "--site",
-            str(tmp_path / "cal.toml"),
-            "--role",
-            "fuse",
-            "--listen",
-            f"tcp/127.0.0.1:{free_port()}",
-            "--duration",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    check = run_accepts(tmp_path / "cal.toml")
     assert check.returncode == 0, check.stderr

@@ -9,40 +9,26 @@ own covariance (the sum of position NEES inside its χ²(3n) band at 99.9 %)."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tomllib
 
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from lvmd.procs import free_port, stop_group
 from lvmd.site import load_site
-from tests.e2e.test_calibrate_mscms1 import _wait
-from tests.support.procs import start_lvmd
+from tests.support.calibration_e2e import run_accepts, sim_and_calibrate
 
 pytestmark = pytest.mark.e2e
 
 
 def test_workshop_cal_sim_calibrate_live_run(tmp_path):
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
-    sim = start_lvmd("sim", "--scenario", "workshop-cal", "--clean", "--seed", "7", "--site-out", str(site),
-                     "--plan-out", str(plan), "--truth-out", str(truth), "--dir", str(tmp_path / "dev"), "--zenoh", ep)
-    try:
-        _wait(plan, sim, seconds=40.0)
-        cal = subprocess.run([sys.executable, "-m", "lvmd.cli", "calibrate", "--site", str(site), "--plan", str(plan),
-                              "--live", "--site-out", str(tmp_path / "cal.toml"), "--report", str(tmp_path / "r.json"),
-                              "--duration", "100"], capture_output=True, text=True, timeout=240)
-    finally:
-        stop_group(sim)
+    cal, _ = sim_and_calibrate(tmp_path, "workshop-cal", ("--clean", "--seed", "7"), duration_s=100.0)
     assert cal.returncode == 0, cal.stderr[-3000:]
     assert "captured s12" in cal.stderr and "hold the probe still" in cal.stderr, cal.stderr[-3000:]
     rep = json.loads((tmp_path / "r.json").read_text())
-    t = tomllib.loads(truth.read_text())
+    t = tomllib.loads((tmp_path / "truth.toml").read_text())
     assert rep["converged"], cal.stderr[-3000:]
-    assert rep["held_sensors"] == sorted(t["held"]) or set(rep["held_sensors"]) >= set(t["held"])
+    assert set(rep["held_sensors"]) >= set(t["held"])
     assert rep["guidance"]["missing"] == []
     true = {s["id"]: np.array(s["position"]) for s in t["sensor"]}
     calibrated = load_site(tmp_path / "cal.toml")
@@ -53,7 +39,5 @@ def test_workshop_cal_sim_calibrate_live_run(tmp_path):
         n += 1
     assert n == 31
     assert nees < chi2.ppf(0.999, 3 * n), (nees, rep["s0"])
-    check = subprocess.run([sys.executable, "-m", "lvmd.cli", "run", "--site", str(tmp_path / "cal.toml"),
-                            "--role", "fuse", "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "1"],
-                           capture_output=True, text=True, timeout=60)
+    check = run_accepts(tmp_path / "cal.toml")
     assert check.returncode == 0, check.stderr

@@ -16,6 +16,7 @@ from scipy import stats
 from lvmd.bus import Bus, client_settings
 from lvmd.model import FusedPoint
 from lvmd.procs import stop_group
+from tests.support.calibration_e2e import still_tip_nees
 from tests.support.procs import start_lvmd
 
 pytestmark = pytest.mark.e2e
@@ -84,20 +85,10 @@ def test_tip_points_agree_with_truth_within_uncertainty(session):
     rec = session["rec"]
     truth_v = sorted((p["t_ns"], np.array(p["x"]), p["moving"]) for _, _, p in rec["truth"] if p["target"] == "V")
     assert truth_v, session["sim_out"]
-    tt = np.array([t for t, _, _ in truth_v])
     tips = [FusedPoint.from_dict(p) for _, _, p in rec["points"] if p["target"] == "V"]
     assert len(tips) >= 20, session["run_out"][-3000:]
-    d2 = []
-    for p in tips:
-        if p.x is None or p.verdict != "accepted":
-            continue
-        # compare only where the probe was still over the whole epoch (±0.5 s of truth samples)
-        near = [(x, m) for t, x, m in truth_v if abs(t - p.t_ns) < 0.5e9]
-        if not near or any(m for _, m in near) or np.ptp([x for x, _ in near], axis=0).max() > 1e-9:
-            continue
-        x_true = truth_v[int(np.argmin(np.abs(tt - p.t_ns)))][1]
-        e = p.x - x_true
-        d2.append(float(e @ np.linalg.solve(p.cov, e)))
+    # compare only where the probe was still over the whole epoch (±0.5 s of truth samples)
+    d2 = still_tip_nees(tips, truth_v)
     assert len(d2) >= 10
     inside = np.mean(np.array(d2) <= stats.chi2.ppf(0.99, 3))
     assert inside >= 0.9, (inside, d2)

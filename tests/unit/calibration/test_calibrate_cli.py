@@ -14,6 +14,12 @@ from lvmd.tables import dump_site_toml
 from sims import calsession as calsim
 
 
+def _calibrate(d, *args: str) -> int:
+    """`lvmd calibrate` on d's site.toml, plan.toml and obs.jsonl, with `args`."""
+    return main(["calibrate", "--site", str(d / "site.toml"), "--plan", str(d / "plan.toml"), "--obs",
+                 str(d / "obs.jsonl"), *args])
+
+
 def test_calibrate_writes_a_calibrated_site_and_its_report(tmp_path, capsys):
     rng = np.random.default_rng(21)
     sensors = calsim.network(rng)
@@ -24,21 +30,7 @@ def test_calibrate_writes_a_calibrated_site_and_its_report(tmp_path, capsys):
     )
     (tmp_path / "plan.toml").write_text(dump_site_toml(calsim.plan_document(["cam-*", "us-*"], n_stations=10)))
     (tmp_path / "obs.jsonl").write_text("".join(o.to_json() + "\n" for o in obs) + "not json\n")
-    rc = main(
-        [
-            "calibrate",
-            "--site",
-            str(tmp_path / "site.toml"),
-            "--plan",
-            str(tmp_path / "plan.toml"),
-            "--obs",
-            str(tmp_path / "obs.jsonl"),
-            "--site-out",
-            str(tmp_path / "cal.toml"),
-            "--report",
-            str(tmp_path / "report.json"),
-        ]
-    )
+    rc = _calibrate(tmp_path, "--site-out", str(tmp_path / "cal.toml"), "--report", str(tmp_path / "report.json"))
     err = capsys.readouterr().err
     assert rc == 0, err
     assert "converged" in err and "line " in err  # the bad line is named, not fatal
@@ -73,23 +65,7 @@ def test_calibrate_runs_every_mscms1_procedure_on_the_same_observations(tmp_path
     (tmp_path / "obs.jsonl").write_text("".join(o.to_json() + "\n" for o in s.observations))
     for method in ("mscms1-anchored", "mscms1-free", "mscms1-planar"):
         out = tmp_path / f"{method}.toml"
-        rc = main(
-            [
-                "calibrate",
-                "--site",
-                str(tmp_path / "site.toml"),
-                "--plan",
-                str(tmp_path / "plan.toml"),
-                "--obs",
-                str(tmp_path / "obs.jsonl"),
-                "--method",
-                method,
-                "--site-out",
-                str(out),
-                "--report",
-                str(tmp_path / f"{method}.json"),
-            ]
-        )
+        rc = _calibrate(tmp_path, "--method", method, "--site-out", str(out), "--report", str(tmp_path / f"{method}.json"))
         err = capsys.readouterr().err
         rep = json.loads((tmp_path / f"{method}.json").read_text())
         assert rep["method"] == method and rep["rejected"] == {}, err
