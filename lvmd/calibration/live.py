@@ -4,9 +4,10 @@ operator moves the body through the plan's stations (issue 12's user story).
 Every lvm.obs/1 sample on `obs/*` is kept. Once a second the operator is told where the plan
 stands: which station is on ("hold still", seconds left), and, when a station's window has ended,
 "captured" with its observations and seed 003 eq. 8's m/dof per sensor; then the network is solved
-again on the stations captured so far (when it can be: every sensor to estimate seen), and its s0
-and largest U said. After the last station's window (or Ctrl-C, or --duration) the calibration is
-solved once more, on everything, and written as offline."""
+again on the stations captured so far (when it can be: every sensor to estimate seen), beside the
+loop (a big network's solve must not hold up the prompts; one at a time, a station captured
+while one runs is said and not solved), and its s0 said. After the last station's window (or
+Ctrl-C, or --duration) the calibration is solved once more, on everything, and written as offline."""
 
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ class LiveSession:
         self.bad = 0
         self._lock = threading.Lock()
         self._captured: set[str] = set()
+        self._solver: threading.Thread | None = None
 
     def on_sample(self, key: str, payload: bytes) -> None:
         """The bus callback: keep every observation that decodes; count the rest."""
@@ -76,6 +78,16 @@ class LiveSession:
         for o, _ in assigned.obs:
             guide.add(o.sensor, len(o.components))
         self.say(f"captured {station_id}: {n_here} observation(s); {guide.line()}")
+        if self._solver is not None and self._solver.is_alive():
+            self.say("  re-solve skipped: the last one is still running")
+            return
+        # solved beside the loop, so that the operator's prompts keep their time on a big network
+        self._solver = threading.Thread(
+            target=self._resolve, args=(sub, obs, guide.determined(), len(done)), daemon=True
+        )
+        self._solver.start()
+
+    def _resolve(self, sub: Plan, obs: list[Observation], determined: bool, n_done: int) -> None:
         try:
             if sub.method == "network":
                 s0, waiting = Network(self.site, sub, obs).solve().s0, ""
@@ -89,8 +101,8 @@ class LiveSession:
             self.say(f"  not solvable yet: {e}")
             return
         self.say(
-            f"  re-solved on {len(done)} station(s): s0 = {s0:.3f}{waiting}, "
-            f"{'determined' if guide.determined() else 'not yet determined by the counts'}"
+            f"  re-solved on {n_done} station(s): s0 = {s0:.3f}{waiting}, "
+            f"{'determined' if determined else 'not yet determined by the counts'}"
         )
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> list[Observation]:
@@ -100,4 +112,6 @@ class LiveSession:
             if self.step() or (t_end is not None and time.monotonic() > t_end):
                 break
             stop.wait(1.0)
+        if self._solver is not None:
+            self._solver.join()  # its line before the final solve's
         return self._snapshot()

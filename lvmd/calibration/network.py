@@ -143,7 +143,8 @@ class Network:
         if not self.dropped_stations:
             return plan
         if len(self.dropped_stations) == len(plan.stations):
-            raise CalibrationError("; ".join(f"station {k!r}: {v}" for k, v in self.dropped_stations.items()))
+            why = "; ".join(f"station {k!r}: {v}" for k, v in self.dropped_stations.items())
+            raise CalibrationError(f"no station's body pose can be started ({why})")
         n_before = len(self.assigned.obs)
         kept = [st for st in plan.stations if st.id not in self.dropped_stations]
         lengths = [ln for ln in plan.lengths if ln.a not in self.dropped_stations and ln.b not in self.dropped_stations]

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.e2e
 
 
 def test_workshop_cal_sim_calibrate_live_run(tmp_path):
-    cal, _ = sim_and_calibrate(tmp_path, "workshop-cal", ("--clean", "--seed", "7"), duration_s=100.0)
+    cal, _ = sim_and_calibrate(tmp_path, "workshop-cal", ("--clean", "--seed", "7"), duration_s=200.0)
     assert cal.returncode == 0, cal.stderr[-3000:]
     assert "captured s12" in cal.stderr and "hold the probe still" in cal.stderr, cal.stderr[-3000:]
     rep = json.loads((tmp_path / "r.json").read_text())

@@ -357,5 +357,5 @@ def test_a_station_that_cannot_be_started_is_set_aside_and_named():
     assert "s3" not in again.layout.station_col
     sol = again.solve()
     assert sol.converged
-    with pytest.raises(CalibrationError, match="station 's1'"):
+    with pytest.raises(CalibrationError, match="no station's body pose can be started"):
         Network(net.site, net.plan, [])
