@@ -4,9 +4,9 @@ operator moves the body through the plan's stations (issue 12's user story).
 Every lvm.obs/1 sample on `obs/*` is kept. Once a second the operator is told where the plan
 stands: which station is on ("hold still", seconds left), and, when a station's window has ended,
 "captured" with its observations and seed 003 eq. 8's m/dof per sensor; then the network is solved
-again on the stations captured so far (when it can be: every sensor to estimate seen), beside the
-loop (a big network's solve must not hold up the prompts; one at a time, a station captured
-while one runs is said and not solved), and its s0 said. After the last station's window (or
+again on the stations captured so far (when it can be: every sensor to estimate seen; not above
+LIVE_RESOLVE_MAX_OBS observations, whose solve would hold up the prompts and starve the
+drivers), and its s0 said. After the last station's window (or
 Ctrl-C, or --duration) the calibration is solved once more, on everything, and written as offline."""
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ from lvmd.errors import WireError
 from lvmd.model import Observation
 from lvmd.site import Site
 
+#: above this many observations of the captured stations the live re-solve is left out: on one
+#: host its seconds of CPU starve the drivers (the workshop's 25 000 took the session's time)
+LIVE_RESOLVE_MAX_OBS = 10_000
 #: after the last window, how long to wait for observations still on their way (s)
 GRACE_S = 1.0
 
@@ -38,7 +41,6 @@ class LiveSession:
         self.bad = 0
         self._lock = threading.Lock()
         self._captured: set[str] = set()
-        self._solver: threading.Thread | None = None
 
     def on_sample(self, key: str, payload: bytes) -> None:
         """The bus callback: keep every observation that decodes; count the rest."""
@@ -78,14 +80,12 @@ class LiveSession:
         for o, _ in assigned.obs:
             guide.add(o.sensor, len(o.components))
         self.say(f"captured {station_id}: {n_here} observation(s); {guide.line()}")
-        if self._solver is not None and self._solver.is_alive():
-            self.say("  re-solve skipped: the last one is still running")
+        if sub.method not in ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar"):
+            return  # (cameras: solved once, at the end)
+        if len(assigned.obs) > LIVE_RESOLVE_MAX_OBS:
+            self.say(f"  not re-solved live ({len(assigned.obs)} observations: the final solve takes them all)")
             return
-        # solved beside the loop, so that the operator's prompts keep their time on a big network
-        self._solver = threading.Thread(
-            target=self._resolve, args=(sub, obs, guide.determined(), len(done)), daemon=True
-        )
-        self._solver.start()
+        self._resolve(sub, obs, guide.determined(), len(done))
 
     def _resolve(self, sub: Plan, obs: list[Observation], determined: bool, n_done: int) -> None:
         try:
@@ -112,6 +112,4 @@ class LiveSession:
             if self.step() or (t_end is not None and time.monotonic() > t_end):
                 break
             stop.wait(1.0)
-        if self._solver is not None:
-            self._solver.join()  # its line before the final solve's
         return self._snapshot()
