@@ -26,8 +26,8 @@ from sims.session_files import write_session_files
 from sims.workshop import build as build_workshop
 from sims.world import ProbeMotion
 
-HOLD_S = 4.0
-MARGIN_S = 1.0
+HOLD_S = 6.0
+MARGIN_S = 2.0  # the window the middle 2 s: a loaded host stamps observations up to ~2 s late
 PERTURB_M, PERTURB_RAD = 0.05, math.radians(2.0)
 HELD = ("lt-1",)
 MIN_STATIONS = 3
