@@ -21,6 +21,7 @@ give every block exactly (to O(h²)); the model is the driver's own, not a secon
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -237,11 +238,10 @@ class Cameras:
         )
         return Linearized(np.concatenate([e.ravel(), e_prior]), A)
 
-    @property
+    @cached_property
     def x_start(self) -> np.ndarray:
-        if not hasattr(self, "_x_start"):
-            self._x_start = self.initial()
-        return self._x_start
+        """The start (`initial`), once: the markers' vague priors hold them about it."""
+        return self.initial()
 
     def problem(self) -> Problem:
         tol = np.concatenate(

@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from lvmd.calibration.guidance import Guidance
-from lvmd.calibration.mscms1 import Mscms1
+from lvmd.calibration.mscms1 import MIN_CONNECTIONS, Mscms1
 from lvmd.calibration.network import Network
 from lvmd.calibration.plan import Plan
 from lvmd.calibration.stations import CalibrationError, assign
@@ -80,7 +80,7 @@ class LiveSession:
         for o, _ in assigned.obs:
             guide.add(o.sensor, len(o.components))
         self.say(f"captured {station_id}: {n_here} observation(s); {guide.line()}")
-        if sub.method not in ("network", "mscms1-anchored", "mscms1-free", "mscms1-planar"):
+        if sub.method != "network" and sub.method not in MIN_CONNECTIONS:
             return  # (cameras: solved once, at the end)
         if len(assigned.obs) > LIVE_RESOLVE_MAX_OBS:
             self.say(f"  not re-solved live ({len(assigned.obs)} observations: the final solve takes them all)")

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from lvmd.calibration.plan import IMPLEMENTED
 from lvmd.cli.args import Subparsers, in_file, out_file, positive_float
 from lvmd.errors import UsageError
 from lvmd.siteload import load_site
@@ -43,7 +44,7 @@ def add_parser(sub: Subparsers) -> None:
     c.add_argument("--duration", type=positive_float, help="with --live: stop after this many seconds")
     c.add_argument(
         "--method",
-        choices=("network", "mscms1-anchored", "mscms1-free", "mscms1-planar", "cameras"),
+        choices=IMPLEMENTED,
         help="solve with this method instead of the plan's (the same data through every procedure, as "
         "book §5.5.4 did); mscms1-anchored also sets datum = 'fixed'",
     )
@@ -110,7 +111,7 @@ def _live(args: argparse.Namespace, plan):
 def _plan(args: argparse.Namespace):
     from dataclasses import replace
 
-    from lvmd.calibration.plan import IMPLEMENTED, load_plan
+    from lvmd.calibration.plan import load_plan
 
     plan = load_plan(args.plan)
     if args.method:
