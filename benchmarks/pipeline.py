@@ -57,7 +57,7 @@ def lvmd(*args: str, log: Path) -> subprocess.Popen:
 
 
 def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2,
-        rate_hz: float = 0.0) -> dict:
+        rate_hz: float = 0.0, obs_wire: str = "batch") -> dict:
     work = Path(tempfile.mkdtemp(prefix="lvmd-pipeline-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     site_sim = work / "site.toml"
@@ -77,9 +77,10 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
         site.write_text(dump_site_toml(doc, f"benchmarks/pipeline.py: {scenario}, fusion mode {mode}, "
                                             f"tracked points ≤ {rate_hz or 'every update'} Hz per target"))
         if processes == 1:
-            daemon = procs["daemon"] = lvmd("run", "--site", str(site), log=work / "daemon.log")
+            daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--obs-wire", obs_wire, log=work / "daemon.log")
         else:   # acquisition and fusion in two processes, each with its own interpreter lock
-            daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--role", "acquire", log=work / "daemon.log")
+            daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--role", "acquire", "--obs-wire", obs_wire,
+                                            log=work / "daemon.log")
             procs["fuse"] = lvmd("run", "--site", str(site), "--role", "fuse", "--connect", ep, log=work / "fuse.log")
         out = work / "subscriber.json"
         sub = procs["subscriber"] = subprocess.Popen(
@@ -118,7 +119,8 @@ def report(res: dict, soak: bool, verbose: bool = False) -> None:
     fusion = st.get("fusion", {})
     fc = fusion.get("counters", {})
     print(f"window: {res['elapsed_s']:.1f} s")
-    print(f"ingest: {res['counts'].get('obs', 0) / res['elapsed_s']:.0f} observations/s on the bus; "
+    print(f"ingest: {res['counts'].get('obs', 0) / res['elapsed_s']:.0f} observations/s on the bus in "
+          f"{res['counts'].get('samples', 0) / res['elapsed_s']:.0f} samples/s; "
           f"fusion loop: {fc.get('observations', 0)} observations in total, queue {fusion.get('queue')}")
     if fusion.get("busy_s"):
         print("fusion loop time (s, since start): " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(fusion["busy_s"].items()))
@@ -170,11 +172,14 @@ def main() -> None:
                     help="tracked points per target per second ([fusion] dynamic_rate_hz; default 0: every update)")
     ap.add_argument("--processes", type=int, choices=[1, 2], default=2,
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
+    ap.add_argument("--obs-wire", choices=["batch", "json"], default="batch",
+                    help="how the acquisition node publishes (default batch: lvm.obsbatch/1; json: lvm.obs/1 as before)")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
     ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
     ap.add_argument("--verbose", action="store_true", help="latency per device")
     args = ap.parse_args()
-    res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz)
+    res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
+              args.obs_wire)
     report(res, soak=bool(args.soak), verbose=args.verbose)
     if args.json:
         print(json.dumps({k: v for k, v in res.items() if k != "status"}))

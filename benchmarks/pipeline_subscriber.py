@@ -14,6 +14,8 @@ from collections import Counter, defaultdict
 import numpy as np
 
 from lvmd.bus import Bus, client_settings
+from lvmd.obsfeed import ObservationFeed
+from lvmd.sequence import stream_of
 
 
 def main() -> None:
@@ -46,31 +48,33 @@ def main() -> None:
             lat[p.get("method", "?")].append((now - p["t_ns"]) / 1e6)
             counts[f"points:{p.get('verdict')}"] += 1
 
-    def on_obs(key: str, payload: bytes) -> None:
+    def on_obs(observations) -> None:  # lvm.obsbatch/1 or lvm.obs/1, decoded by lvmd.obsfeed
         now = time.time_ns()
-        o = json.loads(payload)
-        dev = (o.get("raw") or {}).get("device", o["sensor"])
-        stream = o["sensor"] if o.get("target") is None else f'{o["sensor"]}:{o["target"]}'   # lvmd.sequence
         with lock:
-            prev = last_seq.get(stream)
-            if prev is not None and measuring.is_set():
-                if o["seq"] > prev + 1:
-                    gaps[dev] += o["seq"] - prev - 1
-                elif o["seq"] <= prev:
-                    restarts[dev] += 1
-            last_seq[stream] = o["seq"]
             if measuring.is_set():
-                counts["obs"] += 1
-                if o.get("t_host_ns"):
-                    obs_lat.append((now - o["t_host_ns"]) / 1e6)
-                dev_lat[dev].append(((now - o["t_ns"]) / 1e6, (now - (o.get("t_host_ns") or o["t_ns"])) / 1e6))
+                counts["samples"] += 1
+            for o in observations:
+                dev = o.raw.get("device", o.sensor)
+                stream = stream_of(o)
+                prev = last_seq.get(stream)
+                if prev is not None and measuring.is_set():
+                    if o.seq > prev + 1:
+                        gaps[dev] += o.seq - prev - 1
+                    elif o.seq <= prev:
+                        restarts[dev] += 1
+                last_seq[stream] = o.seq
+                if measuring.is_set():
+                    counts["obs"] += 1
+                    if o.t_host_ns:
+                        obs_lat.append((now - o.t_host_ns) / 1e6)
+                    dev_lat[dev].append(((now - o.t_ns) / 1e6, (now - (o.t_host_ns or o.t_ns)) / 1e6))
 
     def on_status(key: str, payload: bytes) -> None:
         s = json.loads(payload)
         with lock:
             status[key.rsplit("/", 1)[-1]] = s
 
-    subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.obs("*"), on_obs),
+    subs = [bus.subscribe(bus.keys.point("*"), on_point), ObservationFeed(bus, on_obs),
             bus.subscribe(bus.keys.status("*"), on_status)]
     while time.monotonic() < t_start:
         time.sleep(0.05)

@@ -2,6 +2,7 @@
 
 Key space (contract, DESIGN.md §8), `<site>` being one chunk:
     lvm/@v1/<site>/obs/<sensor>      lvm.obs/1 JSON, one sample per observation
+    lvm/@v1/<site>/obsbatch/<device> lvm.obsbatch/1, the observations of one device read (lvmd.obsbatch)
     lvm/@v1/<site>/point/<target>    lvm.point/1 JSON, one sample per fused epoch
     lvm/@v1/<site>/diag/<scope>      JSON events: errors, rejected input, device events
     lvm/@v1/<site>/status/<device>   JSON device status, every second and on change
@@ -29,7 +30,30 @@ log = logging.getLogger("lvmd.bus")
 
 PREFIX = "lvm/@v1"
 JSON = zenoh.Encoding.APPLICATION_JSON
+#: lvm.obsbatch/1 samples (lvmd.obsbatch): binary, named by its schema
+OBSBATCH = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("lvm.obsbatch/1")
 MAX_PASSWORD_BYTES = 1024
+
+
+#: The zenoh attachment of an lvm.obs/1 sample that copies an observation also published in an
+#: lvm.obsbatch/1 batch (`obs_wire = "both"`): fusion nodes and lvmd.obsfeed skip it, other
+#: subscribers see an ordinary lvm.obs/1 sample.
+COPY = b"lvm.obsbatch/1 copy"
+
+
+class Subscription:
+    """A zenoh subscriber and how many copies it skipped."""
+
+    def __init__(self, sub: Any, skipped: list[int]) -> None:
+        self._sub = sub
+        self._skipped = skipped
+
+    @property
+    def copies_skipped(self) -> int:
+        return self._skipped[0]
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
 
 
 class Keys:
@@ -41,6 +65,9 @@ class Keys:
 
     def obs(self, sensor: str = "*") -> str:
         return f"{self.base}/obs/{sensor}"
+
+    def obsbatch(self, device: str = "*") -> str:
+        return f"{self.base}/obsbatch/{device}"
 
     def point(self, target: str = "*") -> str:
         return f"{self.base}/point/{target}"
@@ -189,15 +216,20 @@ class Bus:
                 # BLOCK, not zenoh's default DROP for puts: a congested link must slow the
                 # publisher (where the loss, if any, is counted) rather than lose samples unseen
                 pub = self.session.declare_publisher(
-                    key, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
+                    key,
+                    encoding=OBSBATCH if "/obsbatch/" in key else JSON,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
                 )
                 self._pubs[key] = pub
             return pub
 
-    def put(self, key: str, payload: str | bytes) -> None:
+    def put(self, key: str, payload: str | bytes, attachment: bytes | None = None) -> None:
         if self._closed:
             return
-        self._publisher(key).put(payload)
+        if attachment is None:
+            self._publisher(key).put(payload)
+        else:
+            self._publisher(key).put(payload, attachment=attachment)
 
     def put_json(self, key: str, obj: Any) -> None:
         self.put(key, json.dumps(obj, separators=(",", ":")))
@@ -205,16 +237,22 @@ class Bus:
     def diag(self, scope: str, event: str, **fields: Any) -> None:
         self.put_json(self.keys.diag(scope), {"event": event, "site": self.keys.site, **fields})
 
-    def subscribe(self, key: str, callback: Callable[[str, bytes], None]):
-        """Callback gets (key, payload bytes); exceptions in it are logged, never propagated."""
+    def subscribe(self, key: str, callback: Callable[[str, bytes], None], skip_copies: bool = False):
+        """Callback gets (key, payload bytes); exceptions in it are logged, never propagated.
+        `skip_copies`: samples marked COPY (the lvm.obs/1 copies of batched observations, lvmd.batching)
+        are not passed on; `copies_skipped` of the returned handle counts them."""
+        skipped = [0]
 
         def handler(sample: zenoh.Sample) -> None:
             try:
+                if skip_copies and sample.attachment is not None and sample.attachment.to_bytes() == COPY:
+                    skipped[0] += 1
+                    return
                 callback(str(sample.key_expr), sample.payload.to_bytes())
             except Exception:  # a subscriber callback must never kill zenoh's thread
                 log.exception("subscriber callback for %s failed", key)
 
-        return self.session.declare_subscriber(key, handler)
+        return Subscription(self.session.declare_subscriber(key, handler), skipped)
 
     def alive_token(self, device: str):
         return self.session.liveliness().declare_token(self.keys.alive(device))
@@ -247,7 +285,7 @@ class Bus:
         def handler(query: zenoh.Query) -> None:
             try:
                 for k, payload in replies():
-                    query.reply(k, payload, encoding=JSON)
+                    query.reply(k, payload, encoding=OBSBATCH if "/obsbatch/" in k else JSON)
             except Exception:  # a failing reply must never kill zenoh's thread
                 log.exception("answering a query on %s failed", key)
 

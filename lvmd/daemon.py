@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 from drivers.io import LiveIO
 from lvmd import service
+from lvmd.batching import Flusher
 from lvmd.bus import Bus
 from lvmd.fusion_loop import STATUS_PERIOD_S, FusionLoop
 from lvmd.model import FusedPoint
@@ -58,9 +59,11 @@ class Daemon:
             check_devices(site)  # an unknown driver or a bad option is a SiteError, not a restart loop
         self.bus = bus or Bus(site.name, site.zenoh)
         self.recent = RecentObservations(keep_s_for(site.fusion.static_period_s)) if acquire else None
+        #: publishes the devices' held observations at their age (lvmd.batching)
+        self.flusher = Flusher() if acquire and site.zenoh.obs_wire != "json" else None
         self.supervisors = (
             [
-                DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent)
+                DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent, self.flusher)
                 for d in site.devices.values()
                 if not devices or d.id in devices
             ]
@@ -80,7 +83,9 @@ class Daemon:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._queryables.append(self.bus.serve_config(self.site.to_json_dict()))
         if self.recent is not None:
-            self._queryables.append(self.bus.serve(self.bus.keys.obs("*"), self.recent.replies))
+            recent = self.recent
+            self._queryables.append(self.bus.serve(self.bus.keys.obs("*"), lambda: recent.replies("/obs/")))
+            self._queryables.append(self.bus.serve(self.bus.keys.obsbatch("*"), lambda: recent.replies("/obsbatch/")))
         if self.fusion is not None:
             self.fusion.start()
         for s in self.supervisors:
@@ -133,6 +138,9 @@ class Daemon:
             s.stop()
         for s in self.supervisors:
             s.join(2.0)
+            s.flush()
+        if self.flusher is not None:
+            self.flusher.stop()
         if self.fusion is not None:
             self.fusion.stop()
         for q in self._queryables:

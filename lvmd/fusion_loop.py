@@ -12,6 +12,7 @@ from collections import Counter, defaultdict
 from collections.abc import Callable
 from typing import Any
 
+from lvmd import obsbatch
 from lvmd.bus import Bus
 from lvmd.errors import WireError
 from lvmd.fusion.admission import refusal
@@ -76,7 +77,9 @@ class FusionLoop:
         self.shedder = Shedder(self.reports)
         self._next_flush = 0.0
         self._sub = None
+        self._batch_sub = None
         self._point_q = None
+
         #: The newest point of each target (answered on a query of point/*: a late subscriber's state).
         self.latest: dict[str, str] = {}
         #: (sensor, seq, t_ns) of the observations the warm-up took from the acquisition nodes'
@@ -90,7 +93,8 @@ class FusionLoop:
         self.heartbeat = time.monotonic()
 
     def start(self) -> None:
-        self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample)
+        self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample, skip_copies=True)
+        self._batch_sub = self.bus.subscribe(self.bus.keys.obsbatch("*"), self._on_sample)
         self._point_q = self.bus.serve(self.bus.keys.point("*"), lambda: list(self.latest.items()))
         self._thread.start()
 
@@ -98,11 +102,12 @@ class FusionLoop:
         """Fuse the last seconds the acquisition nodes kept (lvmd.recent): run once at start, after
         the live subscription is up, so nothing falls between the two."""
         try:
-            replies = self.bus.get(self.bus.keys.obs("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
+            replies = self.bus.get(self.bus.keys.obsbatch("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
+            replies += self.bus.get(self.bus.keys.obs("*"), timeout_s=WARM_UP_TIMEOUT_S, every_reply=True)
         except Exception:  # no warm-up is a slower start, not a failure
             log.warning("querying recent observations failed", exc_info=True)
             return
-        parsed = [(obs, key) for key, payload in replies if (obs := self._read(key, payload)) is not None]
+        parsed = [(obs, key) for key, payload in replies for obs in self._read_any(key, payload)]
         parsed.sort(key=lambda x: x[0].t_ns)
         closed = []
         for obs, key in parsed:
@@ -123,9 +128,34 @@ class FusionLoop:
             self.reports.note("overload", key, error="fusion queue full; observation dropped")
 
     def ingest(self, key: str, payload: bytes) -> list:
-        """Validate one sample and place it; returns epochs it closed. Bad samples are reported."""
+        """Validate one sample (an observation or a batch) and place what it holds; returns the
+        epochs it closed. Bad samples and bad rows of a batch are reported."""
+        closed = []
+        for obs in self._read_any(key, payload):
+            closed += self.place(obs, key)
+        return closed
+
+    def _read_any(self, key: str, payload: bytes) -> list[Observation]:
+        if "/obsbatch/" in key:
+            return self._read_batch(key, payload)
         obs = self._read(key, payload)
-        return [] if obs is None else self.place(obs, key)
+        return [] if obs is None else [obs]
+
+    def _read_batch(self, key: str, payload: bytes) -> list[Observation]:
+        """The valid observations of a batch; a refused batch or row is counted and reported."""
+        try:
+            obs, bad = obsbatch.decode(payload)
+        except WireError as e:
+            self._reject("bad_batches", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
+            return []
+        except Exception as e:  # no sample may stop fusion; a decoder bug is reported
+            log.exception("a batch on %s could not be read", key)
+            self._reject("bad_batches", "rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
+            return []
+        for row, why in bad:
+            self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{key} row {row}")))
+        self.counters["batches"] += 1
+        return obs
 
     def _read(self, key: str, payload: bytes) -> Observation | None:
         """The observation of a sample, or None after counting and reporting why not."""
@@ -296,7 +326,11 @@ class FusionLoop:
             "device": "fusion",
             "role": "fuse",
             "queue": self._q.qsize(),
-            "counters": {**self.counters, **{k: v for k, v in self.shedder.counters.items() if v}},
+            "counters": {
+                **self.counters,
+                **{k: v for k, v in self.shedder.counters.items() if v},
+                **({"json_copies_skipped": self._sub.copies_skipped} if self._sub and self._sub.copies_skipped else {}),
+            },
             "quarantined": self.shedder.quarantined,
             "tracker": dict(self.core.tracker.counters),
             "tracks": sorted(self.core.tracker.tracks),
@@ -314,6 +348,6 @@ class FusionLoop:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
-        for q in (self._sub, self._point_q):
+        for q in (self._sub, self._batch_sub, self._point_q):
             if q is not None:
                 q.undeclare()

@@ -22,16 +22,25 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lvmd.model import MAX_SAMPLE_BYTES, OBS_SCHEMA
+from lvmd.obsbatch import BATCH_SCHEMA, MAX_BATCH_BYTES
+from lvmd.obsbatch import MAGIC as BATCH_MAGIC
 
 #: Bytes that a sample must contain to be worth parsing.
 _SCHEMA_BYTES = f'"{OBS_SCHEMA}"'.encode()
 _WS = b" \t\r\n"
 
 
-def cheap_reject(payload: bytes) -> str | None:
-    """Why `payload` cannot be an lvm.obs/1 JSON object, judged without parsing it (None: parse it)."""
+def cheap_reject(payload: bytes, batch: bool = False) -> str | None:
+    """Why `payload` cannot be an lvm.obs/1 JSON object (or with `batch`, an lvm.obsbatch/1 sample),
+    judged without parsing it (None: parse it)."""
     if not payload:
         return "empty sample"
+    if batch:
+        if len(payload) > MAX_BATCH_BYTES:
+            return f"larger than {MAX_BATCH_BYTES} bytes"
+        if payload[:4] != BATCH_MAGIC:
+            return f"not an {BATCH_SCHEMA} sample (it starts with {BATCH_MAGIC!r})"
+        return None
     if len(payload) > MAX_SAMPLE_BYTES:
         return f"larger than {MAX_SAMPLE_BYTES} bytes"
     body = payload.strip(_WS)
@@ -132,7 +141,7 @@ class Shedder:
 
     def admit(self, key: str, payload: bytes) -> bool:
         """True: queue the sample for parsing. False: shed (counted; reported, aggregated)."""
-        why = cheap_reject(payload)
+        why = cheap_reject(payload, "/obsbatch/" in key)
         if why is not None:
             self.counters["shed_malformed"] += 1
             self.bad(key)

@@ -27,10 +27,10 @@ class RecentObservations:
     def __init__(self, keep_s: float = RECENT_MIN_S, max_n: int = RECENT_MAX, now_ns=time.time_ns) -> None:
         self.keep_ns = int(keep_s * 1e9)
         self.now_ns = now_ns
-        self._items: deque[tuple[str, int, str]] = deque(maxlen=max_n)
+        self._items: deque[tuple[str, int, str | bytes]] = deque(maxlen=max_n)
         self._lock = threading.Lock()
 
-    def add(self, key: str, t_ns: int, payload: str) -> None:
+    def add(self, key: str, t_ns: int, payload: str | bytes) -> None:
         with self._lock:
             self._items.append((key, t_ns, payload))
             self._prune(t_ns - self.keep_ns)  # amortised O(1): memory stays at keep_s of data
@@ -43,9 +43,11 @@ class RecentObservations:
     def __len__(self) -> int:
         return len(self._items)
 
-    def replies(self) -> list[tuple[str, str]]:
-        """What a query gets: the observations of the last `keep_s`, oldest first."""
+    def replies(self, part: str = "") -> list[tuple[str, str | bytes]]:
+        """What a query gets: the observations of the last `keep_s`, oldest first; `part`: only
+        keys containing it ("/obs/" lvm.obs/1 samples, "/obsbatch/" batches, whose time is their
+        newest observation's)."""
         oldest = self.now_ns() - self.keep_ns
         with self._lock:
             self._prune(oldest)
-            return [(k, p) for k, t, p in self._items if t >= oldest]
+            return [(k, p) for k, t, p in self._items if t >= oldest and part in k]

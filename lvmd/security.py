@@ -3,7 +3,7 @@ certificates (openssl), and the access-control block a router enforces for lvmd'
 
 Roles (a TOML file: `acquire = ["acq-1"]`, `fuse = ["fus-1"]`, `observe = ["viewer"]`, `sim = [...]`):
 - everyone authenticated may subscribe to and query the site's keys, and hold liveliness;
-- only `acquire` users may publish `obs`, `status`, `alive`, and `diag/device/*`, and answer
+- only `acquire` users may publish `obs`, `obsbatch`, `status`, `alive`, and `diag/device/*`, and answer
   queries of `obs/*` (their recent observations) and `config`;
 - only `fuse` users may publish `point`, `diag/fusion`, answer queries of `point/*` (the newest
   point per target) and `config`;
@@ -51,10 +51,12 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule(
             "acquire",
             ["put", "delete", "liveliness_token"],
-            [f"{base}/obs/**", f"{base}/status/**", f"{base}/alive/**", f"{base}/diag/device/**"],
+            [f"{base}/{k}/**" for k in ("obs", "obsbatch", "status", "alive", "diag/device")],
         ),
         # an acquisition node answers for its recent observations and the site config (late joiners)
-        rule("acquire-serve", ["declare_queryable", "reply"], [f"{base}/obs/**", f"{base}/config"]),
+        rule(
+            "acquire-serve", ["declare_queryable", "reply"], [f"{base}/obs/**", f"{base}/obsbatch/**", f"{base}/config"]
+        ),
         rule(
             "fuse",
             ["put", "delete", "declare_queryable", "reply"],

@@ -115,6 +115,8 @@ class ZenohSettings:
     #: user/password authentication: this node's user and the file holding its password
     user: str | None = None
     password_file: str | None = None
+    #: how an acquisition node publishes observations (lvmd.batching): "batch", "json" or "both"
+    obs_wire: str = "batch"
 
 
 @dataclass
@@ -192,6 +194,10 @@ class Site:
         return self.document
 
 
+#: `[zenoh] obs_wire`: lvm.obsbatch/1 batches, lvm.obs/1 JSON per observation, or both (lvmd.batching).
+OBS_WIRES = ("batch", "json", "both")
+
+
 def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
     """The `[zenoh]` table of a site file (or of a node file given with --zenoh-config)."""
     mode = tables.get(z_t, "mode", "zenoh", source, (str,), "peer")
@@ -208,7 +214,10 @@ def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
         tls=dict(tls),
         user=tables.get(z_t, "user", "zenoh", source, (str,), None),
         password_file=tables.get(z_t, "password_file", "zenoh", source, (str,), None),
+        obs_wire=tables.get(z_t, "obs_wire", "zenoh", source, (str,), "batch"),
     )
+    if zen.obs_wire not in OBS_WIRES:
+        raise SiteError(source, "zenoh.obs_wire", f"expected one of {OBS_WIRES}, got {zen.obs_wire!r}")
     if (zen.user is None) != (zen.password_file is None):
         raise SiteError(
             source, "zenoh.user", "give both user and password_file (the password is never in the site file)"

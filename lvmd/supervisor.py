@@ -12,7 +12,8 @@ from typing import Any
 
 from drivers import driver_class
 from drivers.io import LiveIO
-from lvmd.bus import Bus
+from lvmd.batching import DeviceBatcher, Flusher
+from lvmd.bus import COPY, Bus
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
 from lvmd.recent import RecentObservations
@@ -34,6 +35,7 @@ class DeviceSupervisor:
         bus: Bus,
         io: LiveIO | None = None,
         recent: RecentObservations | None = None,
+        flusher: Flusher | None = None,
     ) -> None:
         self.device = device
         #: The node's recent observations, for a fusion node that joins late (lvmd.recent).
@@ -55,6 +57,12 @@ class DeviceSupervisor:
         self._thread = threading.Thread(target=self._main, name=f"dev-{device.id}", daemon=True)
         self._obs_window: list[float] = []
         self.seq = SeqStamper()
+        #: lvm.obsbatch/1 and/or lvm.obs/1 JSON (`[zenoh] obs_wire`, lvmd.batching)
+        wire = site.zenoh.obs_wire
+        self.json = wire in ("json", "both")
+        self.batcher = (
+            DeviceBatcher(device.id, self._publish_batch, flusher or Flusher()) if wire in ("batch", "both") else None
+        )
 
     # --- DeviceLink ---------------------------------------------------------------------------
     def observation(self, obs: Observation) -> None:
@@ -64,10 +72,33 @@ class DeviceSupervisor:
         if self.on_observation is not None:
             self.on_observation(obs)
         self._obs_window.append(time.monotonic())
+        if self.batcher is not None:
+            self.batcher.add(obs)  # with obs_wire "both", the JSON copies follow their batch
+        else:
+            self._publish_json(obs, self.recent)
+
+    def _publish_json(self, obs: Observation, recent: RecentObservations | None, copy: bool = False) -> None:
         key, payload = self.bus.keys.obs(obs.sensor), obs.to_json()
+        self.bus.put(key, payload, COPY if copy else None)
+        if recent is not None:
+            recent.add(key, obs.t_ns, payload)
+
+    def _publish_batch(self, payload: bytes, held: list[Observation]) -> None:
+        """A batch, then (obs_wire "both") its observations as lvm.obs/1 marked COPY, which fusion
+        nodes skip (they have them from the batch)."""
+        key = self.bus.keys.obsbatch(self.device.id)
         self.bus.put(key, payload)
+        self.counters["batches"] += 1
         if self.recent is not None:
-            self.recent.add(key, obs.t_ns, payload)
+            self.recent.add(key, max(o.t_ns for o in held), payload)
+        if self.json:
+            for o in held:
+                self._publish_json(o, None, copy=True)
+
+    def flush(self) -> None:
+        """Publish the observations still held for a batch (at stop)."""
+        if self.batcher is not None:
+            self.batcher.flush()
 
     def clock_sample(self, t_device: float, t_host_ns: int) -> None:
         self._clock_events(self.time.sample(t_device, t_host_ns))

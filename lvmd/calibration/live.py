@@ -42,16 +42,15 @@ class LiveSession:
         self._lock = threading.Lock()
         self._captured: set[str] = set()
 
-    def on_sample(self, key: str, payload: bytes) -> None:
-        """The bus callback: keep every observation that decodes; count the rest."""
-        try:
-            obs = Observation.from_json(payload)
-        except WireError:
-            with self._lock:
-                self.bad += 1
-            return
+    def on_observations(self, obs: list[Observation]) -> None:
+        """The feed's callback (lvmd.obsfeed): keep every observation that decoded."""
         with self._lock:
-            self.observations.append(obs)
+            self.observations.extend(obs)
+
+    def on_bad(self, error: WireError) -> None:
+        """The feed's callback for a sample or row that did not decode: counted."""
+        with self._lock:
+            self.bad += 1
 
     def _snapshot(self) -> list[Observation]:
         with self._lock:

@@ -86,14 +86,17 @@ def _live(args: argparse.Namespace, plan):
 
         daemon = Daemon(site, role="acquire")
         bus = daemon.bus
-    sub = bus.subscribe(bus.keys.obs("*"), session.on_sample)
+    from lvmd.obsfeed import ObservationFeed
+
+    sub = ObservationFeed(bus, session.on_observations, session.on_bad)
     if daemon is not None:
         daemon.start()
     stop = threading.Event()
     stop_on_signals(stop)
     where = "this node's devices" if daemon is not None else args.connect or "the bus"
     print(
-        f"lvmd calibrate: live, {bus.keys.obs('*')} from {where}, {len(plan.stations)} station(s); Ctrl-C ends",
+        f"lvmd calibrate: live, the observations ({bus.keys.obsbatch('*')}, {bus.keys.obs('*')}) of {where}, "
+        f"{len(plan.stations)} station(s); Ctrl-C ends",
         file=sys.stderr,
         flush=True,
     )

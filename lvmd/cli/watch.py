@@ -21,7 +21,12 @@ def add_parser(sub: Subparsers) -> None:
     )
     w.add_argument("--site", help="site name (default: every site)")
     w.add_argument("--connect", help=f"zenoh endpoint to join (default {DEFAULT_ENDPOINT})")
-    w.add_argument("--what", choices=["points", "obs", "diag", "status", "truth"], default="points")
+    w.add_argument(
+        "--what",
+        choices=["points", "obs", "diag", "status", "truth"],
+        default="points",
+        help="obs: every observation as an lvm.obs/1 line, from batches (lvm.obsbatch/1) and single samples alike",
+    )
     w.add_argument("--json", action="store_true", help="print the raw JSON samples")
     w.add_argument("--last", action="store_true", help="with points: first print each target's newest point")
     w.add_argument("--zenoh-config", metavar="FILE", help="a [zenoh] table (TLS, user, password_file) to join with")
@@ -35,6 +40,7 @@ def add_parser(sub: Subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lvmd.model import FusedPoint, Observation
+    from lvmd.obsfeed import ObservationFeed
     from lvmd.sequence import GapTracker, stream_of
 
     bus = client_bus(args, args.site or "*")
@@ -49,14 +55,17 @@ def run(args: argparse.Namespace) -> int:
 
     gaps = GapTracker(gap)
 
+    def show_obs(observations: list[Observation]) -> None:
+        with lock:
+            for o in observations:
+                gaps.see(f"{o.site}/{stream_of(o)}", o.seq)
+                print(o.to_json(), flush=True)  # lvm.obs/1 lines, whether the sample was a batch or not
+
+    def bad_obs(e: WireError) -> None:
+        print(f"lvmd watch: {e}", file=sys.stderr, flush=True)
+
     def show(k: str, payload: bytes) -> None:
         with lock:
-            if key == "obs":
-                try:
-                    o = Observation.from_json(payload)
-                    gaps.see(f"{o.site}/{stream_of(o)}", o.seq)
-                except WireError as e:
-                    print(f"{k}: {e}", file=sys.stderr, flush=True)
             if args.json or key != "point":
                 print(payload.decode("utf-8", "replace"), flush=True)
                 return
@@ -65,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             except WireError as e:
                 print(f"{k}: {e}", file=sys.stderr, flush=True)
 
-    sub = bus.subscribe(expr, show)
+    sub = ObservationFeed(bus, show_obs, bad_obs) if key == "obs" else bus.subscribe(expr, show)
     if args.last and key == "point":
         for k, payload in bus.get(expr, timeout_s=1.0):  # the fusion nodes' newest point per target
             show(k, payload)

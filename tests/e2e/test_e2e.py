@@ -43,7 +43,8 @@ def session(tmp_path_factory):
     while not site.exists():
         assert sim.poll() is None and time.time() < t_end, "simulator did not write its site file"
         time.sleep(0.05)
-    run = _start(["run", "--site", str(site)])
+    # both encodings: this test is an lvm.obs/1 JSON subscriber, and fusion must not fuse the copies twice
+    run = _start(["run", "--site", str(site), "--obs-wire", "both"])
     bus = Bus("mscms1", client_settings(endpoint))
     rec = {"points": [], "truth": [], "diag": [], "status": [], "alive": [], "obs": []}
     lock = threading.Lock()

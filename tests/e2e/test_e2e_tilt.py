@@ -33,7 +33,7 @@ def test_tilt_end_to_end(tmp_path):
         lock = threading.Lock()
         subs = [bus.subscribe(bus.keys.obs("*"), lambda k, p: (lock.acquire(), obs.append(json.loads(p)), lock.release())),
                 bus.subscribe(bus.keys.diag("**"), lambda k, p: diag.append(json.loads(p)))]
-        run = start(["run", "--site", str(site)])
+        run = start(["run", "--site", str(site), "--obs-wire", "both"])  # this test reads lvm.obs/1 JSON
         # the reminder repeats every 5 s: wait for both (at most 20 s on a loaded machine)
         t_end = time.time() + 20.0
         while time.time() < t_end and {d.get("sensor") for d in diag if d.get("event") == "not_fused"} != {"imu-1", "incl-1"}:

@@ -33,7 +33,7 @@ def test_tracker_end_to_end(tmp_path, scenario, unplug):
         while not site.exists():
             assert sim.poll() is None and time.time() < t_end
             time.sleep(0.05)
-        run = _start(["run", "--site", str(site)])
+        run = _start(["run", "--site", str(site), "--obs-wire", "both"])  # this test reads lvm.obs/1 JSON
         bus = Bus(scenario, client_settings(endpoint))
         rec = {"point": [], "truth": [], "diag": [], "obs": []}
         lock = threading.Lock()

@@ -12,6 +12,7 @@ import time
 import pytest
 
 from lvmd.bus import Bus, client_settings
+from lvmd.obsfeed import ObservationFeed
 from lvmd.procs import stop_group
 from tests.support.procs import free_port, start_lvmd
 
@@ -36,12 +37,11 @@ def test_workshop(tmp_path):
         obs_families, points = set(), []
         lock = threading.Lock()
 
-        def on_obs(k, p):
-            fam = k.rsplit("/", 1)[-1].split("-")[0]
+        def on_obs(observations):  # lvm.obsbatch/1, the daemon's default (lvmd.obsfeed decodes it)
             with lock:
-                obs_families.add(fam)
+                obs_families.update(o.sensor.split("-")[0] for o in observations)
 
-        subs = [bus.subscribe(bus.keys.obs("*"), on_obs),
+        subs = [ObservationFeed(bus, on_obs),
                 bus.subscribe(bus.keys.point("*"), lambda k, p: points.append(json.loads(p)))]
         run = start(["run", "--site", str(site)])
         time.sleep(12.0)

@@ -123,7 +123,8 @@ bus = Bus("mscms1", load_zenoh_file({node!r}))
 out = open({out!r}, "a", buffering=1)
 def keep(k, p):
     out.write(json.dumps({{"t": time.time(), "k": k, "p": p.decode("utf-8", "replace")}}) + "\\n")
-subs = [bus.subscribe(bus.keys.base + "/" + w, keep) for w in ("point/*", "obs/*", "diag/**", "status/fusion", "truth/*")]
+subs = [bus.subscribe(bus.keys.base + "/" + w, keep) for w in ("point/*", "obs/*", "obsbatch/*", "diag/**",
+        "status/fusion", "truth/*")]
 time.sleep({dur})
 """
 
@@ -213,7 +214,7 @@ def test_secured_hall_tls_users_acl_and_a_late_fusion_node(namespaces, tmp_path)
         procs.append(_in(ns["acq"], *lvmd, "run", "--site", str(site), "--role", "acquire", "--zenoh-config", acq_node))
         procs.append(_in(ns["fus"], py, "-c", VIEWER.format(root=root, node=viewer_node, out=str(seen), dur=120)))
         _wait_for("no observations crossed the router",
-                  lambda: sum("/obs/" in s["k"] for s in _samples(seen)) > 20, 25)
+                  lambda: sum("/obsbatch/" in s["k"] for s in _samples(seen)) > 20, 25)
         time.sleep(2.0)                  # the acquisition node's recent buffer fills
         fusion = _in(ns["fus"], *fuse_cmd)          # the fusion node starts late, with no site file
         fusion_log = LOGS[-1]

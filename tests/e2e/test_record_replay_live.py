@@ -25,14 +25,15 @@ def _wait_for(path: Path, proc, seconds: float = 20.0) -> None:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """4 s of the MScMS-I simulator recorded by `lvmd record`, listener A unplugged for 1 s."""
+    """7 s of the MScMS-I simulator recorded by `lvmd record`, listener A unplugged for 1 s 4 s after the
+    simulator started (the recorder takes 2–3 s to start on a loaded host: an earlier unplug fell before it)."""
     d = tmp_path_factory.mktemp("rec")
     site = d / "site.toml"
     sim = start_lvmd("sim", "--scenario", "mscms1", "--site-out", str(site), "--dir", str(d),
-                     "--zenoh", f"tcp/127.0.0.1:{free_port()}", "--unplug", "cricket-A:1.5:1.0")
+                     "--zenoh", f"tcp/127.0.0.1:{free_port()}", "--unplug", "cricket-A:4:1.0")
     try:
         _wait_for(site, sim)
-        rec = start_lvmd("record", "--site", str(site), "--out", str(d / "rec"), "--duration", "4.5")
+        rec = start_lvmd("record", "--site", str(site), "--out", str(d / "rec"), "--duration", "7")
         out, _ = rec.communicate(timeout=60)
         assert rec.returncode == 0, out
     finally:

@@ -1,0 +1,114 @@
+"""An acquisition node's observations as lvm.obsbatch/1 samples (issue 13 item 1).
+
+A device's driver hands its observations one at a time (the `DeviceLink`); a `DeviceBatcher`
+gathers them and publishes one batch on `obsbatch/<device>` when `max_rows` are held or the oldest
+has waited `max_age_s` (default 1 ms: the observations of one device read). The age is kept by one
+`Flusher` thread per node, which sleeps until the earliest deadline of any device, so a device that
+goes quiet still has its last observations out within `max_age_s` plus a thread switch.
+
+`obs_wire` of a node (`[zenoh] obs_wire`, `lvmd run --obs-wire`):
+- "batch" (the default): batches only;
+- "json": lvm.obs/1 JSON on `obs/<sensor>`, one sample per observation (lvmd before issue 13);
+- "both": the two; the JSON copies carry the zenoh attachment `lvmd.bus.COPY`, so fusion nodes
+  (and lvmd.obsfeed) skip them while any other subscriber sees plain lvm.obs/1 samples.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+from lvmd.model import Observation
+from lvmd.obsbatch import MAX_BATCH_ROWS, encode
+
+log = logging.getLogger("lvmd.daemon")
+
+#: Observations held at most before a batch is published, and the longest an observation waits.
+DEFAULT_MAX_ROWS = 256
+DEFAULT_MAX_AGE_S = 0.001
+
+
+class Flusher:
+    """One thread that publishes every batcher's held observations when they reach their age."""
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[float, int, DeviceBatcher]] = []
+        self._cv = threading.Condition()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._main, name="batch-flush", daemon=True)
+        self._thread.start()
+
+    def due(self, batcher: DeviceBatcher, deadline: float) -> None:
+        with self._cv:
+            first = not self._heap or deadline < self._heap[0][0]
+            heapq.heappush(self._heap, (deadline, id(batcher), batcher))
+            if first:
+                self._cv.notify()
+
+    def _main(self) -> None:
+        while True:
+            with self._cv:
+                while not self._stopped and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    self._cv.wait(None if not self._heap else self._heap[0][0] - time.monotonic())
+                if self._stopped:
+                    return
+                _, _, batcher = heapq.heappop(self._heap)
+            try:
+                batcher.flush()
+            except Exception:  # a failing publish must not stop the other devices' batches
+                log.exception("publishing a batch of %s failed", batcher.device)
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stopped = True
+            self._cv.notify()
+        self._thread.join(1.0)
+
+
+class DeviceBatcher:
+    """The observations of one device, published as batches through `publish(payload, observations)`.
+    Thread-safe: the driver's thread adds, the flusher's publishes."""
+
+    def __init__(
+        self,
+        device: str,
+        publish: Callable[[bytes, list[Observation]], None],
+        flusher: Flusher,
+        max_rows: int = DEFAULT_MAX_ROWS,
+        max_age_s: float = DEFAULT_MAX_AGE_S,
+    ) -> None:
+        if not 0 < max_rows <= MAX_BATCH_ROWS:
+            raise ValueError(f"max_rows must be 1..{MAX_BATCH_ROWS}, got {max_rows}")
+        self.device = device
+        self.publish = publish
+        self.flusher = flusher
+        self.max_rows = max_rows
+        self.max_age_s = max_age_s
+        self._held: list[Observation] = []
+        self._lock = threading.Lock()
+        #: Batches and observations published (the status sample shows them).
+        self.batches = 0
+        self.rows = 0
+
+    def add(self, obs: Observation) -> None:
+        with self._lock:
+            self._held.append(obs)
+            n = len(self._held)
+        if n >= self.max_rows:
+            self.flush()
+        elif n == 1:
+            self.flusher.due(self, time.monotonic() + self.max_age_s)
+
+    def flush(self) -> None:
+        """Publish what is held (nothing when a full batch went out since the deadline was set).
+        The lock is held while publishing, so batches leave in the order of their observations."""
+        with self._lock:
+            held, self._held = self._held, []
+            if not held:
+                return
+            self.publish(encode(held, self.device), held)
+            self.batches += 1
+            self.rows += len(held)
