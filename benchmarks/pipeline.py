@@ -114,6 +114,35 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
             shutil.rmtree(work, ignore_errors=True)
 
 
+def cost_and_floors(res: dict, floor_s: float) -> None:
+    """CPU µs per observation of each process, and lvmd's acquisition + fusion against the floor of
+    benchmarks/floor.py: a bare zenoh publisher and subscriber moving, at the same rates, one
+    lvm.obs/1-sized sample per observation, and one batch-sized sample per batch (issue 13 item 4)."""
+    from benchmarks.floor import floor
+
+    n_obs = res["counts"].get("obs", 0)
+    if not n_obs:
+        print("cost: no observations measured")
+        return
+    rate = n_obs / res["elapsed_s"]
+    per_obs = {k: 1e4 * v * res["elapsed_s"] / n_obs for k, v in res["cpu_percent"].items()}
+    print("CPU per observation: " + ", ".join(f"{k} {v:.0f} µs" for k, v in per_obs.items()))
+    lvmd_us = per_obs.get("daemon", 0.0) + per_obs.get("fuse", 0.0)
+    counters = [s.get("counters") or {} for s in res["status"].values()]
+    batches, batch_bytes = sum(c.get("batches", 0) for c in counters), sum(c.get("batch_bytes", 0) for c in counters)
+    json_size = res["counts"].get("json_bytes", 0) / max(res["counts"].get("json_sampled", 0), 1) or 340
+    floors = [("one lvm.obs/1 sample per observation", rate, json_size, 1.0)]
+    if batches:
+        per_batch = n_obs / max(res["counts"].get("samples", 1), 1)
+        floors.append(("one batch sample per read", rate / per_batch, batch_bytes / batches, per_batch))
+    for what, r, size, per_sample in floors:
+        f = floor(r, int(size), floor_s)
+        us = (f["pub_us_per_sample"] + f["sub_us_per_sample"]) / per_sample
+        print(f"floor, {what}: {r:.0f} samples/s of {size:.0f} B: publisher {f['pub_us_per_sample']:.0f} + "
+              f"subscriber {f['sub_us_per_sample']:.0f} µs per sample = {us:.1f} µs per observation "
+              f"({f['lost']} lost); lvmd acquire + fuse {lvmd_us:.0f} µs per observation = {lvmd_us / us:.1f}× this floor")
+
+
 def report(res: dict, soak: bool, verbose: bool = False) -> None:
     st = res["status"]
     fusion = st.get("fusion", {})
@@ -174,6 +203,8 @@ def main() -> None:
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
     ap.add_argument("--obs-wire", choices=["batch", "json"], default="batch",
                     help="how the acquisition node publishes (default batch: lvm.obsbatch/1; json: lvm.obs/1 as before)")
+    ap.add_argument("--floor-seconds", type=float, default=10.0,
+                    help="seconds of each floor run (benchmarks/floor.py) after the measurement; 0: no floor")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
     ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
     ap.add_argument("--verbose", action="store_true", help="latency per device")
@@ -181,6 +212,8 @@ def main() -> None:
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
               args.obs_wire)
     report(res, soak=bool(args.soak), verbose=args.verbose)
+    if args.floor_seconds > 0:
+        cost_and_floors(res, args.floor_seconds)
     if args.json:
         print(json.dumps({k: v for k, v in res.items() if k != "status"}))
 

@@ -65,6 +65,9 @@ def main() -> None:
                 last_seq[stream] = o.seq
                 if measuring.is_set():
                     counts["obs"] += 1
+                    if counts["obs"] % 50 == 1:  # the lvm.obs/1 size, for the floor of benchmarks/floor.py
+                        counts["json_sampled"] += 1
+                        counts["json_bytes"] += len(o.to_json())
                     if o.t_host_ns:
                         obs_lat.append((now - o.t_host_ns) / 1e6)
                     dev_lat[dev].append(((now - o.t_ns) / 1e6, (now - (o.t_host_ns or o.t_ns)) / 1e6))

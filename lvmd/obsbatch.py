@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from lvmd.errors import WireError
-from lvmd.model import KIND_COMPONENTS, MAX_ID_LEN, Observation, check_covariance, parse_json
+from lvmd.model import KIND_COMPONENTS, MAX_ID_LEN, Observation, parse_json
 
 BATCH_SCHEMA = "lvm.obsbatch/1"
 MAGIC = b"LVMB"
@@ -287,7 +287,10 @@ def read_batch(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> Batch:
     end = PREAMBLE.size + h
     if len(payload) < end:
         raise WireError("(batch)", f"truncated inside the header ({len(payload)} of {end} bytes)")
-    header, raw_cols = _header(bytes(payload[PREAMBLE.size : end]), n)
+    header, raw_cols = _header(bytes(payload[PREAMBLE.size : end]))
+    rows = header.get("raw_rows")
+    if rows is not None and len(rows) != n:
+        raise WireError("raw_rows", f"{len(rows)} objects for {n} observations")
     size = row_struct(raw_cols).size
     if len(payload) - end != n * size:
         short = " (truncated)" if len(payload) - end < n * size else ""
@@ -296,11 +299,11 @@ def read_batch(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> Batch:
 
 
 @functools.lru_cache(maxsize=1024)
-def _header(text: bytes, n: int) -> tuple[dict[str, Any], RawCols]:
+def _header(text: bytes) -> tuple[dict[str, Any], RawCols]:
     """The parsed and checked header; cached, because one device sends the same header again and
     again (the same sensor, target and raw columns), so only its first batch pays for the check."""
     header = parse_json(text, MAX_HEADER_BYTES)
-    return header, _check_header(header, n)
+    return header, _check_header(header)
 
 
 def _ids(header: dict, name: str) -> list:
@@ -313,7 +316,7 @@ def _ids(header: dict, name: str) -> list:
     return v
 
 
-def _check_header(header: Any, n: int) -> RawCols:
+def _check_header(header: Any) -> RawCols:
     if not isinstance(header, dict):
         raise WireError("(header)", "expected a JSON object")
     if header.get("schema") != BATCH_SCHEMA:
@@ -354,8 +357,8 @@ def _check_header(header: Any, n: int) -> RawCols:
         if code == "j" and not (isinstance(values, dict) and isinstance(values.get(str(c)), list)):
             raise WireError("raw_values", f"raw column {c} has no values")
     rows = header.get("raw_rows")
-    if rows is not None and not (isinstance(rows, list) and len(rows) == n and all(isinstance(r, dict) for r in rows)):
-        raise WireError("raw_rows", f"expected {n} objects")
+    if rows is not None and not (isinstance(rows, list) and all(isinstance(r, dict) for r in rows)):
+        raise WireError("raw_rows", "expected a list of objects")
     if rows is not None and raw:
         raise WireError("raw_rows", "both raw columns and raw rows")
     return tuple((tuple(c[0]), c[1]) for c in raw)
@@ -415,20 +418,38 @@ def decode(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> tuple[list[Obser
 
 
 def _checked_values(comps: tuple[str, ...], v: tuple, c: tuple, k: int) -> tuple[dict[str, float], np.ndarray]:
-    """Values and covariance of one row, with lvm.obs/1's checks (Observation.from_dict)."""
-    values = {}
-    for name, x in zip(comps, v, strict=False):
+    """Values and covariance of one row, with lvm.obs/1's checks (Observation.from_dict and
+    check_covariance: finite, a positive distance, symmetric to 1e-9 relative, positive definite
+    by Sylvester's criterion), on the row's floats without an intermediate array."""
+    values = dict(zip(comps, v, strict=False))
+    for name, x in values.items():
         if not math.isfinite(x):
             raise WireError(name, f"not finite: {x!r}")
-        values[name] = x
     if comps[0] == "d" and not v[0] > 0.0:
         raise WireError("d", f"distance must be positive, got {v[0]}")
-    m = [list(c[3 * i : 3 * i + k]) for i in range(k)]
-    if not all(math.isfinite(x) for row in m for x in row):
+    if k == 1:
+        if not math.isfinite(c[0]):
+            raise WireError("cov", "contains a non-finite number")
+        if not c[0] > 0.0:
+            raise WireError("cov", "not positive definite")
+        return values, np.array([[c[0]]])
+    m = c[0:2] + c[3:5] if k == 2 else c
+    if not all(math.isfinite(x) for x in m):
         raise WireError("cov", "contains a non-finite number")
-    cov = np.array(m)
-    check_covariance(cov)
-    return values, cov
+    tol = 1e-9 * (max(abs(x) for x in m) or 1e-300)
+    if k == 2:
+        if abs(c[1] - c[3]) > tol:
+            raise WireError("cov", "not symmetric")
+        if not (c[0] > 0.0 and c[0] * c[4] - c[1] * c[3] > 0.0):
+            raise WireError("cov", "not positive definite")
+        return values, np.array(m).reshape(2, 2)
+    if abs(c[1] - c[3]) > tol or abs(c[2] - c[6]) > tol or abs(c[5] - c[7]) > tol:
+        raise WireError("cov", "not symmetric")
+    d2 = c[0] * c[4] - c[1] * c[3]
+    d3 = c[0] * (c[4] * c[8] - c[5] * c[7]) - c[1] * (c[3] * c[8] - c[5] * c[6]) + c[2] * (c[3] * c[7] - c[4] * c[6])
+    if not (c[0] > 0.0 and d2 > 0.0 and d3 > 0.0):
+        raise WireError("cov", "not positive definite")
+    return values, np.array(c).reshape(3, 3)
 
 
 def _raw_values(raw_cols: RawCols, vals: tuple, strings: list, h: dict, row: int) -> list[Any]:

@@ -89,6 +89,7 @@ class DeviceSupervisor:
         key = self.bus.keys.obsbatch(self.device.id)
         self.bus.put(key, payload)
         self.counters["batches"] += 1
+        self.counters["batch_bytes"] += len(payload)
         if self.recent is not None:
             self.recent.add(key, max(o.t_ns for o in held), payload)
         if self.json:

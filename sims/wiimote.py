@@ -12,6 +12,7 @@ report bytes (never imports the driver).
 
 from __future__ import annotations
 
+import select
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -88,15 +89,14 @@ class WiimoteCamera:
         loc = (X - self.position) @ self.R
         lo, hi = RANGE.get(self.marker_diameter, (0.3, 6.0))
         seen = {}
-        for k, p in enumerate(loc):
-            dist = np.linalg.norm(p)
-            if p[2] <= 0 or not lo <= dist <= hi:
-                continue
-            uv = self.model.project(p) + self.rng.normal(0, self.sigma_px, 2)
-            if not self.model.in_view(uv):
-                continue
-            size = int(np.clip(round(self.marker_diameter * self.model.f[0] / dist / 8), 1, 15))
-            seen[k] = (round(uv[0]), round(uv[1]), size)
+        dist = np.linalg.norm(loc, axis=1)
+        ahead = np.flatnonzero((loc[:, 2] > 0) & (dist >= lo) & (dist <= hi))
+        if len(ahead):  # all markers at once; the noise drawn in the markers' order, as one by one
+            uv = self.model.project(loc[ahead]) + self.rng.normal(0, self.sigma_px, (len(ahead), 2))
+            sizes = np.clip(np.round(self.marker_diameter * self.model.f[0] / dist[ahead] / 8), 1, 15)
+            for marker, (u, v), size, ok in zip(ahead.tolist(), uv, sizes, self.model.in_view(uv), strict=True):
+                if ok:
+                    seen[marker] = (round(u), round(v), int(size))
         if self.rng.random() < self.false_blob:
             seen[-1] = (int(self.rng.integers(0, 1024)), int(self.rng.integers(0, 768)), 1)
         # sticky slots: keep the slot of a marker still in view, new ones take the lowest free slot
@@ -208,5 +208,19 @@ class WiimoteSimulator(Listening):
                         self._send(rep)
                         self.stats["reports"] += 1
                 next_t += period
-            stop.wait(0.002)
+            self._idle(stop, next_t - (_time.monotonic() - t0))
         self.unplug()
+
+    def _idle(self, stop, until_next_s: float) -> None:
+        """Sleep until the next report is due, waking at once for the driver's commands (select on
+        the stream) and at least every 20 ms for a stop or an unplug. (A 2 ms poll per camera cost
+        the simulator 6,000 wake-ups a second for 12 cameras; benchmarks/pipeline.py.)"""
+        wait = min(max(until_next_s, 0.0), 0.02)
+        client = self.client
+        if client is None:
+            stop.wait(wait)
+            return
+        try:
+            select.select([client], [], [], wait)
+        except (OSError, ValueError):  # closed meanwhile: the next _poll notices
+            stop.wait(wait)

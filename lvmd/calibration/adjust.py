@@ -64,9 +64,16 @@ class Solution:
     mdb_sigma: np.ndarray  # (n,) minimal detectable bias in σ of the row
     datum_defect: int
     log: list[dict]
+    #: (χ², dof) of the adjustment of all observations when data snooping then set some aside
+    before_snooping: tuple[float, int] | None = None
 
     def global_test(self, alpha: float = 0.05) -> dict:
-        return global_test(self.chi2, self.dof, alpha)
+        """The global test (two-sided χ²) of the model: of all observations when data snooping
+        followed (Baarda's order: detection by the global test, then localisation by w-tests;
+        after the largest residuals are set aside the χ² of the rest is biased low, ≈ 1–2 % at
+        |w| > 3.29, and its lower bound would fail on clean data), else of this adjustment."""
+        chi2, dof = self.before_snooping or (self.chi2, self.dof)
+        return global_test(chi2, dof, alpha) | {"of": "all observations" if self.before_snooping else "this adjustment"}
 
 
 def global_test(chi2: float, dof: int, alpha: float = 0.05) -> dict:

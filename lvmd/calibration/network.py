@@ -437,6 +437,7 @@ class Network:
         self._check_frame(sol)
         if not robust:
             return sol
+        first = (sol.chi2, sol.dof)
         obs_rows = self._observation_rows()
         out = np.zeros(len(obs_rows), bool)
         for _ in range(max_rounds):
@@ -453,6 +454,8 @@ class Network:
         sol.w = self._all_w(sol)
         sol.dof -= int(np.sum(self.row_weight == 0.0))
         sol.s0 = float(np.sqrt(sol.chi2 / sol.dof)) if sol.dof > 0 else float("nan")
+        if self.row_weight.min() == 0.0:
+            sol.before_snooping = first
         return sol
 
     def _observation_rows(self) -> list[slice]:

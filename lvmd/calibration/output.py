@@ -131,7 +131,15 @@ def cameras_report(cal: Cameras, sol: Solution, alpha: float = 0.05) -> dict[str
 
 
 def _header(
-    plan, converged: bool, iterations: int, s0: float, chi2: float, dof: int, defect: int, alpha: float
+    plan,
+    converged: bool,
+    iterations: int,
+    s0: float,
+    chi2: float,
+    dof: int,
+    defect: int,
+    alpha: float,
+    test: dict | None = None,
 ) -> dict:
     return {
         "schema": "lvm.calibration/1",
@@ -144,7 +152,7 @@ def _header(
         "s0": s0,
         "chi2": chi2,
         "dof": dof,
-        "global_test": global_test(chi2, dof, alpha),
+        "global_test": test or global_test(chi2, dof, alpha),
     }
 
 
@@ -241,7 +249,17 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
     strong = _correlations(net, sol)
     guidance = _guidance(net.site, net.plan, net.assigned, list(net.layout.sensor_col))
     return (
-        _header(net.plan, sol.converged, sol.iterations, sol.s0, sol.chi2, sol.dof, sol.datum_defect, alpha)
+        _header(
+            net.plan,
+            sol.converged,
+            sol.iterations,
+            sol.s0,
+            sol.chi2,
+            sol.dof,
+            sol.datum_defect,
+            alpha,
+            sol.global_test(alpha),
+        )
         | {
             "held_sensors": net.held,
             "dropped_stations": net.dropped_stations,
@@ -249,6 +267,10 @@ def report(net: Network, sol: Solution, alpha: float = 0.05) -> dict[str, Any]:
             "stations": stations,
             "observations": observations,
             "outliers": sum(o["outlier"] for o in observations),
+            # with `robust` (the plan's default) the outliers were set aside and the network solved
+            # again without them (iterated data snooping, Network.solve)
+            "robust": net.plan.robust,
+            "set_aside_rows": int(np.count_nonzero(net.row_weight == 0.0)),
             "correlations_above_0_9": strong,
             "ignored": dict(net.assigned.ignored),
             "guidance": guidance,

@@ -70,6 +70,9 @@ class Plan:
     document: dict[str, Any] = field(default_factory=dict)
     lengths: list[Length] = field(default_factory=list)
     average: str = "median"
+    #: `network`: iterated data snooping (observations failing the w-test set aside and readmitted
+    #: when they pass again); false: flagged only (an extension of the contract, default true)
+    robust: bool = True
 
     def estimated(self, sensor_ids) -> list[str]:
         """The sensor ids (of `sensor_ids`) the plan estimates: ids or globs in `estimate`."""
@@ -116,6 +119,7 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
     average = tables.get(cal, "average", "calibration", source, (str,), "median")
     if average not in AVERAGES:
         raise SiteError(source, "calibration.average", f"expected one of {', '.join(AVERAGES)}, got {average!r}")
+    robust = tables.get(cal, "robust", "calibration", source, (bool,), True)
     bodies: dict[str, Body] = {}
     for i, b in enumerate(tables.get(cal, "body", "calibration", source, (list,))):
         where = f"calibration.body[{i}]"
@@ -189,6 +193,7 @@ def parse_plan(doc: dict[str, Any], source: str = "<plan>") -> Plan:
         doc,
         lengths,
         average,
+        robust,
     )
 
 

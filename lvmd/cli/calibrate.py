@@ -153,6 +153,7 @@ def _say(line: str) -> None:
 
 
 def _network(site, plan, observations):
+    from lvmd.calibration.adjust import W_CRIT
     from lvmd.calibration.network import Network
     from lvmd.calibration.output import calibrated_site, report
 
@@ -163,8 +164,14 @@ def _network(site, plan, observations):
     )
     for sid, why in net.dropped_stations.items():
         _say(f"  station {sid} set aside: {why}")
-    sol = net.solve()
-    return report(net, sol), calibrated_site(net, sol)
+    sol = net.solve(robust=plan.robust)
+    rep = report(net, sol)
+    if plan.robust:
+        _say(
+            f"data snooping: {rep['set_aside_rows']} observation row(s) set aside (|w| > {W_CRIT:.2f}), "
+            "the network solved again without them (plan: robust = false keeps them)"
+        )
+    return rep, calibrated_site(net, sol)
 
 
 def _mscms1(site, plan, observations):
@@ -219,7 +226,8 @@ def run(args: argparse.Namespace) -> int:
     _say(
         f"{'converged' if rep['converged'] else 'NOT converged'} in {rep['iterations']} iteration(s); "
         f"s0 = {rep['s0']:.3f}, χ² = {rep['chi2']:.1f} for {rep['dof']} dof "
-        f"(global test {'passed' if test['passed'] else 'FAILED'}), {rep['outliers']} outlier(s); {args.site_out}"
+        f"(global test{' of all observations' if test.get('of') == 'all observations' else ''} "
+        f"{'passed' if test['passed'] else 'FAILED'}), {rep['outliers']} outlier(s); {args.site_out}"
     )
     for sid, s in rep["sensors"].items():
         print(

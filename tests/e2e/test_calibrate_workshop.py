@@ -21,11 +21,6 @@ from tests.support.calibration_e2e import run_accepts, sim_and_calibrate
 pytestmark = pytest.mark.e2e
 
 
-@pytest.mark.xfail(
-    reason="under the full suite's load on a 2-core host the live session's data degrade (s0 2.9–17 in CI runs "
-    "against 1.00 standalone, where it passes): cause under investigation, issue 12's note",
-    strict=False,
-)
 def test_workshop_cal_sim_calibrate_live_run(tmp_path):
     cal, _ = sim_and_calibrate(tmp_path, "workshop-cal", ("--clean", "--seed", "7"), duration_s=200.0)
     assert cal.returncode == 0, cal.stderr[-3000:]
@@ -33,6 +28,9 @@ def test_workshop_cal_sim_calibrate_live_run(tmp_path):
     rep = json.loads((tmp_path / "r.json").read_text())
     t = tomllib.loads((tmp_path / "truth.toml").read_text())
     assert rep["converged"], cal.stderr[-3000:]
+    # the simulated cameras' false blobs are gross outliers (|w| up to 570 in a run where they were
+    # only flagged: NEES 465 against 141): the plan's default robust solve sets them aside
+    assert rep["robust"] and "data snooping:" in cal.stderr
     assert set(rep["held_sensors"]) >= set(t["held"])
     assert rep["guidance"]["missing"] == []
     true = {s["id"]: np.array(s["position"]) for s in t["sensor"]}

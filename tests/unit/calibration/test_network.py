@@ -168,6 +168,13 @@ def test_a_plan_names_the_key_it_cannot_use():
     bad["calibration"]["station"][0]["body"] = "bar"
     with pytest.raises(SiteError, match=r"calibration.station\[0\].body: no body 'bar'"):
         parse_plan(bad, "p.toml")
+    assert parse_plan(good, "p.toml").robust  # data snooping unless the plan says robust = false
+    flagged_only = calsim.plan_document(["cam-*"])
+    flagged_only["calibration"]["robust"] = False
+    assert not parse_plan(flagged_only, "p.toml").robust
+    flagged_only["calibration"]["robust"] = "yes"
+    with pytest.raises(SiteError, match=r"robust"):
+        parse_plan(flagged_only, "p.toml")
 
 
 def test_observation_rows_batched_equal_one_at_a_time():

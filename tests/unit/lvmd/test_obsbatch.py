@@ -178,3 +178,23 @@ def test_nested_raw_objects_travel_as_typed_columns():
     (o,), _ = obsbatch.decode(obsbatch.encode([tracker(5)]))
     assert o.raw == {"emscon": {"dVal1": 0.5, "status": 0, "mode": "ADM"}, "device": "lt-1"}
     assert list(o.raw) == ["emscon", "device"] and list(o.raw["emscon"]) == ["dVal1", "status", "mode"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(sorted(KIND_COMPONENTS)),
+       st.lists(st.floats(-2, 2), min_size=9, max_size=9), st.floats(-1.0, 10.0), st.booleans())
+def test_a_row_is_refused_exactly_when_lvm_obs_1_refuses_it(kind, cov9, d, symmetric):
+    """The batch decoder's own checks against Observation.from_dict, on any covariance and distance."""
+    k = len(KIND_COMPONENTS[kind])
+    m = np.array(cov9).reshape(3, 3)[:k, :k]
+    if symmetric:
+        m = (m + m.T) / 2
+    o = _obs(0, kind=kind, values={c: (d if c == "d" else 0.1) for c in KIND_COMPONENTS[kind]}, cov=m)
+    try:
+        Observation.from_json(o.to_json())
+        json_refuses = None
+    except WireError as e:
+        json_refuses = e.field
+    obs, bad = obsbatch.decode(obsbatch.encode([o]))
+    assert (bad[0][1].field if bad else None) == json_refuses
+    assert len(obs) == (0 if bad else 1)

@@ -1,0 +1,25 @@
+"""The camera model's two paths (lvmd.sensors.camera): plain floats for one report's few blobs,
+numpy arrays for more, the same numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lvmd.sensors.camera import SCALAR_MAX, CameraModel
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_scalar_path_equals_the_array_path(seed):
+    rng = np.random.default_rng(seed)
+    k = tuple(rng.uniform(-0.1, 0.1, 5) * [1, 0.3, 0.01, 0.01, 0.1]) if seed % 4 else (0.0,) * 5
+    m = CameraModel(f=tuple(rng.uniform(800, 1500, 2)), c=tuple(rng.uniform([400, 300], [600, 450])),
+                    skew=float(rng.uniform(-1, 1)), k=k)
+    uv = rng.uniform([0, 0], [1024, 768], (int(rng.integers(1, SCALAR_MAX + 1)), 2))
+    a = rng.uniform(0.1, 0.5)
+    cov = np.array([[a, 0.05], [0.05, 0.4]])
+    ang, c = m.pixels_to_angles(uv, cov)                       # the scalar path
+    ang_a, c_a = m.pixels_to_angles(uv[None], cov)             # (1, n, 2): the array path
+    assert np.allclose(ang, ang_a[0], rtol=0, atol=1e-12)
+    assert np.allclose(c, c_a[0], rtol=1e-9, atol=0)
+    assert ang.shape == (len(uv), 2) and c.shape == (len(uv), 2, 2)
