@@ -22,8 +22,13 @@ from tests.support.procs import start_lvmd
 pytestmark = pytest.mark.e2e
 
 
+_STARTED: list = []
+
+
 def _start(args):
-    return start_lvmd(*args)
+    p = start_lvmd(*args)
+    _STARTED.append(p)  # stopped by the fixture if its set-up fails (else they outlive the test run)
+    return p
 
 
 def _stop(p):
@@ -33,6 +38,15 @@ def _stop(p):
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
+    try:
+        yield from _session(tmp_path_factory)
+    except BaseException:
+        for p in _STARTED:
+            stop_group(p, 10.0)
+        raise
+
+
+def _session(tmp_path_factory):
     from tests.support.procs import free_port
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     d = tmp_path_factory.mktemp("e2e")
