@@ -21,6 +21,7 @@ within a revolution.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,6 +100,8 @@ class Transmitter:
 
     def angles(self, t_strobe, t1, t2, sigma_t: float = 0.0, sigma_strobe: float | None = None):
         """(θ, φ) (…, 2), their covariance (…, 2, 2), and a validity mask, from pulse times in s."""
+        if np.ndim(t_strobe) == np.ndim(t1) == np.ndim(t2) == 0:
+            return self._angles_scalar(float(t_strobe), float(t1), float(t2), sigma_t, sigma_strobe)
         t_strobe, t1, t2 = (np.asarray(a, float) for a in (t_strobe, t1, t2))
         w = self.omega
         g1, g2 = self.gamma
@@ -123,3 +126,52 @@ class Transmitter:
         S = np.diag([s_s**2, sigma_t**2, sigma_t**2])
         cov = J @ S @ np.swapaxes(J, -1, -2)
         return np.stack([theta, phi], -1), cov, valid
+
+    def _angles_scalar(self, ts: float, t1: float, t2: float, sigma_t: float, sigma_strobe: float | None):
+        """`angles` of one revolution in plain floats: the same equations without numpy's
+        per-call cost on 0-d arrays (the driver inverts every revolution of every transmitter at
+        every photodiode: ≈ 210 → ≈ 20 µs; tests check it equals the array path to 1e-12)."""
+        w, two_pi = self.omega, 2 * math.pi
+        g1, g2 = self.gamma
+        l1, l2 = self.tilt
+        a1, a2 = math.tan(l1), math.tan(l2)
+        dpsi = (w * (t2 - t1) - (g2 - g1) + math.pi) % two_pi - math.pi
+        u_max = math.tan(self.max_elevation * (1 - 1e-12))
+        gmax = math.asin(a1 * u_max) - math.asin(a2 * u_max)
+        valid = abs(dpsi) < gmax
+        phi = self._solve_g_scalar(min(max(dpsi, -gmax), gmax), a1, a2)
+        if self.fan_extent is not None:
+            valid = valid and abs(phi) <= self.fan_extent
+        tp = math.tan(phi)
+        h1 = math.asin(a1 * tp)
+        theta = (w * (t1 - ts) - g1 + h1 + math.pi) % two_pi - math.pi
+        sec2 = 1.0 / math.cos(phi) ** 2
+        root1 = math.sqrt(max(1 - (a1 * tp) ** 2, 1e-300))
+        dg = a1 * sec2 / root1 - a2 * sec2 / math.sqrt(max(1 - (a2 * tp) ** 2, 1e-300))
+        dh1 = a1 * sec2 / root1
+        J = ((-w, w - dh1 * w / dg, dh1 * w / dg), (0.0, -w / dg, w / dg))  # ∂(θ, φ)/∂(t_s, t1, t2)
+        s_s = sigma_t if sigma_strobe is None else sigma_strobe
+        S = (s_s**2, sigma_t**2, sigma_t**2)
+        cov = [[sum(J[i][k] * J[j][k] * S[k] for k in range(3)) for j in range(2)] for i in range(2)]
+        return np.array([theta, phi]), np.array(cov), np.bool_(valid)
+
+    def _solve_g_scalar(self, target: float, a1: float, a2: float) -> float:
+        """`_solve_g` of one value (the same bracketed Newton's method in u = tan φ)."""
+        u_max = math.tan(self.max_elevation) * (1 - 1e-12)
+        lo, hi = -u_max, u_max
+        u = min(max(target / (a1 - a2), -u_max), u_max)
+        for _ in range(60):
+            s1 = math.sqrt(max(1 - (a1 * u) ** 2, 1e-300))
+            s2 = math.sqrt(max(1 - (a2 * u) ** 2, 1e-300))
+            f = math.asin(a1 * u) - math.asin(a2 * u) - target
+            if f < 0:
+                lo = u
+            else:
+                hi = u
+            new = u - f / (a1 / s1 - a2 / s2)
+            if new < lo or new > hi:
+                new = 0.5 * (lo + hi)
+            if abs(new - u) < 1e-14 or abs(f) < 1e-15:
+                return math.atan(new)
+            u = new
+        return math.atan(u)

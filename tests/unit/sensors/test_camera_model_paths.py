@@ -23,3 +23,21 @@ def test_the_scalar_path_equals_the_array_path(seed):
     assert np.allclose(ang, ang_a[0], rtol=0, atol=1e-12)
     assert np.allclose(c, c_a[0], rtol=1e-9, atol=0)
     assert ang.shape == (len(uv), 2) and c.shape == (len(uv), 2, 2)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_rotary_laser_scalar_path_equals_the_array_path(seed):
+    """lvmd.sensors.rlat: one revolution in plain floats against the same on arrays of one."""
+    from lvmd.sensors.rlat import Transmitter
+
+    rng = np.random.default_rng(seed)
+    tx = Transmitter(float(rng.uniform(30, 60)), tuple(np.radians(rng.uniform([20, -40], [40, -20]))),
+                     (0.0, float(rng.uniform(1.0, 2.0))), float(np.radians(30)) if seed % 3 == 0 else None)
+    ts = float(rng.uniform(0, 1))
+    t1, t2 = ts + np.sort(rng.uniform(0, 1 / tx.rev_hz, 2))
+    one = tx.angles(ts, t1, t2, sigma_t=1e-7, sigma_strobe=2e-7 if seed % 2 else None)     # scalar path
+    arr = tx.angles(np.array([ts]), np.array([t1]), np.array([t2]), sigma_t=1e-7,
+                    sigma_strobe=2e-7 if seed % 2 else None)                               # array path
+    assert bool(one[2]) == bool(arr[2][0])
+    assert np.allclose(one[0], arr[0][0], rtol=0, atol=1e-12)
+    assert np.allclose(one[1], arr[1][0], rtol=1e-9, atol=1e-30)
