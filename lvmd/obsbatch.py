@@ -371,6 +371,9 @@ def decode(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> tuple[list[Obser
     h = b.header
     sensors, targets, flags, strings = h["sensors"], h["targets"], h["flags"], h["strings"]
     raw_paths = [path for path, _ in b.raw_cols]
+    # the common case, flat numeric raw objects: the row's values as they are (no table, no nesting)
+    flat_keys = [p[0] for p in raw_paths] if all(len(p) == 1 for p in raw_paths) else None
+    plain = flat_keys is not None and all(code in "ifb" for _, code in b.raw_cols)
     raw_rows = h.get("raw_rows")
     out: list[Observation] = []
     bad: list[tuple[int, WireError]] = []
@@ -396,8 +399,11 @@ def decode(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> tuple[list[Obser
             continue
         if raw_rows is not None:
             raw = copy.deepcopy(raw_rows[i])
+        elif plain and flat_keys is not None:
+            raw = dict(zip(flat_keys, r[_CORE_VALUES:], strict=True))
         else:
-            raw = _nest(raw_paths, _raw_values(b.raw_cols, r[_CORE_VALUES:], strings, h, i))
+            vals = _raw_values(b.raw_cols, r[_CORE_VALUES:], strings, h, i)
+            raw = dict(zip(flat_keys, vals, strict=True)) if flat_keys is not None else _nest(raw_paths, vals)
         out.append(
             Observation(
                 site=site,
