@@ -71,9 +71,22 @@ class CameraModel:
     def project(self, X_local: np.ndarray) -> np.ndarray:
         """Pixels (…, 2) of points in the camera frame (Z > 0)."""
         X_local = np.asarray(X_local, float)
+        if X_local.ndim == 2 and len(X_local) <= SCALAR_MAX:
+            return np.array([self._project_scalar(*p) for p in X_local.tolist()]).reshape(-1, 2)
         x, y = X_local[..., 0] / X_local[..., 2], X_local[..., 1] / X_local[..., 2]
         xd, yd = self.distort(x, y)
         return np.stack([self.c[0] + self.f[0] * xd + self.skew * yd, self.c[1] + self.f[1] * yd], axis=-1)
+
+    def _project_scalar(self, X: float, Y: float, Z: float) -> tuple[float, float]:
+        """`project` of one point in plain floats (the simulators project a camera's few markers
+        100 times a second; tests check it equals the array path)."""
+        k1, k2, p1, p2, k3 = self.k
+        x, y = X / Z, Y / Z
+        r2 = x * x + y * y
+        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return self.c[0] + self.f[0] * xd + self.skew * yd, self.c[1] + self.f[1] * yd
 
     # --- inverse -------------------------------------------------------------------------------
     def undistort(self, xd: np.ndarray, yd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

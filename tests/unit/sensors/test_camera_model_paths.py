@@ -41,3 +41,17 @@ def test_the_rotary_laser_scalar_path_equals_the_array_path(seed):
     assert bool(one[2]) == bool(arr[2][0])
     assert np.allclose(one[0], arr[0][0], rtol=0, atol=1e-12)
     assert np.allclose(one[1], arr[1][0], rtol=1e-9, atol=1e-30)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_project_scalar_path_equals_the_array_path(seed):
+    rng = np.random.default_rng(100 + seed)
+    m = CameraModel(f=tuple(rng.uniform(800, 1500, 2)), c=tuple(rng.uniform([400, 300], [600, 450])),
+                    skew=float(rng.uniform(-1, 1)), k=tuple(rng.uniform(-0.1, 0.1, 5) * [1, 0.3, 0.01, 0.01, 0.1]))
+    n = int(rng.integers(1, SCALAR_MAX + 1))
+    X = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.uniform(1, 5, n)])
+    assert np.allclose(m.project(X), m.project(X[None])[0], rtol=0, atol=1e-9)  # pixels
+    uv = m.project(X)
+    back, _ = m.pixels_to_angles(uv)                        # and the inverse gets the direction back
+    x, y = X[:, 0] / X[:, 2], X[:, 1] / X[:, 2]
+    assert np.allclose(back[:, 0], np.arctan2(y, x), atol=1e-9)
