@@ -79,7 +79,6 @@ class FusionLoop:
         self._sub = None
         self._batch_sub = None
         self._point_q = None
-
         #: The newest point of each target (answered on a query of point/*: a late subscriber's state).
         self.latest: dict[str, str] = {}
         #: (sensor, seq, t_ns) of the observations the warm-up took from the acquisition nodes'
