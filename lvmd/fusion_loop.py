@@ -19,7 +19,7 @@ from lvmd.fusion.admission import refusal
 from lvmd.fusion.core import FusionCore
 from lvmd.intake import DiagAggregator, Shedder
 from lvmd.model import FusedPoint, Observation
-from lvmd.sequence import GapTracker, stream_of
+from lvmd.sequence import GapTracker, stream_name, stream_of
 from lvmd.site import Site
 
 log = logging.getLogger("lvmd.daemon")
@@ -143,7 +143,10 @@ class FusionLoop:
     def _read_batch(self, key: str, payload: bytes) -> list[Observation]:
         """The valid observations of a batch; a refused batch or row is counted and reported."""
         try:
-            obs, bad = obsbatch.decode(payload)
+            batch = obsbatch.read_batch(payload)
+            if self.targets is not None and self._other_partition(batch):
+                return []
+            obs, bad = obsbatch.decode_batch(batch)
         except WireError as e:
             self._reject("bad_batches", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
             return []
@@ -155,6 +158,26 @@ class FusionLoop:
             self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{key} row {row}")))
         self.counters["batches"] += 1
         return obs
+
+    def _other_partition(self, batch: obsbatch.Batch) -> bool:
+        """True for a batch of other nodes' targets only (`--targets`): its rows are not decoded,
+        only their sequence numbers are accounted (every node reports gaps, as for single samples),
+        so N partitions do not each decode every batch. False: decode it (a row with an index
+        outside its table is left to the decoder, which refuses it)."""
+        h = batch.header
+        assert self.targets is not None
+        if self.targets.intersection(h["targets"]):
+            return False
+        rows = batch.rows()
+        sensors, targets, nulls = rows["sensor"], rows["target"], rows["nulls"] & obsbatch.NULL_TARGET
+        if (sensors >= len(h["sensors"])).any() or ((targets >= len(h["targets"])) & (nulls == 0)).any():
+            return False
+        names, tnames, seqs = h["sensors"], h["targets"], rows["seq"].tolist()
+        for s_i, t_i, null, seq in zip(sensors.tolist(), targets.tolist(), nulls.tolist(), seqs, strict=True):
+            self.gaps.see(stream_name(names[s_i], None if null else tnames[t_i]), seq)
+        self.counters["other_partition"] += batch.n
+        self.counters["batches"] += 1
+        return True
 
     def _read(self, key: str, payload: bytes) -> Observation | None:
         """The observation of a sample, or None after counting and reporting why not."""
@@ -324,6 +347,7 @@ class FusionLoop:
         return {
             "device": "fusion",
             "role": "fuse",
+            "partition": sorted(self.targets) if self.targets is not None else None,
             "queue": self._q.qsize(),
             "counters": {
                 **self.counters,

@@ -367,7 +367,11 @@ def _check_header(header: Any) -> RawCols:
 def decode(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> tuple[list[Observation], list[tuple[int, WireError]]]:
     """The observations of a batch, and (row, error) for each row refused with the field and reason
     lvm.obs/1 would give; raises WireError when the batch itself is refused (module docstring)."""
-    b = read_batch(payload, max_bytes)
+    return decode_batch(read_batch(payload, max_bytes))
+
+
+def decode_batch(b: Batch) -> tuple[list[Observation], list[tuple[int, WireError]]]:
+    """`decode` of a batch `read_batch` has read already."""
     h = b.header
     sensors, targets, flags, strings = h["sensors"], h["targets"], h["flags"], h["strings"]
     raw_paths = [path for path, _ in b.raw_cols]

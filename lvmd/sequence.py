@@ -27,7 +27,12 @@ REPORT_PERIOD_S = 1.0
 
 def stream_of(obs) -> str:
     """The stream an observation belongs to: `sensor:target`, or `sensor` for a null target."""
-    return obs.sensor if obs.target is None else f"{obs.sensor}:{obs.target}"
+    return stream_name(obs.sensor, obs.target)
+
+
+def stream_name(sensor: str, target: str | None) -> str:
+    """`stream_of` from the two ids."""
+    return sensor if target is None else f"{sensor}:{target}"
 
 
 class SeqStamper:

@@ -53,7 +53,8 @@ class FusionCore:
         if made is not None:
             return [], made
         if mode.fuse_at_once:
-            return [], [p for rep in self.fuse(self.solo.add(obs)) for p in rep.points]
+            closed = self.solo.add(obs)
+            return [], [p for rep in self.fuse(closed) for p in rep.points] if closed else []
         return self.builder.add(obs), []
 
     def would_join(self, obs: Observation) -> bool:

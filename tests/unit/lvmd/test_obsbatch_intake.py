@@ -62,6 +62,25 @@ def test_gaps_inside_and_across_batches_are_reported_exactly():
     assert loop.counters["batches"] == 3 and loop.counters["observations"] == 8
 
 
+def test_a_partition_skips_other_targets_batches_but_still_sees_their_gaps(monkeypatch):
+    bus = Bus()
+    loop = FusionLoop(parse_site(copy.deepcopy(SITE), "lab.toml"), bus, now_ns=lambda: T0, targets={"A"})
+    decoded = []
+    real = obsbatch.decode_batch
+    monkeypatch.setattr(obsbatch, "decode_batch", lambda b: decoded.append(b.n) or real(b))
+    loop.ingest(KEY, obsbatch.encode([_obs("s0", s, "B") for s in (1, 2, 5)]))  # B's only: 3, 4 missing
+    loop.ingest(KEY, obsbatch.encode([_obs("s1", 1, None), _obs("s1", 3, None)]))  # unlabelled: not A's
+    loop.ingest(KEY, obsbatch.encode([_obs("s0", 1, "A"), _obs("s0", 6, "B")]))  # A's among them: decoded
+    loop.gaps.flush()
+    summary = loop.gaps.summary()
+    assert decoded == [2], "only the batch naming A is decoded"
+    assert summary["s0:B"]["missing"] == 2 and summary["s0:B"]["received"] == 4
+    assert summary["s1"]["missing"] == 1
+    assert loop.counters["other_partition"] == 3 + 2 + 1 and loop.counters["observations"] == 1
+    assert loop.counters["batches"] == 3
+    assert loop.status()["partition"] == ["A"]
+
+
 def test_a_bad_batch_is_counted_reported_and_the_stream_goes_on():
     loop, bus = _loop()
     loop.ingest(KEY, obsbatch.encode([_obs("s0", 1), _obs("s0", 2)]))
