@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from typing import Protocol
 
+from lvmd.diagnostics.chain import advisory
 from lvmd.fusion.static import StaticAverager
-from lvmd.fusion.tracking import Tracker
+from lvmd.fusion.tracking import Tracker, start_covariance
 from lvmd.model import FusedPoint, Observation
 from lvmd.site import Site
 
@@ -74,6 +75,8 @@ class DynamicMode:
 
     def __init__(self, site: Site, tips: dict[str, str]) -> None:
         self.tracker = Tracker(site)
+        #: checks that only warn (lvmd.diagnostics.chain.advisory): they do not stop a start
+        self.advisory = advisory(site.diagnostics)
         #: tip id → the probe's first target
         self.tips = tips
 
@@ -83,8 +86,10 @@ class DynamicMode:
     def epoch_point(self, p: FusedPoint) -> list[FusedPoint]:
         if p.target in self.tips:
             return [] if self.tracker.has_track(self.tips[p.target]) else [p]
-        if not self.tracker.has_track(p.target) and p.verdict == "accepted":
-            self.tracker.start(p)
+        if not self.tracker.has_track(p.target):
+            cov = start_covariance(p, self.advisory)
+            if cov is not None:
+                self.tracker.start(p, cov)
         return [p]
 
     def flush(self, now_ns: int | None) -> list[FusedPoint]:

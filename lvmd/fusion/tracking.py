@@ -16,10 +16,16 @@ the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph fo
   not used, counted, and named in the next point's `gate` check (α_g = `dynamic_gate_alpha`).
 - Out of order: observations up to `dynamic_history_s` older than the newest are put in their
   place: the filter goes back to the state before them and runs forward again. Older ones are late.
-- Start: a track starts from an accepted fused epoch of the target (the epoch solver localises
-  it from simultaneous observations) with zero velocity and σ_v = `V_MAX` per axis; a track that
-  gates `MAX_GATED` observations in a row, or hears nothing for `MAX_SILENCE_S`, is dropped and
-  starts again the same way.
+- Start: a track starts from a fused epoch of the target (the epoch solver localises it from
+  simultaneous observations) with zero velocity and σ_v = `V_MAX` per axis; a track that gates
+  `MAX_GATED` observations in a row, or hears nothing for `MAX_SILENCE_S`, is dropped and starts
+  again the same way. The epoch is an accepted one, or one that failed the energy test (D3) alone:
+  a target that moves during the epoch window fails D3 by its motion (at 0.3 m/s a 20 ms window
+  spans 6 mm against σ ≈ 0.2 mm), and waiting for an accepted epoch left a moving target untracked
+  for seconds or for good. Such a start takes the epoch's covariance scaled by its variance
+  factor s0² (the spread the observations show, `start_covariance`); the gate then tests every
+  observation that follows. A start from an epoch that failed anything else (observability, the
+  operating domain when it decides) is not made.
 """
 
 from __future__ import annotations
@@ -59,6 +65,55 @@ def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return _I6 + dt * _E, q * (dt**3 / 3 * _QA + dt**2 / 2 * _QB + dt * _QC)
 
 
+def predict(s: np.ndarray, P: np.ndarray, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """F s and F P Fᵀ + Q of `transition(dt, q)`. (Written in 3×3 blocks it has twice the numpy
+    calls and is slower at this size: each call costs ~1–2 µs whatever its work.)"""
+    F, Q = transition(dt, q)
+    return F @ s, F @ P @ F.T + Q
+
+
+def inverse_spd(S: np.ndarray) -> np.ndarray:
+    """S⁻¹ of a small symmetric positive-definite innovation covariance: for m ≤ 3 by its Cholesky
+    factor L in plain floats, S⁻¹ = L⁻ᵀ L⁻¹ (backward stable, like numpy's LU, and ~5× cheaper at
+    this size, where each numpy call costs more than the arithmetic); otherwise, or when S is not
+    numerically positive definite, numpy.linalg.inv."""
+    m = S.shape[0]
+    if m == 1:
+        return np.array([[1.0 / S[0, 0]]])
+    if m == 2:
+        a, b, _, e = S.ravel().tolist()
+        if a > 0.0:
+            l21 = b / a**0.5
+            r = e - l21 * l21
+            if r > 0.0:
+                m11, m22 = 1.0 / a**0.5, 1.0 / r**0.5
+                m21 = -l21 * m11 * m22
+                return np.array([[m11 * m11 + m21 * m21, m21 * m22], [m21 * m22, m22 * m22]])
+    elif m == 3:
+        a, b, c, _, e, f, _, _, i = S.ravel().tolist()
+        if a > 0.0:
+            l11 = a**0.5
+            l21, l31 = b / l11, c / l11
+            r2 = e - l21 * l21
+            if r2 > 0.0:
+                l22 = r2**0.5
+                l32 = (f - l21 * l31) / l22
+                r3 = i - l31 * l31 - l32 * l32
+                if r3 > 0.0:
+                    m11, m22, m33 = 1.0 / l11, 1.0 / l22, 1.0 / r3**0.5
+                    m21 = -l21 * m11 * m22
+                    m32 = -l32 * m22 * m33
+                    m31 = -(l31 * m11 + l32 * m21) * m33
+                    # S⁻¹ = Mᵀ M with M = L⁻¹ lower triangular
+                    s11 = m11 * m11 + m21 * m21 + m31 * m31
+                    s21 = m21 * m22 + m31 * m32
+                    s31 = m31 * m33
+                    s22 = m22 * m22 + m32 * m32
+                    s32 = m32 * m33
+                    return np.array([[s11, s21, s31], [s21, s22, s32], [s31, s32, m33 * m33]])
+    return np.linalg.inv(S)
+
+
 def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(r, C, R) of one observation linearised at X: the observation model of the epoch solver
     (`lvmd.fusion.equations.observation_rows`) with the sensor's pose from the site."""
@@ -88,8 +143,21 @@ class Track:
     updates: int = 0
 
     def predicted(self, t_ns: int, q: float) -> tuple[np.ndarray, np.ndarray]:
-        F, Q = transition((t_ns - self.t_ns) / 1e9, q)
-        return F @ self.s, F @ self.P @ F.T + Q
+        return predict(self.s, self.P, (t_ns - self.t_ns) / 1e9, q)
+
+
+def start_covariance(p: FusedPoint, advisory: set[str]) -> np.ndarray | None:
+    """The position covariance a track started from epoch point `p` takes, or None when `p` may
+    not start one (module docstring, "Start"): an accepted point's own covariance; for a point
+    whose only failed deciding check is the energy test, its covariance × s0² (s0 > 1 there)."""
+    if p.cov is None:
+        return None
+    if p.verdict == "accepted":
+        return p.cov
+    failed = {c.name for c in p.checks if not c.passed and c.name not in advisory}
+    if failed != {"energy"} or p.s0 is None or not np.isfinite(p.s0):
+        return None
+    return p.cov * max(p.s0, 1.0) ** 2
 
 
 class Tracker:
@@ -109,10 +177,11 @@ class Tracker:
     def has_track(self, target: str | None) -> bool:
         return target in self.tracks
 
-    def start(self, p: FusedPoint) -> None:
-        """A new track from an accepted fused epoch."""
+    def start(self, p: FusedPoint, cov: np.ndarray | None = None) -> None:
+        """A new track from a fused epoch (`start_covariance` says which may start one, and with
+        what position covariance: `cov`, default the epoch's own)."""
         P = np.zeros((6, 6))
-        P[:3, :3] = p.cov
+        P[:3, :3] = p.cov if cov is None else cov
         P[3:, 3:] = V_MAX**2 * np.eye(3)
         self.tracks[p.target] = Track(p.target, p.t_ns, np.concatenate([p.x, np.zeros(3)]), P)
 
@@ -124,24 +193,21 @@ class Tracker:
         only with more bookkeeping)."""
         if lag_s > 0:
             s, P = tr.s, tr.P
-            G = np.hstack([np.eye(3), -lag_s * np.eye(3)])
-            r, C, R = measurement_rows(self.site, obs, G @ s)
-            H = C @ G
+            r, C, R = measurement_rows(self.site, obs, s[:3] - lag_s * s[3:])
+            H = np.hstack([C, -lag_s * C])  # ∂h/∂s through X − lag·Ẋ
             R = R + (self.q * lag_s**3 / 3) * (C @ C.T)
+            PHt = P @ H.T
         else:
             if obs.t_ns > tr.t_ns:
-                F, Q = transition((obs.t_ns - tr.t_ns) / 1e9, self.q)
-                s, P = F @ tr.s, F @ tr.P @ F.T + Q
+                s, P = predict(tr.s, tr.P, (obs.t_ns - tr.t_ns) / 1e9, self.q)
             else:
                 s, P = tr.s, tr.P
             r, C, R = measurement_rows(self.site, obs, s[:3])
-            H = np.zeros((len(r), 6))
-            H[:, :3] = C
             tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
             tr.t_ns = max(tr.t_ns, obs.t_ns)
-        PHt = P @ H.T
-        S = H @ PHt + R
-        Sinv = np.linalg.inv(S)
+            PHt = P[:, :3] @ C.T  # H = [C, 0]
+        S = (C @ PHt[:3] if lag_s <= 0 else H @ PHt) + R
+        Sinv = inverse_spd(S)
         d2 = float(r @ Sinv @ r)
         if d2 > gate_threshold(self.gate_alpha, len(r)):
             tr.s, tr.P = s, P

@@ -29,11 +29,12 @@ def _fuse(site, obs):
     return [json.loads(line) for line in out.getvalue().splitlines()]
 
 
-def _cv_truth_obs(rng, txs, seconds, q):
+def _cv_truth_obs(rng, txs, seconds, q, v0=None):
     """Observations of a target whose true motion is the tracker's own model (white-noise
-    acceleration of PSD q), sampled exactly at every observation time."""
+    acceleration of PSD q), sampled exactly at every observation time; initial velocity `v0`
+    (default drawn with σ 5 cm/s)."""
     events = sorted((float(tt), i) for i, t in enumerate(txs) for tt in t.phase_s + np.arange(0, seconds, 1 / t.rev_hz))
-    s = np.concatenate([robot.CENTRE, rng.normal(0, 0.05, 3)])
+    s = np.concatenate([robot.CENTRE, rng.normal(0, 0.05, 3) if v0 is None else np.asarray(v0, float)])
     prev, truth, obs = 0.0, [], []
     for k, (tt, i) in enumerate(events):
         F, Q = transition(tt - prev, q)
@@ -68,6 +69,48 @@ def test_tracker_covariance_is_honest_nees_near_3():
     n = len(nees)
     assert n >= 240
     assert abs(np.mean(nees) - 3.0) < 4 * np.sqrt(6.0 / n), np.mean(nees)
+
+
+def test_a_fast_target_starts_its_track_at_once_and_the_track_is_honest():
+    """At 1 m/s (the book robot's top speed) every 20 ms epoch fails the energy test by the motion
+    alone; the track starts from such an epoch with its covariance × s0² (tracking.start_covariance)
+    within the first revolutions, and the tracked points are still χ²(3) after it settles. (Before,
+    a track waited for an accepted epoch: 6 of these 20 runs never started one in 2.6 s.)"""
+    q = 0.15**2
+    nees, starts = [], []
+    for run in range(20):
+        rng = np.random.default_rng(500 + run)
+        txs = robot.network(rng)
+        obs, truth = _cv_truth_obs(rng, txs, 2.6, q, v0=[1.0, 0.6, 0.0])
+        site = parse_site(robot.site_document(txs, "dynamic", accel=0.15))
+        pts = _fuse(site, obs)
+        tracked = [p for p in pts if p["method"] == "tracked"]
+        assert any(p["verdict"] == "rejected" and p["method"] != "tracked" for p in pts), "the epochs fail D3"
+        starts.append((tracked[0]["t_ns"] - robot.T0_NS) / 1e9 if tracked else np.inf)
+        for k in range(60, len(tracked), 90):
+            p = tracked[k]
+            e = np.array(p["x"]) - truth[p["t_ns"]]
+            nees.append(float(e @ np.linalg.solve(np.array(p["cov"]), e)))
+    assert max(starts) < 0.2, starts
+    n = len(nees)
+    assert n >= 80
+    assert abs(np.mean(nees) - 3.0) < 4 * np.sqrt(6.0 / n), np.mean(nees)
+
+
+def test_which_epoch_points_may_start_a_track():
+    from lvmd.fusion.tracking import start_covariance
+    from lvmd.model import Check, FusedPoint
+
+    def point(verdict, s0, *failed):
+        checks = [Check(n, 1.0, 0.5, 0.01, 3, n not in failed, [], "") for n in ("observability", "energy", "sigma")]
+        return FusedPoint("s", "A", 0, np.zeros(3), np.eye(3) * 1e-8, "cooperative", [], 5, 7, 1.0, s0, 3, verdict,
+                          checks)
+
+    assert np.allclose(start_covariance(point("accepted", 0.9), {"sigma"}), np.eye(3) * 1e-8)
+    assert np.allclose(start_covariance(point("rejected", 5.0, "energy", "sigma"), {"sigma"}), np.eye(3) * 25e-8)
+    assert start_covariance(point("rejected", 5.0, "energy", "sigma"), set()) is None  # sigma decides here
+    assert start_covariance(point("rejected", 5.0, "observability"), {"sigma"}) is None
+    assert start_covariance(point("rejected", None, "energy"), {"sigma"}) is None
 
 
 def _in_order_and_delayed(seed: int, delay_ns):
@@ -172,3 +215,20 @@ def test_static_mode_rejects_a_target_that_moves_during_the_period():
     pts = [p for p in _fuse(_static_site(txs), robot.observe(txs, X, 6.0, rng)) if p["x"] is not None]
     assert pts and all(p["verdict"] == "rejected" for p in pts)
     assert all(not next(c for c in p["checks"] if c["name"] == "stillness")["passed"] for p in pts)
+
+
+def test_the_small_inverse_equals_numpys_to_the_accuracy_the_condition_allows():
+    from lvmd.fusion.tracking import inverse_spd
+
+    rng = np.random.default_rng(3)
+    for m in (1, 2, 3, 4):
+        for _ in range(200):
+            A = rng.normal(size=(m, m)) * np.logspace(-6, -3, m)  # m² to µrad²·m²: mixed scales
+            S = A @ A.T + np.eye(m) * 1e-14
+            ref = np.linalg.inv(S)
+            # both are backward stable: forward errors O(m·cond·ε) each (Higham, Accuracy and
+            # Stability of Numerical Algorithms, §10.1, §14.1)
+            bound = 2 * 10 * m * np.linalg.cond(S) * np.finfo(float).eps
+            assert np.linalg.norm(inverse_spd(S) - ref) <= bound * np.linalg.norm(ref), m
+    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # not SPD: numpy's inverse
+    assert np.allclose(inverse_spd(indefinite), np.linalg.inv(indefinite), rtol=1e-14)
