@@ -4,6 +4,7 @@ Key space (contract, DESIGN.md §8), `<site>` being one chunk:
     lvm/@v1/<site>/obs/<sensor>      lvm.obs/1 JSON, one sample per observation
     lvm/@v1/<site>/obsbatch/<device> lvm.obsbatch/1, the observations of one device read (lvmd.obsbatch)
     lvm/@v1/<site>/point/<target>    lvm.point/1 JSON, one sample per fused epoch
+    lvm/@v1/<site>/pointbatch/<target> lvm.pointbatch/1, a target's points of one fusion step
     lvm/@v1/<site>/diag/<scope>      JSON events: errors, rejected input, device events
     lvm/@v1/<site>/status/<device>   JSON device status, every second and on change
     lvm/@v1/<site>/alive/<device>    liveliness token while the device is up
@@ -71,6 +72,9 @@ class Keys:
 
     def point(self, target: str = "*") -> str:
         return f"{self.base}/point/{target}"
+
+    def pointbatch(self, target: str = "*") -> str:
+        return f"{self.base}/pointbatch/{target}"
 
     def pose(self, body: str = "*") -> str:
         return f"{self.base}/pose/{body}"

@@ -19,6 +19,7 @@ from lvmd.fusion.admission import refusal
 from lvmd.fusion.core import FusionCore
 from lvmd.intake import DiagAggregator, Shedder
 from lvmd.model import FusedPoint, Observation
+from lvmd.pointbatch import PointPublisher
 from lvmd.sequence import GapTracker, stream_name, stream_of
 from lvmd.site import Site
 
@@ -79,8 +80,11 @@ class FusionLoop:
         self._sub = None
         self._batch_sub = None
         self._point_q = None
-        #: The newest point of each target (answered on a query of point/*: a late subscriber's state).
-        self.latest: dict[str, str] = {}
+        #: The newest point of each target by its point/ key (answered as lvm.point/1 on a query of
+        #: point/*: a late subscriber's state), serialised when asked.
+        self.latest: dict[str, FusedPoint] = {}
+        #: lvm.point/1 per point, or lvm.pointbatch/1 per target and step (`[zenoh] point_wire`)
+        self.points = PointPublisher(bus, site.zenoh.point_wire)
         #: (sensor, seq, t_ns) of the observations the warm-up took from the acquisition nodes'
         #: recent buffers: the same ones arriving live meanwhile are not fused twice.
         self._warm: set[tuple[str, int, int]] = set()
@@ -94,7 +98,9 @@ class FusionLoop:
     def start(self) -> None:
         self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample, skip_copies=True)
         self._batch_sub = self.bus.subscribe(self.bus.keys.obsbatch("*"), self._on_sample)
-        self._point_q = self.bus.serve(self.bus.keys.point("*"), lambda: list(self.latest.items()))
+        self._point_q = self.bus.serve(
+            self.bus.keys.point("*"), lambda: [(k, p.to_json()) for k, p in list(self.latest.items())]
+        )
         self._thread.start()
 
     def _warm_up_from_bus(self) -> None:
@@ -114,6 +120,7 @@ class FusionLoop:
             closed += self.place(obs, key, warm=True)
         self.counters["warm_up_observations"] += len(parsed)
         self._publish(closed)
+        self._flush_points()
         if parsed:
             log.info("warm-up: %d recent observation(s) from the acquisition nodes", len(parsed))
 
@@ -270,16 +277,20 @@ class FusionLoop:
     def _emit(self, points: list[FusedPoint]) -> None:
         for p in points:
             self.counters[f"points:{p.verdict}"] += 1
-            key, payload = self.bus.keys.point(p.target), p.to_json()
-            self.latest[key] = payload
+            self.latest[self.bus.keys.point(p.target)] = p
             t = time.perf_counter()
-            self.bus.put(key, payload)
+            self.points.add(p)
             self.busy["put_s"] += time.perf_counter() - t
             if self.on_point is not None:
                 try:
                     self.on_point(p)
                 except Exception:
                     log.exception("point callback failed")
+
+    def _flush_points(self) -> None:
+        t = time.perf_counter()
+        self.points.flush()
+        self.busy["put_s"] += time.perf_counter() - t
 
     def _publish(self, epochs: list) -> None:
         if not epochs:
@@ -318,6 +329,8 @@ class FusionLoop:
                 closed += self.ingest(*item)
                 for _ in range(MAX_BATCH - 1):  # drain what is waiting: one batched solve for all
                     closed += self.ingest(*self._q.get_nowait())
+                    if self.points.due():  # held points go out within MAX_AGE_S of a long drain
+                        self._flush_points()
             except queue.Empty:
                 self._warm.clear()  # the samples queued during the warm-up are in
                 if t1 is None:
@@ -337,6 +350,7 @@ class FusionLoop:
                 self.busy["fuse_s"] += time.perf_counter() - t2
                 if static_ready is not None:
                     self._emit(self.core.flush_modes(static_ready))
+                self._flush_points()
             except Exception as e:  # one bad epoch must not stop fusion
                 self.counters["fusion_errors"] += 1
                 log.exception("fusing %d epoch(s) failed", len(closed))
@@ -351,6 +365,7 @@ class FusionLoop:
             "queue": self._q.qsize(),
             "counters": {
                 **self.counters,
+                **self.points.counters,
                 **{k: v for k, v in self.shedder.counters.items() if v},
                 **({"json_copies_skipped": self._sub.copies_skipped} if self._sub and self._sub.copies_skipped else {}),
             },

@@ -5,7 +5,7 @@ Roles (a TOML file: `acquire = ["acq-1"]`, `fuse = ["fus-1"]`, `observe = ["view
 - everyone authenticated may subscribe to and query the site's keys, and hold liveliness;
 - only `acquire` users may publish `obs`, `obsbatch`, `status`, `alive`, and `diag/device/*`, and answer
   queries of `obs/*` (their recent observations) and `config`;
-- only `fuse` users may publish `point`, `diag/fusion`, answer queries of `point/*` (the newest
+- only `fuse` users may publish `point`, `pointbatch`, `diag/fusion`, answer queries of `point/*` (the newest
   point per target) and `config`;
 - `sim` users (simulators) may publish `truth`.
 The ACL is default-deny: a message no rule allows is dropped by the router. Key expressions name
@@ -60,7 +60,8 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule(
             "fuse",
             ["put", "delete", "declare_queryable", "reply"],
-            [f"{base}/point/**", f"{base}/diag/fusion", f"{base}/status/fusion", f"{base}/config"],
+            [f"{base}/{k}/**" for k in ("point", "pointbatch")]
+            + [f"{base}/diag/fusion", f"{base}/status/fusion", f"{base}/config"],
         ),
         rule("sim", ["put", "delete"], [f"{base}/truth/**", f"{base}/diag/sim"]),
     ]

@@ -117,6 +117,8 @@ class ZenohSettings:
     password_file: str | None = None
     #: how an acquisition node publishes observations (lvmd.batching): "batch", "json" or "both"
     obs_wire: str = "batch"
+    #: how a fusion node publishes points (lvmd.pointbatch): "json", "batch" or "both"
+    point_wire: str = "json"
 
 
 @dataclass
@@ -196,6 +198,8 @@ class Site:
 
 #: `[zenoh] obs_wire`: lvm.obsbatch/1 batches, lvm.obs/1 JSON per observation, or both (lvmd.batching).
 OBS_WIRES = ("batch", "json", "both")
+#: `[zenoh] point_wire`: lvm.point/1 JSON per point, lvm.pointbatch/1 per target and step, or both.
+POINT_WIRES = ("json", "batch", "both")
 
 
 def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
@@ -215,9 +219,11 @@ def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
         user=tables.get(z_t, "user", "zenoh", source, (str,), None),
         password_file=tables.get(z_t, "password_file", "zenoh", source, (str,), None),
         obs_wire=tables.get(z_t, "obs_wire", "zenoh", source, (str,), "batch"),
+        point_wire=tables.get(z_t, "point_wire", "zenoh", source, (str,), "json"),
     )
-    if zen.obs_wire not in OBS_WIRES:
-        raise SiteError(source, "zenoh.obs_wire", f"expected one of {OBS_WIRES}, got {zen.obs_wire!r}")
+    for name, value, allowed in (("obs_wire", zen.obs_wire, OBS_WIRES), ("point_wire", zen.point_wire, POINT_WIRES)):
+        if value not in allowed:
+            raise SiteError(source, f"zenoh.{name}", f"expected one of {allowed}, got {value!r}")
     if (zen.user is None) != (zen.password_file is None):
         raise SiteError(
             source, "zenoh.user", "give both user and password_file (the password is never in the site file)"

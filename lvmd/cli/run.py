@@ -10,7 +10,7 @@ import threading
 from lvmd.cli.args import Subparsers, out_dir, positive_float
 from lvmd.cli.console import format_point, journal_fields, stop_on_signals
 from lvmd.cli.sessions import as_client, node_settings, open_bus, site_from_bus
-from lvmd.site import OBS_WIRES
+from lvmd.site import OBS_WIRES, POINT_WIRES
 from lvmd.siteload import load_site
 
 
@@ -56,6 +56,13 @@ def add_parser(sub: Subparsers) -> None:
         choices=OBS_WIRES,
         help="how this node's devices publish observations (default: the site's [zenoh] obs_wire, else batch): "
         "batch (lvm.obsbatch/1 on obsbatch/<device>), json (lvm.obs/1 on obs/<sensor>, one sample each) or both",
+    )
+    r.add_argument(
+        "--point-wire",
+        choices=POINT_WIRES,
+        help="how this node's fusion publishes points (default: the site's [zenoh] point_wire, else json): "
+        "json (lvm.point/1 on point/<target>, one sample each), batch (lvm.pointbatch/1 on pointbatch/<target>, "
+        "a target's points of one fusion step) or both",
     )
     r.add_argument("--print", action="store_true", help="print fused points on stdout")
     r.add_argument("--print-targets", help="with --print: only these targets, e.g. V")
@@ -103,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         site.zenoh.listen = [args.listen]
     if args.obs_wire:
         site.zenoh.obs_wire = args.obs_wire
+    if args.point_wire:
+        site.zenoh.point_wire = args.point_wire
     journal_fields(site=site.name, role=args.role)
     if args.record and args.role == "fuse":
         print("lvmd run: --record records this node's devices; a --role fuse node has none", file=sys.stderr)
@@ -146,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"lvmd run: site {site.name!r}, role {args.role}, {len(daemon.supervisors)} of {len(site.devices)} "
         f"device(s) here, fusion {'on' if daemon.fusion else 'off'}, zenoh {site.zenoh.listen or site.zenoh.connect}, "
-        f"observations as {site.zenoh.obs_wire}; "
+        f"observations as {site.zenoh.obs_wire}, points as {site.zenoh.point_wire}; "
         "Ctrl-C stops",
         file=sys.stderr,
         flush=True,

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import threading
+from typing import Any
 
 from lvmd.cli.args import Subparsers, non_negative_float
 from lvmd.cli.console import format_point, stop_on_signals
@@ -41,6 +43,7 @@ def add_parser(sub: Subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from lvmd.model import FusedPoint, Observation
     from lvmd.obsfeed import ObservationFeed
+    from lvmd.pointbatch import PointFeed, decode_point_sample
     from lvmd.sequence import GapTracker, stream_of
 
     bus = client_bus(args, args.site or "*")
@@ -66,18 +69,32 @@ def run(args: argparse.Namespace) -> int:
 
     def show(k: str, payload: bytes) -> None:
         with lock:
-            if args.json or key != "point":
-                print(payload.decode("utf-8", "replace"), flush=True)
-                return
-            try:
-                print(format_point(FusedPoint.from_json(payload)), flush=True)
-            except WireError as e:
-                print(f"{k}: {e}", file=sys.stderr, flush=True)
+            print(payload.decode("utf-8", "replace"), flush=True)
 
-    sub = ObservationFeed(bus, show_obs, bad_obs) if key == "obs" else bus.subscribe(expr, show)
+    def show_points(points: list[dict]) -> None:
+        with lock:
+            for d in points:  # lvm.point/1 lines, whether the sample was a batch or not
+                if args.json:
+                    print(json.dumps(d, separators=(",", ":")), flush=True)
+                    continue
+                try:
+                    print(format_point(FusedPoint.from_dict(d)), flush=True)
+                except WireError as e:
+                    print(f"lvmd watch: {d.get('target')}: {e}", file=sys.stderr, flush=True)
+
+    sub: ObservationFeed | PointFeed | Any
+    if key == "obs":
+        sub = ObservationFeed(bus, show_obs, bad_obs)
+    elif key == "point":
+        sub = PointFeed(bus, show_points, bad_obs)
+    else:
+        sub = bus.subscribe(expr, show)
     if args.last and key == "point":
         for k, payload in bus.get(expr, timeout_s=1.0):  # the fusion nodes' newest point per target
-            show(k, payload)
+            try:
+                show_points(decode_point_sample(k, payload))
+            except WireError as e:
+                bad_obs(e)
     print(f"lvmd watch: {expr} on {args.connect or DEFAULT_ENDPOINT}; Ctrl-C stops", file=sys.stderr, flush=True)
     stop.wait(args.duration)
     sub.undeclare()
