@@ -57,7 +57,7 @@ def lvmd(*args: str, log: Path) -> subprocess.Popen:
 
 
 def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2,
-        rate_hz: float = 0.0, obs_wire: str = "batch") -> dict:
+        rate_hz: float = 0.0, obs_wire: str = "batch", point_wire: str = "batch") -> dict:
     work = Path(tempfile.mkdtemp(prefix="lvmd-pipeline-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     site_sim = work / "site.toml"
@@ -77,11 +77,13 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
         site.write_text(dump_site_toml(doc, f"benchmarks/pipeline.py: {scenario}, fusion mode {mode}, "
                                             f"tracked points ≤ {rate_hz or 'every update'} Hz per target"))
         if processes == 1:
-            daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--obs-wire", obs_wire, log=work / "daemon.log")
+            daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--obs-wire", obs_wire,
+                                            "--point-wire", point_wire, log=work / "daemon.log")
         else:   # acquisition and fusion in two processes, each with its own interpreter lock
             daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--role", "acquire", "--obs-wire", obs_wire,
                                             log=work / "daemon.log")
-            procs["fuse"] = lvmd("run", "--site", str(site), "--role", "fuse", "--connect", ep, log=work / "fuse.log")
+            procs["fuse"] = lvmd("run", "--site", str(site), "--role", "fuse", "--connect", ep,
+                                 "--point-wire", point_wire, log=work / "fuse.log")
         out = work / "subscriber.json"
         sub = procs["subscriber"] = subprocess.Popen(
             [sys.executable, str(ROOT / "benchmarks" / "pipeline_subscriber.py"), "--connect", ep,
@@ -155,7 +157,8 @@ def report(res: dict, soak: bool, verbose: bool = False) -> None:
         print("fusion loop time (s, since start): " + ", ".join(f"{k} {v:.1f}" for k, v in sorted(fusion["busy_s"].items()))
               + f"; tracker {fusion.get('tracker')}")
     pts = {k: v for k, v in res["counts"].items() if k.startswith("points:")}
-    print(f"points: {pts} ({sum(pts.values()) / res['elapsed_s']:.0f}/s)")
+    print(f"points: {pts} ({sum(pts.values()) / res['elapsed_s']:.0f}/s in "
+          f"{res['counts'].get('point_samples', 0) / res['elapsed_s']:.0f} samples/s)")
     for method, l in sorted(res["latency"].items()):
         print(f"latency {method:<11} n={l['n']:<7} p50 {l['p50_ms']:.2f} ms  p99 {l['p99_ms']:.2f} ms  "
               f"max {l['max_ms']:.1f} ms")
@@ -203,6 +206,8 @@ def main() -> None:
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
     ap.add_argument("--obs-wire", choices=["batch", "json"], default="batch",
                     help="how the acquisition node publishes (default batch: lvm.obsbatch/1; json: lvm.obs/1 as before)")
+    ap.add_argument("--point-wire", choices=["batch", "json"], default="batch",
+                    help="how the fusion node publishes points (default batch: lvm.pointbatch/1; json: lvm.point/1)")
     ap.add_argument("--floor-seconds", type=float, default=10.0,
                     help="seconds of each floor run (benchmarks/floor.py) after the measurement; 0: no floor")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
@@ -210,7 +215,7 @@ def main() -> None:
     ap.add_argument("--verbose", action="store_true", help="latency per device")
     args = ap.parse_args()
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
-              args.obs_wire)
+              args.obs_wire, args.point_wire)
     report(res, soak=bool(args.soak), verbose=args.verbose)
     if args.floor_seconds > 0:
         cost_and_floors(res, args.floor_seconds)

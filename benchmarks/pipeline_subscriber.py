@@ -15,6 +15,7 @@ import numpy as np
 
 from lvmd.bus import Bus, client_settings
 from lvmd.obsfeed import ObservationFeed
+from lvmd.pointbatch import PointFeed
 from lvmd.sequence import stream_of
 
 
@@ -39,14 +40,15 @@ def main() -> None:
     t_start = time.monotonic() + args.warmup
     measuring = threading.Event()
 
-    def on_point(key: str, payload: bytes) -> None:
+    def on_points(points) -> None:  # lvm.point/1 objects, from lvm.pointbatch/1 or not (lvmd.pointbatch)
         now = time.time_ns()
         if not measuring.is_set():
             return
-        p = json.loads(payload)
         with lock:
-            lat[p.get("method", "?")].append((now - p["t_ns"]) / 1e6)
-            counts[f"points:{p.get('verdict')}"] += 1
+            counts["point_samples"] += 1
+            for p in points:
+                lat[p.get("method", "?")].append((now - p["t_ns"]) / 1e6)
+                counts[f"points:{p.get('verdict')}"] += 1
 
     def on_obs(observations) -> None:  # lvm.obsbatch/1 or lvm.obs/1, decoded by lvmd.obsfeed
         now = time.time_ns()
@@ -77,7 +79,7 @@ def main() -> None:
         with lock:
             status[key.rsplit("/", 1)[-1]] = s
 
-    subs = [bus.subscribe(bus.keys.point("*"), on_point), ObservationFeed(bus, on_obs),
+    subs = [PointFeed(bus, on_points), ObservationFeed(bus, on_obs),
             bus.subscribe(bus.keys.status("*"), on_status)]
     while time.monotonic() < t_start:
         time.sleep(0.05)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import subprocess
 import sys
 import tempfile
@@ -44,7 +43,6 @@ RATE_HZ = 1000.0
 RADIUS_M = 8.0
 #: σ of the synthetic trackers (book §2.4.2, 2σ: angles 18 µm + 3 µm/m, ADM 20 µm + 1.1 µm/m; σ = half)
 SIGMA = {"d": 1.0e-5, "d_rel": 5.5e-7, "theta": 1.8e-6, "phi": 1.8e-6}
-_T_NS = re.compile(rb'"t_ns":\s*(\d+)')
 
 
 def tracker_ids(k: int) -> list[tuple[str, str, str]]:
@@ -135,9 +133,11 @@ def split(targets: list[str], p: int) -> list[list[str]]:
     return [targets[i::p] for i in range(p)]
 
 
-def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: float, work: Path) -> dict:
+def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: float, work: Path,
+            point_wire: str = "batch") -> dict:
     """One run: the publisher, `partitions` fusion nodes and this process's subscriber."""
     from lvmd.bus import Bus, client_settings
+    from lvmd.pointbatch import PointFeed
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -160,7 +160,8 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
         for i, part in enumerate(split(targets, partitions)):
             extra = ["--targets", ",".join(part)] if partitions > 1 else []
             procs[f"fuse-{i + 1}"] = subprocess.Popen(
-                [sys.executable, "-m", "lvmd.cli", "run", "--site", str(site_fuse), "--role", "fuse", *extra],
+                [sys.executable, "-m", "lvmd.cli", "run", "--site", str(site_fuse), "--role", "fuse", *extra,
+                 "--point-wire", point_wire],
                 stdout=open(work / f"fuse-{i + 1}.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
                 cwd=ROOT)
         bus = Bus("stress", client_settings(ep))
@@ -169,20 +170,18 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
         counting = [False]
         status: dict[str, dict] = {}
 
-        def on_point(_key: str, payload: bytes) -> None:
+        def on_points(points: list[dict]) -> None:
             t = time.time_ns()
             if counting[0]:
-                m = _T_NS.search(payload)
-                if m is not None:
-                    with lock:
-                        lat.append(t - int(m.group(1)))
+                with lock:
+                    lat.extend(t - p["t_ns"] for p in points)
 
         def on_status(key: str, payload: bytes) -> None:
             d = json.loads(payload)
             if d.get("device") == "fusion":
                 status[json.dumps(d.get("partition"))] = d
 
-        bus.subscribe(bus.keys.point("*"), on_point)
+        feed = PointFeed(bus, on_points)
         bus.subscribe(bus.keys.status("fusion"), on_status)
         time.sleep(warmup)
         c0 = {n: cpu_s(p.pid) for n, p in procs.items()}
@@ -193,6 +192,7 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
         dt = time.monotonic() - t0
         c1 = {n: cpu_s(p.pid) for n, p in procs.items() if p.poll() is None}
         time.sleep(1.2)  # a last status sample of each node
+        feed.undeclare()
         bus.close()
         with lock:
             ms = np.array(lat, float) / 1e6
@@ -222,6 +222,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=float, default=8.0, help="seconds before measuring (default 8)")
     ap.add_argument("--burst-ms", type=float, default=5.0,
                     help="how often the synthetic node reads its devices (default 5 ms: 5 readings per batch)")
+    ap.add_argument("--point-wire", choices=["batch", "json"], default="batch",
+                    help="how the fusion nodes publish points (default batch: lvm.pointbatch/1)")
     ap.add_argument("--json", action="store_true", help="print the results as JSON too")
     ap.add_argument("--publish", metavar="SITE", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -231,7 +233,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="lvmd-stress-"))
     results = []
     for p in [int(x) for x in args.partitions.split(",")]:
-        r = measure(args.trackers, p, args.seconds, args.warmup, args.burst_ms, work)
+        r = measure(args.trackers, p, args.seconds, args.warmup, args.burst_ms, work, args.point_wire)
         results.append(r)
         fuse_cpu = sum(v for n, v in r["cpu_percent"].items() if n.startswith("fuse"))
         print(f"{p} partition(s): offered {r['offered_obs_per_s']:.0f} obs/s, fused {r['points_per_s']:.0f} points/s; "

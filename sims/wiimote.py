@@ -12,6 +12,7 @@ report bytes (never imports the driver).
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 from collections.abc import Callable
@@ -84,8 +85,18 @@ class WiimoteCamera:
         self.phase = self.rng.uniform(0, 1 / self.rate_hz)  # unsynchronised cameras
 
     def blobs(self, t: float) -> list[tuple[int, int, int, int]]:
-        """(slot, x, y, size) of what the chip reports at time t."""
+        """(slot, x, y, size) of what the chip reports at time t. In plain floats: a camera sees a
+        few markers 100 times a second, and numpy calls on 3-vectors cost more than their
+        arithmetic (12 cameras spent a fifth of a core here); `_seen_array` is the array form,
+        tested equal, noise included (the same draws in the same order)."""
         X = np.atleast_2d(self.markers(t))
+        seen = self._seen_scalar(X) if len(X) <= 8 else self._seen_array(X)
+        if self.rng.random() < self.false_blob:
+            seen[-1] = (int(self.rng.integers(0, 1024)), int(self.rng.integers(0, 768)), 1)
+        return self._slotted(seen)
+
+    def _seen_array(self, X: np.ndarray) -> dict[int, tuple[int, int, int]]:
+        """marker → (x, y, size) of the markers in view, arrays for any count."""
         loc = (X - self.position) @ self.R
         lo, hi = RANGE.get(self.marker_diameter, (0.3, 6.0))
         seen = {}
@@ -97,8 +108,36 @@ class WiimoteCamera:
             for marker, (u, v), size, ok in zip(ahead.tolist(), uv, sizes, self.model.in_view(uv), strict=True):
                 if ok:
                     seen[marker] = (round(u), round(v), int(size))
-        if self.rng.random() < self.false_blob:
-            seen[-1] = (int(self.rng.integers(0, 1024)), int(self.rng.integers(0, 768)), 1)
+        return seen
+
+    def _seen_scalar(self, X: np.ndarray) -> dict[int, tuple[int, int, int]]:
+        """`_seen_array` in plain floats."""
+        lo, hi = RANGE.get(self.marker_diameter, (0.3, 6.0))
+        px, py, pz = self.position.tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R.tolist()
+        ahead, locs, dists = [], [], []
+        for m, (x, y, z) in enumerate(X.tolist()):
+            dx, dy, dz = x - px, y - py, z - pz
+            lx, ly, lz = dx * r00 + dy * r10 + dz * r20, dx * r01 + dy * r11 + dz * r21, dx * r02 + dy * r12 + dz * r22
+            d = math.sqrt(lx * lx + ly * ly + lz * lz)
+            if lz > 0 and lo <= d <= hi:
+                ahead.append(m)
+                locs.append((lx, ly, lz))
+                dists.append(d)
+        seen: dict[int, tuple[int, int, int]] = {}
+        if not ahead:
+            return seen
+        noise = self.rng.normal(0, self.sigma_px, (len(ahead), 2)).tolist()
+        width, height = self.model.size
+        f0 = float(self.model.f[0])
+        for m, loc, d, (nu, nv) in zip(ahead, locs, dists, noise, strict=True):
+            u, v = self.model._project_scalar(*loc)
+            u, v = float(u) + nu, float(v) + nv
+            if 0 <= u < width and 0 <= v < height:
+                seen[m] = (round(u), round(v), int(min(max(round(self.marker_diameter * f0 / d / 8), 1), 15)))
+        return seen
+
+    def _slotted(self, seen: dict[int, tuple[int, int, int]]) -> list[tuple[int, int, int, int]]:
         # sticky slots: keep the slot of a marker still in view, new ones take the lowest free slot
         self.slots = {k: s for k, s in self.slots.items() if k in seen}
         for k in seen:
