@@ -15,7 +15,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import brentq
 
 from lvmd.geometry import rotation
 from sims.transport import publish_truth
@@ -39,26 +38,25 @@ class SimTransmitter:
         return rotation(*self.angles)
 
     def hit_angles(self, s_local: np.ndarray) -> list[float | None]:
-        """Head angle ψ at which each fan sweeps over the local direction s (None: no hit)."""
-        out = []
+        """Head angle ψ ∈ [0, 2π) at which each fan sweeps over the local direction s (None: no
+        hit), in closed form: the fan plane contains s when
+            sin λ s_z = cos λ (−sin a s_x + cos a s_y) = cos λ ρ cos(a + δ),   a = ψ − γ,
+        ρ = √(s_x² + s_y²), δ = atan2(s_x, s_y); so a = −δ ± acos(tan λ s_z / ρ), of which the
+        first in ψ on the emitting half (cos a s_x + sin a s_y > 0) is the hit. (A grid and a
+        root finder did this before, at 20 % of the workshop simulator's time.)"""
+        sx, sy, sz = (float(v) for v in s_local)
+        rho = math.hypot(sx, sy)
+        out: list[float | None] = []
         for lam, gam in zip(self.tilt, self.gamma, strict=True):
-
-            def f(psi, lam=lam, gam=gam):
-                a = psi - gam
-                return math.sin(lam) * s_local[2] - math.cos(lam) * (
-                    -math.sin(a) * s_local[0] + math.cos(a) * s_local[1]
-                )
-
-            grid = np.linspace(0.0, 2 * math.pi, 25)
-            a = grid - gam
-            vals = math.sin(lam) * s_local[2] - math.cos(lam) * (-np.sin(a) * s_local[0] + np.cos(a) * s_local[1])
             hit = None
-            for i in np.nonzero((vals[:-1] * vals[1:] <= 0) & (vals[:-1] != vals[1:]))[0]:
-                r = brentq(f, grid[i], grid[i + 1], xtol=1e-13)
-                ar = r - gam
-                if math.cos(ar) * s_local[0] + math.sin(ar) * s_local[1] > 0:  # the emitting half
-                    hit = r
-                    break
+            c = math.tan(lam) * sz / rho if rho > 0 else 2.0
+            if -1.0 <= c <= 1.0:
+                delta, spread = math.atan2(sx, sy), math.acos(c)
+                for psi in sorted((gam - delta + sign * spread) % (2 * math.pi) for sign in (1.0, -1.0)):
+                    a = psi - gam
+                    if math.cos(a) * sx + math.sin(a) * sy > 0:  # the emitting half
+                        hit = psi
+                        break
             out.append(hit)
         return out
 
@@ -98,12 +96,13 @@ class RlatNetwork:
         """(time, diode, kind) of every pulse edge in [t0, t1): strobes and fan hits."""
         out = []
         for tx in self.transmitters:
+            Rt = tx.R.T  # rotation() once per transmitter, not per pulse
             T = 1.0 / tx.rev_hz
             n0 = math.ceil((t0 - tx.phase_s) / T)
             t_s = tx.phase_s + n0 * T
             while t_s < t1:
                 for d, p in enumerate(self.diodes(t_s)):
-                    v = tx.R.T @ (p - tx.position)
+                    v = Rt @ (p - tx.position)
                     s = v / np.linalg.norm(v)
                     if math.asin(s[2]) > self.fan_extent or math.asin(s[2]) < -self.fan_extent:
                         continue

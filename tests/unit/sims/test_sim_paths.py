@@ -47,3 +47,45 @@ def test_the_probe_pose_in_floats_follows_the_legs():
         assert np.allclose(p.A, A, rtol=0, atol=1e-15) and np.allclose(p.axis, ax, rtol=0, atol=1e-15)
         assert np.allclose(p.B, A - m.d_AB * ax, atol=1e-15) and np.allclose(p.V, A - m.d_AV * ax, atol=1e-15)
         assert p.moving == bool(np.any(A0 != A1))
+
+
+def _hits_by_root_finding(tx, s):
+    """The fan hits found numerically (the simulator's former method): sign changes of the fan
+    plane's equation on a 25-point grid of ψ, refined by brentq, the first on the emitting half."""
+    from scipy.optimize import brentq
+
+    out = []
+    for lam, gam in zip(tx.tilt, tx.gamma, strict=True):
+        def f(psi, lam=lam, gam=gam):
+            a = psi - gam
+            return math.sin(lam) * s[2] - math.cos(lam) * (-math.sin(a) * s[0] + math.cos(a) * s[1])
+        grid = np.linspace(0.0, 2 * math.pi, 25)
+        vals = np.array([f(g) for g in grid])
+        hit = None
+        for i in np.nonzero((vals[:-1] * vals[1:] <= 0) & (vals[:-1] != vals[1:]))[0]:
+            r = brentq(f, grid[i], grid[i + 1], xtol=1e-13)
+            if math.cos(r - gam) * s[0] + math.sin(r - gam) * s[1] > 0:
+                hit = r
+                break
+        out.append(hit)
+    return out
+
+
+def test_the_fan_hits_in_closed_form_equal_the_root_finders():
+    from sims.rlat import default_network
+
+    rng = np.random.default_rng(9)
+    net = default_network(seed=2)
+    hits = 0
+    for tx in net.transmitters:
+        for _ in range(300):
+            s = rng.normal(size=3)
+            s[2] *= 0.3  # mostly near the horizon, where the fans are
+            s /= np.linalg.norm(s)
+            got, want = tx.hit_angles(s), _hits_by_root_finding(tx, s)
+            for g, w in zip(got, want, strict=True):
+                assert (g is None) == (w is None), (s, got, want)
+                if g is not None:
+                    assert abs(g - w) < 1e-11, (s, got, want)
+                    hits += 1
+    assert hits > 1000
