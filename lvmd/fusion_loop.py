@@ -222,10 +222,9 @@ class FusionLoop:
             else:
                 self._not_fused_kind(obs)
             return []
-        now = self.now_ns()
-        late_ns = self.core.window_ns + int(2 * EPOCH_GRACE_S * 1e9)
-        if not warm and now - obs.t_ns > late_ns and not self.core.would_join(obs):
+        if not warm and self.core.is_late(obs):
             # its epoch was fused already: counted and reported (every 5 s), not fused alone
+            now = self.now_ns()
             self.counters["late_observations"] += 1
             if now / 1e9 - self._late_said >= NOT_FUSED_PERIOD_S:
                 self._late_said = now / 1e9

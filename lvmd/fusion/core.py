@@ -57,11 +57,12 @@ class FusionCore:
             return [], [p for rep in self.fuse(closed) for p in rep.points] if closed else []
         return self.builder.add(obs), []
 
-    def would_join(self, obs: Observation) -> bool:
-        """Whether `obs` still has a place: an open epoch or a running track (else it is late)."""
+    def is_late(self, obs: Observation) -> bool:
+        """Whether `obs` has no place left: its epoch was fused (lvmd.fusion.epochs `is_late`) and
+        no track takes it. (A track judges lateness itself: `dynamic_history_s`.)"""
         if self.mode_for(obs.target) is self.dynamic:
-            return self.tracker.has_track(obs.target) or self.solo.would_join(obs)
-        return self.builder.would_join(obs)
+            return not self.tracker.has_track(obs.target) and self.solo.is_late(obs)
+        return self.builder.is_late(obs)
 
     def oldest_open_seq(self) -> int | None:
         seqs = [s for s in (self.builder.oldest_open_seq(), self.solo.oldest_open_seq()) if s is not None]

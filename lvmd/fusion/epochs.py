@@ -43,6 +43,9 @@ class EpochBuilder:
         self.probes = probes  # False: every target alone (tracked targets; the tracker makes the tip)
         self.window_ns = round((window_s if window_s is not None else site.epoch_window_s) * 1e9)
         self._open: dict[str, list[Epoch]] = {}
+        #: per group, the end of the newest window already closed: an observation before it that
+        #: joins no open epoch belonged to an epoch that was fused (`is_late`)
+        self._closed_until: dict[str, int] = {}
         self._seq = counter if counter is not None else itertools.count()  # shared: one creation order
 
     def group_of(self, target: str | None) -> tuple[str, tuple[str, ...]]:
@@ -76,12 +79,25 @@ class EpochBuilder:
         done = [e for e in eps if obs.t_ns - e.t_first_ns > 2 * self.window_ns]
         if done:
             self._open[group] = [e for e in eps if obs.t_ns - e.t_first_ns <= 2 * self.window_ns]
+            self._closed(group, done)
         return done
+
+    def _closed(self, group: str, done: list[Epoch]) -> None:
+        end = max(e.t_first_ns for e in done) + self.window_ns
+        self._closed_until[group] = max(self._closed_until.get(group, end), end)
 
     def would_join(self, obs: Observation) -> bool:
         """True when an open epoch of the observation's group would take it."""
         group, _ = self._group(obs)
         return any(abs(obs.t_ns - e.t_first_ns) <= self.window_ns for e in self._open.get(group, []))
+
+    def is_late(self, obs: Observation) -> bool:
+        """True when the epoch `obs` belongs to was fused already: it joins no open epoch and its
+        time is before the end of its group's newest closed window. Judged on the observations'
+        own times, not the wall clock, so a fusion loop draining a backlog still opens new epochs
+        (a wall-clock rule dropped the first observation of every epoch then, hence all of them)."""
+        group, _ = self._group(obs)
+        return obs.t_ns <= self._closed_until.get(group, -1) and not self.would_join(obs)
 
     def oldest_open_seq(self) -> int | None:
         """Creation order of the oldest epoch still open (None when none is)."""
@@ -94,5 +110,6 @@ class EpochBuilder:
             done = [e for e in eps if now_ns is None or now_ns - e.t_first_ns > self.window_ns]
             if done:
                 self._open[group] = [e for e in eps if not (now_ns is None or now_ns - e.t_first_ns > self.window_ns)]
+                self._closed(group, done)
                 out += done
         return sorted(out, key=lambda e: e.seq)

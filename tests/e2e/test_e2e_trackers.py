@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from lvmd.bus import Bus, client_settings
+from lvmd.pointbatch import PointFeed
 from lvmd.procs import stop_group
 from tests.support.procs import free_port, start_lvmd
 
@@ -33,9 +34,11 @@ def test_tracker_end_to_end(tmp_path, scenario, unplug):
         while not site.exists():
             assert sim.poll() is None and time.time() < t_end
             time.sleep(0.05)
-        run = _start(["run", "--site", str(site), "--obs-wire", "both"])  # this test reads lvm.obs/1 JSON
+        # this test reads lvm.obs/1 JSON; emscon's points go as lvm.pointbatch/1 with lvm.point/1 copies
+        point_wire = "both" if scenario == "emscon" else "json"
+        run = _start(["run", "--site", str(site), "--obs-wire", "both", "--point-wire", point_wire])
         bus = Bus(scenario, client_settings(endpoint))
-        rec = {"point": [], "truth": [], "diag": [], "obs": []}
+        rec = {"point": [], "truth": [], "diag": [], "obs": [], "point_json": []}
         lock = threading.Lock()
 
         def keep(kind):
@@ -43,8 +46,13 @@ def test_tracker_end_to_end(tmp_path, scenario, unplug):
                 with lock:
                     rec[kind].append((time.time_ns(), json.loads(payload)))
             return cb
-        subs = [bus.subscribe(bus.keys.point("*"), keep("point")), bus.subscribe(bus.keys.truth("*"), keep("truth")),
-                bus.subscribe(bus.keys.diag("**"), keep("diag")), bus.subscribe(bus.keys.obs("*"), keep("obs"))]
+
+        def keep_points(points):
+            with lock:
+                rec["point"] += [(time.time_ns(), p) for p in points]
+        subs = [PointFeed(bus, keep_points), bus.subscribe(bus.keys.truth("*"), keep("truth")),
+                bus.subscribe(bus.keys.diag("**"), keep("diag")), bus.subscribe(bus.keys.obs("*"), keep("obs")),
+                bus.subscribe(bus.keys.point("*"), keep("point_json"))]
         time.sleep(11.0)
         for s in subs:
             s.undeclare()
@@ -54,6 +62,12 @@ def test_tracker_end_to_end(tmp_path, scenario, unplug):
         stop_group(sim, 10)
     pts = [p for _, p in rec["point"] if p["target"] == "R1" and p["x"] is not None]
     assert len(pts) > 60, run_out[-2000:]
+    # through PointFeed every point once, whichever the wire; a plain lvm.point/1 subscriber sees
+    # the same points (in "both" as the copies); the two subscriptions start and end a moment apart
+    feed_t = [p["t_ns"] for _, p in rec["point"]]
+    json_t = {p["t_ns"] for _, p in rec["point_json"]}
+    assert len(feed_t) == len(set(feed_t)), "a point arrived twice"
+    assert len(json_t.symmetric_difference(feed_t)) <= 10, (len(json_t), len(feed_t))
     truth = sorted((p["t_ns"], np.array(p["x"])) for _, p in rec["truth"])
     tt = np.array([t for t, _ in truth])
     xs = np.array([x for _, x in truth])
