@@ -131,7 +131,7 @@ class WiimoteCamera:
         width, height = self.model.size
         f0 = float(self.model.f[0])
         for m, loc, d, (nu, nv) in zip(ahead, locs, dists, noise, strict=True):
-            u, v = self.model._project_scalar(*loc)
+            u, v = self.model.project_point(*loc)
             u, v = float(u) + nu, float(v) + nv
             if 0 <= u < width and 0 <= v < height:
                 seen[m] = (round(u), round(v), int(min(max(round(self.marker_diameter * f0 / d / 8), 1), 15)))

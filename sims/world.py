@@ -84,7 +84,7 @@ class ProbeMotion:
     def pose(self, t: float) -> ProbePose:
         """The pose at t, in plain floats: every simulated device asks for it at its own rate (≈ 2,000
         times a second in workshop-full), and 3-vectors cost more in numpy calls than in arithmetic
-        (47 → 12 µs)."""
+        (47 → 18 µs)."""
         self._build(t)
         for t0, A0, ax0, A1, ax1, dur in reversed(self._legs):
             if t >= t0:

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
                 gaps.see(f"{o.site}/{stream_of(o)}", o.seq)
                 print(o.to_json(), flush=True)  # lvm.obs/1 lines, whether the sample was a batch or not
 
-    def bad_obs(e: WireError) -> None:
+    def bad_sample(e: WireError) -> None:
         print(f"lvmd watch: {e}", file=sys.stderr, flush=True)
 
     def show(k: str, payload: bytes) -> None:
@@ -84,9 +84,9 @@ def run(args: argparse.Namespace) -> int:
 
     sub: ObservationFeed | PointFeed | Any
     if key == "obs":
-        sub = ObservationFeed(bus, show_obs, bad_obs)
+        sub = ObservationFeed(bus, show_obs, bad_sample)
     elif key == "point":
-        sub = PointFeed(bus, show_points, bad_obs)
+        sub = PointFeed(bus, show_points, bad_sample)
     else:
         sub = bus.subscribe(expr, show)
     if args.last and key == "point":
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 show_points(decode_point_sample(k, payload))
             except WireError as e:
-                bad_obs(e)
+                bad_sample(e)
     print(f"lvmd watch: {expr} on {args.connect or DEFAULT_ENDPOINT}; Ctrl-C stops", file=sys.stderr, flush=True)
     stop.wait(args.duration)
     sub.undeclare()

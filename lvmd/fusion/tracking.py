@@ -197,6 +197,7 @@ class Tracker:
             H = np.hstack([C, -lag_s * C])  # ∂h/∂s through X − lag·Ẋ
             R = R + (self.q * lag_s**3 / 3) * (C @ C.T)
             PHt = P @ H.T
+            S = H @ PHt + R
         else:
             if obs.t_ns > tr.t_ns:
                 s, P = predict(tr.s, tr.P, (obs.t_ns - tr.t_ns) / 1e9, self.q)
@@ -206,7 +207,7 @@ class Tracker:
             tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
             tr.t_ns = max(tr.t_ns, obs.t_ns)
             PHt = P[:, :3] @ C.T  # H = [C, 0]
-        S = (C @ PHt[:3] if lag_s <= 0 else H @ PHt) + R
+            S = C @ PHt[:3] + R
         Sinv = inverse_spd(S)
         d2 = float(r @ Sinv @ r)
         if d2 > gate_threshold(self.gate_alpha, len(r)):

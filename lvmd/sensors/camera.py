@@ -72,12 +72,12 @@ class CameraModel:
         """Pixels (…, 2) of points in the camera frame (Z > 0)."""
         X_local = np.asarray(X_local, float)
         if X_local.ndim == 2 and len(X_local) <= SCALAR_MAX:
-            return np.array([self._project_scalar(*p) for p in X_local.tolist()]).reshape(-1, 2)
+            return np.array([self.project_point(*p) for p in X_local.tolist()]).reshape(-1, 2)
         x, y = X_local[..., 0] / X_local[..., 2], X_local[..., 1] / X_local[..., 2]
         xd, yd = self.distort(x, y)
         return np.stack([self.c[0] + self.f[0] * xd + self.skew * yd, self.c[1] + self.f[1] * yd], axis=-1)
 
-    def _project_scalar(self, X: float, Y: float, Z: float) -> tuple[float, float]:
+    def project_point(self, X: float, Y: float, Z: float) -> tuple[float, float]:
         """`project` of one point in plain floats (the simulators project a camera's few markers
         100 times a second; tests check it equals the array path)."""
         k1, k2, p1, p2, k3 = self.k

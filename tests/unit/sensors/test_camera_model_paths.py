@@ -44,7 +44,7 @@ def test_the_rotary_laser_scalar_path_equals_the_array_path(seed):
 
 
 @pytest.mark.parametrize("seed", range(20))
-def test_project_scalar_path_equals_the_array_path(seed):
+def test_project_point_equals_the_array_path(seed):
     rng = np.random.default_rng(100 + seed)
     m = CameraModel(f=tuple(rng.uniform(800, 1500, 2)), c=tuple(rng.uniform([400, 300], [600, 450])),
                     skew=float(rng.uniform(-1, 1)), k=tuple(rng.uniform(-0.1, 0.1, 5) * [1, 0.3, 0.01, 0.01, 0.1]))
