@@ -95,6 +95,11 @@ class Keys:
     def config(self) -> str:
         return f"{self.base}/config"
 
+    @property
+    def calibration(self) -> str:
+        """`lvmd calibrate --live`'s progress (lvm.calibprogress/1, docs/wire-format.md)."""
+        return f"{self.base}/calib/progress"
+
 
 class ConfigDocument:
     """A zenoh configuration built key by key (the `insert_json5` of zenoh.Config), kept as a plain

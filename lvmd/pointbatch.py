@@ -120,12 +120,14 @@ class PointFeed:
         bus,
         on_points: Callable[[list[dict[str, Any]]], None],
         on_bad: Callable[[WireError], None] | None = None,
+        keys=None,
     ) -> None:
         self.on_points = on_points
         self.on_bad = on_bad
+        keys = keys or bus.keys  # another site's keys on this session (lvmd view without --site)
         self._subs = [
-            bus.subscribe(bus.keys.pointbatch("*"), self._sample),
-            bus.subscribe(bus.keys.point("*"), self._sample, skip_copies=True),
+            bus.subscribe(keys.pointbatch("*"), self._sample),
+            bus.subscribe(keys.point("*"), self._sample, skip_copies=True),
         ]
 
     def _sample(self, key: str, payload: bytes) -> None:

@@ -22,6 +22,7 @@ from lvmd.cli import (
     run,
     sigma,
     sim,
+    view,
     watch,
 )
 from lvmd.cli.console import setup_logging
@@ -30,7 +31,7 @@ from lvmd.errors import LvmdError
 log = logging.getLogger("lvmd")
 
 # The order of `lvmd --help`.
-VERBS = (run, sim, demo, watch, devices, fuse, record, replay, sigma, calibrate, align, design, router, certs, drivers)
+VERBS = (run, sim, demo, view, watch, devices, fuse, record, replay, sigma, calibrate, align, design, router, certs, drivers)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,121 @@
+"""The view's door to the bus: the site's config (queried until a node answers), points (both
+wires, lvmd.pointbatch.PointFeed), status, diagnostics, liveliness, observation arrivals (only the
+key of each sample is read: the view never decodes the observation stream) and the live
+calibration's progress."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from typing import Any
+
+from lvmd.bus import Keys
+from lvmd.errors import SiteError
+from lvmd.site import MAX_SITE_BYTES
+from lvmd.view.state import ViewState
+
+log = logging.getLogger("lvmd.view")
+
+CONFIG_RETRY_S = 2.0
+
+
+def discover_site(bus, stop: threading.Event, say) -> str | None:
+    """The one site answering `lvm/@v1/*/config` (the first by name if several do); None if stopped."""
+    said = False
+    while not stop.is_set():
+        names = sorted(
+            {
+                str(d["site"]["name"])
+                for d in bus.get_json("lvm/@v1/*/config", timeout_s=2.0, max_bytes=MAX_SITE_BYTES)
+                if isinstance(d, dict) and isinstance(d.get("site"), dict) and "name" in d["site"]
+            }
+        )
+        if names:
+            if len(names) > 1:
+                log.warning("view: sites %s answer; showing %s (give --site NAME)", ", ".join(names), names[0])
+            return names[0]
+        if not said:
+            say("no site has answered lvm/@v1/*/config yet; waiting (give --site NAME to choose one)")
+            said = True
+        stop.wait(CONFIG_RETRY_S)
+    return None
+
+
+class ViewFeeds:
+    """Subscriptions of one site's keys into `state`; the config is fetched in a thread until found."""
+
+    def __init__(self, bus, site: str, state: ViewState) -> None:
+        from lvmd.pointbatch import PointFeed
+
+        self.bus, self.keys, self.state = bus, Keys(site), state
+        self._stop = threading.Event()
+        k = self.keys
+        self._subs: list[Any] = [
+            PointFeed(bus, state.on_points, state.on_bad, keys=k),
+            bus.subscribe(k.status("*"), self._status),
+            bus.subscribe(k.diag("**"), self._diag),
+            bus.subscribe(k.obsbatch("*"), self._batch),
+            bus.subscribe(k.calibration, self._calibration),
+        ]
+        self._alive = bus.session.liveliness().declare_subscriber(k.alive("*"), self._alive_sample, history=True)
+        self._config_thread = threading.Thread(target=self._config, name="view-config", daemon=True)
+        self._config_thread.start()
+
+    def _config(self) -> None:
+        from lvmd.siteload import site_from_document
+
+        said = False
+        while not self._stop.is_set():
+            docs = self.bus.get_json(self.keys.config, timeout_s=2.0, max_bytes=MAX_SITE_BYTES)
+            if docs:
+                try:
+                    self.state.set_site(site_from_document(docs[0], f"bus:{self.keys.config}"))
+                    log.info("view: site %s from %s", self.keys.site, self.keys.config)
+                    return
+                except SiteError as e:
+                    self.state.set_waiting(f"the site config on {self.keys.config} is not valid: {e}")
+                    log.error("view: %s", e)
+            elif not said:
+                self.state.set_waiting(f"waiting for {self.keys.config}: no node has answered yet (is `lvmd run` up?)")
+                said = True
+            self._stop.wait(CONFIG_RETRY_S)
+
+    def _status(self, key: str, payload: bytes) -> None:
+        obj = _json(payload)
+        if isinstance(obj, dict):
+            self.state.on_status(obj)
+
+    def _diag(self, key: str, payload: bytes) -> None:
+        obj = _json(payload)
+        if isinstance(obj, dict):
+            self.state.on_diag(key.split("/diag/", 1)[-1], obj)
+
+    def _batch(self, key: str, payload: bytes) -> None:
+        self.state.on_data(key.rsplit("/", 1)[-1])
+
+    def _calibration(self, key: str, payload: bytes) -> None:
+        obj = _json(payload)
+        if isinstance(obj, dict):
+            self.state.on_calibration(obj)
+
+    def _alive_sample(self, sample) -> None:
+        import zenoh
+
+        try:
+            self.state.on_alive(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+        except Exception:  # never into zenoh's thread
+            log.exception("view: liveliness sample")
+
+    def close(self) -> None:
+        self._stop.set()
+        for s in self._subs:
+            s.undeclare()
+        self._alive.undeclare()
+
+
+def _json(payload: bytes) -> Any:
+    try:
+        return json.loads(payload)
+    except ValueError:
+        return None

@@ -1,0 +1,64 @@
+"""`lvmd view`'s pieces joined: a ViewState fed from the bus (ViewFeeds) and served (ViewServer).
+Used by the verb and by `lvmd demo`."""
+
+from __future__ import annotations
+
+import logging
+import secrets
+from dataclasses import dataclass
+
+from lvmd.errors import UsageError
+from lvmd.view.feeds import ViewFeeds
+from lvmd.view.server import ViewServer, is_loopback
+from lvmd.view.state import ViewState
+
+log = logging.getLogger("lvmd.view")
+
+DEFAULT_LISTEN = "127.0.0.1:8080"
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """HOST:PORT (an IPv6 host in brackets: [::1]:8080); port 0 takes a free one."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or int(port) > 65535:
+        raise UsageError(f"--listen {text!r}: expected HOST:PORT, e.g. {DEFAULT_LISTEN}")
+    host = host.strip("[]") or "127.0.0.1"
+    return host, int(port)
+
+
+def choose_token(host: str, allow_remote: bool, token: str | None) -> str | None:
+    """No token on loopback unless given; elsewhere only with --allow-remote, and then always one
+    (a random one when none is given: it is printed in the URL)."""
+    if is_loopback(host):
+        return token
+    if not allow_remote:
+        raise UsageError(
+            f"--listen {host}: not a loopback address; the view is served beyond this host only with "
+            "--allow-remote (and a token: --token-file FILE, or a random one printed with the URL)"
+        )
+    return token or secrets.token_urlsafe(18)
+
+
+@dataclass
+class View:
+    state: ViewState
+    feeds: ViewFeeds
+    server: ViewServer
+
+    def close(self) -> None:
+        self.server.stop()
+        self.feeds.close()
+
+
+def open_view(bus, site: str, host: str, port: int, token: str | None, rate_hz: float, k: float) -> View:
+    """Subscribe to `site` on `bus` and serve it on host:port (started)."""
+    state = ViewState(site)
+    feeds = ViewFeeds(bus, site, state)
+    try:
+        server = ViewServer(state, host, port, token=token, rate_hz=rate_hz, settings={"k": k})
+    except OSError as e:
+        feeds.close()
+        raise UsageError(f"lvmd view: cannot listen on {host}:{port}: {e.strerror or e}") from None
+    server.start()
+    log.info("view: site %s on %s (frames at most %g Hz)", site, server.url, rate_hz)
+    return View(state, feeds, server)
