@@ -51,7 +51,7 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule(
             "acquire",
             ["put", "delete", "liveliness_token"],
-            [f"{base}/{k}/**" for k in ("obs", "obsbatch", "status", "alive", "diag/device")],
+            [f"{base}/{k}/**" for k in ("obs", "obsbatch", "status", "alive", "diag/device", "calib")],
         ),
         # an acquisition node answers for its recent observations and the site config (late joiners)
         rule(
@@ -60,7 +60,7 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule(
             "fuse",
             ["put", "delete", "declare_queryable", "reply"],
-            [f"{base}/{k}/**" for k in ("point", "pointbatch")]
+            [f"{base}/{k}/**" for k in ("point", "pointbatch", "calib")]
             + [f"{base}/diag/fusion", f"{base}/status/fusion", f"{base}/config"],
         ),
         rule("sim", ["put", "delete"], [f"{base}/truth/**", f"{base}/diag/sim"]),

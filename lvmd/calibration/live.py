@@ -35,12 +35,25 @@ GRACE_S = 1.0
 
 
 class LiveSession:
-    def __init__(self, site: Site, plan: Plan, say: Callable[[str], None], now_ns: Callable[[], int] = time.time_ns):
+    def __init__(
+        self,
+        site: Site,
+        plan: Plan,
+        say: Callable[[str], None],
+        now_ns: Callable[[], int] = time.time_ns,
+        publish: Callable[[dict], None] | None = None,
+    ):
         self.site, self.plan, self.say, self.now_ns = site, plan, say, now_ns
+        self.publish = publish  # lvm.calibprogress/1 once a second (lvmd view shows it)
         self.observations: list[Observation] = []
         self.bad = 0
         self._lock = threading.Lock()
         self._captured: set[str] = set()
+        guide = Guidance({s: site.sensors[s].kind for s in plan.estimated(site.sensors)})
+        self._m_per_dof = dict.fromkeys(guide.kinds, 0.0)
+        self._undetermined = guide.missing()
+        self._threshold = guide.t
+        self._s0: float | None = None
 
     def on_observations(self, obs: list[Observation]) -> None:
         """The feed's callback (lvmd.obsfeed): keep every observation that decoded."""
@@ -67,7 +80,30 @@ class LiveSession:
         for st in sorted(ended, key=lambda s: s.t_end_ns):
             self._captured.add(st.id)
             self._report_captured(st.id)
+        if self.publish is not None:
+            self.publish(self.progress(now, current))
         return all(s.t_end_ns + GRACE_S * 1e9 < now for s in self.plan.stations)
+
+    def progress(self, now: int, current=None) -> dict:
+        """lvm.calibprogress/1 (docs/wire-format.md): stations done, the one on, per-sensor m/dof
+        (seed 003 eq. 8) as of the last captured station, the last live solve's s0, and the sensors
+        still below t·dof."""
+        return {
+            "schema": "lvm.calibprogress/1",
+            "site": self.site.name,
+            "t_ns": now,
+            "method": self.plan.method,
+            "stations_total": len(self.plan.stations),
+            "stations_done": len(self._captured),
+            "current": None
+            if current is None
+            else {"id": current.id, "body": current.body, "seconds_left": (current.t_end_ns - now) / 1e9},
+            "m_per_dof": dict(self._m_per_dof),
+            "threshold": self._threshold,
+            "undetermined": list(self._undetermined),
+            "s0": self._s0,
+            "observations": len(self.observations),
+        }
 
     def _report_captured(self, station_id: str) -> None:
         obs = self._snapshot()
@@ -78,6 +114,8 @@ class LiveSession:
         guide = Guidance({s: self.site.sensors[s].kind for s in sub.estimated(self.site.sensors)})
         for o, _ in assigned.obs:
             guide.add(o.sensor, len(o.components))
+        self._m_per_dof = {s: guide.ratio(s) for s in sorted(guide.kinds)}
+        self._undetermined = guide.missing()
         self.say(f"captured {station_id}: {n_here} observation(s); {guide.line()}")
         if sub.method != "network" and sub.method not in MIN_CONNECTIONS:
             return  # (cameras: solved once, at the end)
@@ -99,6 +137,7 @@ class LiveSession:
         except (CalibrationError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             self.say(f"  not solvable yet: {e}")
             return
+        self._s0 = float(s0)
         self.say(
             f"  re-solved on {n_done} station(s): s0 = {s0:.3f}{waiting}, "
             f"{'determined' if determined else 'not yet determined by the counts'}"

@@ -77,7 +77,6 @@ def _live(args: argparse.Namespace, plan):
     if not args.site:
         raise UsageError("--live needs --site FILE (the running site, with the poses to start from)")
     site = load_site(args.site)
-    session = LiveSession(site, plan, lambda line: print(f"lvmd calibrate: {line}", file=sys.stderr, flush=True))
     daemon = None
     if args.connect or args.zenoh_config:  # join a running site
         bus = client_bus(args, site.name)
@@ -86,6 +85,12 @@ def _live(args: argparse.Namespace, plan):
 
         daemon = Daemon(site, role="acquire")
         bus = daemon.bus
+    session = LiveSession(
+        site,
+        plan,
+        lambda line: print(f"lvmd calibrate: {line}", file=sys.stderr, flush=True),
+        publish=lambda progress: bus.put_json(bus.keys.calibration, progress),  # lvmd view shows it
+    )
     from lvmd.obsfeed import ObservationFeed
 
     sub = ObservationFeed(bus, session.on_observations, session.on_bad)

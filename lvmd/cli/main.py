@@ -31,7 +31,10 @@ from lvmd.errors import LvmdError
 log = logging.getLogger("lvmd")
 
 # The order of `lvmd --help`.
-VERBS = (run, sim, demo, view, watch, devices, fuse, record, replay, sigma, calibrate, align, design, router, certs, drivers)
+VERBS = (
+    *(run, sim, demo, view, watch, devices, fuse, record, replay),
+    *(sigma, calibrate, align, design, router, certs, drivers),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -58,24 +58,30 @@ def _token(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from lvmd.cli.sessions import client_bus
     from lvmd.view.feeds import discover_site
-    from lvmd.view.service import choose_token, open_view, parse_listen
+    from lvmd.view.service import choose_token, parse_listen, serve_view
 
     host, port = parse_listen(args.listen)
     token = choose_token(host, args.allow_remote, _token(args))
     stop = threading.Event()
     stop_on_signals(stop)
-    bus = client_bus(args, args.site or "*")
-    view = None
+    view = serve_view(host, port, token, args.rate_hz, args.k)
+    bus = None
     try:
-        site = args.site or discover_site(bus, stop, lambda m: print(f"lvmd view: {m}", file=sys.stderr, flush=True))
-        if site is None:
-            return 0
-        view = open_view(bus, site, host, port, token, args.rate_hz, args.k)
-        print(f"lvmd view: site {site} at {view.server.url} (Ctrl-C stops)", flush=True)
-        stop.wait(args.duration)
+        print(f"lvmd view: {view.server.url} (Ctrl-C stops)", flush=True)
+        bus = client_bus(args, args.site or "*")
+
+        def say(message: str) -> None:
+            view.state.set_waiting(message)
+            print(f"lvmd view: {message}", file=sys.stderr, flush=True)
+
+        site = args.site or discover_site(bus, stop, say)
+        if site is not None:
+            view.follow(bus, site)
+            print(f"lvmd view: following site {site}", flush=True)
+            stop.wait(args.duration)
     finally:
-        if view is not None:
-            view.close()
-        bus.close()
+        view.close()
+        if bus is not None:
+            bus.close()
     print("lvmd view: stopped", flush=True)
     return 0

@@ -21,6 +21,7 @@ import ipaddress
 import json
 import logging
 import queue
+import socket
 import threading
 import time
 from importlib import resources
@@ -120,7 +121,8 @@ class ViewServer:
         self.lock = threading.Lock()
         self.stats = {"frames": 0, "bytes_sent": 0, "clients_total": 0, "dropped_slow": 0, "refused": 0}
         self._stop = threading.Event()
-        self.httpd = http.server.ThreadingHTTPServer((host, port), _handler(self))
+        server_class = _Server6 if ":" in host else http.server.ThreadingHTTPServer
+        self.httpd = server_class((host, port), _handler(self))
         self.httpd.daemon_threads = True
         self._threads: list[threading.Thread] = []
 
@@ -175,7 +177,7 @@ class ViewServer:
                 break
             try:
                 frame = self.state.frame()
-                news = frame["points"] or "diag" in frame or "devices" in frame or "calibration" in frame
+                news = frame["points"] or any(k in frame for k in ("scene", "diag", "devices", "calibration"))
                 if not news and time.monotonic() - last_sent < IDLE_FRAME_S:
                     continue
                 frame["server"] = self.server_stats()
@@ -225,6 +227,10 @@ class ViewServer:
             if k == COOKIE and hmac.compare_digest(v, self.token):
                 return True, False
         return False, False
+
+
+class _Server6(http.server.ThreadingHTTPServer):
+    address_family = socket.AF_INET6
 
 
 def sse(event: str, obj: dict[str, Any]) -> bytes:

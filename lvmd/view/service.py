@@ -42,23 +42,28 @@ def choose_token(host: str, allow_remote: bool, token: str | None) -> str | None
 @dataclass
 class View:
     state: ViewState
-    feeds: ViewFeeds
     server: ViewServer
+    feeds: ViewFeeds | None = None
+
+    def follow(self, bus, site: str) -> None:
+        """Subscribe to `site`'s keys on `bus` (once its name is known)."""
+        self.state.site_name = site
+        self.feeds = ViewFeeds(bus, site, self.state)
 
     def close(self) -> None:
         self.server.stop()
-        self.feeds.close()
+        if self.feeds is not None:
+            self.feeds.close()
 
 
-def open_view(bus, site: str, host: str, port: int, token: str | None, rate_hz: float, k: float) -> View:
-    """Subscribe to `site` on `bus` and serve it on host:port (started)."""
-    state = ViewState(site)
-    feeds = ViewFeeds(bus, site, state)
+def serve_view(host: str, port: int, token: str | None, rate_hz: float, k: float) -> View:
+    """The page served on host:port (started) from a state that waits for a site (`View.follow`):
+    a browser opened before the site is up is told what it waits for, not refused."""
+    state = ViewState(None)
     try:
         server = ViewServer(state, host, port, token=token, rate_hz=rate_hz, settings={"k": k})
     except OSError as e:
-        feeds.close()
         raise UsageError(f"lvmd view: cannot listen on {host}:{port}: {e.strerror or e}") from None
     server.start()
-    log.info("view: site %s on %s (frames at most %g Hz)", site, server.url, rate_hz)
-    return View(state, feeds, server)
+    log.info("view: serving %s (frames at most %g Hz)", server.url, rate_hz)
+    return View(state, server)

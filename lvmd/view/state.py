@@ -61,6 +61,7 @@ class ViewState:
         self.clock = clock
         self.site_name = site_name
         self.scene: dict[str, Any] | None = None
+        self._scene_dirty = False
         self.waiting = "waiting for the site's config on the bus (no node has answered yet)"
         self.devices: dict[str, dict[str, Any]] = {}
         self._newest: dict[str, dict[str, Any]] = {}  # raw lvm.point/1 dicts, newest per target
@@ -85,6 +86,7 @@ class ViewState:
         with self._lock:
             self.site_name = site.name
             self.scene = scene
+            self._scene_dirty = True  # the next frame carries it: a page may have come first
             self.waiting = ""
             for d in site.devices.values():
                 row = self.devices.setdefault(d.id, _empty_row(d.id))
@@ -217,6 +219,8 @@ class ViewState:
                 self._device_states, self._devices_sent = states, now
             if self._new_diag:
                 out["diag"], self._new_diag = self._new_diag, []
+            if self._scene_dirty:
+                out["scene"], out["site"], self._scene_dirty = self.scene, self.site_name, False
             if self._calib_dirty:
                 out["calibration"], self._calib_dirty = self.calib, False
             return out

@@ -40,6 +40,8 @@ def test_live_calibration_guides_the_operator_and_writes_the_site(tmp_path, caps
     (tmp_path / "plan.toml").write_text(dump_site_toml(plan))
     site = parse_site(site_doc, "site.toml")
     publisher = Bus(site.name, ZenohSettings(mode="peer", listen=[ep], connect=[]))
+    progress: list[dict] = []  # lvm.calibprogress/1, as `lvmd view` gets it
+    publisher.subscribe(publisher.keys.calibration, lambda k, p: progress.append(json.loads(p)))
 
     def publish():
         time.sleep(1.0)  # the calibration's subscriber is up by then
@@ -65,6 +67,14 @@ def test_live_calibration_guides_the_operator_and_writes_the_site(tmp_path, caps
     assert "hold the probe still" in err and "re-solved on" in err
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["converged"] and len(rep["observations"]) == len(obs)
+    assert progress and {p["schema"] for p in progress} == {"lvm.calibprogress/1"}
+    done = [p["stations_done"] for p in progress]
+    assert done == sorted(done) and done[-1] == n and all(p["stations_total"] == n for p in progress)
+    assert set(progress[-1]["m_per_dof"]) == {s["id"] for s in sensors[1:]}  # the sensors to estimate
+    assert any(p["current"] is not None and p["current"]["seconds_left"] > 0 for p in progress)
+    assert isinstance(progress[-1]["s0"], float) and progress[-1]["s0"] > 0  # the live re-solve's
+    for a, b in zip(progress, progress[1:], strict=False):
+        assert all(b["m_per_dof"][s] >= a["m_per_dof"][s] for s in a["m_per_dof"])  # counts only grow
     cal = load_site(tmp_path / "cal.toml")
     for s in sensors[1:]:
         e = cal.sensors[s["id"]].position - s["position"]

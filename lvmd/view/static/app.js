@@ -74,6 +74,11 @@ function applyFrame(f) {
   if (f.calibration !== undefined) model.calib = f.calibration;
   model.feeds = f.feeds || model.feeds; model.counters = f.counters || model.counters; model.server = f.server || model.server;
   if (f.waiting !== undefined) model.waiting = f.waiting;
+  if (f.scene) { // the site's config came after this page did
+    model.scene = f.scene; model.site = f.site;
+    if (!fitted) { camera.fit(f.scene.bounds); fitted = true; }
+    refreshAll();
+  }
   if (Object.keys(f.points || {}).length || f.devices) dirty = true;
   refreshPanels(f);
 }
@@ -151,14 +156,14 @@ function refreshDevices() {
     const prev = stateSince[d.id];
     if (!prev || prev[0] !== d.state) stateSince[d.id] = [d.state, now];
     const clk = d.clock ? `${(d.clock.drift_ppm ?? 0).toFixed(1)} ppm ± ${((d.clock.u_s ?? 0) * 1e6).toFixed(0)} µs` : "—";
-    const cells = [d.id, d.driver || "—", d.transport || "—", null, since(d.since_ns),
+    const cells = [d.id, null, age(d.data_age_s ?? d.status_age_s),
       d.rate_hz === null || d.rate_hz === undefined ? "—" : `${Number(d.rate_hz).toFixed(1)} Hz`, clk,
-      age(d.data_age_s ?? d.status_age_s)];
+      since(d.since_ns), d.driver || "—", d.transport || "—"];
     cells.forEach((c, i) => {
       const td = document.createElement("td");
-      if (i === 3) { td.className = `st st-${d.state}`; td.dataset.role = "state"; }
+      if (i === 1) { td.className = `st st-${d.state}`; td.dataset.role = "state"; }
       else td.textContent = c;
-      if (i === 2) td.title = c;
+      if (i === 7) td.title = c;
       tr.appendChild(td);
     });
     return tr;
