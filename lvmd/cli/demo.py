@@ -17,6 +17,7 @@ from lvmd.model import FusedPoint
 from lvmd.procs import stop_group
 from lvmd.site import DEFAULT_ENDPOINT
 from lvmd.siteload import load_site
+from lvmd.view.service import DEFAULT_LISTEN
 
 
 def add_parser(sub: Subparsers) -> None:
@@ -29,7 +30,32 @@ def add_parser(sub: Subparsers) -> None:
     d.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help=f"daemon endpoint (default {DEFAULT_ENDPOINT})")
     d.add_argument("--seed", type=int, default=7)
     d.add_argument("--duration", type=positive_float, help="stop after this many seconds")
+    d.add_argument(
+        "--view",
+        default=DEFAULT_LISTEN,
+        metavar="HOST:PORT",
+        help=f"serve `lvmd view` here (default {DEFAULT_LISTEN}; a free port if that one is taken)",
+    )
+    d.add_argument("--no-view", action="store_true", help="do not start the browser view")
     d.set_defaults(func=run)
+
+
+def _start_view(args: argparse.Namespace, site):
+    """`lvmd view` on its own client session to the daemon (None with --no-view)."""
+    from lvmd.bus import Bus, client_settings
+    from lvmd.view.service import parse_listen, serve_view
+
+    if args.no_view:
+        return None, None
+    host, port = parse_listen(args.view)
+    try:
+        view = serve_view(host, port, None, 30.0, 2.0)
+    except UsageError:  # taken (another demo, a running view): any free port will do
+        view = serve_view(host, 0, None, 30.0, 2.0)
+    bus = Bus(site.name, client_settings(site.zenoh.listen[0]))
+    view.follow(bus, site.name)
+    print(f"lvmd demo: the site in a browser: {view.server.url}", flush=True)
+    return view, bus
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     sim = subprocess.Popen(sim_cmd, start_new_session=True)
     stop = threading.Event()
     stop_on_signals(stop)
-    daemon = None
+    daemon = view = view_bus = None
     try:
         t_end = time.monotonic() + 10
         while not os.path.exists(site_path):
@@ -82,8 +108,13 @@ def run(args: argparse.Namespace) -> int:
 
         daemon = Daemon(site, on_point=show)
         daemon.start()
+        view, view_bus = _start_view(args, site)
         stop.wait(args.duration)
     finally:
+        if view is not None:
+            view.close()
+        if view_bus is not None:
+            view_bus.close()
         if daemon is not None:
             daemon.stop()
         stop_group(sim)
