@@ -155,6 +155,9 @@ class DeviceSupervisor:
             "since_ns": self.since_ns,
             "reason": self.last_reason,
             "rate_hz": round(len(self._obs_window) / 5.0, 2),
+            # how long ago its newest observation was made (s; None: none in 5 s): a reader sees a
+            # device that went quiet without subscribing to its observations (lvmd view)
+            "last_obs_age_s": round(now - self._obs_window[-1], 4) if self._obs_window else None,
             "counters": dict(self.counters),
             "clock": self.time.state(),
             "t_ns": time.time_ns(),

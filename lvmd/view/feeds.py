@@ -1,7 +1,7 @@
 """The view's door to the bus: the site's config (queried until a node answers), points (both
-wires, lvmd.pointbatch.PointFeed), status, diagnostics, liveliness, observation arrivals (only the
-key of each sample is read: the view never decodes the observation stream) and the live
-calibration's progress."""
+wires, lvmd.pointbatch.PointFeed), status, diagnostics, liveliness and the live calibration's
+progress. Not the observations: at full rates their callbacks alone cost 5 % of a core
+(benchmarks/view_load.py), and each device's status says how old its newest one is."""
 
 from __future__ import annotations
 
@@ -55,7 +55,6 @@ class ViewFeeds:
             PointFeed(bus, state.on_points, state.on_bad, keys=k),
             bus.subscribe(k.status("*"), self._status),
             bus.subscribe(k.diag("**"), self._diag),
-            bus.subscribe(k.obsbatch("*"), self._batch),
             bus.subscribe(k.calibration, self._calibration),
         ]
         self._alive = bus.session.liveliness().declare_subscriber(k.alive("*"), self._alive_sample, history=True)
@@ -90,9 +89,6 @@ class ViewFeeds:
         obj = _json(payload)
         if isinstance(obj, dict):
             self.state.on_diag(key.split("/diag/", 1)[-1], obj)
-
-    def _batch(self, key: str, payload: bytes) -> None:
-        self.state.on_data(key.rsplit("/", 1)[-1])
 
     def _calibration(self, key: str, payload: bytes) -> None:
         obj = _json(payload)

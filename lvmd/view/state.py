@@ -130,18 +130,13 @@ class ViewState:
             self.feeds["status"] = now
             row = self.devices.setdefault(dev, _empty_row(dev))
             row["status_at"] = now
+            age = status.get("last_obs_age_s")
+            if isinstance(age, int | float) and age >= 0:
+                row["data_at"] = now - age
+                self.feeds["obs"] = max(self.feeds.get("obs", -1e300), now - age)
             for k in ("driver", "transport", "connected", "since_ns", "reason", "rate_hz", "clock", "role", "queue"):
                 if k in status:
                     row[k] = status[k]
-
-    def on_data(self, device: str) -> None:
-        """An observation sample (batch) of `device` arrived: its last-seen time, nothing decoded."""
-        now = self.clock()
-        with self._lock:
-            self.feeds["obs"] = now
-            row = self.devices.get(device)
-            if row is not None:
-                row["data_at"] = now
 
     def on_alive(self, device: str, alive: bool) -> None:
         with self._lock:

@@ -100,27 +100,24 @@ def test_points_are_decimated_per_frame_and_every_rejection_is_counted():
 def test_device_states_connected_stale_lost():
     clock = Clock()
     st = ViewState("s", clock=clock)
-    st.on_status({"device": "lt-1", "driver": "emscon", "connected": True, "rate_hz": 1000.0})
-    st.on_data("lt-1")
+    st.on_status({"device": "lt-1", "driver": "emscon", "connected": True, "rate_hz": 1000.0, "last_obs_age_s": 0.001})
 
     def state():
         return {r["id"]: r["state"] for r in st.snapshot()["devices"]}["lt-1"]
 
     assert state() == "connected"
     clock.t += DATA_STALE_S + 0.1  # statuses go on, observations stopped
-    st.on_status({"device": "lt-1", "connected": True})
+    st.on_status({"device": "lt-1", "connected": True, "last_obs_age_s": DATA_STALE_S + 0.1})
     assert state() == "stale"
-    st.on_data("lt-1")
+    st.on_status({"device": "lt-1", "connected": True, "last_obs_age_s": 0.002})
     assert state() == "connected"
     clock.t += STATUS_STALE_S + 0.1  # nothing at all: the node went
     assert state() == "stale"
-    st.on_status({"device": "lt-1", "connected": True})
-    st.on_data("lt-1")
+    st.on_status({"device": "lt-1", "connected": True, "last_obs_age_s": 0.0})
     st.on_diag("device/lt-1", {"event": "disconnected", "site": "s", "reason": "EOF"})
     assert state() == "lost"  # at once, not at the next status
     assert any("disconnected" in d["text"] for d in st.snapshot()["diag"])
-    st.on_status({"device": "lt-1", "connected": True})
-    st.on_data("lt-1")
+    st.on_status({"device": "lt-1", "connected": True, "last_obs_age_s": 0.0})
     assert state() == "connected"
     st.on_alive("lt-1", False)
     assert state() == "lost"
