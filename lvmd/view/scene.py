@@ -44,12 +44,15 @@ def field_of_view(sensor) -> dict[str, Any]:
 
 def devices_of_sensor(site: Site, sensor_id: str) -> list[str]:
     """The devices that measure with a sensor: the one whose `sensor` option names it, else every
-    device of the sensor's driver (a Cricket beacon is heard by each listener)."""
+    device of the sensor's driver (a Cricket beacon is heard by each listener), else, for a sensor
+    that names no driver (MScMS-I's beacons), every device not bound to one sensor of its own."""
     named = [d.id for d in site.devices.values() if d.options.get("sensor") == sensor_id]
     if named:
         return named
     driver = site.sensors[sensor_id].driver
-    return [d.id for d in site.devices.values() if driver is not None and d.driver == driver]
+    if driver is not None:
+        return [d.id for d in site.devices.values() if d.driver == driver]
+    return [d.id for d in site.devices.values() if "sensor" not in d.options]
 
 
 def scene_of(site: Site) -> dict[str, Any]:

@@ -118,6 +118,7 @@ def _check_page(browser, site, url, procs, unplugged):
     assert set(site.devices) <= rows
     with_pose = sum(1 for s in site.sensors.values() if s.kind != "tilt")
     wait_for(lambda: js("lvmdView.counts.sensors") == with_pose, 10, f"{with_pose} sensors drawn")
+    wait_for(lambda: js("lvmdView.sensorStates.connected") == with_pose, 10, "every sensor coloured connected")
     wait_for(lambda: js("lvmdView.counts.ellipsoids") == 3, 20, "ellipsoids of A, B and the tip V")
     assert js("lvmdView.counts.ellipsoids") == js("Object.values(lvmdView.model.points).filter(p => p.axes).length")
     assert js("lvmdView.webgl") is True

@@ -22,6 +22,7 @@ const camera = new OrbitCamera();
 const renderer = new Renderer($("gl"), $("overlay"));
 view.webgl = renderer.webgl;
 let dirty = true, fitted = false, lastMessage = 0, serverSkew = 0;
+let needsDraw = true, plotsDirty = true, lastPlot = 0; // draw only what changed: a software GL is slow
 const pointAt = {}; // target → local time (ms) its newest point was made, as well as we know
 const s0Series = {}; // target → [[t_s, s0, verdict]]
 const stateSince = {}; // device → [state, local ms]
@@ -80,6 +81,7 @@ function applyFrame(f) {
     refreshAll();
   }
   if (Object.keys(f.points || {}).length || f.devices) dirty = true;
+  if (Object.keys(f.points || {}).length) plotsDirty = true;
   refreshPanels(f);
 }
 
@@ -253,13 +255,14 @@ function build() {
   const k = Number($("k").value) || 2, ex = Number($("exag").value) || 1;
   const devState = Object.fromEntries(model.devices.map((d) => [d.id, d.state]));
   let nS = 0, nE = 0, nP = 0;
+  const byState = { connected: 0, stale: 0, lost: 0, unknown: 0 };
   if (sc) {
     addGrid(g, sc.bounds);
     const [lo, hi] = sc.bounds, len = Math.max(0.2, 0.08 * Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]));
     for (const s of sc.sensors) {
       const states = s.devices.map((d) => devState[d] || "unknown");
       const st = ["connected", "stale", "lost"].find((x) => states.includes(x)) || "unknown";
-      addSensor(g, s, st, len); nS += 1;
+      addSensor(g, s, st, len); nS += 1; byState[st] += 1;
     }
     for (const pr of sc.probes) {
       const a = model.points[pr.targets[0]], v = model.points[pr.tip];
@@ -276,6 +279,7 @@ function build() {
     if (p.axes) { addEllipsoid(g, p.x, p.axes, k * ex, c); nE += 1; }
   }
   Object.assign(view.counts, { sensors: nS, ellipsoids: nE, points: nP });
+  view.sensorStates = byState;
   $("legend").innerHTML = "";
   const parts = [["#3ecf6e", "connected / accepted"], ["#f0b429", "stale / degraded"], ["#ef4e4e", "lost / rejected"], ["#8593a3", "unknown"]];
   for (const [c, t] of parts) {
@@ -287,14 +291,15 @@ function build() {
 }
 
 function draw() {
-  if (dirty) { view.geometry = build(); dirty = false; }
-  renderer.draw(view.geometry, camera);
-  const msg = sceneMessage();
-  $("scene-msg").textContent = msg;
-  $("scene-msg").hidden = !msg;
+  if (dirty) { view.geometry = build(); dirty = false; needsDraw = true; }
+  if (needsDraw) { renderer.draw(view.geometry, camera); needsDraw = false; view.draws = (view.draws || 0) + 1; }
 }
 
-function loop() { draw(); drawPlots(); setTimeout(() => requestAnimationFrame(loop), 33); }
+function loop() {
+  draw();
+  if (plotsDirty || performance.now() - lastPlot > 1000) { drawPlots(); plotsDirty = false; lastPlot = performance.now(); }
+  setTimeout(() => requestAnimationFrame(loop), 33);
+}
 function drawPlots() {
   const t = view.selected;
   plotS0($("plot-s0"), s0Series[t] || [], Date.now() / 1000 - serverSkew, S0_SPAN_S);
@@ -303,6 +308,9 @@ function drawPlots() {
 
 function tick() { // ages and staleness between frames
   updateConnection();
+  const msg = sceneMessage();
+  $("scene-msg").textContent = msg;
+  $("scene-msg").hidden = !msg;
   tickDevices();
   const t = view.selected, big = document.querySelector(".big");
   if (t && pointAt[t] !== undefined) {
@@ -312,11 +320,11 @@ function tick() { // ages and staleness between frames
   }
 }
 
-document.querySelectorAll("[data-view]").forEach((b) => b.addEventListener("click", () => { camera.preset(b.dataset.view); }));
+document.querySelectorAll("[data-view]").forEach((b) => b.addEventListener("click", () => { camera.preset(b.dataset.view); needsDraw = true; }));
 for (const id of ["k", "exag", "show-trails"]) $(id).addEventListener("input", () => { dirty = true; });
 for (const id of ["nx", "ny", "nz"]) $(id).addEventListener("input", () => refreshDeviation(model.points[view.selected]));
-$("tip-select").addEventListener("change", (e) => { view.selected = e.target.value; refreshTip(); });
-attachControls($("overlay"), camera, () => {});
+$("tip-select").addEventListener("change", (e) => { view.selected = e.target.value; refreshTip(); plotsDirty = true; });
+attachControls($("overlay"), camera, () => { needsDraw = true; });
 window.addEventListener("resize", () => { dirty = true; });
 
 connect();

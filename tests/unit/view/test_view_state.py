@@ -74,6 +74,8 @@ def test_scene_of_the_workshop_draws_every_sensor_with_a_pose():
     assert set(devices_of_sensor(site, us.id)) == {"cricket-A", "cricket-B"}  # each listener hears it
     dev = next(d for d in site.devices.values() if "sensor" in d.options)
     assert devices_of_sensor(site, dev.options["sensor"]) == [dev.id]
+    mscms1 = load_site(GOLDEN / "mscms1" / "site.toml")  # beacons that name no driver: heard by the listeners
+    assert {tuple(s["devices"]) for s in scene_of(mscms1)["sensors"]} == {("cricket-A", "cricket-B")}
     for s in scene["sensors"]:  # the axes are a rotation's columns
         R = np.array(s["axes"]).T
         assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
