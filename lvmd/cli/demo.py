@@ -47,7 +47,7 @@ def _start_view(args: argparse.Namespace, site):
 
     if args.no_view:
         return None, None
-    host, port = parse_listen(args.view)
+    host, port = parse_listen(args.view, "--view")
     try:
         view = serve_view(host, port, None, 30.0, 2.0)
     except UsageError:  # taken (another demo, a running view): any free port will do
@@ -64,6 +64,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenario not in SCENARIOS:
         raise UsageError(f"unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}")
+    if not args.no_view:
+        from lvmd.view.service import parse_listen
+
+        parse_listen(args.view, "--view")  # a typo is said before anything starts
     directory = tempfile.mkdtemp(prefix="lvmd-demo-")
     site_path = os.path.join(directory, "site.toml")
     sim_cmd = [

@@ -17,11 +17,11 @@ log = logging.getLogger("lvmd.view")
 DEFAULT_LISTEN = "127.0.0.1:8080"
 
 
-def parse_listen(text: str) -> tuple[str, int]:
+def parse_listen(text: str, flag: str = "--listen") -> tuple[str, int]:
     """HOST:PORT (an IPv6 host in brackets: [::1]:8080); port 0 takes a free one."""
     host, sep, port = text.rpartition(":")
     if not sep or not port.isdigit() or int(port) > 65535:
-        raise UsageError(f"--listen {text!r}: expected HOST:PORT, e.g. {DEFAULT_LISTEN}")
+        raise UsageError(f"{flag} {text!r}: expected HOST:PORT, e.g. {DEFAULT_LISTEN}")
     host = host.strip("[]") or "127.0.0.1"
     return host, int(port)
 

@@ -72,6 +72,9 @@ class ViewState:
         self._rejected: dict[str, list[Any]] = {}  # target → [count since last line, newest rejected, t of line]
         self.diag: deque = deque(maxlen=DIAG_LEN)
         self._new_diag: list[dict[str, Any]] = []
+        self._diag_n = 0  # each line numbered: a page that has it from a snapshot skips it in a frame
+        self._unsent: set[str] = set()  # summarised (by a frame or a snapshot), not yet in a frame
+        self._trail_unsent: set[str] = set()
         self.calib: dict[str, Any] | None = None
         self._calib_dirty = False
         self.feeds: dict[str, float] = {}  # feed → time of its newest sample
@@ -196,13 +199,15 @@ class ViewState:
         now = self.clock()
         with self._lock:
             self.seq += 1
-            changed = self._summarise(now)
+            self._summarise(now)
+            changed, self._unsent = sorted(self._unsent), set()
+            trail, self._trail_unsent = sorted(self._trail_unsent), set()
             out: dict[str, Any] = {
                 "type": "frame",
                 "t": now,
                 "seq": self.seq,
                 "points": {t: self.points[t] for t in changed},
-                "trail": {t: self.trails[t][-1] for t in changed if t in self._trail_t and self._trail_t[t] == now},
+                "trail": {t: self.trails[t][-1] for t in trail},
                 "feeds": self._feed_ages(now),
                 "counters": dict(self.counters),
                 "waiting": self.waiting,
@@ -221,14 +226,18 @@ class ViewState:
             return out
 
     # -- helpers (lock held) -------------------------------------------------------------------
-    def _summarise(self, now: float) -> list[str]:
+    def _summarise(self, now: float) -> None:
+        """Summaries of the targets that got points since, for the next frame (a snapshot made in
+        between does not take them from the other pages' frames)."""
         changed = sorted(self._dirty)
+        self._unsent.update(changed)
         for t in changed:
             s = point_summary(self._newest[t])
             self.points[t] = s
             if s["x"] is not None and now - self._trail_t.get(t, -1e9) >= TRAIL_PERIOD_S:
                 self.trails.setdefault(t, deque(maxlen=TRAIL_LEN)).append([*s["x"], s["t_ns"]])
                 self._trail_t[t] = now
+                self._trail_unsent.add(t)
         self._dirty.clear()
         for t, r in self._rejected.items():
             if r[0] and now - r[2] >= 1.0:
@@ -236,10 +245,10 @@ class ViewState:
                 why = "; ".join(_check_text(c) for c in failed if not c["warning"]) or "no deciding check named"
                 self._add_diag("error", f"point/{t}", f"{r[0]} rejected epoch(s); newest: {why}")
                 r[0], r[2] = 0, now
-        return changed
 
     def _add_diag(self, level: str, scope: str, text: str) -> None:
-        entry = {"t": self.clock(), "level": level, "scope": scope, "text": text}
+        self._diag_n += 1
+        entry = {"n": self._diag_n, "t": self.clock(), "level": level, "scope": scope, "text": text}
         self.diag.append(entry)
         self._new_diag.append(entry)
 

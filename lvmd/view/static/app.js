@@ -71,7 +71,11 @@ function applyFrame(f) {
     tr.push(xyz); if (tr.length > 300) tr.shift();
   }
   if (f.devices) model.devices = f.devices;
-  if (f.diag) { model.diag.push(...f.diag); if (model.diag.length > 200) model.diag.splice(0, model.diag.length - 200); }
+  if (f.diag) { // a line the snapshot already had is skipped (numbered by the server)
+    const last = model.diag.length ? model.diag[model.diag.length - 1].n : 0;
+    model.diag.push(...f.diag.filter((d) => d.n > last));
+    if (model.diag.length > 200) model.diag.splice(0, model.diag.length - 200);
+  }
   if (f.calibration !== undefined) model.calib = f.calibration;
   model.feeds = f.feeds || model.feeds; model.counters = f.counters || model.counters; model.server = f.server || model.server;
   if (f.waiting !== undefined) model.waiting = f.waiting;

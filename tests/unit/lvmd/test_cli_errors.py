@@ -107,6 +107,7 @@ CASES = [
     ("calibrate --plan {d}/one_target_plan.toml --obs {d}/empty.toml --site {d}/good.toml --site-out {d}/c.toml",
      r"body 'probe' has one target"),
     ("demo --duration 0", r"--duration: '0': expected a number > 0"),
+    ("demo --view 8080", r"--view '8080': expected HOST:PORT"),
     ("watch --connect notanendpoint --duration 1", r"cannot open the zenoh session .*Endpoints must"),
     ("watch --zenoh-config {d}/missing.toml --duration 1", r"missing\.toml: \(file\): cannot read"),
     ("watch --zenoh-config {d}/broken.toml --duration 1", r"broken\.toml: \(toml\)"),

@@ -152,3 +152,25 @@ def test_binding_beyond_loopback_needs_a_flag_and_a_token():
     assert parse_listen("[::1]:0") == ("::1", 0)
     with pytest.raises(UsageError):
         parse_listen("8080")
+
+
+def test_a_stuck_browser_over_tcp_is_dropped(view, monkeypatch):
+    """A viewer that connects and never reads: its socket fills, then its queue; it is dropped and
+    the frames to it are not kept."""
+    import socket
+
+    _, srv = view
+    monkeypatch.setattr(server_mod, "WRITE_TIMEOUT_S", 0.5)
+    s = socket.create_connection(srv.address)
+    s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+    t_end = time.monotonic() + 5
+    while srv.server_stats()["clients"] == 0 and time.monotonic() < t_end:
+        time.sleep(0.01)
+    assert srv.server_stats()["clients"] == 1
+    big = {"pad": "x" * 200_000}
+    t_end = time.monotonic() + 20
+    while srv.server_stats()["clients"] and time.monotonic() < t_end:
+        srv.broadcast("frame", big)
+        time.sleep(0.005)
+    assert srv.server_stats()["clients"] == 0  # dropped, not buffered
+    s.close()

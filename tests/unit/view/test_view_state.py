@@ -99,6 +99,19 @@ def test_points_are_decimated_per_frame_and_every_rejection_is_counted():
     assert len(st.snapshot()["trails"]["A"]) == 1  # one trail position per TRAIL_PERIOD_S
 
 
+def test_a_snapshot_does_not_take_updates_from_the_frames():
+    clock = Clock()
+    st = ViewState("s", clock=clock)
+    st.on_points([point(target="A", verdict="rejected")])
+    clock.t += 1.5
+    snap = st.snapshot()  # a page connecting, or /api/state, between two frames
+    assert "A" in snap["points"]
+    f = st.frame()
+    assert "A" in f["points"] and "A" in f["trail"]  # the pages already connected still get it
+    n = [d["n"] for d in snap["diag"]]
+    assert n and [d["n"] for d in f["diag"]] == n  # the same lines, numbered: a page skips them
+
+
 def test_device_states_connected_stale_lost():
     clock = Clock()
     st = ViewState("s", clock=clock)
