@@ -242,105 +242,113 @@ def _nan(v: Any) -> Any:
     return None
 
 
-def _handler(server: ViewServer) -> type[http.server.BaseHTTPRequestHandler]:
-    class Handler(http.server.BaseHTTPRequestHandler):
-        server_version = "lvmd-view"
-        protocol_version = "HTTP/1.1"
+class ViewHandler(http.server.BaseHTTPRequestHandler):
+    """One request to the view (`server_view`, its ViewServer, is set by `_handler`)."""
 
-        def log_message(self, format: str, *args: Any) -> None:
-            log.debug("%s %s", self.address_string(), format % args)
+    server_view: ViewServer
+    server_version = "lvmd-view"
+    protocol_version = "HTTP/1.1"
 
-        def do_HEAD(self) -> None:
-            self._route(head=True)
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("%s %s", self.address_string(), format % args)
 
-        def do_GET(self) -> None:
-            self._route(head=False)
+    def do_HEAD(self) -> None:
+        self._route(head=True)
 
-        def _refuse_write(self) -> None:
-            self._send(405, b"lvmd view is read-only\n", "text/plain; charset=utf-8", extra={"Allow": "GET, HEAD"})
+    def do_GET(self) -> None:
+        self._route(head=False)
 
-        do_POST = do_PUT = do_DELETE = do_PATCH = _refuse_write
+    def _refuse_write(self) -> None:
+        self._send(405, b"lvmd view is read-only\n", "text/plain; charset=utf-8", extra={"Allow": "GET, HEAD"})
 
-        def _route(self, head: bool) -> None:
-            url = urlsplit(self.path)
-            ok, set_cookie = server.authorised(parse_qs(url.query), self.headers)
-            if not ok:
-                self._send(403, b"lvmd view: a token is needed (?token=...)\n", "text/plain; charset=utf-8")
-                return
-            extra = {"Set-Cookie": f"{COOKIE}={server.token}; HttpOnly; SameSite=Strict; Path=/"} if set_cookie else {}
-            path = url.path
-            if path in ("/", "/index.html"):
-                self._file("index.html", head, extra)
-            elif path.startswith("/static/"):
-                self._file(path[len("/static/") :], head, extra)
-            elif path == "/api/state":
-                body = json.dumps(server.snapshot(), separators=(",", ":"), default=_nan).encode()
-                self._send(200, body, "application/json", head=head, extra=extra)
-            elif path == "/events":
-                if head:
-                    self._send(200, b"", "text/event-stream", head=True)
-                else:
-                    self._events()
-            elif path == "/favicon.ico":
-                self._send(204, b"", "image/x-icon", head=head)
+    do_POST = do_PUT = do_DELETE = do_PATCH = _refuse_write
+
+    def _route(self, head: bool) -> None:
+        url = urlsplit(self.path)
+        ok, set_cookie = self.server_view.authorised(parse_qs(url.query), self.headers)
+        if not ok:
+            self._send(403, b"lvmd view: a token is needed (?token=...)\n", "text/plain; charset=utf-8")
+            return
+        extra = (
+            {"Set-Cookie": f"{COOKIE}={self.server_view.token}; HttpOnly; SameSite=Strict; Path=/"}
+            if set_cookie
+            else {}
+        )
+        path = url.path
+        if path in ("/", "/index.html"):
+            self._file("index.html", head, extra)
+        elif path.startswith("/static/"):
+            self._file(path[len("/static/") :], head, extra)
+        elif path == "/api/state":
+            body = json.dumps(self.server_view.snapshot(), separators=(",", ":"), default=_nan).encode()
+            self._send(200, body, "application/json", head=head, extra=extra)
+        elif path == "/events":
+            if head:
+                self._send(200, b"", "text/event-stream", head=True)
             else:
-                self._send(404, b"not found\n", "text/plain; charset=utf-8", head=head)
+                self._events()
+        elif path == "/favicon.ico":
+            self._send(204, b"", "image/x-icon", head=head)
+        else:
+            self._send(404, b"not found\n", "text/plain; charset=utf-8", head=head)
 
-        def _file(self, name: str, head: bool, extra: dict[str, str]) -> None:
-            body = server.files.get(name)  # only the package's own files: no path is opened
-            if body is None:
-                self._send(404, b"not found\n", "text/plain; charset=utf-8", head=head)
-                return
-            ctype = TYPES["." + name.rsplit(".", 1)[-1]]
-            self._send(200, body, ctype, head=head, extra=extra)
+    def _file(self, name: str, head: bool, extra: dict[str, str]) -> None:
+        body = self.server_view.files.get(name)  # only the package's own files: no path is opened
+        if body is None:
+            self._send(404, b"not found\n", "text/plain; charset=utf-8", head=head)
+            return
+        ctype = TYPES["." + name.rsplit(".", 1)[-1]]
+        self._send(200, body, ctype, head=head, extra=extra)
 
-        def _send(self, code: int, body: bytes, ctype: str, head: bool = False, extra: dict | None = None) -> None:
-            self.send_response(code)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self._common_headers(extra)
+    def _send(self, code: int, body: bytes, ctype: str, head: bool = False, extra: dict | None = None) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self._common_headers(extra)
+        self.end_headers()
+        if not head and body:
+            self.wfile.write(body)
+
+    def _common_headers(self, extra: dict | None) -> None:
+        self.send_header("Content-Security-Policy", CSP)
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Referrer-Policy", "no-referrer")
+        self.send_header("Cache-Control", "no-store")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+
+    def _events(self) -> None:
+        client = self.server_view.add_client(self.address_string())
+        if client is None:
+            self._send(503, b"too many viewers\n", "text/plain; charset=utf-8")
+            return
+        try:
+            self.connection.settimeout(WRITE_TIMEOUT_S)
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self._common_headers(None)
+            self.send_header("Connection", "close")
             self.end_headers()
-            if not head and body:
-                self.wfile.write(body)
-
-        def _common_headers(self, extra: dict | None) -> None:
-            self.send_header("Content-Security-Policy", CSP)
-            self.send_header("X-Content-Type-Options", "nosniff")
-            self.send_header("Referrer-Policy", "no-referrer")
-            self.send_header("Cache-Control", "no-store")
-            for k, v in (extra or {}).items():
-                self.send_header(k, v)
-
-        def _events(self) -> None:
-            client = server.add_client(self.address_string())
-            if client is None:
-                self._send(503, b"too many viewers\n", "text/plain; charset=utf-8")
-                return
-            try:
-                self.connection.settimeout(WRITE_TIMEOUT_S)
-                self.send_response(200)
-                self.send_header("Content-Type", "text/event-stream")
-                self._common_headers(None)
-                self.send_header("Connection", "close")
-                self.end_headers()
-                self.close_connection = True
-                self.wfile.write(f"retry: {RETRY_MS}\n\n".encode() + sse("state", server.snapshot()))
+            self.close_connection = True
+            self.wfile.write(f"retry: {RETRY_MS}\n\n".encode() + sse("state", self.server_view.snapshot()))
+            self.wfile.flush()
+            while True:
+                try:
+                    data = client.queue.get(timeout=KEEPALIVE_S)
+                except queue.Empty:
+                    data = b": keepalive\n\n"
+                if data is None:
+                    break
+                self.wfile.write(data)
                 self.wfile.flush()
-                while True:
-                    try:
-                        data = client.queue.get(timeout=KEEPALIVE_S)
-                    except queue.Empty:
-                        data = b": keepalive\n\n"
-                    if data is None:
-                        break
-                    self.wfile.write(data)
-                    self.wfile.flush()
-                    client.sent += 1
-                    with server.lock:
-                        server.stats["bytes_sent"] += len(data)
-            except OSError as e:  # gone, or too slow to take a frame in WRITE_TIMEOUT_S
-                log.info("view: %s left (%s)", client.peer, type(e).__name__)
-            finally:
-                server.remove_client(client)
+                client.sent += 1
+                with self.server_view.lock:
+                    self.server_view.stats["bytes_sent"] += len(data)
+        except OSError as e:  # gone, or too slow to take a frame in WRITE_TIMEOUT_S
+            log.info("view: %s left (%s)", client.peer, type(e).__name__)
+        finally:
+            self.server_view.remove_client(client)
 
-    return Handler
+
+def _handler(server: ViewServer) -> type[ViewHandler]:
+    return type("Handler", (ViewHandler,), {"server_view": server})

@@ -6,7 +6,7 @@ Checked: the device rows appear; as many sensors and ellipsoids are drawn as the
 (with a pose) and points; an unplugged device turns stale or lost within 2 s; a rejected epoch turns
 the verdict red; the page reconnects after `lvmd view` restarts; without WebGL it says so and draws a
 2D projection; the phone layout is one column; no request leaves 127.0.0.1; no console error but
-the refused reconnections while the view is down. A screenshot is saved (LVMD_TEST_ARTEFACTS, default
+the refused reconnections while the view is down; a live calibration's progress is shown. A screenshot is saved (LVMD_TEST_ARTEFACTS, default
 build/test-artefacts/)."""
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def test_the_page_in_chromium(site_processes):
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
-            _check_page(browser, site, url, site_processes, unplugged)
+            _check_page(browser, site, url, site_processes, unplugged, bus)
             _check_without_webgl(browser, site, url)
             _check_phone(browser, url)
         finally:
@@ -102,7 +102,7 @@ def test_the_page_in_chromium(site_processes):
             bus.close()
 
 
-def _check_page(browser, site, url, procs, unplugged):
+def _check_page(browser, site, url, procs, unplugged, bus):
     page = browser.new_page(viewport={"width": 1400, "height": 900})
     errors, hosts, outage = [], set(), threading.Event()
     page.on("console", lambda m: errors.append((outage.is_set(), m.text)) if m.type == "error" else None)
@@ -139,6 +139,18 @@ def _check_page(browser, site, url, procs, unplugged):
     assert colour == "rgb(239, 78, 78)", colour
     ARTEFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTEFACTS / "view.png"))
+
+    # a live calibration's progress (lvm.calibprogress/1, as `lvmd calibrate --live` publishes it)
+    assert js("document.getElementById('calib-panel').hidden") is True
+    bus.put_json(bus.keys.calibration, {
+        "schema": "lvm.calibprogress/1", "site": site.name, "t_ns": time.time_ns(), "method": "network",
+        "stations_total": 12, "stations_done": 5, "current": {"id": "s6", "body": "probe", "seconds_left": 4.0},
+        "m_per_dof": {"us-01": 2.5, "us-02": 1.0}, "threshold": 2.0, "undetermined": ["us-02"], "s0": 1.04,
+        "observations": 812})
+    wait_for(lambda: not js("document.getElementById('calib-panel').hidden"), 5, "the calibration panel")
+    summary = js("document.getElementById('calib-summary').textContent")
+    assert "5/12 station(s)" in summary and "s0 = 1.040" in summary and "undetermined: us-02" in summary, summary
+    assert js("document.querySelectorAll('#calib-sensors tbody tr').length") == 2
 
     # the page reconnects after `lvmd view` restarts
     view_proc = procs["procs"][2]
