@@ -62,13 +62,25 @@ def state(port: int) -> dict:
     return s
 
 
+def counts(readers: list) -> list[tuple[float, float, float]]:
+    """(frames, bytes, points) so far of each viewer: a Reader's, or a page's own (bytes unknown)."""
+    out = []
+    for r in readers:
+        if isinstance(r, Reader):
+            out.append((r.frames, r.bytes, r.points))
+        else:
+            out.append((r.evaluate("lvmdView.frames"), float("nan"), float("nan")))
+    return out
+
+
 def phase(view_pid: int, port: int, seconds: float, readers: list) -> dict:
     s0, c0, t0 = state(port), cpu_s(view_pid), time.monotonic()
-    r0 = [(r.frames, r.bytes, r.points) for r in readers]
+    r0 = counts(readers)
     time.sleep(seconds)
     s1, c1, t1 = state(port), cpu_s(view_pid), time.monotonic()
+    r1 = counts(readers)
     dt = t1 - t0
-    per = [((r.frames - a) / dt, (r.bytes - b) / dt, (r.points - p) / dt) for r, (a, b, p) in zip(readers, r0)]
+    per = [((a1 - a) / dt, (b1 - b) / dt, (p1 - p) / dt) for (a, b, p), (a1, b1, p1) in zip(r0, r1)]
     return {
         "viewers": len(readers),
         "cpu_percent": 100.0 * (c1 - c0) / dt,
@@ -87,7 +99,10 @@ def browsers(url: str, n: int):
         "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking"])
     pages = [b.new_page() for _ in range(n)]
     for p in pages:
-        p.goto(url)
+        p.goto(url, wait_until="commit", timeout=120_000)  # a saturated host loads slowly
+    t_end = time.monotonic() + 120  # polled from here: the page's CSP forbids wait_for_function's eval
+    while time.monotonic() < t_end and not all(p.evaluate("!!window.lvmdView && lvmdView.states > 0") for p in pages):
+        time.sleep(0.5)
     return pw, b, pages
 
 
@@ -123,10 +138,9 @@ def main() -> None:
         results = [phase(procs["view"].pid, port, args.seconds, [])]
         for n in [int(v) for v in args.viewers.split(",")]:
             if args.browsers:
-                pw, b, _pages = browsers(f"http://127.0.0.1:{port}/", n)
+                pw, b, pages = browsers(f"http://127.0.0.1:{port}/", n)
                 time.sleep(3)
-                res = phase(procs["view"].pid, port, args.seconds, [])
-                res["viewers"] = n
+                res = phase(procs["view"].pid, port, args.seconds, pages)
                 b.close()
                 pw.stop()
             else:
