@@ -50,6 +50,27 @@ def probe_tip(
     return V, cov_V
 
 
+def probe_tip_independent(
+    A: np.ndarray,
+    B: np.ndarray,
+    cov_A: np.ndarray,
+    cov_B: np.ndarray,
+    d_AV: float,
+    d_AB: float,
+    sigma_d_AV: float,
+    sigma_d_AB: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`probe_tip` for independent A and B (book eq. 8.88's block-diagonal Σ_E) in closed form:
+    with t = d_AV/d_AB and w = B − A, J Σ_E Jᵀ of book eq. 8.86 is
+    (1 − t)² Σ_A + t² Σ_B + w wᵀ (σ²_d(A−V)/d²_AB + σ²_d(A−B) d²_AV/d⁴_AB).
+    The same numbers with a few array operations instead of an 8×8 product (the tracker makes a
+    tip per update)."""
+    t = d_AV / d_AB
+    w = B - A
+    k = sigma_d_AV**2 / d_AB**2 + sigma_d_AB**2 * d_AV**2 / d_AB**4
+    return A + w * t, (1.0 - t) ** 2 * cov_A + t * t * cov_B + k * np.outer(w, w)
+
+
 def joint_cov(cov_A: np.ndarray, cov_B: np.ndarray) -> np.ndarray:
     """Block-diagonal (…, 6, 6) covariance of independently localised A and B (book eq. 8.88)."""
     cov_A = np.asarray(cov_A, float)

@@ -322,11 +322,12 @@ class Tracker:
             return None
         so, Po = self.tracks[other].predicted(tr.t_ns, self.q)
         from lvmd.diagnostics.checks import probe_length_check, propagated_sigma_AB
-        from lvmd.fusion.probe import joint_cov, probe_tip
+        from lvmd.fusion.probe import probe_tip_independent
 
         pos = {target: (tr.s[:3], tr.P[:3, :3]), other: (so[:3], Po[:3, :3])}
         (A, cA), (B, cB) = pos[probe.targets[0]], pos[probe.targets[1]]
-        V, cov_V = probe_tip(A, B, joint_cov(cA, cB), probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB)
+        # two tracks: independent (book eq. 8.88)
+        V, cov_V = probe_tip_independent(A, B, cA, cB, probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB)
         sigma_AB = probe.sigma_AB or propagated_sigma_AB(A, B, cA, cB, probe.sigma_d_AB)
         length = probe_length_check(A, B, probe.d_AB, sigma_AB, self.site.diagnostics.alpha, probe.targets)
         return FusedPoint(

@@ -8,7 +8,7 @@ import pytest
 from lvmd.diagnostics.checks import energy_check, probe_length_check, sigma_hat_zero_mean
 from lvmd.fusion.distances import solve_distances
 from lvmd.fusion.multilateration import DistanceBatch, gauss_newton_step
-from lvmd.fusion.probe import probe_tip, tip_jacobian
+from lvmd.fusion.probe import joint_cov, probe_tip, probe_tip_independent, tip_jacobian
 
 # book Table 8.2: six distances from a Cricket to six ceiling devices (z = 2.5 m)
 T82_XYZ = np.array([[1.5, 1.5, 2.5], [1.5, 2.5, 2.5], [2.5, 1.5, 2.5], [2.5, 2.5, 2.5], [3.5, 1.5, 2.5],
@@ -123,6 +123,10 @@ def test_T_TIP_1_book_example():
     np.testing.assert_allclose(SV, book, atol=2e-10)
     U = 2 * np.sqrt(np.diag(SV))
     np.testing.assert_allclose(U, [0.011, 0.011, 0.012], atol=5e-4)
+    V2, SV2 = probe_tip_independent(A, B, SA, SB, 0.540, d_AB, 1e-5, 1e-5)  # the tracker's closed form
+    np.testing.assert_allclose(SV2, book, atol=2e-10)
+    np.testing.assert_allclose(V2, probe_tip(A, B, cov_AB, 0.540, d_AB, 1e-5, 1e-5)[0], rtol=1e-15)
+
     assert 2 * np.sqrt(np.trace(SV)) == pytest.approx(0.019657, abs=5e-6)
     # E21: the book's Σ_A and Σ_B are not positive semi-definite; the wire validator refuses them.
     from lvmd.errors import WireError
@@ -131,6 +135,20 @@ def test_T_TIP_1_book_example():
         with pytest.raises(WireError):
             check_covariance(bad)
 
+
+def test_closed_form_tip_is_the_jacobian_product():
+    """probe_tip_independent equals J Σ_E Jᵀ (book eq. 8.86) with block-diagonal Σ_E (eq. 8.88)."""
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        A = rng.normal(size=3)
+        B = A + rng.normal(size=3) * 0.3
+        a, b = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+        cA, cB = a @ a.T * 1e-6, b @ b.T * 1e-6
+        d_AV, d_AB, s1, s2 = rng.uniform(0.3, 0.7), rng.uniform(0.2, 0.5), rng.uniform(0, 1e-4), rng.uniform(0, 1e-4)
+        V, S = probe_tip(A, B, joint_cov(cA, cB), d_AV, d_AB, s1, s2)
+        V2, S2 = probe_tip_independent(A, B, cA, cB, d_AV, d_AB, s1, s2)
+        np.testing.assert_allclose(V2, V, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(S2, S, rtol=1e-9, atol=1e-18)
 
 def test_T_D4_1_probe_length_limits():
     """book §6.4.2: σ̂_AB = 17.3 mm, α = 0.05 two-sided → ±33.9 mm (book rounds to 34.0)."""
