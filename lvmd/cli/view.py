@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 import threading
+import time
 
 from lvmd.cli.args import Subparsers, positive_float
 from lvmd.cli.console import stop_on_signals
@@ -74,11 +75,14 @@ def run(args: argparse.Namespace) -> int:
             view.state.set_waiting(message)
             print(f"lvmd view: {message}", file=sys.stderr, flush=True)
 
-        site = args.site or discover_site(bus, stop, say)
+        t_end = time.monotonic() + args.duration if args.duration else None
+        site = args.site or discover_site(bus, stop, say, t_end)
         if site is not None:
             view.follow(bus, site)
             print(f"lvmd view: following site {site}", flush=True)
-            stop.wait(args.duration)
+            stop.wait(None if t_end is None else max(0.0, t_end - time.monotonic()))
+        elif not stop.is_set():
+            print("lvmd view: no site answered within --duration", file=sys.stderr, flush=True)
     finally:
         view.close()
         if bus is not None:

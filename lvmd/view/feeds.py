@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from typing import Any
 
 from lvmd.bus import Keys
@@ -20,10 +21,11 @@ log = logging.getLogger("lvmd.view")
 CONFIG_RETRY_S = 2.0
 
 
-def discover_site(bus, stop: threading.Event, say) -> str | None:
-    """The one site answering `lvm/@v1/*/config` (the first by name if several do); None if stopped."""
+def discover_site(bus, stop: threading.Event, say, deadline: float | None = None) -> str | None:
+    """The one site answering `lvm/@v1/*/config` (the first by name if several do); None if stopped
+    or past `deadline` (time.monotonic())."""
     said = False
-    while not stop.is_set():
+    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
         names = sorted(
             {
                 str(d["site"]["name"])

@@ -205,12 +205,15 @@ class ViewServer:
             c = Client(peer)
             self.clients.append(c)
             self.stats["clients_total"] += 1
+            log.info("view: %s connected (%d viewer(s))", peer, len(self.clients))
             return c
 
     def remove_client(self, c: Client) -> None:
         with self.lock:
             if c in self.clients:
                 self.clients.remove(c)
+            n = len(self.clients)
+        log.info("view: %s left (%d viewer(s))", c.peer, n)
 
     def authorised(self, query: dict[str, list[str]], headers) -> tuple[bool, bool]:
         """(allowed, set the cookie): the token from ?token=, the Authorization header or the cookie."""
