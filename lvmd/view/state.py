@@ -3,8 +3,8 @@ per target, trails, device rows, a diagnostics feed, the live calibration's prog
 
 Decimation (issue 14 item 4): a point that arrives costs one dict store; the page's summary is
 made per target at most once per frame (`frame()`, a few tens a second), whatever the bus's rate.
-A rejected point is never lost to it: each is counted, and the feed gets one line per target and
-second with the count and the newest one's failed checks."""
+A rejected or degraded point is never lost to it: each is counted, and the feed gets one line per
+target, verdict and second with the count and the newest one's failed checks."""
 
 from __future__ import annotations
 
@@ -69,7 +69,8 @@ class ViewState:
         self.points: dict[str, dict[str, Any]] = {}  # summaries, as last sent
         self.trails: dict[str, deque] = {}
         self._trail_t: dict[str, float] = {}
-        self._rejected: dict[str, list[Any]] = {}  # target → [count since last line, newest rejected, t of line]
+        # (target, verdict) → [count since its last line, the newest such point, t of that line]
+        self._rejected: dict[tuple[str, str], list[Any]] = {}
         self.diag: deque = deque(maxlen=DIAG_LEN)
         self._new_diag: list[dict[str, Any]] = []
         self._diag_n = 0  # each line numbered: a page that has it from a snapshot skips it in a frame
@@ -78,7 +79,8 @@ class ViewState:
         self.calib: dict[str, Any] | None = None
         self._calib_dirty = False
         self.feeds: dict[str, float] = {}  # feed → time of its newest sample
-        self.counters = {"points": 0, "rejected": 0, "point_samples": 0, "bad_samples": 0, "status": 0, "diag": 0}
+        names = ("points", "rejected", "degraded", "point_samples", "bad_samples", "status", "diag")
+        self.counters = dict.fromkeys(names, 0)
         self.seq = 0
         self._devices_sent = 0.0
         self._device_states: dict[str, str] = {}
@@ -112,9 +114,10 @@ class ViewState:
                 self.counters["points"] += 1
                 self._newest[target] = p
                 self._dirty.add(target)
-                if p.get("verdict") == "rejected":
-                    self.counters["rejected"] += 1
-                    r = self._rejected.setdefault(target, [0, None, 0.0])
+                verdict = p.get("verdict")
+                if verdict in ("rejected", "degraded"):
+                    self.counters[verdict] += 1
+                    r = self._rejected.setdefault((target, verdict), [0, None, 0.0])
                     r[0] += 1
                     r[1] = p
 
@@ -239,11 +242,14 @@ class ViewState:
                 self._trail_t[t] = now
                 self._trail_unsent.add(t)
         self._dirty.clear()
-        for t, r in self._rejected.items():
+        for (t, verdict), r in self._rejected.items():
             if r[0] and now - r[2] >= 1.0:
                 failed = point_summary(r[1])["failed"]
                 why = "; ".join(_check_text(c) for c in failed if not c["warning"]) or "no deciding check named"
-                self._add_diag("error", f"point/{t}", f"{r[0]} rejected epoch(s); newest: {why}")
+                if verdict == "degraded":  # exclude-and-resolve: what was left out
+                    why = f"excluded {r[1].get('excluded')}; {why}"
+                level = "error" if verdict == "rejected" else "warn"
+                self._add_diag(level, f"point/{t}", f"{r[0]} {verdict} epoch(s); newest: {why}")
                 r[0], r[2] = 0, now
 
     def _add_diag(self, level: str, scope: str, text: str) -> None:

@@ -200,7 +200,8 @@ function refreshDiag(full) {
   diagShown = model.diag.length;
   while (ul.children.length > 200) ul.lastChild.remove();
   view.counts.diag = ul.children.length;
-  $("diag-count").textContent = model.counters.rejected ? `${model.counters.rejected} rejected point(s) so far` : "";
+  const c = model.counters;
+  $("diag-count").textContent = c.rejected || c.degraded ? `${c.rejected} rejected, ${c.degraded || 0} degraded point(s) so far` : "";
 }
 
 function refreshCalib() {

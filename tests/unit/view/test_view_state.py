@@ -97,6 +97,13 @@ def test_points_are_decimated_per_frame_and_every_rejection_is_counted():
     f2 = st.frame()
     assert f2["points"] == {} and "diag" not in f2  # nothing new: nothing sent
     assert len(st.snapshot()["trails"]["A"]) == 1  # one trail position per TRAIL_PERIOD_S
+    st.on_points([{**point(verdict="degraded"), "excluded": {"sensor": "us-03", "why": "energy"}}])
+    clock.t += 1.0  # a degraded one (exclude-and-resolve): a warning line with what was left out
+    f = st.frame()
+    degraded = [d for d in f["diag"] if d["scope"] == "point/A"]
+    assert len(degraded) == 1 and degraded[0]["level"] == "warn"
+    assert degraded[0]["text"].startswith("1 degraded epoch(s); newest: excluded") and "us-03" in degraded[0]["text"]
+    assert f["counters"]["degraded"] == 1
 
 
 def test_a_snapshot_does_not_take_updates_from_the_frames():
