@@ -20,6 +20,7 @@ import http.server
 import ipaddress
 import json
 import logging
+import math
 import queue
 import socket
 import threading
@@ -220,16 +221,21 @@ class ViewServer:
         if not self.token:
             return True, False
         given = (query.get("token") or [""])[0]
-        if given and hmac.compare_digest(given, self.token):
+        if given and _same(given, self.token):
             return True, True
         auth = headers.get("Authorization", "")
-        if auth.startswith("Bearer ") and hmac.compare_digest(auth[7:], self.token):
+        if auth.startswith("Bearer ") and _same(auth[7:], self.token):
             return True, False
         for part in headers.get("Cookie", "").split(";"):
             k, _, v = part.strip().partition("=")
-            if k == COOKIE and hmac.compare_digest(v, self.token):
+            if k == COOKIE and _same(v, self.token):
                 return True, False
         return False, False
+
+
+def _same(given: str, token: str) -> bool:
+    """Constant-time comparison; as bytes, so that a non-ASCII guess is refused, not an error."""
+    return hmac.compare_digest(given.encode("utf-8", "surrogateescape"), token.encode())
 
 
 class _Server6(http.server.ThreadingHTTPServer):
@@ -238,11 +244,26 @@ class _Server6(http.server.ThreadingHTTPServer):
 
 def sse(event: str, obj: dict[str, Any]) -> bytes:
     """One Server-Sent Event (one `data:` line: the JSON has no newline)."""
-    return f"event: {event}\ndata: {json.dumps(obj, separators=(',', ':'), allow_nan=False, default=_nan)}\n\n".encode()
+    return f"event: {event}\ndata: {to_json(obj)}\n\n".encode()
 
 
-def _nan(v: Any) -> Any:
-    return None
+def to_json(obj: Any) -> str:
+    """Strict JSON for the browser: a NaN or infinity (a publisher may send them: Python's json
+    reads them) becomes null instead of text that JSON.parse refuses."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str)
+    except ValueError:
+        return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False, default=str)
+
+
+def _finite(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    return v
 
 
 class ViewHandler(http.server.BaseHTTPRequestHandler):
@@ -283,7 +304,7 @@ class ViewHandler(http.server.BaseHTTPRequestHandler):
         elif path.startswith("/static/"):
             self._file(path[len("/static/") :], head, extra)
         elif path == "/api/state":
-            body = json.dumps(self.server_view.snapshot(), separators=(",", ":"), default=_nan).encode()
+            body = to_json(self.server_view.snapshot()).encode()
             self._send(200, body, "application/json", head=head, extra=extra)
         elif path == "/events":
             if head:

@@ -129,6 +129,7 @@ def test_token_from_query_cookie_or_header():
     try:
         assert get(srv, "/")[0].status == 403
         assert get(srv, "/api/state?token=wrong")[0].status == 403
+        assert get(srv, "/api/state?token=%C3%A9t%C3%A9")[0].status == 403  # non-ASCII: refused, not a crash
         r, _ = get(srv, "/?token=s3cret")
         assert r.status == 200
         cookie = r.getheader("Set-Cookie")
@@ -174,3 +175,19 @@ def test_a_stuck_browser_over_tcp_is_dropped(view, monkeypatch):
         time.sleep(0.005)
     assert srv.server_stats()["clients"] == 0  # dropped, not buffered
     s.close()
+
+
+def test_a_nan_from_the_bus_does_not_stop_the_frames(view):
+    """Python's json reads NaN; the browser's JSON.parse does not: the view sends null instead."""
+    st, srv = view
+    st.on_points([{**point(target="A"), "chi2": float("nan"), "s0": float("inf")}])
+    r, body = get(srv, "/api/state")
+    snap = json.loads(body, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert snap["points"]["A"]["chi2"] is None and snap["points"]["A"]["s0"] is None
+    c = http.client.HTTPConnection(*srv.address, timeout=5)
+    c.request("GET", "/events")
+    resp = c.getresponse()
+    st.on_points([{**point(target="B"), "chi2": float("nan")}])
+    frames = [f for e, f in read_events(resp, 6) if e == "frame" and "B" in f["points"]]
+    assert frames and frames[0]["points"]["B"]["chi2"] is None
+    c.close()
