@@ -273,11 +273,18 @@ class Bus:
                 out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         return sorted(out)
 
-    def watch_liveliness(self, callback: Callable[[str, bool], None]):
-        def handler(sample: zenoh.Sample) -> None:
-            callback(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+    def watch_liveliness(self, callback: Callable[[str, bool], None], keys: Keys | None = None):
+        """callback(device, alive) for each liveliness token of the site (`keys`: another site's, on
+        this session), those already held first; exceptions in it are logged, never propagated."""
 
-        return self.session.liveliness().declare_subscriber(self.keys.alive("*"), handler, history=True)
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # a callback must never kill zenoh's thread
+                log.exception("liveliness callback failed")
+
+        alive = (keys or self.keys).alive("*")
+        return self.session.liveliness().declare_subscriber(alive, handler, history=True)
 
     def serve_config(self, document: dict) -> Any:
         payload = json.dumps(document, default=str)

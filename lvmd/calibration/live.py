@@ -49,11 +49,15 @@ class LiveSession:
         self.bad = 0
         self._lock = threading.Lock()
         self._captured: set[str] = set()
-        guide = Guidance({s: site.sensors[s].kind for s in plan.estimated(site.sensors)})
+        guide = self._guidance(plan)
         self._m_per_dof = dict.fromkeys(guide.kinds, 0.0)
         self._undetermined = guide.missing()
         self._threshold = guide.t
         self._s0: float | None = None
+
+    def _guidance(self, plan: Plan) -> Guidance:
+        """seed 003 eq. 8's counters for the sensors `plan` estimates."""
+        return Guidance({s: self.site.sensors[s].kind for s in plan.estimated(self.site.sensors)})
 
     def on_observations(self, obs: list[Observation]) -> None:
         """The feed's callback (lvmd.obsfeed): keep every observation that decoded."""
@@ -111,7 +115,7 @@ class LiveSession:
         sub = replace(self.plan, stations=done, lengths=[x for x in self.plan.lengths if {x.a, x.b} <= self._captured])
         assigned = assign(self.site, sub, obs)
         n_here = sum(1 for _, st in assigned.obs if st == station_id)
-        guide = Guidance({s: self.site.sensors[s].kind for s in sub.estimated(self.site.sensors)})
+        guide = self._guidance(sub)
         for o, _ in assigned.obs:
             guide.add(o.sensor, len(o.components))
         self._m_per_dof = {s: guide.ratio(s) for s in sorted(guide.kinds)}

@@ -17,7 +17,7 @@ from lvmd.model import FusedPoint
 from lvmd.procs import stop_group
 from lvmd.site import DEFAULT_ENDPOINT
 from lvmd.siteload import load_site
-from lvmd.view.service import DEFAULT_LISTEN
+from lvmd.view.service import DEFAULT_LISTEN, choose_token, parse_listen, serve_view
 
 
 def add_parser(sub: Subparsers) -> None:
@@ -40,14 +40,23 @@ def add_parser(sub: Subparsers) -> None:
     d.set_defaults(func=run)
 
 
-def _start_view(args: argparse.Namespace, site):
-    """`lvmd view` on its own client session to the daemon (None with --no-view)."""
-    from lvmd.bus import Bus, client_settings
-    from lvmd.view.service import parse_listen, serve_view
-
+def _view_address(args: argparse.Namespace) -> tuple[str, int] | None:
+    """--view HOST:PORT checked before anything starts (loopback only: `lvmd view --allow-remote`
+    serves beyond this host); None with --no-view."""
     if args.no_view:
-        return None, None
+        return None
     host, port = parse_listen(args.view, "--view")
+    choose_token(host, False, None, "--view")
+    return host, port
+
+
+def _start_view(address: tuple[str, int] | None, site):
+    """`lvmd view` on its own client session to the daemon (None, None with --no-view)."""
+    from lvmd.bus import Bus, client_settings
+
+    if address is None:
+        return None, None
+    host, port = address
     try:
         view = serve_view(host, port, None, 30.0, 2.0)
     except UsageError:  # taken (another demo, a running view): any free port will do
@@ -64,10 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenario not in SCENARIOS:
         raise UsageError(f"unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}")
-    if not args.no_view:
-        from lvmd.view.service import parse_listen
-
-        parse_listen(args.view, "--view")  # a typo is said before anything starts
+    view_address = _view_address(args)
     directory = tempfile.mkdtemp(prefix="lvmd-demo-")
     site_path = os.path.join(directory, "site.toml")
     sim_cmd = [
@@ -112,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
 
         daemon = Daemon(site, on_point=show)
         daemon.start()
-        view, view_bus = _start_view(args, site)
+        view, view_bus = _start_view(view_address, site)
         stop.wait(args.duration)
     finally:
         if view is not None:

@@ -5,14 +5,14 @@ progress. Not the observations: at full rates their callbacks alone cost 5 % of 
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
 from typing import Any
 
 from lvmd.bus import Keys
-from lvmd.errors import SiteError
+from lvmd.errors import SiteError, WireError
+from lvmd.model import parse_json
 from lvmd.site import MAX_SITE_BYTES
 from lvmd.view.state import ViewState
 
@@ -58,8 +58,8 @@ class ViewFeeds:
             bus.subscribe(k.status("*"), self._status),
             bus.subscribe(k.diag("**"), self._diag),
             bus.subscribe(k.calibration, self._calibration),
+            bus.watch_liveliness(state.on_alive, keys=k),
         ]
-        self._alive = bus.session.liveliness().declare_subscriber(k.alive("*"), self._alive_sample, history=True)
         self._config_thread = threading.Thread(target=self._config, name="view-config", daemon=True)
         self._config_thread.start()
 
@@ -82,38 +82,32 @@ class ViewFeeds:
                 said = True
             self._stop.wait(CONFIG_RETRY_S)
 
+    def _object(self, key: str, payload: bytes) -> dict[str, Any] | None:
+        """The sample's JSON object (lvmd.model.parse_json: size-limited, no NaN); a refused one
+        is counted and shown, as a refused point sample is."""
+        try:
+            obj = parse_json(payload)
+        except WireError as e:
+            self.state.on_bad(e.located(key))
+            return None
+        if not isinstance(obj, dict):
+            self.state.on_bad(WireError("(root)", f"expected a JSON object, got {type(obj).__name__}", key))
+            return None
+        return obj
+
     def _status(self, key: str, payload: bytes) -> None:
-        obj = _json(payload)
-        if isinstance(obj, dict):
+        if (obj := self._object(key, payload)) is not None:
             self.state.on_status(obj)
 
     def _diag(self, key: str, payload: bytes) -> None:
-        obj = _json(payload)
-        if isinstance(obj, dict):
+        if (obj := self._object(key, payload)) is not None:
             self.state.on_diag(key.split("/diag/", 1)[-1], obj)
 
     def _calibration(self, key: str, payload: bytes) -> None:
-        obj = _json(payload)
-        if isinstance(obj, dict):
+        if (obj := self._object(key, payload)) is not None:
             self.state.on_calibration(obj)
-
-    def _alive_sample(self, sample) -> None:
-        import zenoh
-
-        try:
-            self.state.on_alive(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
-        except Exception:  # never into zenoh's thread
-            log.exception("view: liveliness sample")
 
     def close(self) -> None:
         self._stop.set()
         for s in self._subs:
             s.undeclare()
-        self._alive.undeclare()
-
-
-def _json(payload: bytes) -> Any:
-    try:
-        return json.loads(payload)
-    except ValueError:
-        return None

@@ -248,8 +248,9 @@ def sse(event: str, obj: dict[str, Any]) -> bytes:
 
 
 def to_json(obj: Any) -> str:
-    """Strict JSON for the browser: a NaN or infinity (a publisher may send them: Python's json
-    reads them) becomes null instead of text that JSON.parse refuses."""
+    """Strict JSON for the browser: a NaN or infinity (the feeds refuse them on the wire, but a
+    summary can overflow, e.g. U of a covariance near the float limit) becomes null instead of
+    text that JSON.parse refuses."""
     try:
         return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str)
     except ValueError:

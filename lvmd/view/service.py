@@ -26,15 +26,15 @@ def parse_listen(text: str, flag: str = "--listen") -> tuple[str, int]:
     return host, int(port)
 
 
-def choose_token(host: str, allow_remote: bool, token: str | None) -> str | None:
+def choose_token(host: str, allow_remote: bool, token: str | None, flag: str = "--listen") -> str | None:
     """No token on loopback unless given; elsewhere only with --allow-remote, and then always one
     (a random one when none is given: it is printed in the URL)."""
     if is_loopback(host):
         return token
     if not allow_remote:
         raise UsageError(
-            f"--listen {host}: not a loopback address; the view is served beyond this host only with "
-            "--allow-remote (and a token: --token-file FILE, or a random one printed with the URL)"
+            f"{flag} {host}: not a loopback address; the view is served beyond this host only by "
+            "`lvmd view --allow-remote` (with a token: --token-file FILE, or a random one printed with the URL)"
         )
     return token or secrets.token_urlsafe(18)
 

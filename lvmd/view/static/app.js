@@ -96,13 +96,14 @@ function pushS0(t, p, serverT) {
 }
 
 // -- panels ---------------------------------------------------------------------------------------------
-function refreshAll() { $("site-name").textContent = model.site || "…"; refreshSelect(); refreshPanels({ diag: null }); dirty = true; }
+function refreshAll() { $("site-name").textContent = model.site || "…"; refreshPanels({}, true); dirty = true; }
 
-function refreshPanels(f) {
+// `full`: redraw every panel from the model (a snapshot, a new scene); else what frame `f` changed
+function refreshPanels(f, full = false) {
   refreshSelect();
   refreshTip();
-  if (f.devices || f.type === undefined) refreshDevices();
-  refreshDiag(f.diag === null);
+  if (full || f.devices) refreshDevices();
+  refreshDiag(full);
   refreshCalib();
 }
 
