@@ -313,18 +313,24 @@ class Tracker:
         )
 
     def _tip(self, target: str, tr: Track) -> FusedPoint | None:
-        """A probe's tip from its two tracks at the time of the newer one (book eq. 3.6, §8.7.3)."""
+        """A probe's tip from its two tracks at the time of the newer one (book eq. 3.6, §8.7.3):
+        the older track is predicted forward to it. (Predicting the newer one back to the older
+        time, as this did before, adds a negative process noise Q(Δt < 0): the tip covariance of
+        a target updated out of order came out indefinite, down to −1.6e-4 m².)"""
         probe = self.site.probe_of(target)
         if probe is None:
             return None
         other = probe.targets[1] if probe.targets[0] == target else probe.targets[0]
         if other not in self.tracks:
             return None
-        so, Po = self.tracks[other].predicted(tr.t_ns, self.q)
+        tro = self.tracks[other]
+        t_ns = max(tr.t_ns, tro.t_ns)
+        s, P = tr.predicted(t_ns, self.q) if tr.t_ns < t_ns else (tr.s, tr.P)
+        so, Po = tro.predicted(t_ns, self.q) if tro.t_ns < t_ns else (tro.s, tro.P)
         from lvmd.diagnostics.checks import probe_length_check, propagated_sigma_AB
         from lvmd.fusion.probe import probe_tip_independent
 
-        pos = {target: (tr.s[:3], tr.P[:3, :3]), other: (so[:3], Po[:3, :3])}
+        pos = {target: (s[:3], P[:3, :3]), other: (so[:3], Po[:3, :3])}
         (A, cA), (B, cB) = pos[probe.targets[0]], pos[probe.targets[1]]
         # two tracks: independent (book eq. 8.88)
         V, cov_V = probe_tip_independent(A, B, cA, cB, probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB)
@@ -333,7 +339,7 @@ class Tracker:
         return FusedPoint(
             site=self.site.name,
             target=probe.tip,
-            t_ns=tr.t_ns,
+            t_ns=t_ns,
             x=V,
             cov=cov_V,
             method="tracked",

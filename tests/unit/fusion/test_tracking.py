@@ -232,3 +232,28 @@ def test_the_small_inverse_equals_numpys_to_the_accuracy_the_condition_allows():
             assert np.linalg.norm(inverse_spd(S) - ref) <= bound * np.linalg.norm(ref), m
     indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # not SPD: numpy's inverse
     assert np.allclose(inverse_spd(indefinite), np.linalg.inv(indefinite), rtol=1e-14)
+
+
+def test_a_tip_is_made_at_the_newer_tracks_time_with_a_positive_definite_covariance():
+    """The probe's two tracks at different times: the older one is predicted forward to the newer
+    one's time, whichever of the two was just updated. (Predicting the newer one back added a
+    negative Q(Δt < 0): tips of a target updated out of order had indefinite covariances.)"""
+    from lvmd.fusion.tracking import Tracker
+    from lvmd.model import FusedPoint
+
+    site = parse_site({"site": {"name": "lab"}, "fusion": {"mode": "dynamic", "dynamic_accel": 2.0},
+                       "sensor": [{"id": "s1", "kind": "distance", "position": [0, 0, 3], "sigma": {"d": 0.003}}],
+                       "probe": [{"id": "p", "targets": ["A", "B"], "tip": "V", "d_AB": 0.45, "d_AV": 0.54}]})
+    tracker = Tracker(site)
+    cov = np.eye(3) * 1e-8
+    for target, x, t_ns in (("A", [1.0, 2.0, 1.0], 1_000_000_000), ("B", [1.0, 2.0, 0.55], 1_050_000_000)):
+        tracker.start(FusedPoint("lab", target, t_ns, np.array(x), cov, "cooperative", [], 3, 0, None, None, 0,
+                                 "accepted", []))
+    for just_updated in ("A", "B"):                  # A is 50 ms older than B either way
+        tip = tracker._tip(just_updated, tracker.tracks[just_updated])
+        assert tip is not None and tip.t_ns == 1_050_000_000
+        assert np.linalg.eigvalsh(tip.cov).min() > 0
+        # A predicted 50 ms forward: its position variance grows by q Δt³/3 + σ_v² Δt² per axis
+        var_A = 1e-8 + 4.0 * 0.05**3 / 3 + 1.0 * 0.05**2
+        t = 0.54 / 0.45
+        np.testing.assert_allclose(tip.cov[0, 0], (1 - t) ** 2 * var_A + t * t * 1e-8, rtol=1e-9)
