@@ -61,7 +61,11 @@ def probe_length_check(
     A: np.ndarray, B: np.ndarray, d_AB: float, sigma_AB: float, alpha: float, targets: tuple[str, str] = ("A", "B")
 ) -> Check:
     """D4: |‖B − A‖ − d_AB| ≤ z_{1−α/2}·σ_AB (book eqs. 6.3–6.8, two-sided)."""
-    eps = float(np.linalg.norm(np.asarray(B) - np.asarray(A)) - d_AB)
+    return probe_length_verdict(float(np.linalg.norm(np.asarray(B) - np.asarray(A)) - d_AB), sigma_AB, alpha, targets)
+
+
+def probe_length_verdict(eps: float, sigma_AB: float, alpha: float, targets: tuple[str, str] = ("A", "B")) -> Check:
+    """D4 of a length error ε_AB = ‖B − A‖ − d_AB already computed (`probe_length_check`)."""
     threshold = z_quantile(1.0 - alpha / 2.0) * sigma_AB
     passed = abs(eps) <= threshold
     return Check("probe_length", eps, threshold, alpha, None, passed, [] if passed else list(targets))

@@ -63,12 +63,19 @@ def probe_tip_independent(
     """`probe_tip` for independent A and B (book eq. 8.88's block-diagonal Σ_E) in closed form:
     with t = d_AV/d_AB and w = B − A, J Σ_E Jᵀ of book eq. 8.86 is
     (1 − t)² Σ_A + t² Σ_B + w wᵀ (σ²_d(A−V)/d²_AB + σ²_d(A−B) d²_AV/d⁴_AB).
-    The same numbers with a few array operations instead of an 8×8 product (the tracker makes a
-    tip per update)."""
-    t = d_AV / d_AB
-    w = B - A
-    k = sigma_d_AV**2 / d_AB**2 + sigma_d_AB**2 * d_AV**2 / d_AB**4
-    return A + w * t, (1.0 - t) ** 2 * cov_A + t * t * cov_B + k * np.outer(w, w)
+    The compiled form the tracker uses for every tip (`lvmd.fusion.kalman.tip_of_tracks`), here
+    for one pair of positions."""
+    from lvmd.fusion.kalman import tip_of_tracks
+
+    def state(x: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        P = np.zeros((6, 6))
+        P[:3, :3] = cov
+        return np.concatenate([np.asarray(x, float), np.zeros(3)]), P
+
+    (sA, PA), (sB, PB) = state(A, cov_A), state(B, cov_B)
+    V, cov_V = np.empty(3), np.empty((3, 3))
+    tip_of_tracks(sA, PA, 0.0, sB, PB, 0.0, 0.0, d_AV, d_AB, sigma_d_AV, sigma_d_AB, V, cov_V, np.empty(2))
+    return V, cov_V
 
 
 def joint_cov(cov_A: np.ndarray, cov_B: np.ndarray) -> np.ndarray:

@@ -10,7 +10,8 @@ constant velocity disturbed by white-noise acceleration of power spectral densit
 Each observation is one block of rows of the cooperative GLS (`lvmd.fusion.gls`, seed 000 eqs.
 14–27 with the n1/n2 angular form): its residual r, Jacobian C = ∂h/∂X and covariance R come from
 the row functions of `lvmd.fusion.equations` the epoch solver uses, so both modes see one model. The update is
-the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, in Joseph form for symmetry.
+the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, the covariance in Joseph form
+(I − KH) P (I − KH)ᵀ + K R Kᵀ, compiled (`lvmd.fusion.kalman`).
 
 - Gating: an observation whose innovation has Mahalanobis d² = rᵀ S⁻¹ r above χ²_{1−α_g}(m) is
   not used, counted, and named in the next point's `gate` check (α_g = `dynamic_gate_alpha`).
@@ -35,8 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lvmd.diagnostics.checks import chi2_quantile
-from lvmd.fusion.equations import observation_rows
+from lvmd.diagnostics.checks import chi2_quantile, probe_length_verdict
+from lvmd.fusion import kalman
 from lvmd.model import Check, FusedPoint, Observation
 from lvmd.site import Site
 
@@ -70,55 +71,6 @@ def predict(s: np.ndarray, P: np.ndarray, dt: float, q: float) -> tuple[np.ndarr
     calls and is slower at this size: each call costs ~1–2 µs whatever its work.)"""
     F, Q = transition(dt, q)
     return F @ s, F @ P @ F.T + Q
-
-
-def inverse_spd(S: np.ndarray) -> np.ndarray:
-    """S⁻¹ of a small symmetric positive-definite innovation covariance: for m ≤ 3 by its Cholesky
-    factor L in plain floats, S⁻¹ = L⁻ᵀ L⁻¹ (backward stable, like numpy's LU, and ~5× cheaper at
-    this size, where each numpy call costs more than the arithmetic); otherwise, or when S is not
-    numerically positive definite, numpy.linalg.inv."""
-    m = S.shape[0]
-    if m == 1:
-        return np.array([[1.0 / S[0, 0]]])
-    if m == 2:
-        a, b, _, e = S.ravel().tolist()
-        if a > 0.0:
-            l21 = b / a**0.5
-            r = e - l21 * l21
-            if r > 0.0:
-                m11, m22 = 1.0 / a**0.5, 1.0 / r**0.5
-                m21 = -l21 * m11 * m22
-                return np.array([[m11 * m11 + m21 * m21, m21 * m22], [m21 * m22, m22 * m22]])
-    elif m == 3:
-        a, b, c, _, e, f, _, _, i = S.ravel().tolist()
-        if a > 0.0:
-            l11 = a**0.5
-            l21, l31 = b / l11, c / l11
-            r2 = e - l21 * l21
-            if r2 > 0.0:
-                l22 = r2**0.5
-                l32 = (f - l21 * l31) / l22
-                r3 = i - l31 * l31 - l32 * l32
-                if r3 > 0.0:
-                    m11, m22, m33 = 1.0 / l11, 1.0 / l22, 1.0 / r3**0.5
-                    m21 = -l21 * m11 * m22
-                    m32 = -l32 * m22 * m33
-                    m31 = -(l31 * m11 + l32 * m21) * m33
-                    # S⁻¹ = Mᵀ M with M = L⁻¹ lower triangular
-                    s11 = m11 * m11 + m21 * m21 + m31 * m31
-                    s21 = m21 * m22 + m31 * m32
-                    s31 = m31 * m33
-                    s22 = m22 * m22 + m32 * m32
-                    s32 = m32 * m33
-                    return np.array([[s11, s21, s31], [s21, s22, s32], [s31, s32, m33 * m33]])
-    return np.linalg.inv(S)
-
-
-def measurement_rows(site: Site, obs: Observation, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(r, C, R) of one observation linearised at X: the observation model of the epoch solver
-    (`lvmd.fusion.equations.observation_rows`) with the sensor's pose from the site."""
-    s = site.sensors[obs.sensor]
-    return observation_rows(obs.kind, obs.vector(), obs.cov, s.position, s.R, X)
 
 
 @dataclass
@@ -172,7 +124,13 @@ class Tracker:
         self.min_period_ns = int(1e9 / f.dynamic_rate_hz) if f.dynamic_rate_hz > 0 else 0
         self.tracks: dict[str, Track] = {}
         self._last_point: dict[str, int] = {}
-        self.counters = {"updates": 0, "gated": 0, "late": 0, "reordered": 0, "retrodicted": 0, "restarts": 0}
+        self.counters = {
+            "updates": 0, "gated": 0, "late": 0, "reordered": 0, "retrodicted": 0, "restarts": 0, "singular": 0,
+        }  # fmt: skip
+        #: χ² gate of an observation of m rows, by m (index 0 unused)
+        self._gates = np.array([0.0, *(gate_threshold(self.gate_alpha, m) for m in (1, 2, 3))])
+        if f.mode == "dynamic" or "dynamic" in f.targets.values():
+            kalman.warm_up()  # compiled (or loaded) now, not at the first tracked observation
 
     def has_track(self, target: str | None) -> bool:
         return target in self.tracks
@@ -186,42 +144,35 @@ class Tracker:
         self.tracks[p.target] = Track(p.target, p.t_ns, np.concatenate([p.x, np.zeros(3)]), P)
 
     def _apply(self, tr: Track, obs: Observation, lag_s: float = 0.0) -> bool:
-        """Predict to the observation's time and update; False when gated. With `lag_s` > 0 the
-        observation is that much older than the state: it is applied to the current state through
-        the retrodicted position X − lag·Ẋ, with the process noise of the lag added to its R
-        (an approximate out-of-sequence update; Bar-Shalom's one-step-lag algorithms are exact
-        only with more bookkeeping)."""
+        """Predict to the observation's time and update (`lvmd.fusion.kalman.cv_update`, compiled);
+        False when gated. With `lag_s` > 0 the observation is that much older than the state: it is
+        applied to the current state through the retrodicted position X − lag·Ẋ, with the process
+        noise of the lag added to its R (an approximate out-of-sequence update; Bar-Shalom's
+        one-step-lag algorithms are exact only with more bookkeeping)."""
+        sensor = self.site.sensors[obs.sensor]
+        s, P, info = np.empty(6), np.empty((6, 6)), np.empty(2)
         if lag_s > 0:
-            s, P = tr.s, tr.P
-            r, C, R = measurement_rows(self.site, obs, s[:3] - lag_s * s[3:])
-            H = np.hstack([C, -lag_s * C])  # ∂h/∂s through X − lag·Ẋ
-            R = R + (self.q * lag_s**3 / 3) * (C @ C.T)
-            PHt = P @ H.T
-            S = H @ PHt + R
+            dt = 0.0
         else:
-            if obs.t_ns > tr.t_ns:
-                s, P = predict(tr.s, tr.P, (obs.t_ns - tr.t_ns) / 1e9, self.q)
-            else:
-                s, P = tr.s, tr.P
-            r, C, R = measurement_rows(self.site, obs, s[:3])
+            dt = (obs.t_ns - tr.t_ns) / 1e9 if obs.t_ns > tr.t_ns else 0.0
             tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
             tr.t_ns = max(tr.t_ns, obs.t_ns)
-            PHt = P[:, :3] @ C.T  # H = [C, 0]
-            S = C @ PHt[:3] + R
-        Sinv = inverse_spd(S)
-        d2 = float(r @ Sinv @ r)
-        if d2 > gate_threshold(self.gate_alpha, len(r)):
-            tr.s, tr.P = s, P
+        z = np.array([obs.values[c] for c in obs.components])
+        outcome = kalman.cv_update(
+            tr.s, tr.P, dt, lag_s, self.q, kalman.KIND_CODES[obs.kind], z, obs.cov, sensor.position, sensor.R,
+            self._gates, s, P, info,
+        )  # fmt: skip
+        if outcome == kalman.SINGULAR:  # S not positive definite: the track's P is broken; not used
+            self.counters["singular"] += 1
+        if outcome != kalman.UPDATED:
+            tr.s, tr.P = s, P  # the predicted state (or, singular or retrodicted, the one it had)
             tr.gated_in_a_row += 1
             tr.gated_since_point.append(obs.sensor)
             self.counters["gated"] += 1
             return False
-        K = PHt @ Sinv
-        tr.s = s + K @ r
-        P = P - K @ S @ K.T
-        tr.P = 0.5 * (P + P.T)
+        tr.s, tr.P = s, P
         tr.gated_in_a_row = 0
-        tr.last_d2, tr.last_dof = d2, len(r)
+        tr.last_d2, tr.last_dof = float(info[0]), int(info[1])
         tr.updates += 1
         self.counters["updates"] += 1
         return True
@@ -325,17 +276,15 @@ class Tracker:
             return None
         tro = self.tracks[other]
         t_ns = max(tr.t_ns, tro.t_ns)
-        s, P = tr.predicted(t_ns, self.q) if tr.t_ns < t_ns else (tr.s, tr.P)
-        so, Po = tro.predicted(t_ns, self.q) if tro.t_ns < t_ns else (tro.s, tro.P)
-        from lvmd.diagnostics.checks import probe_length_check, propagated_sigma_AB
-        from lvmd.fusion.probe import probe_tip_independent
-
-        pos = {target: (s[:3], P[:3, :3]), other: (so[:3], Po[:3, :3])}
-        (A, cA), (B, cB) = pos[probe.targets[0]], pos[probe.targets[1]]
-        # two tracks: independent (book eq. 8.88)
-        V, cov_V = probe_tip_independent(A, B, cA, cB, probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB)
-        sigma_AB = probe.sigma_AB or propagated_sigma_AB(A, B, cA, cB, probe.sigma_d_AB)
-        length = probe_length_check(A, B, probe.d_AB, sigma_AB, self.site.diagnostics.alpha, probe.targets)
+        ta, tb = (tr, tro) if probe.targets[0] == target else (tro, tr)
+        V, cov_V, length = np.empty(3), np.empty((3, 3)), np.empty(2)
+        # two tracks: independent (book eq. 8.88); the older predicted to the newer's time
+        kalman.tip_of_tracks(
+            ta.s, ta.P, (t_ns - ta.t_ns) / 1e9, tb.s, tb.P, (t_ns - tb.t_ns) / 1e9, self.q,
+            probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB, V, cov_V, length,
+        )  # fmt: skip
+        eps, sigma_AB = length.tolist()
+        check = probe_length_verdict(eps, probe.sigma_AB or sigma_AB, self.site.diagnostics.alpha, probe.targets)
         return FusedPoint(
             site=self.site.name,
             target=probe.tip,
@@ -349,6 +298,6 @@ class Tracker:
             chi2=None,
             s0=None,
             iterations=0,
-            verdict="accepted" if length.passed else "rejected",
-            checks=[length],
+            verdict="accepted" if check.passed else "rejected",
+            checks=[check],
         )

@@ -157,18 +157,3 @@ def test_the_systems_gradient_is_the_derivative_of_its_cost():
         num = _num_jac(c, X[i], h=1e-7)
         np.testing.assert_allclose(-2 * g[i], num, rtol=1e-4, atol=1e-6 * np.abs(num).max())
         assert np.all(np.linalg.eigvalsh(Hm[i]) > 0)
-
-
-def test_the_tracker_uses_the_same_rows():
-    from lvmd.fusion.tracking import measurement_rows
-    from lvmd.model import Observation
-    from lvmd.site import parse_site
-    site = parse_site({"site": {"name": "lab"}, "sensor": [
-        {"id": "a", "kind": "angles", "position": [5.0, 1.0, 1.0], "rotation": [0.1, -0.2, 2.5],
-         "sigma": {"theta": 1e-4, "phi": 1e-4}}]})
-    s = site.sensors["a"]
-    o = Observation("lab", "a", "A", 1, 1, "angles", {"theta": 0.3, "phi": -0.1}, np.eye(2) * 1e-8, {})
-    X = np.array([1.0, 1.5, 1.2])
-    for got, want in zip(measurement_rows(site, o, X), observation_rows("angles", o.vector(), o.cov, s.position, s.R, X),
-                         strict=True):
-        np.testing.assert_array_equal(got, want)

@@ -217,23 +217,6 @@ def test_static_mode_rejects_a_target_that_moves_during_the_period():
     assert all(not next(c for c in p["checks"] if c["name"] == "stillness")["passed"] for p in pts)
 
 
-def test_the_small_inverse_equals_numpys_to_the_accuracy_the_condition_allows():
-    from lvmd.fusion.tracking import inverse_spd
-
-    rng = np.random.default_rng(3)
-    for m in (1, 2, 3, 4):
-        for _ in range(200):
-            A = rng.normal(size=(m, m)) * np.logspace(-6, -3, m)  # m² to µrad²·m²: mixed scales
-            S = A @ A.T + np.eye(m) * 1e-14
-            ref = np.linalg.inv(S)
-            # both are backward stable: forward errors O(m·cond·ε) each (Higham, Accuracy and
-            # Stability of Numerical Algorithms, §10.1, §14.1)
-            bound = 2 * 10 * m * np.linalg.cond(S) * np.finfo(float).eps
-            assert np.linalg.norm(inverse_spd(S) - ref) <= bound * np.linalg.norm(ref), m
-    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # not SPD: numpy's inverse
-    assert np.allclose(inverse_spd(indefinite), np.linalg.inv(indefinite), rtol=1e-14)
-
-
 def test_a_tip_is_made_at_the_newer_tracks_time_with_a_positive_definite_covariance():
     """The probe's two tracks at different times: the older one is predicted forward to the newer
     one's time, whichever of the two was just updated. (Predicting the newer one back added a
