@@ -24,7 +24,7 @@ from typing import Any
 import zenoh
 
 from lvmd.errors import BusError, WireError
-from lvmd.model import MAX_SAMPLE_BYTES, parse_json
+from lvmd.model import MAX_SAMPLE_BYTES, dumps, parse_json
 from lvmd.site import DEFAULT_ENDPOINT, ZenohSettings
 
 log = logging.getLogger("lvmd.bus")
@@ -241,7 +241,7 @@ class Bus:
             self._publisher(key).put(payload, attachment=attachment)
 
     def put_json(self, key: str, obj: Any) -> None:
-        self.put(key, json.dumps(obj, separators=(",", ":")))
+        self.put(key, dumps(obj))
 
     def diag(self, scope: str, event: str, **fields: Any) -> None:
         self.put_json(self.keys.diag(scope), {"event": event, "site": self.keys.site, **fields})

@@ -13,8 +13,22 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, overload
 
 import numpy as np
+import orjson
 
 from lvmd.errors import WireError
+
+
+def dumps(obj: Any) -> str:
+    """Compact JSON of a wire object, numpy values included. orjson rather than json.dumps: 7–10×
+    faster on a point, which a tracker makes per observation (issue 13). Like strict JSON, it has
+    no NaN or infinity: they are written null (json.dumps wrote the non-JSON tokens NaN, Infinity).
+    What orjson refuses and JSON allows (an integer beyond 64 bits in a device's raw record) goes
+    through json.dumps."""
+    try:
+        return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    except TypeError:
+        return json.dumps(obj, separators=(",", ":"))
+
 
 OBS_SCHEMA = "lvm.obs/1"
 POINT_SCHEMA = "lvm.point/1"
@@ -203,7 +217,7 @@ class Observation:
         return d
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), separators=(",", ":"))
+        return dumps(self.to_dict())
 
     @classmethod
     def from_dict(cls, d: Any) -> Observation:
@@ -402,7 +416,7 @@ class FusedPoint:
         }
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), separators=(",", ":"))
+        return dumps(self.to_dict())
 
     @classmethod
     def from_dict(cls, d: Any) -> FusedPoint:

@@ -25,14 +25,13 @@ The newest point per target is answered as lvm.point/1 on a query of point/* in 
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from lvmd.bus import COPY
 from lvmd.errors import WireError
-from lvmd.model import MAX_SAMPLE_BYTES, POINT_SCHEMA, FusedPoint, parse_json
+from lvmd.model import MAX_SAMPLE_BYTES, POINT_SCHEMA, FusedPoint, dumps, parse_json
 from lvmd.site import POINT_WIRES
 
 POINTBATCH_SCHEMA = "lvm.pointbatch/1"
@@ -58,9 +57,7 @@ def encode(points: Sequence[FusedPoint]) -> str:
         for k in _SHARED:
             del d[k]
         rows.append(d)
-    return json.dumps(
-        {"schema": POINTBATCH_SCHEMA, "site": site, "target": target, "points": rows}, separators=(",", ":")
-    )
+    return dumps({"schema": POINTBATCH_SCHEMA, "site": site, "target": target, "points": rows})
 
 
 def point_dicts(payload: str | bytes) -> list[dict[str, Any]]:

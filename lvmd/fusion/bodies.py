@@ -27,7 +27,7 @@ from lvmd.fusion.epochs import Epoch
 from lvmd.fusion.equations import tilt_rows
 from lvmd.fusion.rigid import axes, body_rows, rotations
 from lvmd.geometry import angles_of, rigid_fit
-from lvmd.model import Check, FusedPoint, Observation, mean_ns
+from lvmd.model import Check, FusedPoint, Observation, dumps, mean_ns
 from lvmd.site import BodyConfig, Site
 
 POSE_SCHEMA = "lvm.pose/1"
@@ -70,9 +70,8 @@ class BodyPose:
         }
 
     def to_json(self) -> str:
-        import json
 
-        return json.dumps(self.to_dict(), separators=(",", ":"))
+        return dumps(self.to_dict())
 
 
 def _pose_of_fit(P: np.ndarray, X: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ the standard EKF one with gain K = P Cᵀ S⁻¹, S = C P Cᵀ + R, the covarian
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -231,33 +232,35 @@ class Tracker:
     def point(self, tr: Track, obs: Observation) -> FusedPoint:
         """The track's position at its latest observation, as `lvm.point/1` (method "tracked")."""
         m = tr.last_dof
+        gated = tr.gated_since_point
         gate = Check(
             "gate",
             tr.last_d2,
-            gate_threshold(self.gate_alpha, m),
+            float(self._gates[m]),
             self.gate_alpha,
             m,
             True,
-            sorted(set(tr.gated_since_point)),
-            f"{len(tr.gated_since_point)} observation(s) gated since the last point" if tr.gated_since_point else "",
+            sorted(set(gated)) if gated else [],
+            f"{len(gated)} observation(s) gated since the last point" if gated else "",
         )
         tr.gated_since_point = []
-        speed = float(np.linalg.norm(tr.s[3:]))
+        vx, vy, vz = tr.s[3:].tolist()
         motion = Check(
-            "velocity", speed, None, None, None, True, [], f"v = [{tr.s[3]:.4f}, {tr.s[4]:.4f}, {tr.s[5]:.4f}] m/s"
-        )
+            "velocity", math.sqrt(vx * vx + vy * vy + vz * vz), None, None, None, True, [],
+            f"v = [{vx:.4f}, {vy:.4f}, {vz:.4f}] m/s",
+        )  # fmt: skip
         return FusedPoint(
             site=self.site.name,
             target=tr.target,
             t_ns=tr.t_ns,
             x=tr.s[:3].copy(),
-            cov=0.5 * (tr.P[:3, :3] + tr.P[:3, :3].T),
+            cov=tr.P[:3, :3].copy(),  # symmetric: the Joseph update writes both halves alike
             method="tracked",
             sensors=[obs.sensor],
             n_obs=1,
             dof=m,
             chi2=tr.last_d2,
-            s0=float(np.sqrt(tr.last_d2 / m)) if m else None,
+            s0=math.sqrt(tr.last_d2 / m) if m else None,
             iterations=0,
             verdict="accepted",
             checks=[gate, motion],

@@ -102,3 +102,16 @@ def test_site_toml_writer_round_trips(tmp_path):
     p.write_text(dump_site_toml(doc, "header"))
     site = load_site(p)
     assert site.document == doc
+
+
+def test_wire_json_is_strict_and_keeps_what_json_allows():
+    """lvmd.model.dumps (orjson): no NaN tokens, numpy values as numbers, and an integer beyond
+    64 bits (a device's raw counter) kept exactly through the json.dumps fallback."""
+    import math
+
+    import numpy as np
+
+    from lvmd.model import dumps
+    assert dumps({"a": math.nan, "b": [math.inf, 1e-05]}) == '{"a":null,"b":[null,0.00001]}'
+    assert json.loads(dumps({"x": np.array([0.1, 2.0]), "n": np.int64(3)})) == {"x": [0.1, 2.0], "n": 3}
+    assert json.loads(dumps({"raw": 2**64 + 1})) == {"raw": 2**64 + 1}
