@@ -142,6 +142,11 @@ class _Table:
 
 def _raw_code(values: list[Any]) -> str:
     """The column code that keeps every value of one raw key exactly (see the module docstring)."""
+    t = type(values[0])
+    if t in _PLAIN_CODES and all(type(v) is t for v in values):  # one plain type: the usual column
+        if t is not int or all(-_INT64 <= v < _INT64 for v in values):
+            return _PLAIN_CODES[t]
+        return "j"
     if all(type(v) is bool for v in values):
         return "b"
     if all(isinstance(v, int) and not isinstance(v, bool) and -_INT64 <= v < _INT64 for v in values):
@@ -153,6 +158,7 @@ def _raw_code(values: list[Any]) -> str:
     return "j"
 
 
+_PLAIN_CODES: dict[type, str] = {bool: "b", int: "i", float: "f", str: "s"}
 _ZEROS9 = (0.0,) * 9
 
 
@@ -188,6 +194,9 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
         if code == "j":
             raw_values[str(c)] = list(columns[c])
     pack = row_struct(raw_cols).pack
+    # each row's raw values as packed: a string's index, a JSON value's row, a number itself
+    plain = all(code in "ifb" for _, code in raw_cols)
+    row_raws = list(zip(*columns, strict=True)) if plain and columns else None
     out = []
     for i, o in enumerate(observations):
         if o.site != site:
@@ -202,10 +211,13 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
         elif isinstance(t_dev, float):
             bits |= FLOAT_T_DEVICE
         v, cov = _padded(o)
-        raw = []
-        for c, (_, code) in enumerate(raw_cols):
-            x = columns[c][i]
-            raw.append(strings(x) if code == "s" else i if code == "j" else x)
+        if row_raws is not None:
+            raw = row_raws[i]
+        else:
+            raw = []
+            for c, (_, code) in enumerate(raw_cols):
+                x = columns[c][i]
+                raw.append(strings(x) if code == "s" else i if code == "j" else x)
         out.append(
             pack(
                 o.t_ns,
