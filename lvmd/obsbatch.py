@@ -211,13 +211,14 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
         elif isinstance(t_dev, float):
             bits |= FLOAT_T_DEVICE
         v, cov = _padded(o)
+        raw: Sequence[Any]
         if row_raws is not None:
             raw = row_raws[i]
         else:
-            raw = []
-            for c, (_, code) in enumerate(raw_cols):
-                x = columns[c][i]
-                raw.append(strings(x) if code == "s" else i if code == "j" else x)
+            raw = [
+                strings(columns[c][i]) if code == "s" else i if code == "j" else columns[c][i]
+                for c, (_, code) in enumerate(raw_cols)
+            ]
         out.append(
             pack(
                 o.t_ns,
