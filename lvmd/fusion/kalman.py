@@ -17,12 +17,14 @@ positive semi-definite under round-off where P − K S Kᵀ need not.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
 import stat
 import tempfile
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -77,11 +79,7 @@ def _compiler() -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     return compile_
 
 
-_jit = _compiler()
-
-
-@_jit
-def observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, S):  # pragma: no cover - compiled
+def observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, S):
     """Rows of one observation at X (`lvmd.fusion.equations.observation_rows`, one observation):
     fills the residual r (m), the Jacobian C = ∂ĥ/∂X (m × 3) and the row covariance S (m × m);
     returns m. `Rs` is the sensor's local-to-global rotation, X0 its position."""
@@ -154,8 +152,7 @@ def observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, S):  # pragma: no cover -
     return 3
 
 
-@_jit
-def _inverse_spd(S, m, out):  # pragma: no cover - compiled
+def _inverse_spd(S, m, out):
     """S⁻¹ (m ≤ 3) by its Cholesky factor, S⁻¹ = L⁻ᵀ L⁻¹; False when S is not positive definite."""
     L = np.zeros((3, 3))
     for j in range(m):
@@ -187,8 +184,7 @@ def _inverse_spd(S, m, out):  # pragma: no cover - compiled
     return True
 
 
-@_jit
-def predict_into(s, P, dt, q, s_out, P_out):  # pragma: no cover - compiled
+def predict_into(s, P, dt, q, s_out, P_out):
     """F s and F P Fᵀ + Q of the constant-velocity model over dt (`tracking.transition`)."""
     q3, q2, q1 = q * dt * dt * dt / 3.0, q * dt * dt / 2.0, q * dt
     for i in range(3):
@@ -207,8 +203,7 @@ def predict_into(s, P, dt, q, s_out, P_out):  # pragma: no cover - compiled
         P_out[i + 3, i + 3] += q1
 
 
-@_jit
-def _correct(s, P, PHt, Sinv, H, R, r, m):  # pragma: no cover - compiled
+def _correct(s, P, PHt, Sinv, H, R, r, m):
     """The update with gain K = P Hᵀ S⁻¹, in place: s ← s + K r, P ← A P Aᵀ + K R Kᵀ, A = I − K H
     (Joseph form)."""
     K = np.zeros((6, 3))
@@ -256,8 +251,7 @@ def _correct(s, P, PHt, Sinv, H, R, r, m):  # pragma: no cover - compiled
             P[j, i] = acc
 
 
-@_jit
-def cv_update(s, P, dt, lag, q, kind, z, zcov, X0, Rs, gates, s_out, P_out, info):  # pragma: no cover - compiled
+def cv_update(s, P, dt, lag, q, kind, z, zcov, X0, Rs, gates, s_out, P_out, info):
     """One observation into the track (`tracking.Tracker._apply`): predicted by dt > 0 first, or,
     with lag > 0, applied to the present state through X − lag·Ẋ with q·lag³/3·C Cᵀ added to its
     covariance. Writes the new state to s_out, P_out (the predicted one when gated) and
@@ -326,8 +320,7 @@ def cv_update(s, P, dt, lag, q, kind, z, zcov, X0, Rs, gates, s_out, P_out, info
     return UPDATED
 
 
-@_jit
-def tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s_dAV, s_dAB, V, cov_V, length):  # pragma: no cover
+def tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s_dAV, s_dAB, V, cov_V, length):
     """A probe's tip from its two independent tracks (`tracking.Tracker._tip`), each predicted by
     its dt ≥ 0 to a common time: V = A + (B − A) t, t = d_AV/d_AB (book eq. 3.6), and Σ_V = J Σ_E Jᵀ
     of book eq. 8.86 with block-diagonal Σ_E (eq. 8.88) in closed form,
@@ -361,9 +354,21 @@ def tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s_dAV, s_dAB, V, cov_
     length[1] = math.sqrt(var) if var > 0.0 else 0.0
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel once, so the first tracked observation of a
-    live loop does not wait for the compiler."""
+#: The kernels, callees first (so that a kernel's calls resolve to the compiled ones).
+KERNELS = ("observation_rows_1", "_inverse_spd", "predict_into", "_correct", "cv_update", "tip_of_tracks")
+
+
+@functools.cache
+def kernels() -> SimpleNamespace:
+    """The compiled kernels, by name. numba is imported, and each kernel compiled (or loaded from
+    its cache) and run once, on the first call, so that neither an acquisition node nor a site
+    without dynamic targets loads numba (≈ 50 MiB), and the first tracked observation of a live
+    loop does not wait for the compiler."""
+    jit = _compiler()
+    g = globals()
+    for name in KERNELS:
+        g[name] = jit(g[name])
+    k = SimpleNamespace(**{name: g[name] for name in KERNELS})
     s, P = np.zeros(6), np.eye(6)
     s_out, P_out, info = np.empty(6), np.empty((6, 6)), np.empty(2)
     gates = np.array([0.0, 10.0, 10.0, 10.0])
@@ -371,6 +376,7 @@ def warm_up() -> None:
     s[:3] = 1.0
     for kind, z in ((0, np.array([1.7])), (1, np.array([0.7, 0.6])), (2, np.array([1.7, 0.7, 0.6]))):
         zcov = np.eye(len(z)) * 1e-6
-        cv_update(s, P, 0.01, 0.0, 1.0, kind, z, zcov, X0, Rs, gates, s_out, P_out, info)
-        cv_update(s, P, 0.0, 0.01, 1.0, kind, z, zcov, X0, Rs, gates, s_out, P_out, info)
-    tip_of_tracks(s, P, 0.01, s_out, P, 0.0, 1.0, 0.5, 0.4, 1e-5, 1e-5, np.empty(3), np.empty((3, 3)), np.empty(2))
+        k.cv_update(s, P, 0.01, 0.0, 1.0, kind, z, zcov, X0, Rs, gates, s_out, P_out, info)
+        k.cv_update(s, P, 0.0, 0.01, 1.0, kind, z, zcov, X0, Rs, gates, s_out, P_out, info)
+    k.tip_of_tracks(s, P, 0.01, s_out, P, 0.0, 1.0, 0.5, 0.4, 1e-5, 1e-5, np.empty(3), np.empty((3, 3)), np.empty(2))
+    return k

@@ -65,7 +65,7 @@ def probe_tip_independent(
     (1 − t)² Σ_A + t² Σ_B + w wᵀ (σ²_d(A−V)/d²_AB + σ²_d(A−B) d²_AV/d⁴_AB).
     The compiled form the tracker uses for every tip (`lvmd.fusion.kalman.tip_of_tracks`), here
     for one pair of positions."""
-    from lvmd.fusion.kalman import tip_of_tracks
+    from lvmd.fusion.kalman import kernels
 
     def state(x: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         P = np.zeros((6, 6))
@@ -74,7 +74,7 @@ def probe_tip_independent(
 
     (sA, PA), (sB, PB) = state(A, cov_A), state(B, cov_B)
     V, cov_V = np.empty(3), np.empty((3, 3))
-    tip_of_tracks(sA, PA, 0.0, sB, PB, 0.0, 0.0, d_AV, d_AB, sigma_d_AV, sigma_d_AB, V, cov_V, np.empty(2))
+    kernels().tip_of_tracks(sA, PA, 0.0, sB, PB, 0.0, 0.0, d_AV, d_AB, sigma_d_AV, sigma_d_AB, V, cov_V, np.empty(2))
     return V, cov_V
 
 

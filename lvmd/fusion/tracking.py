@@ -130,8 +130,8 @@ class Tracker:
         }  # fmt: skip
         #: χ² gate of an observation of m rows, by m (index 0 unused)
         self._gates = np.array([0.0, *(gate_threshold(self.gate_alpha, m) for m in (1, 2, 3))])
-        if f.mode == "dynamic" or "dynamic" in f.targets.values():
-            kalman.warm_up()  # compiled (or loaded) now, not at the first tracked observation
+        #: the compiled step (lvmd.fusion.kalman), loaded now when a target is dynamic, else at a start
+        self._k = kalman.kernels() if f.mode == "dynamic" or "dynamic" in f.targets.values() else None
 
     def has_track(self, target: str | None) -> bool:
         return target in self.tracks
@@ -139,6 +139,8 @@ class Tracker:
     def start(self, p: FusedPoint, cov: np.ndarray | None = None) -> None:
         """A new track from a fused epoch (`start_covariance` says which may start one, and with
         what position covariance: `cov`, default the epoch's own)."""
+        if self._k is None:
+            self._k = kalman.kernels()
         P = np.zeros((6, 6))
         P[:3, :3] = p.cov if cov is None else cov
         P[3:, 3:] = V_MAX**2 * np.eye(3)
@@ -159,7 +161,8 @@ class Tracker:
             tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
             tr.t_ns = max(tr.t_ns, obs.t_ns)
         z = np.array([obs.values[c] for c in obs.components])
-        outcome = kalman.cv_update(
+        assert self._k is not None  # a track exists: start() loaded it
+        outcome = self._k.cv_update(
             tr.s, tr.P, dt, lag_s, self.q, kalman.KIND_CODES[obs.kind], z, obs.cov, sensor.position, sensor.R,
             self._gates, s, P, info,
         )  # fmt: skip
@@ -282,7 +285,8 @@ class Tracker:
         ta, tb = (tr, tro) if probe.targets[0] == target else (tro, tr)
         V, cov_V, length = np.empty(3), np.empty((3, 3)), np.empty(2)
         # two tracks: independent (book eq. 8.88); the older predicted to the newer's time
-        kalman.tip_of_tracks(
+        assert self._k is not None
+        self._k.tip_of_tracks(
             ta.s, ta.P, (t_ns - ta.t_ns) / 1e9, tb.s, tb.P, (t_ns - tb.t_ns) / 1e9, self.q,
             probe.d_AV, probe.d_AB, probe.sigma_d_AV, probe.sigma_d_AB, V, cov_V, length,
         )  # fmt: skip

@@ -13,6 +13,7 @@ from lvmd.fusion.tracking import transition
 from lvmd.geometry import rotation
 
 KINDS = ("distance", "angles", "hybrid")
+KERN = kalman.kernels()
 
 
 def _case(rng, kind):
@@ -37,7 +38,7 @@ def test_the_rows_of_one_observation_are_those_of_the_epoch_solver(kind):
     for _ in range(300):
         X0, Rs, X, z, cov = _case(rng, kind)
         r, C, S = np.empty(3), np.zeros((3, 3)), np.zeros((3, 3))
-        m = kalman.observation_rows_1(kalman.KIND_CODES[kind], z, cov, X0, Rs, X, r, C, S)
+        m = KERN.observation_rows_1(kalman.KIND_CODES[kind], z, cov, X0, Rs, X, r, C, S)
         r0, C0, S0 = observation_rows(kind, z, cov, X0, Rs, X)
         assert m == len(z)
         np.testing.assert_allclose(r[:m], r0, rtol=0, atol=1e-12)
@@ -78,7 +79,7 @@ def test_one_update_equals_the_numpy_ekf(kind, lag):
         P = A @ A.T + np.eye(6) * 1e-10
         dt, q = (0.0 if k % 5 == 0 else rng.uniform(1e-4, 0.05)), rng.uniform(1e-4, 4.0)
         s_out, P_out, info = np.empty(6), np.empty((6, 6)), np.empty(2)
-        status = kalman.cv_update(s, P, dt, lag, q, kalman.KIND_CODES[kind], z, cov, X0, Rs, gates, s_out, P_out,
+        status = KERN.cv_update(s, P, dt, lag, q, kalman.KIND_CODES[kind], z, cov, X0, Rs, gates, s_out, P_out,
                                   info)
         s_ref, P_ref, d2, _ = _reference(s, P, dt, lag, q, kind, z, cov, X0, Rs, 1e9)
         assert status == kalman.UPDATED and info[1] == len(z)
@@ -96,7 +97,7 @@ def test_a_gated_observation_leaves_the_predicted_state_and_says_so():
     z = z + np.array([0.01, 0.0, 0.0])                           # 1 cm along the line of sight
     s_out, P_out, info = np.empty(6), np.empty((6, 6)), np.empty(2)
     gates = np.array([0.0, 6.6, 9.2, 11.3])
-    status = kalman.cv_update(s, P, 0.01, 0.0, 1.0, 2, z, cov, X0, Rs, gates, s_out, P_out, info)
+    status = KERN.cv_update(s, P, 0.01, 0.0, 1.0, 2, z, cov, X0, Rs, gates, s_out, P_out, info)
     F, Q = transition(0.01, 1.0)
     assert status == kalman.GATED and info[0] > 100 and info[1] == 3   # 1 cm against σ ≈ 0.6 mm after Q
     np.testing.assert_allclose(s_out, F @ s, rtol=0, atol=1e-15)
@@ -107,7 +108,7 @@ def test_an_innovation_covariance_that_is_not_positive_definite_is_refused_not_u
     X0, Rs = np.zeros(3), np.eye(3)
     s, P = np.array([1.0, 2.0, 0.5, 0, 0, 0]), -np.eye(6)          # a broken P: S < 0
     s_out, P_out, info = np.empty(6), np.empty((6, 6)), np.empty(2)
-    status = kalman.cv_update(s, P, 0.0, 0.0, 1.0, 0, np.array([2.3]), np.eye(1) * 1e-6, X0, Rs,
+    status = KERN.cv_update(s, P, 0.0, 0.0, 1.0, 0, np.array([2.3]), np.eye(1) * 1e-6, X0, Rs,
                               np.array([0.0, 6.6, 9.2, 11.3]), s_out, P_out, info)
     assert status == kalman.SINGULAR and np.isnan(info[0])
     np.testing.assert_array_equal(s_out, s)
@@ -125,10 +126,10 @@ def test_the_small_inverse_equals_numpys_to_the_accuracy_the_condition_allows():
             # both are backward stable: forward errors O(m·cond·ε) each (Higham, Accuracy and
             # Stability of Numerical Algorithms, §10.1, §14.1)
             bound = 2 * 10 * m * np.linalg.cond(S[:m, :m]) * np.finfo(float).eps
-            assert kalman._inverse_spd(S, m, out)
+            assert KERN._inverse_spd(S, m, out)
             assert np.linalg.norm(out[:m, :m] - ref) <= bound * np.linalg.norm(ref), m
     indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    assert not kalman._inverse_spd(indefinite, 3, out)
+    assert not KERN._inverse_spd(indefinite, 3, out)
 
 
 def test_the_tip_of_two_tracks_is_book_eq_8_86_at_the_newer_time_with_its_length_check():
@@ -150,7 +151,7 @@ def test_the_tip_of_two_tracks_is_book_eq_8_86_at_the_newer_time_with_its_length
         q = rng.uniform(0.01, 4.0)
         d_AV, d_AB, s1, s2 = rng.uniform(0.3, 0.7), rng.uniform(0.2, 0.5), rng.uniform(0, 1e-4), rng.uniform(0, 1e-4)
         V, cov_V, length = np.empty(3), np.empty((3, 3)), np.empty(2)
-        kalman.tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s1, s2, V, cov_V, length)
+        KERN.tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s1, s2, V, cov_V, length)
         (F, Q), (G, W) = transition(dtA, q), transition(dtB, q)
         a, Pa = F @ sA, F @ PA @ F.T + Q
         b, Pb = G @ sB, G @ PB @ G.T + W
