@@ -42,6 +42,11 @@ class Driver(ABC):
     name: str = "?"
     #: Seconds between reconnection attempts; the device must be measuring within 2 s of its return.
     retry_interval_s: float = 0.5
+    #: A session that ran this long before its device was lost is followed by one attempt at once
+    #: (a link reset is often over by then: a 1 kHz tracker lost 500 measurements to each wait);
+    #: a shorter one waits `retry_interval_s` first, so a device that drops every connection at
+    #: once is not reconnected in a tight loop.
+    reconnect_at_once_after_s: float = 1.0
     #: Exceptions of `open` that mean "not there (yet)", and of `session` that mean "lost".
     open_errors: tuple[type[BaseException], ...] = (OSError, ValueError)
     lost_errors: tuple[type[BaseException], ...] = (OSError,)
@@ -111,6 +116,7 @@ class Driver(ABC):
                 continue
             last_error = None
             reason = "stopped"
+            began = self.io.monotonic()
             try:
                 reason = self.session(handle, stop) or "stopped"
             except self.lost_errors as e:
@@ -119,5 +125,5 @@ class Driver(ABC):
                 with contextlib.suppress(Exception):  # closing a dead device may fail in many ways
                     self.close(handle)
             self.link.connected(False, reason)
-            if not stop.is_set():
+            if not stop.is_set() and self.io.monotonic() - began < self.reconnect_at_once_after_s:
                 self.io.wait(stop, self.retry_interval_s)

@@ -92,6 +92,13 @@ class PacketFramer:
     def buffered(self) -> int:
         return len(self._buf)
 
+    def drop_partial(self) -> int:
+        """Drop a packet begun and never finished (its sender cut it); the bytes count as garbage."""
+        n = len(self._buf)
+        self._buf.clear()
+        self.garbage += n
+        return n
+
 
 class EmsconError(ValueError):
     pass
@@ -155,6 +162,9 @@ class EmsconDriver(Driver):
         Option("status_every_s", float, 5.0, "period of the tracker status query", positive),
     )
     MAX_TIMEOUTS = 3
+    #: A packet begun and unfinished this long was cut (a tracker writes each packet whole; the
+    #: check runs after each empty read, i.e. within the port's 50 ms time-out)
+    CUT_AFTER_S = 0.02
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -222,12 +232,22 @@ class EmsconDriver(Driver):
 
     def _await(self, port, framer: PacketFramer, want: str, cmd: int | None = None):
         """Read until a packet of kind `want` (and command `cmd`) arrives; interleaved unsolicited
-        packets are handled on the way. None on time-out."""
+        packets are handled on the way. None on time-out, or as soon as a packet has been cut: a
+        packet begun and left unfinished for `CUT_AFTER_S` is dropped (counted `cut_packets`),
+        since the answer it held will not come. (Waiting out `timeout_s` instead cost 0.5 s per
+        cut packet: at 1 kHz with the simulator's realistic faults, ≈ 70 measurements a second
+        got through.)"""
         deadline = self.io.monotonic() + self.timeout
+        last_rx = self.io.monotonic()
         while self.io.monotonic() < deadline:
             data = read_available(port)
             if not data:
+                if framer.buffered and self.io.monotonic() - last_rx > self.CUT_AFTER_S:
+                    self.link.count("garbage", framer.drop_partial())
+                    self.link.count("cut_packets")
+                    return None
                 continue
+            last_rx = self.io.monotonic()
             before = framer.garbage
             for p in framer.feed(data):
                 kind, val = self.handle(p, self.io.now_ns())

@@ -168,5 +168,7 @@ class EmsconSimulator:
             if self.bus is not None and t >= next_truth:
                 publish_truth(self.bus, site, self.target_id, self.tracker.target(t), t0_ns + int(t * 1e9))
                 next_truth += self.truth_period
-            stop.wait(0.001)
+            # answer as soon as asked: with a 1 ms poll a 1 kHz StartMeasurement cycle got ≈ 530 answers
+            # a second; the truth still goes out on time
+            self.port.wait_readable(min(0.005, max(0.0, next_truth - t)) if self.bus is not None else 0.005)
         self.port.unplug()

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import socket
+import time
 import tty
 
 
@@ -179,6 +181,16 @@ class TcpPort(Listening):
         except OSError:
             self.dropped_bytes += len(data)
             self.drop_client()
+
+    def wait_readable(self, timeout_s: float) -> None:
+        """Wait until the client sent something, a client is waiting to connect, or `timeout_s`:
+        a request/response instrument answers when asked, not at its next poll."""
+        sock = self.client if self.client is not None else self.server
+        if sock is None:
+            time.sleep(timeout_s)
+            return
+        with contextlib.suppress(OSError, ValueError):
+            select.select([sock], [], [], max(timeout_s, 0.0))
 
     def read_bytes(self) -> bytes:
         """Whatever the client sent since the last call (binary protocols)."""

@@ -58,7 +58,8 @@ def test_driver_survives_faults():
     stop.set()
     th.join(3)
     c = link.counters
-    assert c.get("busy", 0) > 0 and c.get("garbage", 0) > 0 and c.get("timeouts", 0) > 0
+    # a truncated measurement is dropped as cut as soon as it is seen to be (not after timeout_s)
+    assert c.get("busy", 0) > 0 and c.get("garbage", 0) > 0 and c.get("cut_packets", 0) > 0
     assert any(e == "tracker_status" for e, _ in link.diags)
     assert sum(1 for up, _ in link.states if up) >= 2 and sim.stats["dropped"] >= 1
     assert len(link.obs) > 60

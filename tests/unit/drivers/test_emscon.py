@@ -76,3 +76,48 @@ def test_a_result_framed_from_two_halves_is_refused_and_said():
     bad.append(bytes(halves))
     assert [drv.handle(Packet(DT_SINGLE_MEAS, b), 1)[0] for b in bad] == ["bad"] * 4
     assert link.counters["parse_errors"] == 4 and sum(e == "bad_packet" for e, _ in link.diags) == 4
+
+
+class _CutPort:
+    """A tracker link that answers StartMeasurement with its result and the first half of the
+    measurement, then nothing (the packet was cut)."""
+
+    timeout = 0.05
+
+    def __init__(self) -> None:
+        self._out = bytearray()
+
+    def write(self, data: bytes) -> None:
+        self._out += struct.pack("<iIII", 16, 0, C_START_MEASUREMENT, 0) + _meas_bytes()[:80]
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._out)
+
+    def read(self, n: int = 1) -> bytes:
+        if not self._out:
+            import time
+            time.sleep(self.timeout)
+            return b""
+        data, self._out = bytes(self._out[:n]), self._out[n:]
+        return data
+
+
+def test_a_cut_measurement_is_dropped_at_once_not_after_the_reply_timeout():
+    """The framer holds half a packet that will never be finished: the driver gives up on it within
+    one empty read and counts it, instead of waiting out timeout_s (2 s here)."""
+    import time
+
+    doc = site_document("socket://127.0.0.1:1", "tcp/127.0.0.1:1")
+    as_emscon(doc)
+    doc["device"][0]["timeout_s"] = 2.0
+    site = parse_site(doc)
+    link = RecordingLink()
+    drv = EmsconDriver(site.devices["geocom-1"], site, link)
+    port, framer = _CutPort(), PacketFramer()
+    port.write(command(C_START_MEASUREMENT))
+    t = time.monotonic()
+    assert drv._await(port, framer, "meas", C_START_MEASUREMENT) is None
+    assert time.monotonic() - t < 0.5
+    assert link.counters["cut_packets"] == 1 and link.counters["garbage"] == 80
+    assert framer.buffered == 0 and "timeouts" not in link.counters
