@@ -203,22 +203,26 @@ def predict_into(s, P, dt, q, s_out, P_out):
         P_out[i + 3, i + 3] += q1
 
 
+def _mul(A, B, n, k, m, out):
+    """out[:n, :m] = A[:n, :k] B[:k, :m], as loops (these are at most 6 × 6)."""
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for q in range(k):
+                acc += A[i, q] * B[q, j]
+            out[i, j] = acc
+
+
 def _correct(s, P, PHt, Sinv, H, R, r, m):
     """The update with gain K = P Hᵀ S⁻¹, in place: s ← s + K r, P ← A P Aᵀ + K R Kᵀ, A = I − K H
     (Joseph form)."""
     K = np.zeros((6, 3))
-    for i in range(6):
-        for j in range(m):
-            acc = 0.0
-            for k in range(m):
-                acc += PHt[i, k] * Sinv[k, j]
-            K[i, j] = acc
+    _mul(PHt, Sinv, 6, m, m, K)
     for i in range(6):
         acc = 0.0
         for j in range(m):
             acc += K[i, j] * r[j]
         s[i] += acc
-    # Joseph form: A = I − K H, P ← A P Aᵀ + K R Kᵀ
     A = np.zeros((6, 6))
     for i in range(6):
         for j in range(6):
@@ -226,20 +230,9 @@ def _correct(s, P, PHt, Sinv, H, R, r, m):
             for k in range(m):
                 acc -= K[i, k] * H[k, j]
             A[i, j] = acc
-    AP = np.zeros((6, 6))
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc += A[i, k] * P[k, j]
-            AP[i, j] = acc
-    KR = np.zeros((6, 3))
-    for i in range(6):
-        for j in range(m):
-            acc = 0.0
-            for k in range(m):
-                acc += K[i, k] * R[k, j]
-            KR[i, j] = acc
+    AP, KR = np.zeros((6, 6)), np.zeros((6, 3))
+    _mul(A, P, 6, 6, 6, AP)
+    _mul(K, R, 6, m, m, KR)
     for i in range(6):
         for j in range(i, 6):
             acc = 0.0
@@ -355,7 +348,7 @@ def tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s_dAV, s_dAB, V, cov_
 
 
 #: The kernels, callees first (so that a kernel's calls resolve to the compiled ones).
-KERNELS = ("observation_rows_1", "_inverse_spd", "predict_into", "_correct", "cv_update", "tip_of_tracks")
+KERNELS = ("observation_rows_1", "_inverse_spd", "predict_into", "_mul", "_correct", "cv_update", "tip_of_tracks")
 
 
 @functools.cache
