@@ -166,13 +166,11 @@ class Tracker:
             tr.s, tr.P, dt, lag_s, self.q, kalman.KIND_CODES[obs.kind], z, obs.cov, sensor.position, sensor.R,
             self._gates, s, P, info,
         )  # fmt: skip
-        if outcome == kalman.SINGULAR:  # S not positive definite: the track's P is broken; not used
-            self.counters["singular"] += 1
-        if outcome != kalman.UPDATED:
-            tr.s, tr.P = s, P  # the predicted state (or, singular or retrodicted, the one it had)
-            tr.gated_in_a_row += 1
+        if outcome != kalman.UPDATED:  # gated, or S not positive definite (the track's P is broken)
+            tr.s, tr.P = s, P  # the predicted state (retrodicted: the one it had)
+            tr.gated_in_a_row += 1  # either way not used; in a row, they restart the track
             tr.gated_since_point.append(obs.sensor)
-            self.counters["gated"] += 1
+            self.counters["gated" if outcome == kalman.GATED else "singular"] += 1
             return False
         tr.s, tr.P = s, P
         tr.gated_in_a_row = 0
