@@ -129,9 +129,11 @@ def test_json_copies_of_batched_observations_are_skipped_by_fusion_subscribers(t
         for o in obs:
             bus.put(bus.keys.obs("s0"), o.to_json(), COPY)
         bus.put(bus.keys.obs("s1"), _obs("s1", 1).to_json())  # a JSON-only publisher
+        # each subscription has its own callback: wait for all three (the fusion one could lag the
+        # others, and the test then failed with nothing in `fused` yet)
         t_end = time.monotonic() + 5
-        while len(plain) < 3 or len(fed) < 3:
-            assert time.monotonic() < t_end, (len(plain), len(fed))
+        while len(plain) < 3 or len(fed) < 3 or len(fused) + subs[1].copies_skipped < 3:
+            assert time.monotonic() < t_end, (len(plain), len(fed), len(fused), subs[1].copies_skipped)
             time.sleep(0.01)
         assert len(fused) == 1 and subs[1].copies_skipped == 2
         assert sorted((o.sensor, o.seq) for o in fed) == [("s0", 1), ("s0", 2), ("s1", 1)]
