@@ -14,6 +14,15 @@ from tests.support.links import RecordingLink
 E2E = Path(__file__).parent / "e2e"
 
 
+def pytest_configure(config) -> None:
+    """Compile the tracker's step once, before any test runs (numba caches it in
+    lvmd/fusion/__pycache__): the end-to-end tests' processes then load it instead of each
+    compiling it at the same time."""
+    from lvmd.fusion import kalman
+
+    kalman.kernels()
+
+
 def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
         if E2E in Path(str(item.fspath)).parents:
