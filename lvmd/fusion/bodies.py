@@ -70,7 +70,6 @@ class BodyPose:
         }
 
     def to_json(self) -> str:
-
         return dumps(self.to_dict())
 
 

@@ -79,6 +79,16 @@ def _compiler() -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     return compile_
 
 
+def _mul(A, B, n, k, m, out):
+    """out[:n, :m] = A[:n, :k] B[:k, :m], as loops (these are at most 6 × 6)."""
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for q in range(k):
+                acc += A[i, q] * B[q, j]
+            out[i, j] = acc
+
+
 def observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, S):
     """Rows of one observation at X (`lvmd.fusion.equations.observation_rows`, one observation):
     fills the residual r (m), the Jacobian C = ∂ĥ/∂X (m × 3) and the row covariance S (m × m);
@@ -142,13 +152,9 @@ def observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, S):
     J[0, 0], J[0, 1], J[0, 2] = cp * ct, -d * cp * st, -d * sp * ct
     J[1, 0], J[1, 1], J[1, 2] = cp * st, d * cp * ct, -d * sp * st
     J[2, 0], J[2, 1], J[2, 2] = sp, 0.0, d * cp
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                for m in range(3):
-                    acc += J[i, k] * zcov[k, m] * J[j, m]
-            S[i, j] = acc
+    JS = np.empty((3, 3))
+    _mul(J, zcov, 3, 3, 3, JS)
+    _mul(JS, J.T, 3, 3, 3, S)
     return 3
 
 
@@ -203,16 +209,6 @@ def predict_into(s, P, dt, q, s_out, P_out):
         P_out[i + 3, i + 3] += q1
 
 
-def _mul(A, B, n, k, m, out):
-    """out[:n, :m] = A[:n, :k] B[:k, :m], as loops (these are at most 6 × 6)."""
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for q in range(k):
-                acc += A[i, q] * B[q, j]
-            out[i, j] = acc
-
-
 def _correct(s, P, PHt, Sinv, H, R, r, m):
     """The update with gain K = P Hᵀ S⁻¹, in place: s ← s + K r, P ← A P Aᵀ + K R Kᵀ, A = I − K H
     (Joseph form)."""
@@ -254,49 +250,29 @@ def cv_update(s, P, dt, lag, q, kind, z, zcov, X0, Rs, gates, s_out, P_out, info
     C = np.zeros((3, 3))
     R = np.zeros((3, 3))
     H = np.zeros((3, 6))
-    if lag > 0.0:
-        for i in range(6):
-            s_out[i] = s[i]
-            for j in range(6):
-                P_out[i, j] = P[i, j]
-        X = np.empty(3)
-        for i in range(3):
-            X[i] = s[i] - lag * s[i + 3]
-        m = observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, R)
-        k3 = q * lag * lag * lag / 3.0
-        for i in range(m):
+    if lag <= 0.0 and dt > 0.0:
+        predict_into(s, P, dt, q, s_out, P_out)
+    else:
+        s_out[:] = s
+        P_out[:, :] = P
+    X = np.empty(3)  # where the rows are taken: the position, or with a lag the retrodicted one
+    for i in range(3):
+        X[i] = s_out[i] - lag * s_out[i + 3]
+    m = observation_rows_1(kind, z, zcov, X0, Rs, X, r, C, R)
+    k3 = q * lag * lag * lag / 3.0
+    for i in range(m):
+        for j in range(3):
+            H[i, j] = C[i, j]  # ∂h/∂X, and through X − lag·Ẋ, ∂h/∂Ẋ = −lag·C
+            H[i, j + 3] = -lag * C[i, j]
+        if lag > 0.0:
             for j in range(m):
                 R[i, j] += k3 * (C[i, 0] * C[j, 0] + C[i, 1] * C[j, 1] + C[i, 2] * C[j, 2])
-            for j in range(3):
-                H[i, j] = C[i, j]
-                H[i, j + 3] = -lag * C[i, j]
-    else:
-        if dt > 0.0:
-            predict_into(s, P, dt, q, s_out, P_out)
-        else:
-            for i in range(6):
-                s_out[i] = s[i]
-                for j in range(6):
-                    P_out[i, j] = P[i, j]
-        m = observation_rows_1(kind, z, zcov, X0, Rs, s_out, r, C, R)
-        for i in range(m):
-            for j in range(3):
-                H[i, j] = C[i, j]
-    # PHt = P Hᵀ (6 × m), S = H P Hᵀ + R
-    PHt = np.zeros((6, 3))
-    for i in range(6):
-        for j in range(m):
-            acc = 0.0
-            for k in range(6):
-                acc += P_out[i, k] * H[j, k]
-            PHt[i, j] = acc
-    S = np.zeros((3, 3))
+    PHt, S = np.zeros((6, 3)), np.zeros((3, 3))
+    _mul(P_out, H.T, 6, 6, m, PHt)
+    _mul(H, PHt, m, 6, m, S)  # S = H P Hᵀ + R
     for i in range(m):
         for j in range(m):
-            acc = R[i, j]
-            for k in range(6):
-                acc += H[i, k] * PHt[k, j]
-            S[i, j] = acc
+            S[i, j] += R[i, j]
     Sinv = np.zeros((3, 3))
     info[1] = m
     if not _inverse_spd(S, m, Sinv):
@@ -348,7 +324,7 @@ def tip_of_tracks(sA, PA, dtA, sB, PB, dtB, q, d_AV, d_AB, s_dAV, s_dAB, V, cov_
 
 
 #: The kernels, callees first (so that a kernel's calls resolve to the compiled ones).
-KERNELS = ("observation_rows_1", "_inverse_spd", "predict_into", "_mul", "_correct", "cv_update", "tip_of_tracks")
+KERNELS = ("_mul", "observation_rows_1", "_inverse_spd", "predict_into", "_correct", "cv_update", "tip_of_tracks")
 
 
 @functools.cache

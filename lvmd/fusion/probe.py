@@ -50,34 +50,6 @@ def probe_tip(
     return V, cov_V
 
 
-def probe_tip_independent(
-    A: np.ndarray,
-    B: np.ndarray,
-    cov_A: np.ndarray,
-    cov_B: np.ndarray,
-    d_AV: float,
-    d_AB: float,
-    sigma_d_AV: float,
-    sigma_d_AB: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """`probe_tip` for independent A and B (book eq. 8.88's block-diagonal Σ_E) in closed form:
-    with t = d_AV/d_AB and w = B − A, J Σ_E Jᵀ of book eq. 8.86 is
-    (1 − t)² Σ_A + t² Σ_B + w wᵀ (σ²_d(A−V)/d²_AB + σ²_d(A−B) d²_AV/d⁴_AB).
-    The compiled form the tracker uses for every tip (`lvmd.fusion.kalman.tip_of_tracks`), here
-    for one pair of positions."""
-    from lvmd.fusion.kalman import kernels
-
-    def state(x: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P = np.zeros((6, 6))
-        P[:3, :3] = cov
-        return np.concatenate([np.asarray(x, float), np.zeros(3)]), P
-
-    (sA, PA), (sB, PB) = state(A, cov_A), state(B, cov_B)
-    V, cov_V = np.empty(3), np.empty((3, 3))
-    kernels().tip_of_tracks(sA, PA, 0.0, sB, PB, 0.0, 0.0, d_AV, d_AB, sigma_d_AV, sigma_d_AB, V, cov_V, np.empty(2))
-    return V, cov_V
-
-
 def joint_cov(cov_A: np.ndarray, cov_B: np.ndarray) -> np.ndarray:
     """Block-diagonal (…, 6, 6) covariance of independently localised A and B (book eq. 8.88)."""
     cov_A = np.asarray(cov_A, float)

@@ -63,15 +63,9 @@ _QC[3:, 3:] = np.eye(3)
 
 
 def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q of the continuous white-noise-acceleration model over dt (module docstring)."""
+    """F and Q of the continuous white-noise-acceleration model over dt (module docstring): the
+    model's statement, which the compiled prediction (`kalman.predict_into`) is tested against."""
     return _I6 + dt * _E, q * (dt**3 / 3 * _QA + dt**2 / 2 * _QB + dt * _QC)
-
-
-def predict(s: np.ndarray, P: np.ndarray, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """F s and F P Fᵀ + Q of `transition(dt, q)`. (Written in 3×3 blocks it has twice the numpy
-    calls and is slower at this size: each call costs ~1–2 µs whatever its work.)"""
-    F, Q = transition(dt, q)
-    return F @ s, F @ P @ F.T + Q
 
 
 @dataclass
@@ -94,9 +88,6 @@ class Track:
     last_d2: float = 0.0
     last_dof: int = 0
     updates: int = 0
-
-    def predicted(self, t_ns: int, q: float) -> tuple[np.ndarray, np.ndarray]:
-        return predict(self.s, self.P, (t_ns - self.t_ns) / 1e9, q)
 
 
 def start_covariance(p: FusedPoint, advisory: set[str]) -> np.ndarray | None:

@@ -8,13 +8,27 @@ import pytest
 from lvmd.diagnostics.checks import energy_check, probe_length_check, sigma_hat_zero_mean
 from lvmd.fusion.distances import solve_distances
 from lvmd.fusion.multilateration import DistanceBatch, gauss_newton_step
-from lvmd.fusion.probe import joint_cov, probe_tip, probe_tip_independent, tip_jacobian
+from lvmd.fusion.kalman import kernels
+from lvmd.fusion.probe import joint_cov, probe_tip, tip_jacobian
 
 # book Table 8.2: six distances from a Cricket to six ceiling devices (z = 2.5 m)
 T82_XYZ = np.array([[1.5, 1.5, 2.5], [1.5, 2.5, 2.5], [2.5, 1.5, 2.5], [2.5, 2.5, 2.5], [3.5, 1.5, 2.5],
                     [3.5, 2.5, 2.5]])
 T82_D = np.array([2.454, 3.010, 3.005, 3.474, 3.749, 4.127])
 DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def probe_tip_independent(A, B, cov_A, cov_B, d_AV, d_AB, sigma_d_AV, sigma_d_AB):
+    """The tracker's closed-form tip (lvmd.fusion.kalman.tip_of_tracks) for two still positions."""
+    def state(x, cov):
+        P = np.zeros((6, 6))
+        P[:3, :3] = cov
+        return np.concatenate([np.asarray(x, float), np.zeros(3)]), P
+
+    (sA, PA), (sB, PB) = state(A, cov_A), state(B, cov_B)
+    V, cov_V = np.empty(3), np.empty((3, 3))
+    kernels().tip_of_tracks(sA, PA, 0.0, sB, PB, 0.0, 0.0, d_AV, d_AB, sigma_d_AV, sigma_d_AB, V, cov_V, np.empty(2))
+    return V, cov_V
 
 
 def batch(anchors, d, sigma=0.003, front=DOWN):
