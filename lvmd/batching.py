@@ -21,8 +21,9 @@ import threading
 import time
 from collections.abc import Callable
 
+from lvmd.batch_encoder import DeviceEncoder
 from lvmd.model import Observation
-from lvmd.obsbatch import MAX_BATCH_ROWS, encode
+from lvmd.obsbatch import MAX_BATCH_ROWS
 
 log = logging.getLogger("lvmd.daemon")
 
@@ -89,6 +90,7 @@ class DeviceBatcher:
         self.max_age_s = max_age_s
         self._held: list[Observation] = []
         self._lock = threading.Lock()
+        self._encoder = DeviceEncoder(device)
         #: Batches and observations published (the status sample shows them).
         self.batches = 0
         self.rows = 0
@@ -109,6 +111,6 @@ class DeviceBatcher:
             held, self._held = self._held, []
             if not held:
                 return
-            self.publish(encode(held, self.device), held)
+            self.publish(self._encoder.encode(held), held)
             self.batches += 1
             self.rows += len(held)
