@@ -19,11 +19,6 @@ from lvmd.site import DeviceConfig, Site
 
 LIVE_IO = LiveIO()
 
-
-def _nothing() -> None:
-    pass
-
-
 #: Options several drivers share (drivers.options).
 SENSOR = Option("sensor", str, DEVICE_ID, "the site sensor this device measures as")
 OPTIONAL_TARGET = Option("target", str, None, "the target id its observations are of")
@@ -37,8 +32,7 @@ class DeviceLink(Protocol):
     def connected(self, up: bool, reason: str = "") -> None: ...
     def count(self, counter: str, n: int = 1) -> None: ...
 
-    # optional: `io` (drivers.io.LiveIO, RecordingIO or ReplayIO); the live one when absent, and
-    # `read_done()`: the observations handed since the last call are those of one device read
+    # optional: `io` (drivers.io.LiveIO, RecordingIO or ReplayIO); the live one when absent
 
 
 class Driver(ABC):
@@ -67,10 +61,6 @@ class Driver(ABC):
     clock_fed_by_driver: bool = False
     #: The `[[device]]` options this driver reads (drivers.options), checked at site load.
     declared_options: tuple[Option, ...] = ()
-    #: The driver calls `read_done()` when it has handed the observations of one read (a frame, a
-    #: report, a reply): a node then publishes them at once as one batch (lvmd.batching), where it
-    #: otherwise waits for more up to the batch age.
-    publishes_per_read: bool = False
 
     def __init__(self, device: DeviceConfig, site: Site, link: DeviceLink) -> None:
         self.device = device
@@ -80,11 +70,6 @@ class Driver(ABC):
         self.opt = resolve(self.declared_options, device.options, device.id)
         #: Transports and the clock: live, recording, or replaying (drivers.io).
         self.io = getattr(link, "io", None) or LIVE_IO
-        self._read_done = getattr(link, "read_done", None) or _nothing
-
-    def read_done(self) -> None:
-        """The observations handed since the last call are one device read: out they go."""
-        self._read_done()
 
     # --- options every driver reads the same way ------------------------------------------
     def sensor_option(self):
@@ -137,7 +122,6 @@ class Driver(ABC):
             except self.lost_errors as e:
                 reason = f"device lost: {e}"
             finally:
-                self.read_done()  # what the last read gave goes out before the device is closed
                 with contextlib.suppress(Exception):  # closing a dead device may fail in many ways
                     self.close(handle)
             self.link.connected(False, reason)

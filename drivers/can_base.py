@@ -20,7 +20,6 @@ class CanDriver(Driver):
     sensor: SensorConfig
     target: str | None = None
     silence_s: float = 1.0
-    publishes_per_read = True  # one frame
     open_errors = (can.CanError, OSError, ValueError)
     lost_errors = (can.CanError, OSError)
 
@@ -80,22 +79,16 @@ class CanDriver(Driver):
             if not up:
                 self.link.connected(True)
                 up = True
-            while msg is not None:  # the frames already received are one read
-                self._frame(msg)
-                msg = bus.recv(timeout=0.0)
-            self.read_done()
+            self.link.count("frames")
+            try:
+                self.handle(msg, self.io.now_ns())
+            except (ValueError, IndexError, OverflowError) as e:
+                self.link.count("bad_frames")
+                self.link.diag(
+                    "bad_frame",
+                    device=self.device.id,
+                    can_id=msg.arbitration_id,
+                    data=bytes(msg.data).hex(),
+                    error=str(e),
+                )
         return "stopped"
-
-    def _frame(self, msg: can.Message) -> None:
-        self.link.count("frames")
-        try:
-            self.handle(msg, self.io.now_ns())
-        except (ValueError, IndexError, OverflowError) as e:
-            self.link.count("bad_frames")
-            self.link.diag(
-                "bad_frame",
-                device=self.device.id,
-                can_id=msg.arbitration_id,
-                data=bytes(msg.data).hex(),
-                error=str(e),
-            )

@@ -293,7 +293,6 @@ class CricketDriver(Driver):
     observation. Disconnects are reported and the port is reopened every `retry_interval_s`."""
 
     name = "cricket"
-    publishes_per_read = True  # one read of the serial line
     declared_options = (
         Option("target", str, REQUIRED, "the target (probe listener) id this listener is"),
         Option(
@@ -356,5 +355,4 @@ class CricketDriver(Driver):
             data = read_available(port)
             if data:
                 self.handle_bytes(data, framer, self.io.now_ns())
-                self.read_done()
         return "stopped"

@@ -154,7 +154,6 @@ class EmsconDriver(Driver):
     `timeout_s` (1.0)."""
 
     name = "emscon"
-    publishes_per_read = True  # one reply
     declared_options = (
         SENSOR,
         Option("target", str, REQUIRED, "the reflector's target id"),
@@ -333,7 +332,6 @@ class EmsconDriver(Driver):
                 misses = 0
                 if r[0] == "meas":
                     self.link.observation(self.observation(r[1], t_ns))
-                    self.read_done()
                 elif r[1][1] == RS_SERVER_BUSY:
                     self.link.count("busy")
             next_t += self.period

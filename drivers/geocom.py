@@ -129,7 +129,6 @@ class GeoComDriver(Driver):
     `crc` (false), `program` (TMC_MEASURE_PRG, 1 DISTANCE), `full` (use 2167), `baudrate`."""
 
     name = "geocom"
-    publishes_per_read = True  # one reply
     declared_options = (
         SENSOR,
         Option("target", str, REQUIRED, "the reflector's target id"),
@@ -294,7 +293,6 @@ class GeoComDriver(Driver):
         next_t = self.io.monotonic()
         while not stop.is_set():
             misses = 0 if self.measure_once(port, framer) else misses + 1
-            self.read_done()
             if misses >= self.MAX_TIMEOUTS:
                 return f"{misses} consecutive time-outs"
             next_t += self.period

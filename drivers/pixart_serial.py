@@ -99,7 +99,6 @@ class PixartSerialDriver(WiimoteDriver):
                 for o in self.observations(decode_extended(blobs), self.io.now_ns()):
                     o.t_device = t_us
                     self.link.observation(o)
-            self.read_done()
             if framer.bad_crc > before[0]:
                 self.link.count("bad_crc", framer.bad_crc - before[0])
             if framer.garbage > before[1]:

@@ -107,10 +107,6 @@ class StreamTransport:
             if len(self._buf) > 1 << 16:
                 raise OSError("report stream overflow")
 
-    def pending(self) -> bool:
-        """A whole report is already received: `read` returns it without waiting."""
-        return bool(self._buf) and len(self._buf) >= 1 + self._buf[0]
-
     def close(self) -> None:
         self.sock.close()
 
@@ -157,7 +153,6 @@ def ir_blobs(report: bytes, half: dict) -> list | None:
 
 class WiimoteDriver(Driver):
     name = "wiimote"
-    publishes_per_read = True  # one IR report
     declared_options = (
         SENSOR,
         Option("ir_mode", str, "extended", "IR camera report mode", one_of(*MODES)),
@@ -240,10 +235,7 @@ class WiimoteDriver(Driver):
         half: dict = {}
         up = False
         last_ir = self.io.monotonic()
-        pending = getattr(t, "pending", None) or (lambda: False)  # hidapi: one report per read
         while not stop.is_set():
-            if not pending():  # before waiting for the device: the reports received together are one read
-                self.read_done()
             r = t.read(0.1)
             now = self.io.monotonic()
             if r is None:

@@ -60,11 +60,8 @@ class DeviceSupervisor:
         #: lvm.obsbatch/1 and/or lvm.obs/1 JSON (`[zenoh] obs_wire`, lvmd.batching)
         wire = site.zenoh.obs_wire
         self.json = wire in ("json", "both")
-        per_read = driver_class(device.driver).publishes_per_read
         self.batcher = (
-            DeviceBatcher(device.id, self._publish_batch, flusher or Flusher(), per_read=per_read)
-            if wire in ("batch", "both")
-            else None
+            DeviceBatcher(device.id, self._publish_batch, flusher or Flusher()) if wire in ("batch", "both") else None
         )
 
     # --- DeviceLink ---------------------------------------------------------------------------
@@ -98,11 +95,6 @@ class DeviceSupervisor:
         if self.json:
             for o in held:
                 self._publish_json(o, None, copy=True)
-
-    def read_done(self) -> None:
-        """The driver's `read_done` (drivers.base): its read's observations out as one batch."""
-        if self.batcher is not None:
-            self.batcher.read_done()
 
     def flush(self) -> None:
         """Publish the observations still held for a batch (at stop)."""
@@ -166,16 +158,10 @@ class DeviceSupervisor:
             # how long ago its newest observation was made (s; None: none in 5 s): a reader sees a
             # device that went quiet without subscribing to its observations (lvmd view)
             "last_obs_age_s": round(now - self._obs_window[-1], 4) if self._obs_window else None,
-            "counters": self._counters(),
+            "counters": dict(self.counters),
             "clock": self.time.state(),
             "t_ns": time.time_ns(),
         }
-
-    def _counters(self) -> dict[str, int]:
-        out = dict(self.counters)
-        if self.batcher is not None and self.batcher.per_read:
-            out["batches_swept"] = self.batcher.swept  # 0 unless the driver missed a read_done
-        return out
 
     def publish_status(self) -> None:
         self.bus.put_json(self.bus.keys.status(self.device.id), self.status())
