@@ -4,6 +4,9 @@ and bytes per observation, for batches of 1, 4, 16, 64 and 256 observations, bot
 
     .venv/bin/python benchmarks/obsbatch.py [--repeat 3]
 
+The last two columns: an acquisition node's per-device encoder (lvmd/batch_encoder.py, the same
+bytes) per observation, and how many times faster it is than `obsbatch.encode`.
+
 The observations are an emScon tracker's (hybrid, a 3×3 covariance, 5 raw fields) and a Cricket
 listener's (distance, 10 raw fields with strings), as the drivers make them.
 """
@@ -20,6 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from lvmd import obsbatch  # noqa: E402
+from lvmd.batch_encoder import DeviceEncoder  # noqa: E402
 from lvmd.model import Observation  # noqa: E402
 
 T0 = 1_765_000_000_000_000_000
@@ -52,12 +56,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs per figure; the fastest is kept")
     args = ap.parse_args()
-    print("obs  batch | JSON enc  dec   bytes | batch enc  dec   bytes | enc+dec ratio JSON/batch")
+    print("obs  batch | JSON enc  dec   bytes | batch enc  dec   bytes | enc+dec ratio JSON/batch"
+          " | device enc  ratio")
     for name, make in (("tracker", tracker), ("cricket", cricket)):
         for n in (1, 4, 16, 64, 256):
             obs = [make(i) for i in range(n)]
             lines = [o.to_json() for o in obs]
             payload = obsbatch.encode(obs, "dev")
+            device = DeviceEncoder("dev")
+            assert device.encode(obs) == payload
             figs = [
                 min(per_obs_us(f, n) for _ in range(args.repeat))
                 for f in (
@@ -65,13 +72,15 @@ def main() -> None:
                     lambda: [Observation.from_json(x) for x in lines],  # noqa: B023
                     lambda: obsbatch.encode(obs, "dev"),  # noqa: B023
                     lambda: obsbatch.decode(payload),  # noqa: B023
+                    lambda: device.encode(obs),  # noqa: B023
                 )
             ]
             j_bytes = sum(len(x) for x in lines) / n
             b_bytes = len(payload) / n
             ratio = (figs[0] + figs[1]) / (figs[2] + figs[3])
             print(f"{name:8s} {n:4d} | {figs[0]:5.1f} {figs[1]:5.1f} {j_bytes:6.0f} | "
-                  f"{figs[2]:5.1f} {figs[3]:5.1f} {b_bytes:6.0f} | {ratio:4.2f}")
+                  f"{figs[2]:5.1f} {figs[3]:5.1f} {b_bytes:6.0f} | {ratio:4.2f}"
+                  f"                     | {figs[4]:5.1f} {figs[2] / figs[4]:5.2f}")
 
 
 if __name__ == "__main__":
