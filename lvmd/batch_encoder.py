@@ -20,19 +20,14 @@ from typing import Any
 
 from lvmd.model import Observation
 from lvmd.obsbatch import (
-    FLOAT_T_DEVICE,
-    KIND_INDEX,
     MAGIC,
     MAX_BATCH_ROWS,
-    NULL_T_DEVICE,
-    NULL_T_HOST,
-    NULL_TARGET,
     PREAMBLE,
     VERSION,
     _cached_header_text,
-    _padded,
     _Table,
     encode,
+    pack_row,
     row_struct,
 )
 
@@ -147,33 +142,7 @@ class DeviceEncoder:
                     return None
             for c in str_cols:
                 raw[c] = strings(raw[c])
-            t_dev, bits = o.t_device, 0
-            if o.target is None:
-                bits |= NULL_TARGET
-            if o.t_host_ns is None:
-                bits |= NULL_T_HOST
-            if t_dev is None:
-                bits |= NULL_T_DEVICE
-            elif isinstance(t_dev, float):
-                bits |= FLOAT_T_DEVICE
-            v, cov = _padded(o)
-            rows.append(
-                pack(
-                    o.t_ns,
-                    o.seq,
-                    o.t_host_ns or 0,
-                    t_dev if bits & (NULL_T_DEVICE | FLOAT_T_DEVICE) == 0 else 0,
-                    t_dev if bits & FLOAT_T_DEVICE else 0.0,
-                    *v,
-                    *cov,
-                    sensors(o.sensor),
-                    0 if o.target is None else targets(o.target),
-                    flags(tuple(o.flags)),
-                    KIND_INDEX[o.kind],
-                    bits,
-                    *raw,
-                )
-            )
+            rows.append(pack_row(pack, o, sensors, targets, flags, raw))
         tables = (site, self.device, tuple(sensors.values), tuple(targets.values), tuple(flags.values))
         text = _cached_header_text(*tables, tuple(strings.values), shape.raw_cols)
         return PREAMBLE.pack(MAGIC, VERSION, len(text), n) + text + b"".join(rows)

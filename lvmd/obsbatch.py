@@ -37,7 +37,7 @@ import functools
 import json
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -174,6 +174,29 @@ def _padded(o: Observation) -> tuple[list[float], list[float]]:
     return v, cov
 
 
+def pack_row(pack: Callable[..., bytes], o: Observation, sensors: _Table, targets: _Table, flags: _Table, raw) -> bytes:
+    """One row's bytes: `o`'s core fields, their strings as indices into the tables, then `raw`."""
+    t_dev = o.t_device
+    bits = (NULL_TARGET if o.target is None else 0) | (NULL_T_HOST if o.t_host_ns is None else 0)
+    bits |= NULL_T_DEVICE if t_dev is None else FLOAT_T_DEVICE if isinstance(t_dev, float) else 0
+    v, cov = _padded(o)
+    return pack(
+        o.t_ns,
+        o.seq,
+        o.t_host_ns or 0,
+        t_dev if bits & (NULL_T_DEVICE | FLOAT_T_DEVICE) == 0 else 0,
+        t_dev if bits & FLOAT_T_DEVICE else 0.0,
+        *v,
+        *cov,
+        sensors(o.sensor),
+        0 if o.target is None else targets(o.target),
+        flags(tuple(o.flags)),
+        KIND_INDEX[o.kind],
+        bits,
+        *raw,
+    )
+
+
 def encode(observations: Sequence[Observation], device: str = "") -> bytes:
     """One lvm.obsbatch/1 sample of `observations` (one site; at most MAX_BATCH_ROWS)."""
     n = len(observations)
@@ -201,16 +224,6 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
     for i, o in enumerate(observations):
         if o.site != site:
             raise ValueError(f"a batch is of one site: {o.site!r} after {site!r}")
-        t_dev, bits = o.t_device, 0
-        if o.target is None:
-            bits |= NULL_TARGET
-        if o.t_host_ns is None:
-            bits |= NULL_T_HOST
-        if t_dev is None:
-            bits |= NULL_T_DEVICE
-        elif isinstance(t_dev, float):
-            bits |= FLOAT_T_DEVICE
-        v, cov = _padded(o)
         raw: Sequence[Any]
         if row_raws is not None:
             raw = row_raws[i]
@@ -219,23 +232,7 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
                 strings(columns[c][i]) if code == "s" else i if code == "j" else columns[c][i]
                 for c, (_, code) in enumerate(raw_cols)
             ]
-        out.append(
-            pack(
-                o.t_ns,
-                o.seq,
-                o.t_host_ns or 0,
-                t_dev if bits & (NULL_T_DEVICE | FLOAT_T_DEVICE) == 0 else 0,
-                t_dev if bits & FLOAT_T_DEVICE else 0.0,
-                *v,
-                *cov,
-                sensors(o.sensor),
-                0 if o.target is None else targets(o.target),
-                flags(tuple(o.flags)),
-                KIND_INDEX[o.kind],
-                bits,
-                *raw,
-            )
-        )
+        out.append(pack_row(pack, o, sensors, targets, flags, raw))
     tables = (site, device, tuple(sensors.values), tuple(targets.values), tuple(flags.values), tuple(strings.values))
     if raw_values or not shared:
         text = _header_text(*tables, raw_cols, raw_values=raw_values or None, raw_rows=None if shared else raws)
