@@ -43,6 +43,8 @@ def signature(raw: dict[str, Any]) -> Signature | None:
     sig: list[tuple[str, Any]] = []
     for k, v in raw.items():
         t = type(v)
+        if type(k) is not str:  # obsbatch.encode keeps an object with other keys as a JSON value
+            return None
         if t is dict:
             sub = signature(v) if v else None
             if sub is None:

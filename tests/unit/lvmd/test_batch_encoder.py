@@ -94,6 +94,7 @@ def test_what_the_fast_path_does_not_take_goes_to_obsbatch_encode():
         [_camera(1, extra=np.float64(0.5))],  # a numpy float: obsbatch.encode's isinstance rule
         [_camera(1), _camera(2, size=2.5)],  # rows of different shapes
         [_camera(1, extra={})],  # an empty nested object is a leaf
+        [replace(_camera(1), raw={"n": {1: 2.0}})],  # a nested object with a key that is not a string
     ]
     for b in odd:
         assert enc.encode(b) == obsbatch.encode(b, "cam-1")
