@@ -20,20 +20,19 @@ from typing import Any
 
 from lvmd.model import Observation
 from lvmd.obsbatch import (
+    INT64,
     MAGIC,
     MAX_BATCH_ROWS,
+    PLAIN_CODES,
     PREAMBLE,
     VERSION,
-    _cached_header_text,
-    _Table,
+    Table,
+    cached_header_text,
     encode,
     pack_row,
     row_struct,
 )
 
-_INT64 = 2**63
-#: Raw value types the fast path packs, and their column codes (as `obsbatch._raw_code` gives them).
-_CODES: dict[type, str] = {bool: "b", int: "i", float: "f", str: "s"}
 #: A raw object's shape: ((key, value type or the shape of a nested object), ...).
 Signature = tuple[tuple[str, Any], ...]
 
@@ -50,7 +49,7 @@ def signature(raw: dict[str, Any]) -> Signature | None:
             if sub is None:
                 return None
             sig.append((k, sub))
-        elif t in _CODES:
+        elif t in PLAIN_CODES:
             sig.append((k, t))
         else:
             return None
@@ -73,7 +72,7 @@ def _columns(sig: Signature, prefix: tuple[str, ...] = ()) -> list[tuple[tuple[s
         if isinstance(t, tuple):
             out += _columns(t, (*prefix, k))
         else:
-            out.append(((*prefix, k), _CODES[t]))
+            out.append(((*prefix, k), PLAIN_CODES[t]))
     return out
 
 
@@ -132,7 +131,7 @@ class DeviceEncoder:
         if sig is None:
             return None
         site, shape = o0.site, self._shape(sig)
-        sensors, targets, flags, strings = _Table(), _Table(), _Table(), _Table()
+        sensors, targets, flags, strings = Table(), Table(), Table(), Table()
         pack, flat, str_cols, int_cols = shape.pack, shape.flat, shape.strings, shape.ints
         rows = []
         for i, o in enumerate(observations):
@@ -140,11 +139,11 @@ class DeviceEncoder:
                 return None
             raw = list(o.raw.values()) if flat else _leaf_values(o.raw, [])
             for c in int_cols:
-                if not -_INT64 <= raw[c] < _INT64:
+                if not -INT64 <= raw[c] < INT64:
                     return None
             for c in str_cols:
                 raw[c] = strings(raw[c])
             rows.append(pack_row(pack, o, sensors, targets, flags, raw))
         tables = (site, self.device, tuple(sensors.values), tuple(targets.values), tuple(flags.values))
-        text = _cached_header_text(*tables, tuple(strings.values), shape.raw_cols)
+        text = cached_header_text(*tables, tuple(strings.values), shape.raw_cols)
         return PREAMBLE.pack(MAGIC, VERSION, len(text), n) + text + b"".join(rows)

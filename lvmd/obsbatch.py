@@ -78,7 +78,8 @@ CORE_FIELDS: list[tuple[str, str, str, int]] = [
 RAW_CODES = {"i": ("<i8", "q"), "f": ("<f8", "d"), "b": ("?", "?"), "s": ("<u4", "I"), "j": ("<u4", "I")}
 KINDS = tuple(KIND_COMPONENTS)
 KIND_INDEX = {k: i for i, k in enumerate(KINDS)}
-_INT64 = 2**63
+#: An "i" raw column holds ints in [−INT64, INT64); a larger one travels as a JSON value.
+INT64 = 2**63
 #: Raw columns: (path of keys into the raw object, code); a nested object is flattened to its leaves.
 RawCols = tuple[tuple[tuple[str, ...], str], ...]
 
@@ -125,7 +126,7 @@ def row_struct(raw: RawCols = ()) -> struct.Struct:
     return struct.Struct("<" + core + "".join(RAW_CODES[code][1] for _, code in raw))
 
 
-class _Table:
+class Table:
     """Distinct values in first-seen order, as indices (sensors, targets, flag lists, strings)."""
 
     def __init__(self) -> None:
@@ -143,13 +144,13 @@ class _Table:
 def _raw_code(values: list[Any]) -> str:
     """The column code that keeps every value of one raw key exactly (see the module docstring)."""
     t = type(values[0])
-    if t in _PLAIN_CODES and all(type(v) is t for v in values):  # one plain type: the usual column
-        if t is not int or all(-_INT64 <= v < _INT64 for v in values):
-            return _PLAIN_CODES[t]
+    if t in PLAIN_CODES and all(type(v) is t for v in values):  # one plain type: the usual column
+        if t is not int or all(-INT64 <= v < INT64 for v in values):
+            return PLAIN_CODES[t]
         return "j"
     if all(type(v) is bool for v in values):
         return "b"
-    if all(isinstance(v, int) and not isinstance(v, bool) and -_INT64 <= v < _INT64 for v in values):
+    if all(isinstance(v, int) and not isinstance(v, bool) and -INT64 <= v < INT64 for v in values):
         return "i"
     if all(isinstance(v, float) for v in values):  # numpy's float64 too: it is a float
         return "f"
@@ -158,7 +159,8 @@ def _raw_code(values: list[Any]) -> str:
     return "j"
 
 
-_PLAIN_CODES: dict[type, str] = {bool: "b", int: "i", float: "f", str: "s"}
+#: The column code of each plain raw value type.
+PLAIN_CODES: dict[type, str] = {bool: "b", int: "i", float: "f", str: "s"}
 _ZEROS9 = (0.0,) * 9
 
 
@@ -174,7 +176,7 @@ def _padded(o: Observation) -> tuple[list[float], list[float]]:
     return v, cov
 
 
-def pack_row(pack: Callable[..., bytes], o: Observation, sensors: _Table, targets: _Table, flags: _Table, raw) -> bytes:
+def pack_row(pack: Callable[..., bytes], o: Observation, sensors: Table, targets: Table, flags: Table, raw) -> bytes:
     """One row's bytes: `o`'s core fields, their strings as indices into the tables, then `raw`."""
     t_dev = o.t_device
     bits = (NULL_TARGET if o.target is None else 0) | (NULL_T_HOST if o.t_host_ns is None else 0)
@@ -203,7 +205,7 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
     if not 0 < n <= MAX_BATCH_ROWS:
         raise ValueError(f"a batch holds 1..{MAX_BATCH_ROWS} observations, not {n}")
     site = observations[0].site
-    sensors, targets, flags, strings = _Table(), _Table(), _Table(), _Table()
+    sensors, targets, flags, strings = Table(), Table(), Table(), Table()
     raws = [o.raw for o in observations]
     leaves = [_leaves(r) for r in raws]
     paths = [p for p, _ in leaves[0]]
@@ -237,7 +239,7 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
     if raw_values or not shared:
         text = _header_text(*tables, raw_cols, raw_values=raw_values or None, raw_rows=None if shared else raws)
     else:
-        text = _cached_header_text(*tables, raw_cols)
+        text = cached_header_text(*tables, raw_cols)
     return PREAMBLE.pack(MAGIC, VERSION, len(text), n) + text + b"".join(out)
 
 
@@ -254,7 +256,7 @@ def _header_text(site, device, sensors, targets, flags, strings, raw_cols, raw_v
     return text + b" " * (-len(text) % 8)
 
 
-_cached_header_text = functools.lru_cache(maxsize=1024)(_header_text)
+cached_header_text = functools.lru_cache(maxsize=1024)(_header_text)
 
 
 @dataclass
@@ -406,7 +408,7 @@ def decode_batch(b: Batch) -> tuple[list[Observation], list[tuple[int, WireError
             values, cov = _checked_values(comps, r[5:8], r[8:17], k)
             if t_ns < 0:
                 raise WireError("t_ns", "negative timestamp")
-            if bits & FLOAT_T_DEVICE and not (math.isfinite(t_df) and abs(t_df) < _INT64):
+            if bits & FLOAT_T_DEVICE and not (math.isfinite(t_df) and abs(t_df) < INT64):
                 raise WireError("t_device", f"expected a finite number or null, got {t_df!r}")
         except WireError as e:
             bad.append((i, e))
