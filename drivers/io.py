@@ -9,10 +9,6 @@ serves three uses:
 
 Transport kinds: "serial" (pyserial-like: read, write, in_waiting, close), "can" (python-can-like:
 recv, send, shutdown) and "hid" (read(timeout) -> report or None, write, close).
-
-`LiveIO.reactor`: the node's `drivers.reactor.Reactor` when the daemon runs one; a driver may hand
-a transport with a file descriptor to it for its steady stream. None (the recorder, a replay, a
-driver run alone): every driver reads in its own thread.
 """
 
 from __future__ import annotations
@@ -20,20 +16,11 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from drivers.reactor import Reactor
+from typing import Any
 
 
 class LiveIO:
     """The real clock and the real transports."""
-
-    #: The node's shared reader of streams (drivers.reactor), or None: a thread per device.
-    reactor: Reactor | None = None
-
-    def __init__(self, reactor: Reactor | None = None) -> None:
-        self.reactor = reactor
 
     def now_ns(self) -> int:
         return time.time_ns()

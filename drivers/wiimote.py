@@ -21,7 +21,6 @@ fusion). When the camera cannot be used the driver says why: `not_found` (no suc
 
 from __future__ import annotations
 
-import contextlib
 import socket
 import threading
 import time
@@ -84,29 +83,16 @@ class StreamTransport:
     def write(self, report: bytes) -> None:
         self.sock.sendall(bytes([len(report)]) + report)
 
-    def _next_report(self) -> bytes | None:
-        """The next whole report in the buffer (empty length-0 reports skipped), or None."""
-        while self._buf and len(self._buf) >= 1 + self._buf[0]:
-            n = self._buf[0]
-            rep = bytes(self._buf[1 : 1 + n])
-            del self._buf[: 1 + n]
-            if n:
-                return rep
-        return None
-
-    def _take(self, chunk: bytes) -> None:
-        if not chunk:
-            raise OSError("report stream closed")
-        self._buf += chunk
-        if len(self._buf) > 1 << 16:
-            raise OSError("report stream overflow")
-
     def read(self, timeout_s: float) -> bytes | None:
         deadline = time.monotonic() + timeout_s
         while True:
-            rep = self._next_report()
-            if rep is not None:
-                return rep
+            if self._buf and len(self._buf) >= 1 + self._buf[0]:
+                n = self._buf[0]
+                rep = bytes(self._buf[1 : 1 + n])
+                del self._buf[: 1 + n]
+                if n:
+                    return rep
+                continue
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
@@ -115,21 +101,11 @@ class StreamTransport:
                 chunk = self.sock.recv(4096)
             except TimeoutError:
                 return None
-            self._take(chunk)
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
-
-    def read_ready(self) -> list[bytes]:
-        """The whole reports that have arrived, without waiting (drivers.reactor)."""
-        if self.sock.gettimeout() != 0.0:  # non-blocking: a timeout would poll before each recv
-            self.sock.setblocking(False)
-        with contextlib.suppress(BlockingIOError, InterruptedError):
-            self._take(self.sock.recv(65536))
-        out = []
-        while (rep := self._next_report()) is not None:
-            out.append(rep)
-        return out
+            if not chunk:
+                raise OSError("report stream closed")
+            self._buf += chunk
+            if len(self._buf) > 1 << 16:
+                raise OSError("report stream overflow")
 
     def close(self) -> None:
         self.sock.close()
@@ -256,59 +232,34 @@ class WiimoteDriver(Driver):
     def session(self, t, stop: threading.Event) -> str:
         if not self.initialise(t):
             return "IR initialisation not acknowledged"
-        stream = _IrStream(self, self.io.monotonic())
-        reactor = self.io.reactor
-        if reactor is not None and hasattr(t, "read_ready"):
-            # the node's reactor reads the steady stream; this thread keeps the silence timeout
-            watch = reactor.watch(t, lambda: stream.reports(t.read_ready()), self.device.id)
-            try:
-                while not watch.wait(0.1) and not stop.is_set():
-                    if stream.silent():
-                        return "no IR reports"
-            finally:
-                watch.close()
-            return "stopped"
+        half: dict = {}
+        up = False
+        last_ir = self.io.monotonic()
         while not stop.is_set():
             r = t.read(0.1)
-            if r is not None:
-                stream.reports([r])
-            elif stream.silent():
-                return "no IR reports"
-        return "stopped"
-
-
-class _IrStream:
-    """The state of one IR session: the half of a full-mode report, connected yet, the last IR."""
-
-    def __init__(self, driver: WiimoteDriver, now: float) -> None:
-        self.d = driver
-        self.half: dict = {}
-        self.up = False
-        self.last_ir = now
-
-    def reports(self, reports: list[bytes]) -> None:
-        d = self.d
-        for r in reports:
+            now = self.io.monotonic()
+            if r is None:
+                if now - last_ir > self.IR_TIMEOUT_S:
+                    self.link.diag(
+                        "no_ir_reports",
+                        device=self.device.id,
+                        error=f"initialised, but no IR report for {self.IR_TIMEOUT_S} s",
+                    )
+                    return "no IR reports"
+                continue
             try:
-                blobs = ir_blobs(r, self.half)
+                blobs = ir_blobs(r, half)
             except ValueError as e:
-                d.link.count("bad_reports")
-                d.link.diag("bad_report", device=d.device.id, error=str(e))
+                self.link.count("bad_reports")
+                self.link.diag("bad_report", device=self.device.id, error=str(e))
                 continue
             if blobs is None:
                 continue
-            self.last_ir = d.io.monotonic()
-            if not self.up:
-                d.link.connected(True)
-                self.up = True
-            d.link.count("ir_reports")
-            for o in d.observations(blobs, d.io.now_ns()):
-                d.link.observation(o)
-
-    def silent(self) -> bool:
-        """True (and said) when no IR report came for IR_TIMEOUT_S."""
-        d = self.d
-        if d.io.monotonic() - self.last_ir <= d.IR_TIMEOUT_S:
-            return False
-        d.link.diag("no_ir_reports", device=d.device.id, error=f"initialised, but no IR report for {d.IR_TIMEOUT_S} s")
-        return True
+            last_ir = now
+            if not up:
+                self.link.connected(True)
+                up = True
+            self.link.count("ir_reports")
+            for o in self.observations(blobs, self.io.now_ns()):
+                self.link.observation(o)
+        return "stopped"

@@ -15,7 +15,6 @@ import time
 from collections.abc import Callable
 
 from drivers.io import LiveIO
-from drivers.reactor import Reactor
 from lvmd import service
 from lvmd.batching import Flusher
 from lvmd.bus import Bus
@@ -62,13 +61,9 @@ class Daemon:
         self.recent = RecentObservations(keep_s_for(site.fusion.static_period_s)) if acquire else None
         #: publishes the devices' held observations at their age (lvmd.batching)
         self.flusher = Flusher() if acquire and site.zenoh.obs_wire != "json" else None
-        #: one thread reads the steady streams of the drivers that hand theirs over (drivers.reactor)
-        self.reactor = Reactor() if acquire and io_for is None else None
         self.supervisors = (
             [
-                DeviceSupervisor(
-                    d, site, self.bus, io_for(d.id) if io_for else LiveIO(self.reactor), self.recent, self.flusher
-                )
+                DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent, self.flusher)
                 for d in site.devices.values()
                 if not devices or d.id in devices
             ]
@@ -144,8 +139,6 @@ class Daemon:
         for s in self.supervisors:
             s.join(2.0)
             s.flush()
-        if self.reactor is not None:
-            self.reactor.stop()
         if self.flusher is not None:
             self.flusher.stop()
         if self.fusion is not None:

@@ -9,11 +9,8 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
-from drivers.io import LiveIO
 from drivers.pixart_serial import PixartSerialDriver
-from drivers.reactor import Reactor
 from drivers.wiimote import WiimoteDriver
 from lvmd.sensors.camera import CameraModel
 from lvmd.site import parse_site
@@ -23,29 +20,9 @@ from sims.wiimote import WiimoteCamera, WiimoteSimulator
 from tests.support.links import RecordingLink, run_driver
 
 
-@pytest.fixture(params=["own thread", "reactor"])
-def link_kind(request):
-    """The driver reads in its own thread (a driver alone, the recorder) or hands its stream to a
-    node's reactor (the daemon); the returned maker gives a link of that kind."""
-    reactors: list[Reactor] = []
-
-    def make() -> RecordingLink:
-        link = RecordingLink()
-        if request.param == "reactor":
-            reactors.append(Reactor())
-            link.io = LiveIO(reactors[-1])  # type: ignore[attr-defined]
-        return link
-
-    yield make
-    for r in reactors:
-        r.stop()
-        assert r.counters["callbacks"] > 0, "the driver did not hand its stream to the reactor"
-
-
-def test_wiimote_replug(link_kind):
+def test_wiimote_replug():
     """The report stream goes away for 1 s (the remote out of range): the driver reports the loss,
-    reconnects, initialises the camera again and measures within 2 s of its return (in its own
-    thread, and with its stream read by a reactor)."""
+    reconnects, initialises the camera again and measures within 2 s of its return."""
     M = np.array([0.2, 0.1, 1.0])
     site, C, R = _site("hidstream://127.0.0.1:1")
     cam = WiimoteCamera(C, R, CameraModel.from_params(CAM_P), lambda t: M, false_blob=0.0, seed=5)
@@ -55,7 +32,7 @@ def test_wiimote_replug(link_kind):
     th = threading.Thread(target=sim.run, args=(stop,), kwargs={"duration_s": 12}, daemon=True)
     th.start()
     site.devices["wii-1"].transport = sim.url
-    link = link_kind()
+    link = RecordingLink()
     drv = WiimoteDriver(site.devices["wii-1"], site, link)
     s2 = threading.Event()
     t2 = threading.Thread(target=drv.run, args=(s2,), daemon=True)
@@ -111,7 +88,7 @@ def _honest(link, site, C, R, M):
     return np.mean([x @ np.linalg.solve(o.cov, x) for x, o in zip(e, link.obs)])
 
 
-def test_wiimote_initialises_with_acks_and_is_honest(link_kind):
+def test_wiimote_initialises_with_acks_and_is_honest():
     M = np.array([0.2, 0.1, 1.0])
     for mode in ("extended", "basic", "full"):
         site, C, R = _site("hidstream://127.0.0.1:1", mode=mode)
@@ -122,7 +99,7 @@ def test_wiimote_initialises_with_acks_and_is_honest(link_kind):
         th = threading.Thread(target=sim.run, args=(stop,), kwargs={"duration_s": 6}, daemon=True)
         th.start()
         site.devices["wii-1"].transport = sim.url
-        link = link_kind()
+        link = RecordingLink()
         run_driver(WiimoteDriver(site.devices["wii-1"], site, link), 2.5)
         stop.set()
         th.join(3)
@@ -134,7 +111,7 @@ def test_wiimote_initialises_with_acks_and_is_honest(link_kind):
         assert abs(nees - 2.0) < 0.4
 
 
-def test_wiimote_says_why_it_cannot_be_used(link_kind):
+def test_wiimote_says_why_it_cannot_be_used():
     site, C, R = _site("hidstream://127.0.0.1:1")
     link = RecordingLink()
     run_driver(WiimoteDriver(site.devices["wii-1"], site, link), 1.0)
@@ -151,13 +128,13 @@ def test_wiimote_says_why_it_cannot_be_used(link_kind):
     assert any(e == "ack_failed" for e, _ in link.diags) and not any(up for up, _ in link.states)
     # acknowledged but the marker is out of view: no IR reports are ever produced
     site2, C2, R2 = _site("hidstream://127.0.0.1:1")
+    link2 = RecordingLink()
     cam2 = WiimoteCamera(C2, R2, CameraModel.from_params(CAM_P), lambda t: C2 - 5 * R2[:, 2], false_blob=0.0, seed=2)
     sim2 = WiimoteSimulator(cam2)
     sim2.plug()
     stop2 = threading.Event()
     threading.Thread(target=sim2.run, args=(stop2,), kwargs={"duration_s": 5}, daemon=True).start()
     site2.devices["wii-1"].transport = sim2.url
-    link2 = link_kind()
     run_driver(WiimoteDriver(site2.devices["wii-1"], site2, link2), 3.0)
     stop2.set()
     assert link2.obs == [] and link2.counters.get("ir_reports", 0) > 0   # reports, but no blob in them
