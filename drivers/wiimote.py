@@ -169,6 +169,9 @@ class WiimoteDriver(Driver):
         if "camera" not in self.sensor.params:
             raise ValueError(f"sensor {self.sensor.id!r}: a camera needs a `camera = {{…}}` table")
         self.camera = CameraModel.from_params(self.sensor.params["camera"])
+        # the chip reports integer pixels: the centroid noise plus the rounding's 1/12 px² (made once,
+        # not per report: np.eye is ≈ 3 µs of a 20 µs report, benchmarks/coldpath.py)
+        self._cov_px = np.eye(2) * (self.camera.sigma_px**2 + 1.0 / 12.0)
         self.mode = o["ir_mode"]
         self.target = o["target"]
 
@@ -205,11 +208,10 @@ class WiimoteDriver(Driver):
         if not blobs:
             return []
         uv = np.array([[b.x, b.y] for b in blobs], float)
-        # the chip reports integer pixels: the centroid noise plus the rounding's 1/12 px²
-        ang, cov = self.camera.pixels_to_angles(uv, np.eye(2) * (self.camera.sigma_px**2 + 1.0 / 12.0))
+        ang, cov = self.camera.pixels_to_angles(uv, self._cov_px)
         target = self.target if len(blobs) == 1 else None
         out = []
-        for b, a, c in zip(blobs, ang, cov, strict=True):
+        for b, a, c in zip(blobs, ang.tolist(), cov, strict=True):
             out.append(
                 Observation(
                     self.site.name,
@@ -218,7 +220,7 @@ class WiimoteDriver(Driver):
                     t_ns,
                     UNSTAMPED,
                     "angles",
-                    {"theta": float(a[0]), "phi": float(a[1])},
+                    {"theta": a[0], "phi": a[1]},
                     c,
                     {"u": b.x, "v": b.y, "size": b.size, "slot": b.slot, "device": self.device.id},
                     t_host_ns=t_ns,
