@@ -107,6 +107,7 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
         res["rss_kb"] = {k: {"start": rss0[k], "end": (rss_samples[-1] if rss_samples else rss0)[k],
                              "peak": rss_kb(procs[k].pid, "VmHWM")} for k in rss0}
         res["work"] = str(work)
+        res["obs_wire"] = obs_wire
         return res
     finally:
         for p in procs.values():
@@ -130,13 +131,20 @@ def cost_and_floors(res: dict, floor_s: float) -> None:
     per_obs = {k: 1e4 * v * res["elapsed_s"] / n_obs for k, v in res["cpu_percent"].items()}
     print("CPU per observation: " + ", ".join(f"{k} {v:.0f} µs" for k, v in per_obs.items()))
     lvmd_us = per_obs.get("daemon", 0.0) + per_obs.get("fuse", 0.0)
-    counters = [s.get("counters") or {} for s in res["status"].values()]
+    # the devices' counters only: the fusion node counts the batches it reads as "batches" too
+    counters = [s.get("counters") or {} for s in res["status"].values() if s.get("role") != "fuse"]
     batches, batch_bytes = sum(c.get("batches", 0) for c in counters), sum(c.get("batch_bytes", 0) for c in counters)
     json_size = res["counts"].get("json_bytes", 0) / max(res["counts"].get("json_sampled", 0), 1) or 340
     floors = [("one lvm.obs/1 sample per observation", rate, json_size, 1.0)]
+    per_sample = n_obs / max(res["counts"].get("samples", 1), 1)
+    node = res.get("obs_wire") == "node"
     if batches:
-        per_batch = n_obs / max(res["counts"].get("samples", 1), 1)
-        floors.append(("one batch sample per read", rate / per_batch, batch_bytes / batches, per_batch))
+        # with obs_wire node a sample holds several devices' batches: a read's is the devices' own count
+        per_read = sum(c.get("observations", 0) for c in counters) / batches if node else per_sample
+        floors.append(("one batch sample per read", rate / per_read, batch_bytes / batches, per_read))
+        if node:
+            size = batch_bytes / batches * per_sample / per_read
+            floors.append(("one sample per node flush (lvm.obsnode/1)", rate / per_sample, size, per_sample))
     for what, r, size, per_sample in floors:
         f = floor(r, int(size), floor_s)
         us = (f["pub_us_per_sample"] + f["sub_us_per_sample"]) / per_sample
@@ -204,8 +212,9 @@ def main() -> None:
                     help="tracked points per target per second ([fusion] dynamic_rate_hz; default 0: every update)")
     ap.add_argument("--processes", type=int, choices=[1, 2], default=2,
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
-    ap.add_argument("--obs-wire", choices=["batch", "json"], default="batch",
-                    help="how the acquisition node publishes (default batch: lvm.obsbatch/1; json: lvm.obs/1 as before)")
+    ap.add_argument("--obs-wire", choices=["batch", "json", "node"], default="batch",
+                    help="how the acquisition node publishes (default batch: lvm.obsbatch/1; json: lvm.obs/1 as "
+                         "before; node: a node's batches of each flush in one lvm.obsnode/1 sample)")
     ap.add_argument("--point-wire", choices=["batch", "json"], default="batch",
                     help="how the fusion node publishes points (default batch: lvm.pointbatch/1; json: lvm.point/1)")
     ap.add_argument("--floor-seconds", type=float, default=10.0,

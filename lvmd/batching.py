@@ -10,7 +10,10 @@ goes quiet still has its last observations out within `max_age_s` plus a thread 
 - "batch" (the default): batches only;
 - "json": lvm.obs/1 JSON on `obs/<sensor>`, one sample per observation (lvmd before issue 13);
 - "both": the two; the JSON copies carry the zenoh attachment `lvmd.bus.COPY`, so fusion nodes
-  (and lvmd.obsfeed) skip them while any other subscriber sees plain lvm.obs/1 samples.
+  (and lvmd.obsfeed) skip them while any other subscriber sees plain lvm.obs/1 samples;
+- "node": the same batches, but when the flusher wakes it flushes every device's held observations
+  and publishes their batches together, one lvm.obsnode/1 sample on `obsnode/<node>` (lvmd.obsnode):
+  one zenoh sample per flush instead of one per device.
 """
 
 from __future__ import annotations
@@ -33,12 +36,19 @@ DEFAULT_MAX_AGE_S = 0.001
 
 
 class Flusher:
-    """One thread that publishes every batcher's held observations when they reach their age."""
+    """One thread that publishes every batcher's held observations when they reach their age.
 
-    def __init__(self) -> None:
+    With `node_put` (obs_wire "node"), a wake flushes every batcher that holds observations, the
+    batches are `collect`ed rather than published one by one, and `node_put(batches)` publishes
+    them together."""
+
+    def __init__(self, node_put: Callable[[list[bytes]], None] | None = None) -> None:
         self._heap: list[tuple[float, int, DeviceBatcher]] = []
         self._cv = threading.Condition()
         self._stopped = False
+        self.node_put = node_put
+        self._collected: list[bytes] = []
+        self._collect_lock = threading.Lock()
         self._thread = threading.Thread(target=self._main, name="batch-flush", daemon=True)
         self._thread.start()
 
@@ -56,17 +66,45 @@ class Flusher:
                     self._cv.wait(None if not self._heap else self._heap[0][0] - time.monotonic())
                 if self._stopped:
                     return
-                _, _, batcher = heapq.heappop(self._heap)
+                if self.node_put is None:
+                    due = [heapq.heappop(self._heap)[2]]
+                else:  # the oldest is due: every device's held observations go in this one sample
+                    due = [b for _, _, b in self._heap]
+                    self._heap.clear()
+            for batcher in due:
+                try:
+                    batcher.flush()
+                except Exception:  # a failing publish must not stop the other devices' batches
+                    log.exception("publishing a batch of %s failed", batcher.device)
+            self._send_collected()
+
+    @property
+    def node(self) -> bool:
+        """True: batches are collected and published together (obs_wire "node")."""
+        return self.node_put is not None
+
+    def collect(self, payload: bytes) -> None:
+        """A device's batch for the next node sample (called by its publish, under its lock)."""
+        with self._collect_lock:
+            self._collected.append(payload)
+
+    def _send_collected(self) -> None:
+        if self.node_put is None:
+            return
+        with self._collect_lock:
+            parts, self._collected = self._collected, []
+        if parts:
             try:
-                batcher.flush()
-            except Exception:  # a failing publish must not stop the other devices' batches
-                log.exception("publishing a batch of %s failed", batcher.device)
+                self.node_put(parts)
+            except Exception:  # counted by the caller's publish; the flusher goes on
+                log.exception("publishing %d batch(es) in a node sample failed", len(parts))
 
     def stop(self) -> None:
         with self._cv:
             self._stopped = True
             self._cv.notify()
         self._thread.join(1.0)
+        self._send_collected()  # what the devices' last flushes collected (Daemon.stop)
 
 
 class DeviceBatcher:

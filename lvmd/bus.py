@@ -3,6 +3,7 @@
 Key space (contract, DESIGN.md §8), `<site>` being one chunk:
     lvm/@v1/<site>/obs/<sensor>      lvm.obs/1 JSON, one sample per observation
     lvm/@v1/<site>/obsbatch/<device> lvm.obsbatch/1, the observations of one device read (lvmd.obsbatch)
+    lvm/@v1/<site>/obsnode/<node>    lvm.obsnode/1, a node's lvm.obsbatch/1 batches of one flush (lvmd.obsnode)
     lvm/@v1/<site>/point/<target>    lvm.point/1 JSON, one sample per fused epoch
     lvm/@v1/<site>/pointbatch/<target> lvm.pointbatch/1, a target's points of one fusion step
     lvm/@v1/<site>/diag/<scope>      JSON events: errors, rejected input, device events
@@ -33,6 +34,8 @@ PREFIX = "lvm/@v1"
 JSON = zenoh.Encoding.APPLICATION_JSON
 #: lvm.obsbatch/1 samples (lvmd.obsbatch): binary, named by its schema
 OBSBATCH = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("lvm.obsbatch/1")
+#: lvm.obsnode/1 samples (lvmd.obsnode): lvm.obsbatch/1 batches of one acquisition node's flush
+OBSNODE = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema("lvm.obsnode/1")
 MAX_PASSWORD_BYTES = 1024
 
 
@@ -40,6 +43,13 @@ MAX_PASSWORD_BYTES = 1024
 #: lvm.obsbatch/1 batch (`obs_wire = "both"`): fusion nodes and lvmd.obsfeed skip it, other
 #: subscribers see an ordinary lvm.obs/1 sample.
 COPY = b"lvm.obsbatch/1 copy"
+
+
+def encoding_of(key: str) -> zenoh.Encoding:
+    """The zenoh encoding of a sample on `key`: lvm.obsbatch/1 and lvm.obsnode/1 are binary."""
+    if "/obsbatch/" in key:
+        return OBSBATCH
+    return OBSNODE if "/obsnode/" in key else JSON
 
 
 class Subscription:
@@ -69,6 +79,9 @@ class Keys:
 
     def obsbatch(self, device: str = "*") -> str:
         return f"{self.base}/obsbatch/{device}"
+
+    def obsnode(self, node: str = "*") -> str:
+        return f"{self.base}/obsnode/{node}"
 
     def point(self, target: str = "*") -> str:
         return f"{self.base}/point/{target}"
@@ -226,7 +239,7 @@ class Bus:
                 # publisher (where the loss, if any, is counted) rather than lose samples unseen
                 pub = self.session.declare_publisher(
                     key,
-                    encoding=OBSBATCH if "/obsbatch/" in key else JSON,
+                    encoding=encoding_of(key),
                     congestion_control=zenoh.CongestionControl.BLOCK,
                 )
                 self._pubs[key] = pub
@@ -301,7 +314,7 @@ class Bus:
         def handler(query: zenoh.Query) -> None:
             try:
                 for k, payload in replies():
-                    query.reply(k, payload, encoding=OBSBATCH if "/obsbatch/" in k else JSON)
+                    query.reply(k, payload, encoding=encoding_of(k))
             except Exception:  # a failing reply must never kill zenoh's thread
                 log.exception("answering a query on %s failed", key)
 

@@ -9,13 +9,16 @@ key and restarted after a back-off.
 from __future__ import annotations
 
 import logging
+import os
+import re
+import socket
 import sys
 import threading
 import time
 from collections.abc import Callable
 
 from drivers.io import LiveIO
-from lvmd import service
+from lvmd import obsnode, service
 from lvmd.batching import Flusher
 from lvmd.bus import Bus
 from lvmd.fusion_loop import STATUS_PERIOD_S, FusionLoop
@@ -26,6 +29,13 @@ from lvmd.siteload import check_devices
 from lvmd.supervisor import DeviceSupervisor
 
 log = logging.getLogger("lvmd.daemon")
+
+
+def node_id() -> str:
+    """`<host>-<pid>` with only the characters a zenoh key chunk may hold."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
 
 #: A fusion loop that has not gone round for this long is stalled: the watchdog is not fed.
 WATCHDOG_STALE_S = 5.0
@@ -60,7 +70,13 @@ class Daemon:
         self.bus = bus or Bus(site.name, site.zenoh)
         self.recent = RecentObservations(keep_s_for(site.fusion.static_period_s)) if acquire else None
         #: publishes the devices' held observations at their age (lvmd.batching)
-        self.flusher = Flusher() if acquire and site.zenoh.obs_wire != "json" else None
+        self.flusher = None
+        #: this node's key chunk on obsnode/<node> (host and process: unique among the site's nodes)
+        self.node_id = node_id()
+        if acquire and site.zenoh.obs_wire == "node":
+            self.flusher = Flusher(self._put_node)
+        elif acquire and site.zenoh.obs_wire != "json":
+            self.flusher = Flusher()
         self.supervisors = (
             [
                 DeviceSupervisor(d, site, self.bus, io_for(d.id) if io_for else None, self.recent, self.flusher)
@@ -78,6 +94,11 @@ class Daemon:
         )
         self._stop = threading.Event()
         self._queryables: list = []
+
+    def _put_node(self, batches: list[bytes]) -> None:
+        key = self.bus.keys.obsnode(self.node_id)
+        for payload in obsnode.join(batches):
+            self.bus.put(key, payload)
 
     def start(self) -> None:
         sys.setswitchinterval(SWITCH_INTERVAL_S)

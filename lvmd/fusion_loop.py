@@ -12,7 +12,7 @@ from collections import Counter, defaultdict
 from collections.abc import Callable
 from typing import Any
 
-from lvmd import obsbatch
+from lvmd import obsbatch, obsnode
 from lvmd.bus import Bus
 from lvmd.errors import WireError
 from lvmd.fusion.admission import refusal
@@ -79,6 +79,7 @@ class FusionLoop:
         self._next_flush = 0.0
         self._sub = None
         self._batch_sub = None
+        self._node_sub = None
         self._point_q = None
         #: The newest point of each target by its point/ key (answered as lvm.point/1 on a query of
         #: point/*: a late subscriber's state), serialised when asked.
@@ -98,6 +99,7 @@ class FusionLoop:
     def start(self) -> None:
         self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample, skip_copies=True)
         self._batch_sub = self.bus.subscribe(self.bus.keys.obsbatch("*"), self._on_sample)
+        self._node_sub = self.bus.subscribe(self.bus.keys.obsnode("*"), self._on_sample)
         self._point_q = self.bus.serve(
             self.bus.keys.point("*"), lambda: [(k, p.to_json()) for k, p in list(self.latest.items())]
         )
@@ -144,27 +146,45 @@ class FusionLoop:
     def _read_any(self, key: str, payload: bytes) -> list[Observation]:
         if "/obsbatch/" in key:
             return self._read_batch(key, payload)
+        if "/obsnode/" in key:
+            return self._read_node(key, payload)
         obs = self._read(key, payload)
         return [] if obs is None else [obs]
 
-    def _read_batch(self, key: str, payload: bytes) -> list[Observation]:
-        """The valid observations of a batch; a refused batch or row is counted and reported."""
+    def _read_batch(self, key: str, payload: bytes, where: str = "") -> list[Observation]:
+        """The valid observations of a batch; a refused batch or row is counted and reported (at
+        `where`, default `key`: a node sample's part says which)."""
+        where = where or key
         try:
             batch = obsbatch.read_batch(payload)
             if self.targets is not None and self._other_partition(batch):
                 return []
             obs, bad = obsbatch.decode_batch(batch)
         except WireError as e:
-            self._reject("bad_batches", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
+            self._reject("bad_batches", "rejected_input", key, error=str(e.located(where)), sample=payload[:80].hex())
             return []
         except Exception as e:  # no sample may stop fusion; a decoder bug is reported
-            log.exception("a batch on %s could not be read", key)
+            log.exception("a batch on %s could not be read", where)
             self._reject("bad_batches", "rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
             return []
         for row, why in bad:
-            self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{key} row {row}")))
+            self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{where} row {row}")))
         self.counters["batches"] += 1
         return obs
+
+    def _read_node(self, key: str, payload: bytes) -> list[Observation]:
+        """The valid observations of a node sample's batches (lvm.obsnode/1); a refused sample is
+        counted and reported whole, a refused batch in it alone (the others are read)."""
+        try:
+            parts = obsnode.split(payload)
+        except WireError as e:
+            self._reject("bad_batches", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
+            return []
+        self.counters["node_samples"] += 1
+        out: list[Observation] = []
+        for i, part in enumerate(parts):
+            out += self._read_batch(key, part, f"{key} part {i}")
+        return out
 
     def _other_partition(self, batch: obsbatch.Batch) -> bool:
         """True for a batch of other nodes' targets only (`--targets`): its rows are not decoded,
@@ -385,6 +405,6 @@ class FusionLoop:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
-        for q in (self._sub, self._batch_sub, self._point_q):
+        for q in (self._sub, self._batch_sub, self._node_sub, self._point_q):
             if q is not None:
                 q.undeclare()

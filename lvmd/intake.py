@@ -24,17 +24,26 @@ from typing import Any
 from lvmd.model import MAX_SAMPLE_BYTES, OBS_SCHEMA
 from lvmd.obsbatch import BATCH_SCHEMA, MAX_BATCH_BYTES
 from lvmd.obsbatch import MAGIC as BATCH_MAGIC
+from lvmd.obsnode import MAGIC as NODE_MAGIC
+from lvmd.obsnode import MAX_NODE_BYTES
+from lvmd.obsnode import SCHEMA as NODE_SCHEMA
 
 #: Bytes that a sample must contain to be worth parsing.
 _SCHEMA_BYTES = f'"{OBS_SCHEMA}"'.encode()
 _WS = b" \t\r\n"
 
 
-def cheap_reject(payload: bytes, batch: bool = False) -> str | None:
-    """Why `payload` cannot be an lvm.obs/1 JSON object (or with `batch`, an lvm.obsbatch/1 sample),
-    judged without parsing it (None: parse it)."""
+def cheap_reject(payload: bytes, batch: bool = False, node: bool = False) -> str | None:
+    """Why `payload` cannot be an lvm.obs/1 JSON object (with `batch`, an lvm.obsbatch/1 sample;
+    with `node`, an lvm.obsnode/1 sample), judged without parsing it (None: parse it)."""
     if not payload:
         return "empty sample"
+    if node:
+        if len(payload) > MAX_NODE_BYTES:
+            return f"larger than {MAX_NODE_BYTES} bytes"
+        if payload[:4] != NODE_MAGIC:
+            return f"not an {NODE_SCHEMA} sample (it starts with {payload[:4]!r})"
+        return None
     if batch:
         if len(payload) > MAX_BATCH_BYTES:
             return f"larger than {MAX_BATCH_BYTES} bytes"
@@ -141,7 +150,7 @@ class Shedder:
 
     def admit(self, key: str, payload: bytes) -> bool:
         """True: queue the sample for parsing. False: shed (counted; reported, aggregated)."""
-        why = cheap_reject(payload, "/obsbatch/" in key)
+        why = cheap_reject(payload, "/obsbatch/" in key, "/obsnode/" in key)
         if why is not None:
             self.counters["shed_malformed"] += 1
             self.bad(key)

@@ -1,5 +1,6 @@
 """Every observation of a site from the bus, whichever way its node publishes it (lvmd.batching):
-lvm.obs/1 JSON on `obs/<sensor>` and lvm.obsbatch/1 batches on `obsbatch/<device>`, decoded to
+lvm.obs/1 JSON on `obs/<sensor>`, lvm.obsbatch/1 batches on `obsbatch/<device>` and lvm.obsnode/1
+samples of batches on `obsnode/<node>`, decoded to
 `Observation`s. The helper for any subscriber that wants observations (`lvmd watch`, `lvmd
 calibrate --live`, a user's own Python); the fusion loop does the same in its own thread."""
 
@@ -7,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from lvmd import obsnode
 from lvmd.errors import WireError
 from lvmd.model import Observation
 from lvmd.obsbatch import decode
@@ -19,9 +21,28 @@ def decode_sample(key: str, payload: bytes) -> tuple[list[Observation], list[Wir
         if "/obsbatch/" in key:
             obs, bad = decode(payload)
             return obs, [e.located(f"{key} row {row}") for row, e in bad]
+        if "/obsnode/" in key:
+            return _decode_node(key, payload)
         return [Observation.from_json(payload)], []
     except WireError as e:
         return [], [e.located(key)]
+
+
+def _decode_node(key: str, payload: bytes) -> tuple[list[Observation], list[WireError]]:
+    """An lvm.obsnode/1 sample: its batches decoded in order; a refused batch is an error located
+    at its part, and the others are still read."""
+    out: list[Observation] = []
+    errors: list[WireError] = []
+    for i, part in enumerate(obsnode.split(payload)):
+        where = f"{key} part {i}"
+        try:
+            obs, bad = decode(part)
+        except WireError as e:
+            errors.append(e.located(where))
+            continue
+        out += obs
+        errors += [e.located(f"{where} row {row}") for row, e in bad]
+    return out, errors
 
 
 class ObservationFeed:
@@ -39,6 +60,7 @@ class ObservationFeed:
         self.on_bad = on_bad
         self._subs = [
             bus.subscribe(bus.keys.obsbatch("*"), self._sample),
+            bus.subscribe(bus.keys.obsnode("*"), self._sample),
             bus.subscribe(bus.keys.obs("*"), self._sample, skip_copies=True),
         ]
 

@@ -3,7 +3,7 @@ certificates (openssl), and the access-control block a router enforces for lvmd'
 
 Roles (a TOML file: `acquire = ["acq-1"]`, `fuse = ["fus-1"]`, `observe = ["viewer"]`, `sim = [...]`):
 - everyone authenticated may subscribe to and query the site's keys, and hold liveliness;
-- only `acquire` users may publish `obs`, `obsbatch`, `status`, `alive`, and `diag/device/*`, and answer
+- only `acquire` users may publish `obs`, `obsbatch`, `obsnode`, `status`, `alive`, and `diag/device/*`, and answer
   queries of `obs/*` (their recent observations) and `config`;
 - only `fuse` users may publish `point`, `pointbatch`, `diag/fusion`, answer queries of `point/*` (the newest
   point per target) and `config`;
@@ -51,7 +51,7 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule(
             "acquire",
             ["put", "delete", "liveliness_token"],
-            [f"{base}/{k}/**" for k in ("obs", "obsbatch", "status", "alive", "diag/device", "calib")],
+            [f"{base}/{k}/**" for k in ("obs", "obsbatch", "obsnode", "status", "alive", "diag/device", "calib")],
         ),
         # an acquisition node answers for its recent observations and the site config (late joiners)
         rule(

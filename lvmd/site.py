@@ -196,8 +196,9 @@ class Site:
         return self.document
 
 
-#: `[zenoh] obs_wire`: lvm.obsbatch/1 batches, lvm.obs/1 JSON per observation, or both (lvmd.batching).
-OBS_WIRES = ("batch", "json", "both")
+#: `[zenoh] obs_wire`: lvm.obsbatch/1 batches, lvm.obs/1 JSON per observation, both, or a node's
+#: batches of one flush in one lvm.obsnode/1 sample (lvmd.batching, lvmd.obsnode).
+OBS_WIRES = ("batch", "json", "both", "node")
 #: `[zenoh] point_wire`: lvm.point/1 JSON per point, lvm.pointbatch/1 per target and step, or both.
 POINT_WIRES = ("json", "batch", "both")
 

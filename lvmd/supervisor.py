@@ -61,7 +61,9 @@ class DeviceSupervisor:
         wire = site.zenoh.obs_wire
         self.json = wire in ("json", "both")
         self.batcher = (
-            DeviceBatcher(device.id, self._publish_batch, flusher or Flusher()) if wire in ("batch", "both") else None
+            DeviceBatcher(device.id, self._publish_batch, flusher or Flusher())
+            if wire in ("batch", "both", "node")
+            else None
         )
 
     # --- DeviceLink ---------------------------------------------------------------------------
@@ -87,7 +89,11 @@ class DeviceSupervisor:
         """A batch, then (obs_wire "both") its observations as lvm.obs/1 marked COPY, which fusion
         nodes skip (they have them from the batch)."""
         key = self.bus.keys.obsbatch(self.device.id)
-        self.bus.put(key, payload)
+        assert self.batcher is not None
+        if self.batcher.flusher.node:
+            self.batcher.flusher.collect(payload)  # published with the other devices' (obs_wire "node")
+        else:
+            self.bus.put(key, payload)
         self.counters["batches"] += 1
         self.counters["batch_bytes"] += len(payload)
         if self.recent is not None:

@@ -100,7 +100,8 @@ def _live(args: argparse.Namespace, plan):
     stop_on_signals(stop)
     where = "this node's devices" if daemon is not None else args.connect or "the bus"
     print(
-        f"lvmd calibrate: live, the observations ({bus.keys.obsbatch('*')}, {bus.keys.obs('*')}) of {where}, "
+        f"lvmd calibrate: live, the observations ({bus.keys.obsbatch('*')}, {bus.keys.obsnode('*')}, "
+        f"{bus.keys.obs('*')}) of {where}, "
         f"{len(plan.stations)} station(s); Ctrl-C ends",
         file=sys.stderr,
         flush=True,

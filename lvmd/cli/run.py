@@ -55,7 +55,8 @@ def add_parser(sub: Subparsers) -> None:
         "--obs-wire",
         choices=OBS_WIRES,
         help="how this node's devices publish observations (default: the site's [zenoh] obs_wire, else batch): "
-        "batch (lvm.obsbatch/1 on obsbatch/<device>), json (lvm.obs/1 on obs/<sensor>, one sample each) or both",
+        "batch (lvm.obsbatch/1 on obsbatch/<device>), json (lvm.obs/1 on obs/<sensor>, one sample each), both, "
+        "or node (the node's batches of each 1-ms flush in one lvm.obsnode/1 sample on obsnode/<host>-<pid>)",
     )
     r.add_argument(
         "--point-wire",

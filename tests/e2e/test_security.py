@@ -55,9 +55,10 @@ def test_only_acquisition_nodes_publish_observations_and_only_fusion_publishes_p
 
 
 def _check_roles(tmp_path, ep):
-    got = {"obs": [], "point": []}
+    got = {"obs": [], "point": [], "obsnode": []}
     viewer = _bus(tmp_path, ep, "viewer", "v-secret")
     subs = [viewer.subscribe(viewer.keys.obs("*"), lambda k, p: got["obs"].append(p)),
+            viewer.subscribe(viewer.keys.obsnode("*"), lambda k, p: got["obsnode"].append(p)),
             viewer.subscribe(viewer.keys.point("*"), lambda k, p: got["point"].append(p))]
     acq = _bus(tmp_path, ep, "acq-1", "a-secret")
     fus = _bus(tmp_path, ep, "fus-1", "f-secret")
@@ -66,6 +67,8 @@ def _check_roles(tmp_path, ep):
     for _ in range(3):
         acq.put(acq.keys.obs("us-01"), b'{"from": "acq"}')
         intruder.put(intruder.keys.obs("us-01"), b'{"from": "intruder"}')
+        acq.put(acq.keys.obsnode("host-1"), b"LVMN acq")  # lvm.obsnode/1: the same role as obs
+        intruder.put(intruder.keys.obsnode("host-1"), b"LVMN intruder")
         fus.put(fus.keys.point("A"), b'{"from": "fus"}')
         acq.put(acq.keys.point("A"), b'{"from": "acq"}')
         time.sleep(0.3)
@@ -75,6 +78,7 @@ def _check_roles(tmp_path, ep):
     for b in (viewer, acq, fus, intruder):
         b.close()
     assert got["obs"] and all(p == b'{"from": "acq"}' for p in got["obs"])
+    assert got["obsnode"] and all(p == b"LVMN acq" for p in got["obsnode"])
     assert got["point"] and all(p == b'{"from": "fus"}' for p in got["point"])
 
 
