@@ -39,17 +39,9 @@ def cheap_reject(payload: bytes, batch: bool = False, node: bool = False) -> str
     if not payload:
         return "empty sample"
     if node:
-        if len(payload) > MAX_NODE_BYTES:
-            return f"larger than {MAX_NODE_BYTES} bytes"
-        if payload[:4] != NODE_MAGIC:
-            return f"not an {NODE_SCHEMA} sample (it starts with {payload[:4]!r})"
-        return None
+        return _binary_reject(payload, MAX_NODE_BYTES, NODE_MAGIC, NODE_SCHEMA)
     if batch:
-        if len(payload) > MAX_BATCH_BYTES:
-            return f"larger than {MAX_BATCH_BYTES} bytes"
-        if payload[:4] != BATCH_MAGIC:
-            return f"not an {BATCH_SCHEMA} sample (it starts with {BATCH_MAGIC!r})"
-        return None
+        return _binary_reject(payload, MAX_BATCH_BYTES, BATCH_MAGIC, BATCH_SCHEMA)
     if len(payload) > MAX_SAMPLE_BYTES:
         return f"larger than {MAX_SAMPLE_BYTES} bytes"
     body = payload.strip(_WS)
@@ -59,6 +51,14 @@ def cheap_reject(payload: bytes, batch: bool = False, node: bool = False) -> str
         return "not valid JSON: truncated or unterminated (no closing '}')"
     if _SCHEMA_BYTES not in body:
         return f"no {OBS_SCHEMA!r} schema"
+    return None
+
+
+def _binary_reject(payload: bytes, limit: int, magic: bytes, schema: str) -> str | None:
+    if len(payload) > limit:
+        return f"larger than {limit} bytes"
+    if payload[:4] != magic:
+        return f"not an {schema} sample (it starts with {payload[:4]!r}, not {magic!r})"
     return None
 
 
