@@ -65,6 +65,13 @@ class DeviceSupervisor:
             if wire in ("batch", "both", "node")
             else None
         )
+        self._batch_key = bus.keys.obsbatch(device.id)
+        #: where a batch goes: its own sample, or the node's next one (obs_wire "node", lvmd.batching)
+        self._send_batch: Callable[[bytes], None] = (
+            self.batcher.flusher.collect
+            if self.batcher is not None and self.batcher.flusher.node
+            else lambda payload: self.bus.put(self._batch_key, payload)
+        )
 
     # --- DeviceLink ---------------------------------------------------------------------------
     def observation(self, obs: Observation) -> None:
@@ -88,12 +95,8 @@ class DeviceSupervisor:
     def _publish_batch(self, payload: bytes, held: list[Observation]) -> None:
         """A batch, then (obs_wire "both") its observations as lvm.obs/1 marked COPY, which fusion
         nodes skip (they have them from the batch)."""
-        key = self.bus.keys.obsbatch(self.device.id)
-        assert self.batcher is not None
-        if self.batcher.flusher.node:
-            self.batcher.flusher.collect(payload)  # published with the other devices' (obs_wire "node")
-        else:
-            self.bus.put(key, payload)
+        key = self._batch_key
+        self._send_batch(payload)
         self.counters["batches"] += 1
         self.counters["batch_bytes"] += len(payload)
         if self.recent is not None:
