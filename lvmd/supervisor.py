@@ -65,12 +65,11 @@ class DeviceSupervisor:
             if wire in ("batch", "both", "node")
             else None
         )
-        self._batch_key = bus.keys.obsbatch(device.id)
         #: where a batch goes: its own sample, or the node's next one (obs_wire "node", lvmd.batching)
         self._send_batch: Callable[[bytes], None] = (
             self.batcher.flusher.collect
             if self.batcher is not None and self.batcher.flusher.node
-            else lambda payload: self.bus.put(self._batch_key, payload)
+            else lambda payload: self.bus.put(self.bus.keys.obsbatch(self.device.id), payload)
         )
 
     # --- DeviceLink ---------------------------------------------------------------------------
@@ -95,12 +94,11 @@ class DeviceSupervisor:
     def _publish_batch(self, payload: bytes, held: list[Observation]) -> None:
         """A batch, then (obs_wire "both") its observations as lvm.obs/1 marked COPY, which fusion
         nodes skip (they have them from the batch)."""
-        key = self._batch_key
         self._send_batch(payload)
         self.counters["batches"] += 1
         self.counters["batch_bytes"] += len(payload)
         if self.recent is not None:
-            self.recent.add(key, max(o.t_ns for o in held), payload)
+            self.recent.add(self.bus.keys.obsbatch(self.device.id), max(o.t_ns for o in held), payload)
         if self.json:
             for o in held:
                 self._publish_json(o, None, copy=True)
