@@ -12,10 +12,11 @@ from collections import Counter, defaultdict
 from collections.abc import Callable
 from typing import Any
 
-from lvmd import obsbatch, obsnode
+from lvmd import obsbatch, obscolumns, obsnode
 from lvmd.bus import Bus
 from lvmd.errors import WireError
-from lvmd.fusion.admission import refusal
+from lvmd.fusion import kalman
+from lvmd.fusion.admission import SUPPORTED_KINDS, refusal
 from lvmd.fusion.core import FusionCore
 from lvmd.intake import DiagAggregator, Shedder
 from lvmd.model import FusedPoint, Observation
@@ -36,6 +37,8 @@ WARM_UP_TIMEOUT_S = 1.0
 MAX_BATCH = 2000
 #: How often the fusion loop publishes its aggregated input reports (lvmd.intake).
 REPORT_FLUSH_S = 0.05
+#: Kind index of a batch row (lvmd.obsbatch.KINDS) → the tracker's kind code, for the kinds it takes.
+_TRACKED_KINDS = {obsbatch.KIND_INDEX[k]: kalman.KIND_CODES[k] for k in SUPPORTED_KINDS}
 
 
 class FusionLoop:
@@ -49,8 +52,12 @@ class FusionLoop:
         now_ns: Callable[[], int] = time.time_ns,
         targets: set[str] | None = None,
         warm_up: bool = True,
+        columnar: bool = True,
     ) -> None:
         self.site = site
+        #: tracked rows of a batch go from its columns to the tracker (`_place_columns`); False:
+        #: every row becomes an `Observation` first (the reference the columnar path is tested against)
+        self.columnar = columnar
         self.bus = bus
         #: This node's partition of the targets (None: all); a probe's targets go together.
         self.targets = None
@@ -136,55 +143,126 @@ class FusionLoop:
             self.reports.note("overload", key, error="fusion queue full; observation dropped")
 
     def ingest(self, key: str, payload: bytes) -> list:
-        """Validate one sample (an observation or a batch) and place what it holds; returns the
-        epochs it closed. Bad samples and bad rows of a batch are reported."""
-        closed = []
-        for obs in self._read_any(key, payload):
-            closed += self.place(obs, key)
-        return closed
+        """Validate one sample (an observation, a batch or a node sample) and place what it holds;
+        returns the epochs it closed. Bad samples and bad rows of a batch are reported."""
+        if "/obsbatch/" in key:
+            return self._ingest_batch(key, payload)
+        if "/obsnode/" in key:
+            return self._ingest_node(key, payload)
+        obs = self._read(key, payload)
+        return [] if obs is None else self.place(obs, key)
 
     def _read_any(self, key: str, payload: bytes) -> list[Observation]:
+        """The valid observations of a sample, as objects (the warm-up sorts them by time)."""
         if "/obsbatch/" in key:
-            return self._read_batch(key, payload)
-        if "/obsnode/" in key:
-            return self._read_node(key, payload)
+            opened = self._open_batch(key, payload, key, columnar=False)
+            return [] if opened is None else opened[1]
         obs = self._read(key, payload)
         return [] if obs is None else [obs]
 
-    def _read_batch(self, key: str, payload: bytes, where: str = "") -> list[Observation]:
-        """The valid observations of a batch; a refused batch or row is counted and reported (at
-        `where`, default `key`: a node sample's part says which)."""
-        where = where or key
+    def _open_batch(
+        self, key: str, payload: bytes, where: str, columnar: bool
+    ) -> tuple[obscolumns.Columns | None, list[Observation]] | None:
+        """A batch read: (its checked columns, []) when `columnar` and every row passes
+        (lvmd.obscolumns), else (None, its valid observations) with each refused row counted and
+        reported at `where` (a node sample's part says which); None when the batch is refused
+        whole (counted and reported) or holds other partitions' targets only."""
         try:
             batch = obsbatch.read_batch(payload)
             if self.targets is not None and self._other_partition(batch):
-                return []
-            obs, bad = obsbatch.decode_batch(batch)
+                return None
+            cols = obscolumns.columns(batch) if columnar else None
+            obs, bad = ([], []) if cols is not None else obsbatch.decode_batch(batch)
         except WireError as e:
             self._reject("bad_batches", "rejected_input", key, error=str(e.located(where)), sample=payload[:80].hex())
-            return []
+            return None
         except Exception as e:  # no sample may stop fusion; a decoder bug is reported
             log.exception("a batch on %s could not be read", where)
             self._reject("bad_batches", "rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
-            return []
+            return None
         for row, why in bad:
             self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{where} row {row}")))
         self.counters["batches"] += 1
-        return obs
+        return cols, obs
 
-    def _read_node(self, key: str, payload: bytes) -> list[Observation]:
-        """The valid observations of a node sample's batches (lvm.obsnode/1); a refused sample is
-        counted and reported whole, a refused batch in it alone (the others are read)."""
+    def _ingest_batch(self, key: str, payload: bytes, where: str = "") -> list:
+        """Place a batch's observations; returns the epochs they closed."""
+        opened = self._open_batch(key, payload, where or key, self.columnar)
+        if opened is None:
+            return []
+        cols, obs = opened
+        if cols is not None:
+            return self._place_columns(key, cols)
+        return [epoch for o in obs for epoch in self.place(o, key)]
+
+    def _ingest_node(self, key: str, payload: bytes) -> list:
+        """Place the observations of a node sample's batches (lvm.obsnode/1); a refused sample is
+        counted and reported whole, a refused batch in it alone (the others are placed)."""
         try:
             parts = obsnode.split(payload)
         except WireError as e:
             self._reject("bad_batches", "rejected_input", key, error=str(e.located(key)), sample=payload[:80].hex())
             return []
         self.counters["node_samples"] += 1
-        out: list[Observation] = []
+        closed = []
         for i, part in enumerate(parts):
-            out += self._read_batch(key, part, f"{key} part {i}")
-        return out
+            closed += self._ingest_batch(key, part, f"{key} part {i}")
+        return closed
+
+    def _place_columns(self, key: str, cols: obscolumns.Columns) -> list:
+        """`place` for every row of a checked batch, without an `Observation` per row where none is
+        needed: a row of a tracked target (dynamic mode, a running track, this node's partition, a
+        declared sensor, a kind the tracker takes) goes from its columns to `Tracker.update_row`,
+        the step `place` → `FusionCore.add` → `DynamicMode.observe` takes for it. Every other row
+        (no track yet, an epoch or static target, an unknown sensor, an unfused kind, the warm-up's
+        window, another site) is decoded and placed as before. Returns the epochs closed."""
+        h = cols.batch.header
+        decoded: list[Observation] | None = None
+        if self._warm or h["site"] != self.site.name:
+            decoded = self._decoded(key, cols)
+            return [epoch for o in decoded or () for epoch in self.place(o, key)]
+        sensors, targets = h["sensors"], h["targets"]
+        known = [s in self.site.sensors for s in sensors]
+        dynamic = self.core.dynamic
+        mine = [(self.targets is None or t in self.targets) and self.core.mode_for(t) is dynamic for t in targets]
+        tracker, tracks = self.core.tracker, self.core.tracker.tracks
+        closed, fast = [], 0
+        for i, (t_ns, seq, s_i, t_i, k_i) in enumerate(
+            zip(cols.t_ns, cols.seq, cols.sensor, cols.target, cols.kind, strict=True)
+        ):
+            code = _TRACKED_KINDS.get(k_i)
+            if code is not None and t_i >= 0 and known[s_i] and mine[t_i] and targets[t_i] in tracks:
+                sensor, target = sensors[s_i], targets[t_i]
+                self.gaps.see(stream_name(sensor, target), seq)
+                self.counters["observations"] += 1
+                fast += 1
+                try:
+                    points = tracker.update_row(target, t_ns, sensor, code, cols.v[i], cols.cov[i])
+                except Exception as e:  # one observation must not stop fusion
+                    self._fusion_error(sensor, e)
+                    continue
+                self._emit(points)
+                continue
+            if decoded is None:
+                decoded = self._decoded(key, cols)
+                if decoded is None:
+                    break
+            closed += self.place(decoded[i], key)
+        self.counters["columnar_observations"] += fast
+        return closed
+
+    def _decoded(self, key: str, cols: obscolumns.Columns) -> list[Observation] | None:
+        """Every row of a checked batch as an `Observation` (row i at index i); None, reported,
+        should the decoder disagree with `obscolumns` (it may not: tests/unit/lvmd/test_obscolumns.py)."""
+        try:
+            obs, bad = obsbatch.decode_batch(cols.batch)
+            if bad or len(obs) != cols.batch.n:
+                raise RuntimeError(f"{len(bad)} row(s) refused by the decoder that the columns accepted")
+        except Exception as e:
+            log.exception("a checked batch on %s could not be decoded", key)
+            self._reject("bad_batches", "rejected_input", key, error=f"unreadable: {e!r}")
+            return None
+        return obs
 
     def _other_partition(self, batch: obsbatch.Batch) -> bool:
         """True for a batch of other nodes' targets only (`--targets`): its rows are not decoded,
@@ -261,14 +339,15 @@ class FusionLoop:
         try:
             epochs, tracked = self.core.add(obs)
         except Exception as e:  # one observation must not stop fusion
-            self.counters["fusion_errors"] += 1
-            log.exception(
-                "placing an observation of %s failed", obs.sensor, extra={"sensor": obs.sensor, "event": "fusion_error"}
-            )
-            self.bus.diag("fusion", "fusion_error", sensor=obs.sensor, error=repr(e))
+            self._fusion_error(obs.sensor, e)
             return []
         self._emit(tracked)
         return epochs
+
+    def _fusion_error(self, sensor: str, e: Exception) -> None:
+        self.counters["fusion_errors"] += 1
+        log.exception("placing an observation of %s failed", sensor, extra={"sensor": sensor, "event": "fusion_error"})
+        self.bus.diag("fusion", "fusion_error", sensor=sensor, error=repr(e))
 
     def _not_fused_kind(self, obs: Observation) -> None:
         """A kind published for every subscriber that fusion does not use yet: said per sensor at

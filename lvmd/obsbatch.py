@@ -107,7 +107,7 @@ def _nest(paths: list[tuple[str, ...]], values: list[Any]) -> dict[str, Any]:
     return d
 
 
-_NULL_BITS = NULL_TARGET | NULL_T_HOST | NULL_T_DEVICE | FLOAT_T_DEVICE
+NULL_BITS = NULL_TARGET | NULL_T_HOST | NULL_T_DEVICE | FLOAT_T_DEVICE
 _CORE_VALUES = sum(c for *_, c in CORE_FIELDS)  # values of a row before its raw columns
 
 
@@ -397,7 +397,7 @@ def decode_batch(b: Batch) -> tuple[list[Observation], list[tuple[int, WireError
     for i, r in enumerate(row_struct(b.raw_cols).iter_unpack(b.body)):
         t_ns, seq, t_host, t_di, t_df = r[0:5]
         s_i, t_i, f_i, k_i, bits = r[17:22]
-        if s_i >= len(sensors) or f_i >= len(flags) or k_i >= len(KINDS) or bits & ~_NULL_BITS:
+        if s_i >= len(sensors) or f_i >= len(flags) or k_i >= len(KINDS) or bits & ~NULL_BITS:
             raise WireError("(batch)", f"row {i}: a sensor, flags, kind or null index outside its table")
         if not bits & NULL_TARGET and t_i >= len(targets):
             raise WireError("target", f"row {i}: index {t_i} outside its table of {len(targets)}")

@@ -60,7 +60,7 @@ def _private_cache_dir() -> None:
         pass
 
 
-def _compiler() -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+def compiler() -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """numba's njit with an on-disk cache when it can have one (with none, it compiles at each
     start: ≈ 5 s on a 2-core host), or no compiler at all."""
     _private_cache_dir()
@@ -333,7 +333,7 @@ def kernels() -> SimpleNamespace:
     its cache) and run once, on the first call, so that neither an acquisition node nor a site
     without dynamic targets loads numba (≈ 50 MiB), and the first tracked observation of a live
     loop does not wait for the compiler."""
-    jit = _compiler()
+    jit = compiler()
     g = globals()
     for name in KERNELS:
         g[name] = jit(g[name])

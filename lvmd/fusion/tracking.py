@@ -49,6 +49,10 @@ MAX_SILENCE_S = 1.0
 MAX_REDO = 8
 
 
+#: The state fields of a step not yet applied (`Tracker._apply` fills them).
+_NO_STATE = np.empty(0)
+
+
 def gate_threshold(alpha: float, dof: int) -> float:
     return chi2_quantile(1.0 - alpha, dof)
 
@@ -70,7 +74,14 @@ def transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass
 class _Step:
-    obs: Observation
+    """An applied observation, kept to be re-run (its time, sensor, kind code, values and
+    covariance, as `Tracker.update_row` takes them) with the state before it."""
+
+    t_ns: int
+    sensor: str
+    kind: int
+    z: np.ndarray
+    cov: np.ndarray
     t_before: int
     s_before: np.ndarray
     P_before: np.ndarray
@@ -137,30 +148,30 @@ class Tracker:
         P[3:, 3:] = V_MAX**2 * np.eye(3)
         self.tracks[p.target] = Track(p.target, p.t_ns, np.concatenate([p.x, np.zeros(3)]), P)
 
-    def _apply(self, tr: Track, obs: Observation, lag_s: float = 0.0) -> bool:
+    def _apply(self, tr: Track, o: _Step, lag_s: float = 0.0) -> bool:
         """Predict to the observation's time and update (`lvmd.fusion.kalman.cv_update`, compiled);
         False when gated. With `lag_s` > 0 the observation is that much older than the state: it is
         applied to the current state through the retrodicted position X − lag·Ẋ, with the process
         noise of the lag added to its R (an approximate out-of-sequence update; Bar-Shalom's
-        one-step-lag algorithms are exact only with more bookkeeping)."""
-        sensor = self.site.sensors[obs.sensor]
+        one-step-lag algorithms are exact only with more bookkeeping). `o` holds the observation
+        (its state fields are filled here when it enters the history)."""
+        sensor = self.site.sensors[o.sensor]
         s, P, info = np.empty(6), np.empty((6, 6)), np.empty(2)
         if lag_s > 0:
             dt = 0.0
         else:
-            dt = (obs.t_ns - tr.t_ns) / 1e9 if obs.t_ns > tr.t_ns else 0.0
-            tr.history.append(_Step(obs, tr.t_ns, tr.s, tr.P))
-            tr.t_ns = max(tr.t_ns, obs.t_ns)
-        z = np.array([obs.values[c] for c in obs.components])
+            dt = (o.t_ns - tr.t_ns) / 1e9 if o.t_ns > tr.t_ns else 0.0
+            o.t_before, o.s_before, o.P_before = tr.t_ns, tr.s, tr.P
+            tr.history.append(o)
+            tr.t_ns = max(tr.t_ns, o.t_ns)
         assert self._k is not None  # a track exists: start() loaded it
         outcome = self._k.cv_update(
-            tr.s, tr.P, dt, lag_s, self.q, kalman.KIND_CODES[obs.kind], z, obs.cov, sensor.position, sensor.R,
-            self._gates, s, P, info,
+            tr.s, tr.P, dt, lag_s, self.q, o.kind, o.z, o.cov, sensor.position, sensor.R, self._gates, s, P, info,
         )  # fmt: skip
         if outcome != kalman.UPDATED:  # gated, or S not positive definite (the track's P is broken)
             tr.s, tr.P = s, P  # the predicted state (retrodicted: the one it had)
             tr.gated_in_a_row += 1  # either way not used; in a row, they restart the track
-            tr.gated_since_point.append(obs.sensor)
+            tr.gated_since_point.append(o.sensor)
             self.counters["gated" if outcome == kalman.GATED else "singular"] += 1
             return False
         tr.s, tr.P = s, P
@@ -173,23 +184,32 @@ class Tracker:
     def update(self, obs: Observation) -> list[FusedPoint]:
         """Update the track of `obs.target` (it has one: `has_track`) by `obs` at its own time;
         returns the target's point (and its probe's tip) when the update was used."""
-        target = obs.target
-        if target is None:
+        if obs.target is None:
             raise ValueError("a tracked observation has a target")
+        z = np.array([obs.values[c] for c in obs.components])
+        return self.update_row(obs.target, obs.t_ns, obs.sensor, kalman.KIND_CODES[obs.kind], z, obs.cov)
+
+    def update_row(
+        self, target: str, t_ns: int, sensor: str, kind: int, z: np.ndarray, cov: np.ndarray
+    ) -> list[FusedPoint]:
+        """`update` from an observation's fields (the columnar path, lvmd.obscolumns): `kind` is a
+        `kalman.KIND_CODES` code; `z` and `cov` may be padded to 3 and 3 × 3 (the kernel reads the
+        kind's components only)."""
         tr = self.tracks[target]
-        if (obs.t_ns - tr.t_ns) > MAX_SILENCE_S * 1e9:
+        if (t_ns - tr.t_ns) > MAX_SILENCE_S * 1e9:
             del self.tracks[target]  # silent too long: the motion model no longer holds
             self.counters["restarts"] += 1
             return []
-        if obs.t_ns < tr.t_ns:
-            if tr.t_ns - obs.t_ns > self.history_ns:
+        step = _Step(t_ns, sensor, kind, z, cov, 0, _NO_STATE, _NO_STATE)
+        if t_ns < tr.t_ns:
+            if tr.t_ns - t_ns > self.history_ns:
                 self.counters["late"] += 1
                 return []
-            times = [h.obs.t_ns for h in tr.history]
-            i = bisect.bisect_right(times, obs.t_ns)
-            if i < len(tr.history) and tr.history[i].t_before <= obs.t_ns and len(tr.history) - i <= MAX_REDO:
+            times = [h.t_ns for h in tr.history]
+            i = bisect.bisect_right(times, t_ns)
+            if i < len(tr.history) and tr.history[i].t_before <= t_ns and len(tr.history) - i <= MAX_REDO:
                 # back to the state before the first later observation, then forward in time order
-                redo = [obs] + [h.obs for h in tr.history[i:]]
+                redo = [step, *tr.history[i:]]
                 h0 = tr.history[i]
                 tr.t_ns, tr.s, tr.P = h0.t_before, h0.s_before, h0.P_before
                 del tr.history[i:]
@@ -200,10 +220,10 @@ class Tracker:
                 # late, behind ~30 tracker readings at 1 kHz): update the present state instead of
                 # re-running them all; the history cannot take it in, so it starts again
                 self.counters["retrodicted"] += 1
-                ok = self._apply(tr, obs, lag_s=(tr.t_ns - obs.t_ns) / 1e9)
+                ok = self._apply(tr, step, lag_s=(tr.t_ns - t_ns) / 1e9)
                 tr.history.clear()
         else:
-            ok = self._apply(tr, obs)
+            ok = self._apply(tr, step)
         if len(tr.history) > MAX_REDO + 1:  # only the last few can be re-run exactly
             del tr.history[: -MAX_REDO - 1]
         if tr.gated_in_a_row >= MAX_GATED:
@@ -215,13 +235,13 @@ class Tracker:
         if self.min_period_ns and tr.t_ns - self._last_point.get(target, -1 << 62) < self.min_period_ns:
             return []
         self._last_point[target] = tr.t_ns
-        out = [self.point(tr, obs)]
+        out = [self.point(tr, sensor)]
         tip = self._tip(target, tr)
         if tip is not None:
             out.append(tip)
         return out
 
-    def point(self, tr: Track, obs: Observation) -> FusedPoint:
+    def point(self, tr: Track, sensor: str) -> FusedPoint:
         """The track's position at its latest observation, as `lvm.point/1` (method "tracked")."""
         m = tr.last_dof
         gated = tr.gated_since_point
@@ -248,7 +268,7 @@ class Tracker:
             x=tr.s[:3].copy(),
             cov=tr.P[:3, :3].copy(),  # symmetric: the Joseph update writes both halves alike
             method="tracked",
-            sensors=[obs.sensor],
+            sensors=[sensor],
             n_obs=1,
             dof=m,
             chi2=tr.last_d2,
