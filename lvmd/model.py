@@ -402,7 +402,7 @@ class FusedPoint:
             "site": self.site,
             "target": self.target,
             "t_ns": int(self.t_ns),
-            "x": None if self.x is None else [float(v) for v in self.x],
+            "x": None if self.x is None else np.asarray(self.x, dtype=float).tolist(),
             "cov": None if self.cov is None else np.asarray(self.cov, dtype=float).tolist(),
             "method": self.method,
             "sensors": list(self.sensors),

@@ -81,10 +81,9 @@ def columns(b: Batch) -> Columns | None:
         else np.array([len(h["strings"]) if t < 0 else len(h["raw_values"][str(t)]) for t in tables], np.int64)
     )
     rows = np.frombuffer(b.body, np.uint8).reshape(n, -1)
-    core, v, cov = np.empty((n, CORE), np.uint8), np.empty((n, 3)), np.empty((n, 3, 3))
-    cols = np.empty((5, n), np.int64)
+    v, cov, cols = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((5, n), np.int64)
     ok = _kernels().check_rows(
-        rows, offsets, limits, len(h["sensors"]), len(h["targets"]), len(h["flags"]), _DIM, _IS_D, core, v, cov, cols
+        rows, offsets, limits, len(h["sensors"]), len(h["targets"]), len(h["flags"]), v, cov, cols
     )
     if not ok:
         return None
@@ -106,12 +105,14 @@ def _indexed_raw(raw_cols: RawCols) -> tuple[np.ndarray, tuple[int, ...]]:
     return offsets, tuple(-1 if code == "s" else c for c, _, code in picked)
 
 
-def check_rows(rows, offsets, limits, n_sensors, n_targets, n_flags, dim, is_d, core, v, cov, cols):
+def check_rows(rows, offsets, limits, n_sensors, n_targets, n_flags, v, cov, cols):
     """Check every row (module docstring) and write its columns. `rows`: the batch's row bytes
-    (n × row size); `offsets`, `limits`: the u4 raw indices to check and their table sizes;
-    `core` (n × CORE bytes) receives each row's first CORE bytes, read as 8-byte words. Writes
-    v (n × 3), cov (n × 3 × 3) and cols (5 × n: t_ns, seq, sensor, target or −1, kind). Returns
-    False at the first row that fails."""
+    (n × row size); `offsets`, `limits`: the u4 raw indices to check and their table sizes.
+    Writes v (n × 3), cov (n × 3 × 3) and cols (5 × n: t_ns, seq, sensor, target or −1, kind).
+    Returns False at the first row that fails. (Few arguments: each costs the call a type check,
+    and a batch holds one to four rows.)"""
+    dim, is_d = _DIM, _IS_D
+    core = np.empty((rows.shape[0], CORE), np.uint8)  # each row's first CORE bytes, read as words
     for i in range(rows.shape[0]):
         for j in range(CORE):
             core[i, j] = rows[i, j]
