@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sims.transport import PtyPort, publish_truth
+from sims.transport import PtyPort, idle, publish_truth
 from sims.unplug import UnplugSchedule
 from sims.world import Beacon, ProbeMotion, mscms1_beacons, sound_speed_air
 
@@ -324,7 +324,9 @@ class CricketSimulator:
             if self.bus is not None and t >= next_truth:
                 self._truth(t, t0_ns + int(t * 1e9), site)
                 next_truth += self.truth_period
-            stop.wait(0.001)
+            # the world is advanced 50 ms ahead: every line due before the next wake is pending
+            due = min(pending[0].t if pending else math.inf, next_truth if self.bus is not None else math.inf)
+            idle(stop, self.ports.values(), due - (_time.monotonic() - t0))
         for port in self.ports.values():
             port.unplug()
 

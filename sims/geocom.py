@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sims.transport import publish_truth
+from sims.transport import idle, publish_truth
 from sims.unplug import UnplugSchedule
 
 _REQ = re.compile(r"^%R1Q,(\d+)(?:,(\d+))?(?:,(\d+))?:(.*)$")
@@ -181,7 +181,8 @@ class GeoComSimulator:
             if self.bus is not None and t >= next_truth:
                 publish_truth(self.bus, site, self.target_id, self.instrument.target(t), t0_ns + int(t * 1e9))
                 next_truth += self.truth_period
-            stop.wait(0.001)
+            due = min(pending[0][0] if pending else math.inf, next_truth if self.bus is not None else math.inf)
+            idle(stop, [self.port], due - (_time.monotonic() - t0))  # a request wakes it at once
         self.port.unplug()
 
 

@@ -15,6 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
+from sims.transport import idle
 from sims.unplug import UnplugSchedule
 
 
@@ -70,6 +71,10 @@ class CiA410Node:
             self._next_pdo += 1.0 / self.rate_hz
         return out
 
+    def next_due(self) -> float:
+        """When `frames` next has a frame to give (s of the run): a heartbeat, or a PDO once operational."""
+        return min(self._next_hb, self._next_pdo if self.state == 0x05 else math.inf)
+
     def emcy(self, code: int = 0x5000, register: int = 0x01) -> tuple[int, bytes]:
         return 0x080 + self.node, code.to_bytes(2, "little") + bytes([register, 0, 0, 0, 0, 0])
 
@@ -91,6 +96,10 @@ class MM7Node:
         a = round((acc_g + 4.1768) / 0.000127465) & 0xFFFF
         v = r | ((temp_C + 50) & 0xFF) << 24 | a << 32 | (counter & 0xF) << 48
         return v.to_bytes(8, "little")
+
+    def next_due(self) -> float:
+        """When `frames` next has frames to give (s of the run)."""
+        return self._next
 
     def frames(self, t: float, roll: float, pitch: float) -> list[tuple[int, bytes]]:
         if t < self._next:
@@ -144,5 +153,6 @@ class TiltSimulator:
             for cid, data in self.cia.frames(t, roll, pitch, nmt) + self.mm7.frames(t, roll, pitch):
                 self.server.frame(cid, data, _time.time())
                 self.stats["frames"] += 1
-            stop.wait(0.002)
+            due = min(self.cia.next_due(), self.mm7.next_due())
+            idle(stop, [self.server], due - (_time.monotonic() - t0))  # an NMT command wakes it at once
         self.server.unplug()

@@ -3,6 +3,7 @@ sims/wiimote.py, framed as docs/protocols/pixart-serial.md says, with its own CR
 
 from __future__ import annotations
 
+from sims.transport import idle
 from sims.wiimote import WiimoteCamera, pack_extended
 
 
@@ -58,5 +59,5 @@ class PixartSerialSimulator:
                 self.port.write(self.frame(t))
                 self.stats["frames"] += 1
                 next_t += 1.0 / self.cam.rate_hz
-            stop.wait(0.002)
+            idle(stop, [self.port], next_t - (_time.monotonic() - t0))  # a command wakes it at once
         self.port.unplug()

@@ -185,6 +185,8 @@ class RlatSimulator:
                 for target, x in self.net.truth(t).items():
                     publish_truth(self.bus, site, target, x, t0_ns + int(t * 1e9))
                 next_truth += 0.05
+            # events come ≈ 1,000 a second and carry their own tick time: a 2 ms poll sends them in
+            # twos and threes (waking for each one, as `idle` would, cost more: docs/performance.md)
             stop.wait(0.002)
         self.server.unplug()
 

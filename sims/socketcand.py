@@ -60,6 +60,10 @@ class SocketcandServer(Listening):
         except OSError:
             return False
 
+    def readable_fds(self) -> list[socket.socket]:
+        """What `sims.transport.idle` waits on: the listener and every client."""
+        return ([] if self.server is None else [self.server]) + [c.sock for c in self.clients]
+
     def poll(self) -> None:
         """Accept clients, run their handshakes, collect their `send` commands."""
         if self.server is None:

@@ -58,6 +58,11 @@ class PtyPort:
         except (BlockingIOError, OSError):
             self.dropped_bytes += len(data)
 
+    def readable_fds(self) -> list[int]:
+        """What `idle` waits on: the master end (the slave stays open here, so a host that closes
+        its end does not make it readable for ever)."""
+        return [] if self.master is None else [self.master]
+
     def read_commands(self) -> list[str]:
         """Complete command lines the host sent (e.g. `G CF`)."""
         if self.master is None:
@@ -182,15 +187,21 @@ class TcpPort(Listening):
             self.dropped_bytes += len(data)
             self.drop_client()
 
+    def readable_fds(self) -> list[socket.socket]:
+        """What `idle` waits on: the client, or with none the listener (a client waiting to connect);
+        not the listener while a client is served, which would stay readable for a second one."""
+        sock = self.client if self.client is not None else self.server
+        return [] if sock is None else [sock]
+
     def wait_readable(self, timeout_s: float) -> None:
         """Wait until the client sent something, a client is waiting to connect, or `timeout_s`:
         a request/response instrument answers when asked, not at its next poll."""
-        sock = self.client if self.client is not None else self.server
-        if sock is None:
+        fds = self.readable_fds()
+        if not fds:
             time.sleep(timeout_s)
             return
         with contextlib.suppress(OSError, ValueError):
-            select.select([sock], [], [], max(timeout_s, 0.0))
+            select.select(fds, [], [], max(timeout_s, 0.0))
 
     def read_bytes(self) -> bytes:
         """Whatever the client sent since the last call (binary protocols)."""
@@ -240,6 +251,25 @@ def _split_lines(buf: bytearray) -> list[str]:
         if cmd:
             cmds.append(cmd)
     return cmds
+
+
+#: The longest a simulator's loop sleeps: how late it may see a stop, an unplug or a new client.
+MAX_IDLE_S = 0.02
+
+
+def idle(stop, ports, until_next_s: float) -> None:
+    """Sleep until the loop's next event is due (`until_next_s`, at most MAX_IDLE_S), waking at once
+    when a port has input: a command, a connecting client. (The loops polled every 1–2 ms: ≈ 2,500
+    context switches a second per simulator, half a core for workshop-full; docs/performance.md.)"""
+    wait = min(max(until_next_s, 0.0), MAX_IDLE_S)
+    fds = [fd for p in ports for fd in p.readable_fds()]
+    if not fds:
+        stop.wait(wait)
+        return
+    try:
+        select.select(fds, [], [], wait)
+    except (OSError, ValueError):  # a port closed meanwhile: its owner notices at the next read
+        stop.wait(wait)
 
 
 def run_all(sims: list, stop, duration_s: float | None, site: str) -> None:
