@@ -15,9 +15,9 @@ from typing import Any
 from lvmd import obsbatch, obscolumns, obsnode
 from lvmd.bus import Bus
 from lvmd.errors import WireError
-from lvmd.fusion import kalman
-from lvmd.fusion.admission import SUPPORTED_KINDS, refusal
+from lvmd.fusion.admission import refusal
 from lvmd.fusion.core import FusionCore
+from lvmd.fusion_columnar import ColumnarIntake
 from lvmd.intake import DiagAggregator, Shedder
 from lvmd.model import FusedPoint, Observation
 from lvmd.pointbatch import PointPublisher
@@ -37,11 +37,9 @@ WARM_UP_TIMEOUT_S = 1.0
 MAX_BATCH = 2000
 #: How often the fusion loop publishes its aggregated input reports (lvmd.intake).
 REPORT_FLUSH_S = 0.05
-#: Kind index of a batch row (lvmd.obsbatch.KINDS) → the tracker's kind code, for the kinds it takes.
-_TRACKED_KINDS = {obsbatch.KIND_INDEX[k]: kalman.KIND_CODES[k] for k in SUPPORTED_KINDS}
 
 
-class FusionLoop:
+class FusionLoop(ColumnarIntake):
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
     def __init__(
@@ -55,9 +53,6 @@ class FusionLoop:
         columnar: bool = True,
     ) -> None:
         self.site = site
-        #: tracked rows of a batch go from its columns to the tracker (`_place_columns`); False:
-        #: every row becomes an `Observation` first (the reference the columnar path is tested against)
-        self.columnar = columnar
         self.bus = bus
         #: This node's partition of the targets (None: all); a probe's targets go together.
         self.targets = None
@@ -71,6 +66,12 @@ class FusionLoop:
         self.now_ns = now_ns
         self.on_point = on_point
         self.core = FusionCore(site)
+        #: tracked rows of a batch go from its columns to the tracker (`_place_columns`), on a site
+        #: with dynamic targets (elsewhere every row is decoded anyway); False: every row becomes an
+        #: `Observation` first (the reference the columnar path is tested against)
+        self.columnar = columnar and self.core.tracker.in_use
+        if self.columnar:
+            obscolumns.kernels()  # compiled (or loaded) now, not on the first batch
         self.counters: Counter[str] = Counter()
         #: Sequence gaps per sensor on the bus (lvmd.sequence): lost observations are reported.
         self.gaps = GapTracker(self._gap_report)
@@ -171,7 +172,7 @@ class FusionLoop:
             batch = obsbatch.read_batch(payload)
             if self.targets is not None and self._other_partition(batch):
                 return None
-            cols = obscolumns.columns(batch) if columnar else None
+            cols = self._columns(batch) if columnar else None
             obs, bad = ([], []) if cols is not None else obsbatch.decode_batch(batch)
         except WireError as e:
             self._reject("bad_batches", "rejected_input", key, error=str(e.located(where)), sample=payload[:80].hex())
@@ -208,61 +209,6 @@ class FusionLoop:
         for i, part in enumerate(parts):
             closed += self._ingest_batch(key, part, f"{key} part {i}")
         return closed
-
-    def _place_columns(self, key: str, cols: obscolumns.Columns) -> list:
-        """`place` for every row of a checked batch, without an `Observation` per row where none is
-        needed: a row of a tracked target (dynamic mode, a running track, this node's partition, a
-        declared sensor, a kind the tracker takes) goes from its columns to `Tracker.update_row`,
-        the step `place` → `FusionCore.add` → `DynamicMode.observe` takes for it. Every other row
-        (no track yet, an epoch or static target, an unknown sensor, an unfused kind, the warm-up's
-        window, another site) is decoded and placed as before. Returns the epochs closed."""
-        h = cols.batch.header
-        decoded: list[Observation] | None = None
-        if self._warm or h["site"] != self.site.name:
-            decoded = self._decoded(key, cols)
-            return [epoch for o in decoded or () for epoch in self.place(o, key)]
-        sensors, targets = h["sensors"], h["targets"]
-        known = [s in self.site.sensors for s in sensors]
-        dynamic = self.core.dynamic
-        mine = [(self.targets is None or t in self.targets) and self.core.mode_for(t) is dynamic for t in targets]
-        tracker, tracks = self.core.tracker, self.core.tracker.tracks
-        closed, fast = [], 0
-        for i, (t_ns, seq, s_i, t_i, k_i) in enumerate(
-            zip(cols.t_ns, cols.seq, cols.sensor, cols.target, cols.kind, strict=True)
-        ):
-            code = _TRACKED_KINDS.get(k_i)
-            if code is not None and t_i >= 0 and known[s_i] and mine[t_i] and targets[t_i] in tracks:
-                sensor, target = sensors[s_i], targets[t_i]
-                self.gaps.see(stream_name(sensor, target), seq)
-                self.counters["observations"] += 1
-                fast += 1
-                try:
-                    points = tracker.update_row(target, t_ns, sensor, code, cols.v[i], cols.cov[i])
-                except Exception as e:  # one observation must not stop fusion
-                    self._fusion_error(sensor, e)
-                    continue
-                self._emit(points)
-                continue
-            if decoded is None:
-                decoded = self._decoded(key, cols)
-                if decoded is None:
-                    break
-            closed += self.place(decoded[i], key)
-        self.counters["columnar_observations"] += fast
-        return closed
-
-    def _decoded(self, key: str, cols: obscolumns.Columns) -> list[Observation] | None:
-        """Every row of a checked batch as an `Observation` (row i at index i); None, reported,
-        should the decoder disagree with `obscolumns` (it may not: tests/unit/lvmd/test_obscolumns.py)."""
-        try:
-            obs, bad = obsbatch.decode_batch(cols.batch)
-            if bad or len(obs) != cols.batch.n:
-                raise RuntimeError(f"{len(bad)} row(s) refused by the decoder that the columns accepted")
-        except Exception as e:
-            log.exception("a checked batch on %s could not be decoded", key)
-            self._reject("bad_batches", "rejected_input", key, error=f"unreadable: {e!r}")
-            return None
-        return obs
 
     def _other_partition(self, batch: obsbatch.Batch) -> bool:
         """True for a batch of other nodes' targets only (`--targets`): its rows are not decoded,

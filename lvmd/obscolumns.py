@@ -31,8 +31,19 @@ from types import SimpleNamespace
 import numpy as np
 
 from lvmd.fusion.kalman import compiler
-from lvmd.model import KIND_COMPONENTS
-from lvmd.obsbatch import FLOAT_T_DEVICE, INT64, KINDS, NULL_BITS, NULL_TARGET, Batch, RawCols, row_dtype
+from lvmd.model import KIND_COMPONENTS, Observation
+from lvmd.obsbatch import (
+    FLOAT_T_DEVICE,
+    INT64,
+    KINDS,
+    NULL_BITS,
+    NULL_TARGET,
+    Batch,
+    RawCols,
+    encode,
+    read_batch,
+    row_dtype,
+)
 
 #: The first CORE bytes of a row, as 8-byte words: t_ns, seq, t_host_ns, t_device_i, t_device_f,
 #: v[3], cov[9], then (sensor u2, target u2, flags u2, kind u1, nulls u1) in word 17.
@@ -82,7 +93,7 @@ def columns(b: Batch) -> Columns | None:
     )
     rows = np.frombuffer(b.body, np.uint8).reshape(n, -1)
     v, cov, cols = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((5, n), np.int64)
-    ok = _kernels().check_rows(
+    ok = kernels().check_rows(
         rows, offsets, limits, len(h["sensors"]), len(h["targets"]), len(h["flags"]), v, cov, cols
     )
     if not ok:
@@ -181,11 +192,20 @@ def _covariance_ok(f, i, k):
 
 
 @functools.cache
-def _kernels() -> SimpleNamespace:
-    """The row check compiled (lvmd.fusion.kalman.compiler), callee first; loaded on a fusion
-    node's first batch, never by an acquisition node."""
+def kernels() -> SimpleNamespace:
+    """The row check compiled (lvmd.fusion.kalman.compiler), callee first, and run once on a
+    batch of the live call's types (numba compiles at a first call): a fusion node with dynamic
+    targets loads it at start (lvmd.fusion_loop), an acquisition node never."""
     jit = compiler()
     g = globals()
     for name in ("_covariance_ok", "check_rows"):
         g[name] = jit(g[name])
-    return SimpleNamespace(check_rows=g["check_rows"])
+    k = SimpleNamespace(check_rows=g["check_rows"])
+    one = Observation("-", "s", "t", 1, 1, "hybrid", {"d": 1.0, "theta": 0.0, "phi": 0.0}, np.eye(3), {"s": "x"})
+    b = read_batch(encode([one]))
+    rows = np.frombuffer(b.body, np.uint8).reshape(1, -1)
+    offsets, _ = _indexed_raw(b.raw_cols)
+    k.check_rows(
+        rows, offsets, np.ones(1, np.int64), 1, 1, 1, np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((5, 1), np.int64)
+    )
+    return k

@@ -132,8 +132,10 @@ class Tracker:
         }  # fmt: skip
         #: χ² gate of an observation of m rows, by m (index 0 unused)
         self._gates = np.array([0.0, *(gate_threshold(self.gate_alpha, m) for m in (1, 2, 3))])
+        #: whether the site has dynamic targets (a track can start only for them)
+        self.in_use = f.mode == "dynamic" or "dynamic" in f.targets.values()
         #: the compiled step (lvmd.fusion.kalman), loaded now when a target is dynamic, else at a start
-        self._k = kalman.kernels() if f.mode == "dynamic" or "dynamic" in f.targets.values() else None
+        self._k = kalman.kernels() if self.in_use else None
 
     def has_track(self, target: str | None) -> bool:
         return target in self.tracks

@@ -234,3 +234,26 @@ def test_bad_rows_unknown_sensors_node_samples_and_partitions_agree(workshop):
             assert loop.counters["columnar_observations"] > 0
     assert all(len(obsnode.split(p)) == 3 for _, _, p in node)
 
+
+
+def test_a_failing_columnar_check_falls_back_to_the_row_path_for_good(workshop, monkeypatch):
+    """A bug in the compiled check (here: it raises) is said once; every batch is then fused row by
+    row, and the points are those of the row path."""
+    site, samples = workshop
+    ref_bus, ref_counts, _ = _fused(site, samples, columnar=False)
+
+    def broken(batch):
+        raise RuntimeError("simulated compiler failure")
+
+    monkeypatch.setattr(obscolumns, "columns", broken)
+    bus, counts, loop = _fused(site, samples, columnar=True)
+    assert loop.columnar is False and loop.counters["columnar_failed"] == 1
+    assert bus.out == ref_bus.out and counts == {**ref_counts, "columnar_failed": 1}
+
+
+def test_a_site_without_dynamic_targets_decodes_rows_only_once():
+    """No track can start: the columns would be checked and then decoded anyway, so they are not."""
+    doc = tomllib.loads((GOLDEN / "workshop" / "site.toml").read_text())
+    doc.setdefault("fusion", {})["mode"] = "epoch"
+    loop = FusionLoop(parse_site(doc, "workshop.toml"), _Bus(), warm_up=False)
+    assert loop.columnar is False
