@@ -181,8 +181,10 @@ def _fused(site, samples, columnar, targets=None):
     bus = _Bus()
     clock = [samples[0][0]]
     loop = FusionLoop(site, bus, now_ns=lambda: clock[0], warm_up=False, columnar=columnar, targets=targets)
-    # every report of rejected input, as noted (their publication is aggregated by the wall clock)
+    # every report of rejected input, as noted (their publication is aggregated by the wall clock),
+    # and gap reports rate-limited by the stream's own time, not the wall clock: both runs alike
     loop.reports.note = lambda event, key, **f: bus.said.append((event, key, sorted(f.items())))
+    loop.gaps.clock = lambda: clock[0] / 1e9
     for t, key, payload in samples:
         clock[0] = t
         loop._publish(loop.ingest(key, payload))
