@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -78,53 +79,93 @@ def target_positions(t: np.ndarray, k: int) -> np.ndarray:
     return np.stack([c[..., 0] + 0.3 * np.cos(w), c[..., 1] + 0.3 * np.sin(w), 1.0 + 0.1 * np.sin(w)], -1)
 
 
-def publish(site_file: str, seconds: float, burst_ms: float, seed: int = 1) -> None:
-    """The synthetic acquisition node: every burst, each tracker's readings since the last one
-    as one batch on obsbatch/<device> (noise drawn with the site's σ)."""
-    from lvmd import obsbatch
-    from lvmd.bus import Bus
-    from lvmd.model import Observation
-    from lvmd.siteload import load_site
+Burst = tuple[int, list[tuple[str, bytes, int, int]]]
 
-    site = load_site(site_file)
-    bus = Bus(site.name, site.zenoh)
+
+def prepare(site, seconds: float, burst_ms: float, seed: int = 1) -> list[Burst]:
+    """Every burst of the run, encoded before it starts: (its time after the start in ns, each
+    tracker's lvm.obsbatch/1 batch as (device, bytes, offset of its rows, rows)). The readings' `t_ns` are
+    relative to the start (noise drawn with the site's σ); `send` adds the start time, so the
+    publisher's work during the run is a put per burst, not an `Observation` per reading."""
+    from lvmd import obsbatch
+    from lvmd.model import Observation
+
     ids = tracker_ids(len(site.devices))
     k = len(ids)
     pos = np.array([site.sensors[s].position for _, s, _ in ids])
     Rt = np.array([site.sensors[s].R.T for _, s, _ in ids])
     rng = np.random.default_rng(seed)
-    seq = [0] * k
     period_ns = int(1e9 / RATE_HZ)
-    t0_ns = time.time_ns()
-    next_ns = t0_ns
-    sent = 0
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        now = time.time_ns()
-        n = (now - next_ns) // period_ns + 1
-        if n <= 0:
-            time.sleep(burst_ms / 1e3)
-            continue
-        t_ns = next_ns + period_ns * np.arange(n)
-        next_ns += n * period_ns
-        X = target_positions((t_ns - t0_ns) / 1e9, k)  # (k, n, 3)
-        loc = np.einsum("kij,knj->kni", Rt, X - pos[:, None, :])
-        d = np.linalg.norm(loc, axis=-1)
-        s_d = SIGMA["d"] + SIGMA["d_rel"] * d
-        meas = np.stack([d + rng.normal(0.0, s_d),
-                         np.arctan2(loc[..., 1], loc[..., 0]) + rng.normal(0.0, SIGMA["theta"], d.shape),
-                         np.arcsin(loc[..., 2] / d) + rng.normal(0.0, SIGMA["phi"], d.shape)], -1)
+    per_burst = max(1, round(burst_ms * 1e6 / period_ns))
+    n = int(seconds * RATE_HZ) // per_burst * per_burst
+    t_ns = period_ns * np.arange(n)
+    X = target_positions(t_ns / 1e9, k)  # (k, n, 3)
+    loc = np.einsum("kij,knj->kni", Rt, X - pos[:, None, :])
+    d = np.linalg.norm(loc, axis=-1)
+    s_d = SIGMA["d"] + SIGMA["d_rel"] * d
+    meas = np.stack([d + rng.normal(0.0, s_d),
+                     np.arctan2(loc[..., 1], loc[..., 0]) + rng.normal(0.0, SIGMA["theta"], d.shape),
+                     np.arcsin(loc[..., 2] / d) + rng.normal(0.0, SIGMA["phi"], d.shape)], -1).tolist()
+    var = (s_d**2).tolist()
+    bursts = []
+    for b in range(0, n, per_burst):
+        batches = []
         for j, (dev, sensor, target) in enumerate(ids):
-            obs = []
-            for m in range(n):
-                cov = np.diag([s_d[j, m] ** 2, SIGMA["theta"] ** 2, SIGMA["phi"] ** 2])
-                obs.append(Observation(site.name, sensor, target, int(t_ns[m]), seq[j], "hybrid",
-                                       {"d": float(meas[j, m, 0]), "theta": float(meas[j, m, 1]),
-                                        "phi": float(meas[j, m, 2])}, cov, t_host_ns=now))
-                seq[j] += 1
-            bus.put(bus.keys.obsbatch(dev), obsbatch.encode(obs, dev), None)
-        sent += n * k
-        time.sleep(burst_ms / 1e3)
+            obs = [Observation(site.name, sensor, target, int(t_ns[m]), m, "hybrid",
+                               dict(zip(("d", "theta", "phi"), meas[j][m], strict=True)),
+                               np.diag([var[j][m], SIGMA["theta"] ** 2, SIGMA["phi"] ** 2]), t_host_ns=0)
+                   for m in range(b, b + per_burst)]
+            payload = obsbatch.encode(obs, dev)
+            _, _, h, rows = obsbatch.PREAMBLE.unpack_from(payload)
+            batches.append((dev, payload, obsbatch.PREAMBLE.size + h, rows))
+        # a burst goes when its last reading is due, as a node reading its devices every burst_ms
+        bursts.append((int(t_ns[b + per_burst - 1]), batches))
+    return bursts
+
+
+def send(bus, bursts: list[Burst], obs_wire: str) -> int:
+    """Put each burst when it is due: every tracker's batch (`obs_wire` "batch", one sample per
+    device read as an acquisition node's default) or all of them in one lvm.obsnode/1 sample
+    ("node"). Each row's `t_ns` gets the start time added and `t_host_ns` the time of the put."""
+    from lvmd import obsbatch, obsnode
+
+    dtype = obsbatch.row_dtype(())
+    node_key, sent = bus.keys.obsnode("stress"), 0
+    t0_ns = time.time_ns()
+    for due_ns, batches in bursts:
+        wait = (t0_ns + due_ns - time.time_ns()) / 1e9
+        if wait > 0:
+            time.sleep(wait)
+        now = time.time_ns()
+        parts = []
+        for _, payload, offset, n in batches:
+            buf = bytearray(payload)
+            rows = np.frombuffer(buf, dtype=dtype, count=n, offset=offset)
+            rows["t_ns"] += t0_ns
+            rows["t_host_ns"] = now
+            parts.append(bytes(buf))
+            sent += n
+        if obs_wire == "node":
+            for sample in obsnode.join(parts):
+                bus.put(node_key, sample, None)
+        else:
+            for (device, *_), part in zip(batches, parts, strict=True):
+                bus.put(bus.keys.obsbatch(device), part, None)
+    return sent
+
+
+def publish(site_file: str, seconds: float, burst_ms: float, obs_wire: str, seed: int = 1) -> None:
+    """The synthetic acquisition node (`--publish`): prepare every burst, say "ready" on stdout,
+    then send them as they fall due."""
+    from lvmd.bus import Bus
+    from lvmd.siteload import load_site
+
+    site = load_site(site_file)
+    t = time.monotonic()
+    bursts = prepare(site, seconds, burst_ms, seed)
+    print(json.dumps({"ready": len(bursts), "prepare_s": round(time.monotonic() - t, 1)}), flush=True)
+    bus = Bus(site.name, site.zenoh)
+    sent = send(bus, bursts, obs_wire)
     print(json.dumps({"published": sent}), flush=True)
     bus.close()
 
@@ -133,11 +174,38 @@ def split(targets: list[str], p: int) -> list[list[str]]:
     return [targets[i::p] for i in range(p)]
 
 
+def points_rate(made: dict[str, list[tuple[int, int]]], t0_ns: int, t1_ns: int) -> float:
+    """Points made per second by all partitions over [t0, t1]: per partition, the difference of its
+    points counters between its last status sample at or before t0 and its first at or after t1
+    (a status sample a second), over their times."""
+    rate = 0.0
+    for samples in made.values():
+        before = [s for s in samples if s[0] <= t0_ns] or samples[:1]
+        after = [s for s in samples if s[0] >= t1_ns] or samples[-1:]
+        (ta, na), (tb, nb) = before[-1], after[0]
+        if tb > ta:
+            rate += (nb - na) / ((tb - ta) / 1e9)
+    return rate
+
+
+def wait_ready(log: Path, proc: subprocess.Popen, timeout_s: float = 300.0) -> dict:
+    """The publisher's "ready" line (it has prepared every burst and now sends)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        for line in log.read_text().splitlines():
+            if line.startswith('{"ready"'):
+                return json.loads(line)
+        if proc.poll() is not None:
+            raise SystemExit(f"the publisher stopped before it was ready: {log.read_text()[-2000:]}")
+        time.sleep(0.2)
+    raise SystemExit(f"the publisher was not ready after {timeout_s:.0f} s ({log})")
+
+
 def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: float, work: Path,
-            point_wire: str = "batch") -> dict:
+            point_wire: str = "batch", obs_wire: str = "node", latency_targets: int = 2) -> dict:
     """One run: the publisher, `partitions` fusion nodes and this process's subscriber."""
     from lvmd.bus import Bus, client_settings
-    from lvmd.pointbatch import PointFeed
+    from lvmd.pointbatch import point_dicts
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -149,14 +217,16 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
     site_fuse = work / "site.toml"
     site_fuse.write_text(dump_site_toml(doc, f"benchmarks/stress.py: {k} trackers at 1 kHz"))
     procs: dict[str, subprocess.Popen] = {}
-    total = warmup + seconds + 3.0
+    targets = [t for *_, t in tracker_ids(k)]
+    total = warmup + seconds + 6.0  # the fusion nodes start after the publisher is ready
     try:
+        log = work / "publisher.log"
         procs["publisher"] = subprocess.Popen(
             [sys.executable, __file__, "--publish", str(site_pub), "--seconds", str(total),
-             "--burst-ms", str(burst_ms)],
-            stdout=open(work / "publisher.log", "w"), stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
-        time.sleep(1.0)
-        targets = [t for *_, t in tracker_ids(k)]
+             "--burst-ms", str(burst_ms), "--obs-wire", obs_wire],
+            stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
+        ready = wait_ready(log, procs["publisher"])
+        print(f"  publisher ready: {ready['ready']} bursts prepared in {ready['prepare_s']} s", flush=True)
         for i, part in enumerate(split(targets, partitions)):
             extra = ["--targets", ",".join(part)] if partitions > 1 else []
             procs[f"fuse-{i + 1}"] = subprocess.Popen(
@@ -169,30 +239,39 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
         lat: list[int] = []
         counting = [False]
         status: dict[str, dict] = {}
+        made: dict[str, list[tuple[int, int]]] = {}  # partition → (status t_ns, points made so far)
 
-        def on_points(points: list[dict]) -> None:
+        def on_points(key: str, payload: bytes) -> None:
             t = time.time_ns()
             if counting[0]:
+                points = point_dicts(payload)
                 with lock:
                     lat.extend(t - p["t_ns"] for p in points)
 
         def on_status(key: str, payload: bytes) -> None:
             d = json.loads(payload)
             if d.get("device") == "fusion":
-                status[json.dumps(d.get("partition"))] = d
+                part = json.dumps(d.get("partition"))
+                status[part] = d
+                points = sum(v for c, v in (d.get("counters") or {}).items() if c.startswith("points:"))
+                made.setdefault(part, []).append((d["t_ns"], points))
 
-        feed = PointFeed(bus, on_points)
+        # latency from a few targets' points (every target's would make this subscriber the load)
+        subs = [bus.subscribe(bus.keys.pointbatch(t), on_points) for t in targets[:latency_targets]]
         bus.subscribe(bus.keys.status("fusion"), on_status)
         time.sleep(warmup)
         c0 = {n: cpu_s(p.pid) for n, p in procs.items()}
+        c0["subscriber"] = cpu_s(os.getpid())
         counting[0] = True
-        t0 = time.monotonic()
+        t0, t0_ns = time.monotonic(), time.time_ns()
         time.sleep(seconds)
         counting[0] = False
-        dt = time.monotonic() - t0
+        dt, t1_ns = time.monotonic() - t0, time.time_ns()
         c1 = {n: cpu_s(p.pid) for n, p in procs.items() if p.poll() is None}
-        time.sleep(1.2)  # a last status sample of each node
-        feed.undeclare()
+        c1["subscriber"] = cpu_s(os.getpid())
+        time.sleep(1.5)  # a status sample of each node after the window
+        for sub in subs:
+            sub.undeclare()
         bus.close()
         with lock:
             ms = np.array(lat, float) / 1e6
@@ -200,7 +279,9 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
         return {
             "partitions": partitions,
             "offered_obs_per_s": k * RATE_HZ,
-            "points_per_s": len(ms) / dt,
+            "points_per_s": points_rate(made, t0_ns, t1_ns),
+            "latency_targets": targets[:latency_targets],
+            "latency_points": len(ms),
             "latency_p50_ms": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
             "latency_p99_ms": float(np.percentile(ms, 99)) if len(ms) else float("nan"),
             "cpu_percent": {n: 100.0 * (c1[n] - c0[n]) / dt for n in c1},
@@ -224,20 +305,27 @@ def main() -> None:
                     help="how often the synthetic node reads its devices (default 5 ms: 5 readings per batch)")
     ap.add_argument("--point-wire", choices=["batch", "json"], default="batch",
                     help="how the fusion nodes publish points (default batch: lvm.pointbatch/1)")
+    ap.add_argument("--obs-wire", choices=["node", "batch"], default="node",
+                    help="how the synthetic node sends a burst (default node: one lvm.obsnode/1 sample of every "
+                         "tracker's batch, as `obs_wire = \"node\"`; batch: a sample per tracker)")
+    ap.add_argument("--latency-targets", type=int, default=2,
+                    help="targets whose points this script receives for the latency (default 2); points/s "
+                         "is every target's, from the fusion nodes' status counters")
     ap.add_argument("--json", action="store_true", help="print the results as JSON too")
     ap.add_argument("--publish", metavar="SITE", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.publish:
-        publish(args.publish, args.seconds, args.burst_ms)
+        publish(args.publish, args.seconds, args.burst_ms, args.obs_wire)
         return
     work = Path(tempfile.mkdtemp(prefix="lvmd-stress-"))
     results = []
     for p in [int(x) for x in args.partitions.split(",")]:
-        r = measure(args.trackers, p, args.seconds, args.warmup, args.burst_ms, work, args.point_wire)
+        r = measure(args.trackers, p, args.seconds, args.warmup, args.burst_ms, work, args.point_wire, args.obs_wire,
+                    args.latency_targets)
         results.append(r)
         fuse_cpu = sum(v for n, v in r["cpu_percent"].items() if n.startswith("fuse"))
         print(f"{p} partition(s): offered {r['offered_obs_per_s']:.0f} obs/s, fused {r['points_per_s']:.0f} points/s; "
-              f"latency p50 {r['latency_p50_ms']:.1f} ms p99 {r['latency_p99_ms']:.1f} ms; queues {r['queues']}; "
+              f"latency ({len(r['latency_targets'])} targets, {r['latency_points']} points) p50 {r['latency_p50_ms']:.1f} ms p99 {r['latency_p99_ms']:.1f} ms; queues {r['queues']}; "
               f"cpu " + ", ".join(f"{n} {v:.0f} %" for n, v in r["cpu_percent"].items())
               + f" (fusion {fuse_cpu:.0f} %); lost {r['lost']}", flush=True)
     base = results[0]["points_per_s"]
