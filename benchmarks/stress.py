@@ -289,6 +289,8 @@ def measure(k: int, partitions: int, seconds: float, warmup: float, burst_ms: fl
             "lost": {c: sum((s.get("counters") or {}).get(c, 0) for s in fused)
                      for c in ("seq_gaps", "missing", "queue_full", "late_observations")},
             "sequence": [s.get("sequence") for s in fused],
+            "tracker": [s.get("tracker") for s in fused],
+            "busy_s": [s.get("busy_s") for s in fused],
         }
     finally:
         for p in procs.values():

@@ -39,6 +39,15 @@ MAX_BATCH = 2000
 REPORT_FLUSH_S = 0.05
 
 
+def _where(key: str, part: int | None) -> str:
+    """Where a batch is, for its errors: its key, and its part of a node sample."""
+    return key if part is None else f"{key} part {part}"
+
+
+#: The row fields a partition reads of another partition's batch (`_other_partition`).
+_SKIP_FIELDS = ["sensor", "target", "nulls", "seq"]
+
+
 class FusionLoop(ColumnarIntake):
     """Subscribes to every observation of the site, builds epochs, fuses and publishes points."""
 
@@ -156,17 +165,17 @@ class FusionLoop(ColumnarIntake):
     def _read_any(self, key: str, payload: bytes) -> list[Observation]:
         """The valid observations of a sample, as objects (the warm-up sorts them by time)."""
         if "/obsbatch/" in key:
-            opened = self._open_batch(key, payload, key, columnar=False)
+            opened = self._open_batch(key, payload, None, columnar=False)
             return [] if opened is None else opened[1]
         obs = self._read(key, payload)
         return [] if obs is None else [obs]
 
     def _open_batch(
-        self, key: str, payload: bytes, where: str, columnar: bool
+        self, key: str, payload: bytes, part: int | None, columnar: bool
     ) -> tuple[obscolumns.Columns | None, list[Observation]] | None:
         """A batch read: (its checked columns, []) when `columnar` and every row passes
         (lvmd.obscolumns), else (None, its valid observations) with each refused row counted and
-        reported at `where` (a node sample's part says which); None when the batch is refused
+        reported at `key` (and the `part` of a node sample); None when the batch is refused
         whole (counted and reported) or holds other partitions' targets only."""
         try:
             batch = obsbatch.read_batch(payload)
@@ -175,20 +184,22 @@ class FusionLoop(ColumnarIntake):
             cols = self._columns(batch) if columnar else None
             obs, bad = ([], []) if cols is not None else obsbatch.decode_batch(batch)
         except WireError as e:
+            where = _where(key, part)
             self._reject("bad_batches", "rejected_input", key, error=str(e.located(where)), sample=payload[:80].hex())
             return None
         except Exception as e:  # no sample may stop fusion; a decoder bug is reported
-            log.exception("a batch on %s could not be read", where)
+            log.exception("a batch on %s could not be read", _where(key, part))
             self._reject("bad_batches", "rejected_input", key, error=f"unreadable: {e!r}", sample=payload[:80].hex())
             return None
         for row, why in bad:
-            self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{where} row {row}")))
+            self._reject("bad_samples", "rejected_input", key, error=str(why.located(f"{_where(key, part)} row {row}")))
         self.counters["batches"] += 1
         return cols, obs
 
-    def _ingest_batch(self, key: str, payload: bytes, where: str = "") -> list:
-        """Place a batch's observations; returns the epochs they closed."""
-        opened = self._open_batch(key, payload, where or key, self.columnar)
+    def _ingest_batch(self, key: str, payload: bytes, part: int | None = None) -> list:
+        """Place a batch's observations (`part`: its place in a node sample); returns the epochs
+        they closed."""
+        opened = self._open_batch(key, payload, part, self.columnar)
         if opened is None:
             return []
         cols, obs = opened
@@ -207,7 +218,7 @@ class FusionLoop(ColumnarIntake):
         self.counters["node_samples"] += 1
         closed = []
         for i, part in enumerate(parts):
-            closed += self._ingest_batch(key, part, f"{key} part {i}")
+            closed += self._ingest_batch(key, part, i)
         return closed
 
     def _other_partition(self, batch: obsbatch.Batch) -> bool:
@@ -219,13 +230,22 @@ class FusionLoop(ColumnarIntake):
         assert self.targets is not None
         if self.targets.intersection(h["targets"]):
             return False
-        rows = batch.rows()
-        sensors, targets, nulls = rows["sensor"], rows["target"], rows["nulls"] & obsbatch.NULL_TARGET
-        if (sensors >= len(h["sensors"])).any() or ((targets >= len(h["targets"])) & (nulls == 0)).any():
-            return False
-        names, tnames, seqs = h["sensors"], h["targets"], rows["seq"].tolist()
-        for s_i, t_i, null, seq in zip(sensors.tolist(), targets.tolist(), nulls.tolist(), seqs, strict=True):
-            self.gaps.see(stream_name(names[s_i], None if null else tnames[t_i]), seq)
+        names, tnames = h["sensors"], h["targets"]
+        rows = batch.rows()[_SKIP_FIELDS].tolist()  # (sensor, target, nulls, seq) per row, in one call
+        for s_i, t_i, nulls, _ in rows:
+            if s_i >= len(names) or (not nulls & obsbatch.NULL_TARGET and t_i >= len(tnames)):
+                return False
+        # runs of one stream's consecutive seqs (a device read) are accounted in one call
+        run_stream, run_first, run_n = "", 0, 0
+        for s_i, t_i, nulls, seq in rows:
+            stream = stream_name(names[s_i], None if nulls & obsbatch.NULL_TARGET else tnames[t_i])
+            if run_n and stream == run_stream and seq == run_first + run_n:
+                run_n += 1
+                continue
+            if run_n:
+                self.gaps.see_run(run_stream, run_first, run_n)
+            run_stream, run_first, run_n = stream, seq, 1
+        self.gaps.see_run(run_stream, run_first, run_n)
         self.counters["other_partition"] += batch.n
         self.counters["batches"] += 1
         return True

@@ -113,6 +113,19 @@ class GapTracker:
             )
         return 0
 
+    def see_run(self, sensor: str, first: int, count: int) -> int:
+        """Account `count` samples with seq first, first + 1, …: what `count` calls of `see` at
+        one instant do (a batch of one stream), in one; returns the samples missing before `first`."""
+        missing = self.see(sensor, first)
+        if count > 1:
+            s = self.sensors[sensor]
+            s.received += 1
+            s.last = first + 1
+            self._maybe_report(sensor, s)  # as `see(first + 1)`; the rest of the run reports nothing more
+            s.received += count - 2
+            s.last = first + count - 1
+        return missing
+
     def _maybe_report(self, sensor: str, s: SensorSeq, **where: int) -> None:
         if not s.unreported or self.report is None:
             return

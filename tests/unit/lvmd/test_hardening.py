@@ -145,6 +145,24 @@ def test_gap_tracker_reports_gaps_resets_and_duplicates():
     assert g.summary()["a"]["received"] == 9      # 1 2 3 7 9 10 10 1 2
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["a", "b"]), st.integers(0, 12), st.integers(1, 4), st.booleans()),
+                max_size=12))
+def test_a_run_of_seqs_is_accounted_as_its_samples_one_by_one(runs):
+    """`see_run` (a batch of one stream, lvmd.fusion_loop `_other_partition`) reports and counts
+    what `see` does for each of its seqs, with gaps, duplicates and restarts between runs."""
+    one, many = [], []
+    now = [0.0]
+    by_one = GapTracker(lambda e, f: one.append((e, f)), clock=lambda: now[0])
+    by_run = GapTracker(lambda e, f: many.append((e, f)), clock=lambda: now[0])
+    for stream, first, count, later in runs:
+        now[0] += 1.5 if later else 0.1  # some runs after the report period, some inside it
+        assert by_run.see_run(stream, first, count) == sum([by_one.see(stream, q) for q in range(first, first + count)])
+    by_one.flush()
+    by_run.flush()
+    assert many == one and by_run.summary() == by_one.summary() and by_run.totals == by_one.totals
+
+
 def test_gap_tracker_flush_reports_what_was_held_back():
     events = []
     g = GapTracker(lambda e, f: events.append(f), clock=lambda: 0.0)

@@ -13,6 +13,7 @@ from lvmd.fusion_loop import FusionLoop
 from lvmd.intake import cheap_reject
 from lvmd.model import Observation
 from lvmd.obsfeed import decode_sample
+from lvmd.sequence import GapTracker, stream_name
 from lvmd.site import parse_site
 
 SITE = {"site": {"name": "lab"},
@@ -79,6 +80,20 @@ def test_a_partition_skips_other_targets_batches_but_still_sees_their_gaps(monke
     assert loop.counters["other_partition"] == 3 + 2 + 1 and loop.counters["observations"] == 1
     assert loop.counters["batches"] == 3
     assert loop.status()["partition"] == ["A"]
+
+
+def test_a_partition_accounts_interleaved_streams_of_others_batches_row_by_row():
+    """Another partition's batch whose rows alternate between streams, repeat or jump: the same
+    summary as a tracker that saw each row (`_other_partition` accounts runs in one call)."""
+    loop = FusionLoop(parse_site(copy.deepcopy(SITE), "lab.toml"), Bus(), now_ns=lambda: T0, targets={"A"})
+    rows = [("s0", 1, "B"), ("s0", 2, "B"), ("s1", 1, "B"), ("s0", 3, "B"), ("s0", 3, "B"), ("s0", 7, "B"),
+            ("s1", 2, None), ("s1", 3, None), ("s0", 8, "B"), ("s0", 2, "B"), ("s0", 3, "B")]
+    loop.ingest(KEY, obsbatch.encode([_obs(s, q, t) for s, q, t in rows]))
+    reference = GapTracker()
+    for s, q, t in rows:
+        reference.see(stream_name(s, t), q)
+    assert loop.gaps.summary() == reference.summary() and loop.gaps.totals == reference.totals
+    assert loop.counters["other_partition"] == len(rows) and loop.counters["observations"] == 0
 
 
 def test_a_bad_batch_is_counted_reported_and_the_stream_goes_on():
