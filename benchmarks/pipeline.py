@@ -178,6 +178,9 @@ def report(res: dict, soak: bool, verbose: bool = False) -> None:
             a, b = l["since_t_ns"], l["since_host"]
             print(f"  {dev:<10} obs: measurement → subscriber p50 {a['p50_ms']:8.2f} p99 {a['p99_ms']:8.2f} ms;"
                   f" host arrival → subscriber p50 {b['p50_ms']:8.2f} p99 {b['p99_ms']:8.2f} ms")
+    if verbose:
+        for target, l in res.get("tracked_latency_by_target", {}).items():
+            print(f"  {target:<10} tracked points n={l['n']:<6} p50 {l['p50_ms']:8.2f} p99 {l['p99_ms']:8.2f} ms")
     losses = {}
     for dev, s in st.items():
         for k, v in (s.get("counters") or {}).items():
@@ -221,7 +224,7 @@ def main() -> None:
                     help="seconds of each floor run (benchmarks/floor.py) after the measurement; 0: no floor")
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
     ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
-    ap.add_argument("--verbose", action="store_true", help="latency per device")
+    ap.add_argument("--verbose", action="store_true", help="latency per device and per tracked target")
     args = ap.parse_args()
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
               args.obs_wire, args.point_wire)

@@ -6,6 +6,7 @@ samples. Writes a JSON summary to `--out`."""
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import threading
 import time
@@ -30,6 +31,7 @@ def main() -> None:
     bus = Bus(args.site, client_settings(args.connect))
     lock = threading.Lock()
     lat: dict[str, list[float]] = defaultdict(list)
+    target_lat: dict[str, list[float]] = defaultdict(list)   # tracked points, per target
     obs_lat: list[float] = []
     dev_lat: dict[str, list[tuple[float, float]]] = defaultdict(list)   # (recv − t_ns, recv − t_host_ns)
     counts: Counter[str] = Counter()
@@ -47,7 +49,10 @@ def main() -> None:
         with lock:
             counts["point_samples"] += 1
             for p in points:
-                lat[p.get("method", "?")].append((now - p["t_ns"]) / 1e6)
+                ms = (now - p["t_ns"]) / 1e6
+                lat[p.get("method", "?")].append(ms)
+                if p.get("method") == "tracked":
+                    target_lat[p.get("target", "?")].append(ms)
                 counts[f"points:{p.get('verdict')}"] += 1
 
     def on_obs(observations) -> None:  # lvm.obsbatch/1 or lvm.obs/1, decoded by lvmd.obsfeed
@@ -81,6 +86,8 @@ def main() -> None:
 
     subs = [PointFeed(bus, on_points), ObservationFeed(bus, on_obs),
             bus.subscribe(bus.keys.status("*"), on_status)]
+    gc.collect()  # this process's own full collections would count as lvmd's latency (as lvmd.heap)
+    gc.freeze()
     while time.monotonic() < t_start:
         time.sleep(0.05)
     measuring.set()
@@ -103,6 +110,7 @@ def main() -> None:
         out = {"elapsed_s": elapsed, "counts": dict(counts), "latency": {m: pct(v) for m, v in lat.items()},
                "latency_all": pct(every),
                "obs_bus_latency": pct(obs_lat),
+               "tracked_latency_by_target": {t: pct(v) for t, v in sorted(target_lat.items())},
                "obs_latency_by_device": {d: {"since_t_ns": pct([a for a, _ in v]), "since_host": pct([b for _, b in v])}
                                          for d, v in sorted(dev_lat.items())}, "seq_gaps": dict(gaps), "seq_restarts": dict(restarts),
                "status": status}

@@ -3,12 +3,22 @@ measuring its own moving reflector, fused in dynamic mode (a point per update) b
 `lvmd run --role fuse --targets …` processes.
 
 The trackers are synthetic (the issue allows it): one publisher process (`--publish`, this script)
-makes each tracker's hybrid observations (d, θ, φ with the site's σ, book §2.4.2) at 1 kHz and
-publishes them as an acquisition node does, one lvm.obsbatch/1 sample per device read, a read
-every `--burst-ms`. Its seq runs per stream, so the fusion nodes' gap counters see any loss. This
-script subscribes to the points and measures, per partition count P, after `--warmup` seconds:
-points/s (the throughput: every update of every track), end-to-end latency (receipt − the point's
-`t_ns`, the reading's time), the CPU of each process, the fusion nodes' queues and counters.
+makes each tracker's hybrid observations (d, θ, φ with the site's σ, book §2.4.2) at 1 kHz. It
+encodes every burst of the run before it starts (a burst: each tracker's readings of the last
+`--burst-ms`, one lvm.obsbatch/1 batch per tracker), says "ready", then sends each burst when it
+falls due, with the start time added to the readings' `t_ns`: one lvm.obsnode/1 sample per burst
+(`--obs-wire node`, as an acquisition node with `obs_wire = "node"`) or one sample per tracker
+(`--obs-wire batch`). So the load generator costs a put per burst during the run, not an
+`Observation` per reading, and leaves the cores to the fusion nodes (the publisher made its
+observations live before 2026-12-18 and took 26–48 % of a core at 8,000–24,000 observations/s).
+Its seq runs per stream, so the fusion nodes' gap counters see any loss.
+
+This script measures, per partition count P, after `--warmup` seconds:
+- points/s: every point of every target, from the fusion nodes' status counters (`points:*`);
+- end-to-end latency (receipt − the point's `t_ns`, the reading's time) of the points of
+  `--latency-targets` targets, which this script subscribes to (all of them would make this
+  subscriber a load of its own);
+- the CPU of each process (this one as "subscriber"), the fusion nodes' queues and counters.
 
 When the offered load (K kHz) exceeds what one fusion process can do, its queue grows and the
 points/s it achieves is its capacity; the ratio of P = 2 to P = 1 is the scaling the issue asks

@@ -57,7 +57,7 @@ def signature(raw: dict[str, Any]) -> Signature | None:
 
 
 def _leaf_values(raw: dict[str, Any], out: list[Any]) -> list[Any]:
-    """The leaves of a raw object of a known shape, depth first in key order (`obsbatch._leaves`)."""
+    """The leaves of a raw object of a known shape, depth first in key order (`lvmd.rawpaths.raw_leaves`)."""
     for v in raw.values():
         if type(v) is dict:
             _leaf_values(v, out)

@@ -22,6 +22,7 @@ from lvmd import obsnode, service
 from lvmd.batching import Flusher
 from lvmd.bus import Bus
 from lvmd.fusion_loop import STATUS_PERIOD_S, FusionLoop
+from lvmd.heap import freeze_startup_objects
 from lvmd.model import FusedPoint
 from lvmd.recent import RecentObservations, keep_s_for
 from lvmd.site import Site
@@ -112,6 +113,7 @@ class Daemon:
         for s in self.supervisors:
             s.start()
         threading.Thread(target=self._status_loop, name="status", daemon=True).start()
+        freeze_startup_objects()  # full collections then walk what a running daemon makes, not its imports
         log.info(
             "site %s: %d device(s), fusion %s, zenoh %s listen=%s connect=%s",
             self.site.name,

@@ -23,11 +23,10 @@ full 3×3 (zero-padded for 1 or 2 components), `t_device` as int, float or null,
 Why this encoding (measured, benchmarks/obsbatch.py): one numpy structured array decodes with one
 `frombuffer` and validates with array operations, where JSON, CBOR or msgpack would build a Python
 object per field; the JSON header keeps the strings readable and costs one `json.loads` per batch.
-
 `decode` refuses a batch whose structure is wrong (truncated, oversized, inconsistent tables) with
-a `WireError`; it refuses single rows whose values are wrong (a non-positive distance, a covariance
-that is not positive definite, a non-finite number) and returns the rest with the row errors, so
-one bad observation costs that observation only, as with lvm.obs/1 samples.
+a `WireError`, and single rows whose values are wrong (a non-positive distance, a covariance that
+is not positive definite, a non-finite number), returning the rest with the row errors: one bad
+observation costs that observation only, as with lvm.obs/1 samples.
 """
 
 from __future__ import annotations
@@ -45,6 +44,7 @@ import numpy as np
 
 from lvmd.errors import WireError
 from lvmd.model import KIND_COMPONENTS, MAX_ID_LEN, Observation, parse_json
+from lvmd.rawpaths import nest_leaves, raw_leaves
 
 BATCH_SCHEMA = "lvm.obsbatch/1"
 MAGIC = b"LVMB"
@@ -82,29 +82,6 @@ KIND_INDEX = {k: i for i, k in enumerate(KINDS)}
 INT64 = 2**63
 #: Raw columns: (path of keys into the raw object, code); a nested object is flattened to its leaves.
 RawCols = tuple[tuple[tuple[str, ...], str], ...]
-
-
-def _leaves(raw: dict, prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
-    """(path, value) of every leaf of a raw object, depth first in key order; an empty object is a
-    leaf (it has nothing to flatten)."""
-    out: list[tuple[tuple[str, ...], Any]] = []
-    for k, v in raw.items():
-        if isinstance(v, dict) and v and all(isinstance(x, str) for x in v):
-            out += _leaves(v, (*prefix, k))
-        else:
-            out.append(((*prefix, k), v))
-    return out
-
-
-def _nest(paths: list[tuple[str, ...]], values: list[Any]) -> dict[str, Any]:
-    """The raw object of a row from its leaves (the inverse of `_leaves`)."""
-    d: dict[str, Any] = {}
-    for path, v in zip(paths, values, strict=True):
-        node = d
-        for k in path[:-1]:
-            node = node.setdefault(k, {})
-        node[path[-1]] = v
-    return d
 
 
 NULL_BITS = NULL_TARGET | NULL_T_HOST | NULL_T_DEVICE | FLOAT_T_DEVICE
@@ -207,7 +184,7 @@ def encode(observations: Sequence[Observation], device: str = "") -> bytes:
     site = observations[0].site
     sensors, targets, flags, strings = Table(), Table(), Table(), Table()
     raws = [o.raw for o in observations]
-    leaves = [_leaves(r) for r in raws]
+    leaves = [raw_leaves(r) for r in raws]
     paths = [p for p, _ in leaves[0]]
     shared = all(len(x) == len(paths) and all(p == q for (p, _), q in zip(x, paths, strict=True)) for x in leaves)
     if not shared:
@@ -310,12 +287,19 @@ def read_batch(payload: bytes, max_bytes: int = MAX_BATCH_BYTES) -> Batch:
     return Batch(header, raw_cols, n, memoryview(payload)[end:])
 
 
-@functools.lru_cache(maxsize=1024)
 def _header(text: bytes) -> tuple[dict[str, Any], RawCols]:
-    """The parsed and checked header; cached, because one device sends the same header again and
-    again (the same sensor, target and raw columns), so only its first batch pays for the check."""
-    header = parse_json(text, MAX_HEADER_BYTES)
-    return header, _check_header(header)
+    """The parsed and checked header, cached: a device sends the same one again and again. Not one
+    with per-row values (`raw_values`, `raw_rows`): new in every batch, it would push the others
+    out and keep ≈ 25,000 lists alive for every full garbage collection to walk (lvmd.heap)."""
+    per_row = b'"raw_values"' in text or b'"raw_rows"' in text
+    return _parsed_header(text) if per_row else _cached_header(text)
+
+
+def _parsed_header(text: bytes) -> tuple[dict[str, Any], RawCols]:
+    return (header := parse_json(text, MAX_HEADER_BYTES)), _check_header(header)
+
+
+_cached_header = functools.lru_cache(maxsize=256)(_parsed_header)
 
 
 def _ids(header: dict, name: str) -> list:
@@ -419,7 +403,7 @@ def decode_batch(b: Batch) -> tuple[list[Observation], list[tuple[int, WireError
             raw = dict(zip(flat_keys, r[_CORE_VALUES:], strict=True))
         else:
             vals = _raw_values(b.raw_cols, r[_CORE_VALUES:], strings, h, i)
-            raw = dict(zip(flat_keys, vals, strict=True)) if flat_keys is not None else _nest(raw_paths, vals)
+            raw = dict(zip(flat_keys, vals, strict=True)) if flat_keys is not None else nest_leaves(raw_paths, vals)
         out.append(
             Observation(
                 site=site,
@@ -485,7 +469,7 @@ def _raw_values(raw_cols: RawCols, vals: tuple, strings: list, h: dict, row: int
             col = h["raw_values"][str(c)]
             if x >= len(col):
                 raise WireError("raw_values", f"row {row}: raw {'.'.join(path)!r} index {x} outside its values")
-            x = copy.deepcopy(col[x])  # the header is cached: a list or object is copied out
+            x = copy.deepcopy(col[x])  # one list or object per row, even if a header held it twice
         out.append(x)
     return out
 

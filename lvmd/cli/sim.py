@@ -15,6 +15,7 @@ from lvmd.cli.args import Subparsers, out_dir, out_file, positive_float
 from lvmd.cli.console import stop_on_signals
 from lvmd.cli.sessions import node_settings, open_bus
 from lvmd.errors import UsageError
+from lvmd.heap import freeze_startup_objects
 from lvmd.site import DEFAULT_ENDPOINT
 from lvmd.tables import dump_site_toml
 
@@ -144,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
+    freeze_startup_objects()  # the simulators stream in real time too (lvmd.heap)
     try:
         sc.runner.run(stop, duration_s=args.duration, site=doc["site"]["name"])
     finally:

@@ -157,6 +157,26 @@ def test_a_bad_row_costs_that_row_only(field, value, name):
     assert [(row, e.field) for row, e in bad] == [(1, name)]
 
 
+def test_headers_with_per_row_values_are_read_but_not_cached():
+    """A header that repeats is parsed once; one holding per-row values (`raw_values`: a JSON raw
+    column, `raw_rows`: rows of different shapes) is new in every batch and is not kept, so it
+    neither pushes the repeating ones out nor keeps its lists alive (lvmd.heap)."""
+    plain = [obsbatch.encode([_obs(i)]) for i in range(3)]
+    per_row = [obsbatch.encode([_obs(i, raw={"blob": [i, i + 1]})]) for i in range(3)]
+    mixed = [obsbatch.encode([_obs(i), _obs(i + 1, raw={"other": i})]) for i in range(3)]
+    headers = [obsbatch.read_batch(p).header for p in plain]
+    assert headers[0] is headers[1] is headers[2]
+    for payloads, key in ((per_row, "raw_values"), (mixed, "raw_rows")):
+        before = obsbatch._cached_header.cache_info()
+        batches = [obsbatch.read_batch(p) for p in payloads]
+        after = obsbatch._cached_header.cache_info()
+        assert all(key in b.header for b in batches)
+        assert (after.hits, after.misses) == (before.hits, before.misses), f"a {key} header went through the cache"
+    assert [o.raw for p in per_row for o in obsbatch.decode(p)[0]] == [{"blob": [i, i + 1]} for i in range(3)]
+    assert [o.raw for p in mixed for o in obsbatch.decode(p)[0]] == [
+        r for i in range(3) for r in ({"status": 0, "d_m": 5.0, "mode": "ADM"}, {"other": i})]
+
+
 def test_the_json_decode_helper_gives_lvm_obs_1_lines():
     obs = [_obs(i, target=None if i else "P1") for i in range(3)]
     lines = obsbatch.to_obs_json_lines(obsbatch.encode(obs))
