@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import sys
 import threading
 import time
 from collections import Counter, defaultdict
@@ -15,6 +16,7 @@ from collections import Counter, defaultdict
 import numpy as np
 
 from lvmd.bus import Bus, client_settings
+from lvmd.daemon import SWITCH_INTERVAL_S
 from lvmd.obsfeed import ObservationFeed
 from lvmd.pointbatch import PointFeed
 from lvmd.sequence import stream_of
@@ -88,6 +90,7 @@ def main() -> None:
             bus.subscribe(bus.keys.status("*"), on_status)]
     gc.collect()  # this process's own full collections would count as lvmd's latency (as lvmd.heap)
     gc.freeze()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # and so would its callbacks' waits for the GIL (as lvmd.daemon)
     while time.monotonic() < t_start:
         time.sleep(0.05)
     measuring.set()
