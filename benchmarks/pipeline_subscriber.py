@@ -6,7 +6,6 @@ samples. Writes a JSON summary to `--out`."""
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import sys
 import threading
@@ -17,6 +16,7 @@ import numpy as np
 
 from lvmd.bus import Bus, client_settings
 from lvmd.daemon import SWITCH_INTERVAL_S
+from lvmd.heap import freeze_startup_objects
 from lvmd.obsfeed import ObservationFeed
 from lvmd.pointbatch import PointFeed
 from lvmd.sequence import stream_of
@@ -88,8 +88,7 @@ def main() -> None:
 
     subs = [PointFeed(bus, on_points), ObservationFeed(bus, on_obs),
             bus.subscribe(bus.keys.status("*"), on_status)]
-    gc.collect()  # this process's own full collections would count as lvmd's latency (as lvmd.heap)
-    gc.freeze()
+    freeze_startup_objects()  # this process's own full collections would count as lvmd's latency
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # and so would its callbacks' waits for the GIL (as lvmd.daemon)
     while time.monotonic() < t_start:
         time.sleep(0.05)

@@ -235,17 +235,10 @@ class FusionLoop(ColumnarIntake):
         for s_i, t_i, nulls, _ in rows:
             if s_i >= len(names) or (not nulls & obsbatch.NULL_TARGET and t_i >= len(tnames)):
                 return False
-        # runs of one stream's consecutive seqs (a device read) are accounted in one call
-        run_stream, run_first, run_n = "", 0, 0
-        for s_i, t_i, nulls, seq in rows:
-            stream = stream_name(names[s_i], None if nulls & obsbatch.NULL_TARGET else tnames[t_i])
-            if run_n and stream == run_stream and seq == run_first + run_n:
-                run_n += 1
-                continue
-            if run_n:
-                self.gaps.see_run(run_stream, run_first, run_n)
-            run_stream, run_first, run_n = stream, seq, 1
-        self.gaps.see_run(run_stream, run_first, run_n)
+        self.gaps.see_all(
+            (stream_name(names[s_i], None if nulls & obsbatch.NULL_TARGET else tnames[t_i]), seq)
+            for s_i, t_i, nulls, seq in rows
+        )
         self.counters["other_partition"] += batch.n
         self.counters["batches"] += 1
         return True

@@ -296,7 +296,8 @@ def _header(text: bytes) -> tuple[dict[str, Any], RawCols]:
 
 
 def _parsed_header(text: bytes) -> tuple[dict[str, Any], RawCols]:
-    return (header := parse_json(text, MAX_HEADER_BYTES)), _check_header(header)
+    header = parse_json(text, MAX_HEADER_BYTES)
+    return header, _check_header(header)
 
 
 _cached_header = functools.lru_cache(maxsize=256)(_parsed_header)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -125,6 +125,20 @@ class GapTracker:
             s.received += count - 2
             s.last = first + count - 1
         return missing
+
+    def see_all(self, samples: Iterable[tuple[str, int]]) -> None:
+        """Account (stream, seq) samples in order, as `see` does each; the runs of one stream's
+        consecutive seqs (a device read in a batch) go through `see_run`."""
+        run_stream, run_first, run_n = "", 0, 0
+        for stream, seq in samples:
+            if run_n and stream == run_stream and seq == run_first + run_n:
+                run_n += 1
+                continue
+            if run_n:
+                self.see_run(run_stream, run_first, run_n)
+            run_stream, run_first, run_n = stream, seq, 1
+        if run_n:
+            self.see_run(run_stream, run_first, run_n)
 
     def _maybe_report(self, sensor: str, s: SensorSeq, **where: int) -> None:
         if not s.unreported or self.report is None:
