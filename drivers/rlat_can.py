@@ -53,6 +53,7 @@ class _Track:
     lock: tuple[float, float] | None = None  # ψ of fan 1 and fan 2
     candidates: list[tuple[float, float, int]] = field(default_factory=list)
     misses: int = 0
+    published: bool = False  # this revolution's observation is out (published as its fans were decided)
 
 
 def _dpsi(a: float, b: float) -> float:
@@ -76,7 +77,7 @@ class RlatCanDriver(CanDriver):
         Option("max_elevation_deg", float, 40.0, "largest elevation the fan geometry accepts", in_range(0.0, 90.0)),
     )
     clock_tick_s = 1.0  # t_device: the node clock in seconds, unwrapped by the driver
-    clock_fed_by_driver = True  # fed at each pulse frame: an observation comes a revolution later
+    clock_fed_by_driver = True  # fed at each pulse frame: an observation comes up to a revolution later
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -139,6 +140,7 @@ class RlatCanDriver(CanDriver):
         """Give the strobe to the transmitter whose tracked phase predicts it (up to 3 missed
         revolutions); a transmitter not yet tracked claims it if a strobe came one nominal period
         earlier. The smallest residual wins, so a coincidence with another unit cannot steal it."""
+        self._decide_at(diode, t)
         recent = [s for s in self.strobes.get(diode, []) if t - s < 0.1]
         best, owner, revs = self.tol, None, 1
         for sid, tx in self.tx.items():
@@ -171,6 +173,7 @@ class RlatCanDriver(CanDriver):
             self.link.count("missed_strobes", revs - 1)
         tr.t_strobe = t
         tr.pulses = []
+        tr.published = False
 
     def _fan(self, diode: int, t: float) -> None:
         for sid in self.tx:
@@ -179,7 +182,45 @@ class RlatCanDriver(CanDriver):
                 continue
             dt = t - tr.t_strobe
             if 0 <= dt < tr.period:
-                tr.pulses.append((2 * math.pi * dt / tr.period, t))
+                psi = 2 * math.pi * dt / tr.period
+                tr.pulses.append((psi, t))
+                if tr.lock is not None and not tr.published:
+                    self._publish_if_decided(diode, sid, tr, psi)
+
+    def _decide_at(self, diode: int, t: float) -> None:
+        """A strobe of any transmitter at `t` also says how far every locked head on this diode
+        has turned: revolutions whose fans are decided by now go out without waiting for a pulse."""
+        for sid in self.tx:
+            tr = self.tracks.get((diode, sid))
+            if tr is not None and tr.lock is not None and not tr.published and 0 <= t - tr.t_strobe < tr.period:
+                self._publish_if_decided(diode, sid, tr, 2 * math.pi * (t - tr.t_strobe) / tr.period)
+
+    def _locked_hits(self, tr: _Track):
+        """The pulses of this revolution nearest to the locked ψ of each fan, within `track_deg`."""
+        found = [min(tr.pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in tr.lock]
+        return [
+            h for h, want in zip(found, tr.lock, strict=True) if h is not None and _dpsi(h[0], want) < self.track_rad
+        ]
+
+    def _publish_if_decided(self, diode: int, sid: str, tr: _Track, psi: float) -> None:
+        """A locked revolution's observation as soon as its fans are decided: once the head has
+        passed both locked ψ, no later pulse can be nearer to either, so the hits are those the
+        end of the revolution would take. Waiting for the next strobe instead held every
+        observation for the rest of the revolution (15.5 ms median at 50 Hz in workshop-full),
+        which alone put 4.5 % of its tracked points above 10 ms (docs/performance.md). The period is
+        the one tracked up to this revolution's strobe (the end of the revolution would add a tenth
+        of this one's measured period to it). A window that reaches past 0 or 2π (pulses of the
+        revolution's far end may be nearest) still waits for the strobe."""
+        assert tr.lock is not None
+        if not all(self.track_rad <= want <= 2 * math.pi - self.track_rad and psi >= want for want in tr.lock):
+            return
+        hits = self._locked_hits(tr)
+        if len(hits) != 2 or hits[0] is hits[1]:
+            return  # a miss: the strobe's end of the revolution counts it
+        ang, cov, ok = self._angles(sid, tr, hits[0], hits[1])
+        if ok:
+            tr.lock, tr.misses, tr.published = (hits[0][0], hits[1][0]), 0, True
+            self._publish(diode, sid, tr, hits, ang, cov)
 
     def _angles(self, sid: str, tr: _Track, p1, p2):
         tx = self.tx[sid]
@@ -189,14 +230,13 @@ class RlatCanDriver(CanDriver):
         return ang, cov, ok
 
     def _end_revolution(self, diode: int, sid: str, tr: _Track) -> None:
-        """The revolution between the last two strobes of `sid` is complete: associate its fans."""
+        """The revolution between the last two strobes of `sid` is complete: associate its fans
+        (a locked revolution whose observation went out as its fans were decided is done)."""
+        if tr.published:
+            return
         pulses = tr.pulses
         if tr.lock is not None:
-            lock = tr.lock
-            found = [min(pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in lock]
-            hits = [
-                h for h, want in zip(found, lock, strict=True) if h is not None and _dpsi(h[0], want) < self.track_rad
-            ]
+            hits = self._locked_hits(tr)
             if len(hits) == 2 and hits[0] is not hits[1]:
                 ang, cov, ok = self._angles(sid, tr, hits[0], hits[1])
                 if ok:

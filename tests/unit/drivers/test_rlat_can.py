@@ -36,3 +36,84 @@ def test_fuzz_handler(frames):
         except ValueError:
             pass  # counted and reported by the CAN loop
     assert all(np.all(np.isfinite(o.cov)) for o in link.obs)
+
+
+def _replay(events, early: bool):
+    """Feed the simulator's pulse frames to a driver; (observations, the kind of the frame that
+    published each one, that frame's node time)."""
+    from sims.rlat import RlatSimulator
+
+    site = _site()
+    link = RecordingLink()
+    drv = RlatCanDriver(site.devices["rlat-1"], site, link)
+    if not early:  # the end-of-revolution path alone, as before early publication
+        drv._publish_if_decided = lambda *a: None
+    sim = RlatSimulator(default_network(seed=3), server=None)
+    by, at = [], []
+    for t, diode, kind in events:
+        n = len(link.obs)
+        msg = can.Message(arbitration_id=0x301, data=sim.frame(t, diode, kind), is_extended_id=False)
+        drv.handle(msg, int((t + 10.0) * 1e9))
+        by += [kind] * (len(link.obs) - n)
+        at += [t] * (len(link.obs) - n)
+    return link.obs, by, at
+
+
+def test_a_locked_revolution_is_published_once_its_fans_are_decided():
+    """Early publication (docs/protocols/rlat-can.md step 3): the same revolutions and fan hits as
+    the end-of-revolution path, published at a fan frame rather than at the next strobe, with
+    angles that differ only by the period estimate."""
+    events = default_network(seed=3).events(0.0, 2.0)
+    early, by, at = _replay(events, early=True)
+    late, by_late, at_late = _replay(events, early=False)
+
+    def key(o):
+        return (o.sensor, o.target, o.raw["t_fan1_s"], o.raw["t_fan2_s"])
+
+    # the last revolution of a transmitter and diode has no strobe after it in the stream (which
+    # ends at 2 s): only early publication gives it
+    ended = [o for o in early if o.raw["t_strobe_s"] - 1234.5 + o.raw["period_s"] < 2.0]
+    assert len(late) > 300  # 4 transmitters × 2 diodes × 50 Hz × 2 s, less the locking
+    assert sorted(map(key, ended)) == sorted(map(key, late))
+    assert len(early) - len(ended) <= 8
+    assert set(by_late) == {0}  # before: every observation waited for its revolution's end strobe
+    assert by.count(1) > 0.5 * len(early)  # now: most go out at a fan frame, the others at a strobe
+    # never later than the end of the revolution, and sooner for nearly all
+    when_late = {key(o): t for o, t in zip(late, at_late, strict=True)}
+    sooner = 0
+    for o, t in zip(early, at, strict=True):
+        if key(o) in when_late:
+            assert t <= when_late[key(o)]
+            sooner += t < when_late[key(o)]
+    # the rest had no other pulse or strobe on their diode between the second fan and their own
+    # end strobe, which then decides them (8 % here)
+    assert sooner > 0.9 * len(late)
+    # The period is the one tracked up to the revolution's strobe instead of that plus a tenth of
+    # the revolution's own measured period. That tenth is 0.1·(T_meas − T̂), T_meas jittering by
+    # √2·30 ns: |ΔT| < 0.1·4·42 ns ≈ 17 ns at 4σ, so |Δθ| ≤ 2π·ΔT/T ≈ 5 µrad, under half the
+    # ≈ 13 µrad σ of an angle from two 30 ns edges. Half a σ bounds every difference.
+    late_by_key = {key(o): o for o in late}
+    for o in ended:
+        ref = late_by_key[key(o)]
+        sd = np.sqrt(np.diag(ref.cov))
+        for k, name in enumerate(("theta", "phi")):
+            assert abs(o.values[name] - ref.values[name]) < 0.5 * sd[k], (
+                name,
+                o.values[name] - ref.values[name],
+                sd[k],
+            )
+
+
+def test_a_window_at_the_end_of_the_revolution_waits_for_the_strobe():
+    """A locked ψ within `track_deg` of 2π: a pulse just after the next strobe could not be nearer,
+    but one just before it could, so that revolution is decided by the strobe, as before."""
+    site = _site()
+    drv = RlatCanDriver(site.devices["rlat-1"], site, RecordingLink())
+    from drivers.rlat_can import _Track
+
+    tr = _Track(t_strobe=0.0, period=0.02, lock=(1.0, 2 * np.pi - 0.5 * drv.track_rad))
+    tr.pulses = [(1.0, 0.02 / (2 * np.pi)), (6.0, 6.0 * 0.02 / (2 * np.pi))]
+    published = []
+    drv._publish = lambda *a: published.append(a)
+    drv._publish_if_decided(0, next(iter(drv.tx)), tr, 6.0)
+    assert not published and not tr.published
