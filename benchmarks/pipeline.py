@@ -57,7 +57,8 @@ def lvmd(*args: str, log: Path) -> subprocess.Popen:
 
 
 def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2,
-        rate_hz: float = 0.0, obs_wire: str = "batch", point_wire: str = "batch") -> dict:
+        rate_hz: float = 0.0, obs_wire: str = "batch", point_wire: str = "batch", series: str | None = None,
+        obs_objects: bool = False) -> dict:
     work = Path(tempfile.mkdtemp(prefix="lvmd-pipeline-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     site_sim = work / "site.toml"
@@ -87,7 +88,8 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
         out = work / "subscriber.json"
         sub = procs["subscriber"] = subprocess.Popen(
             [sys.executable, str(ROOT / "benchmarks" / "pipeline_subscriber.py"), "--connect", ep,
-             "--site", doc["site"]["name"], "--duration", str(seconds), "--warmup", str(warmup), "--out", str(out)],
+             "--site", doc["site"]["name"], "--duration", str(seconds), "--warmup", str(warmup), "--out", str(out)]
+            + (["--series", series] if series else []) + (["--obs-objects"] if obs_objects else []),
             start_new_session=True, cwd=ROOT)
         time.sleep(warmup)
         c0 = {k: cpu_s(p.pid) for k, p in procs.items()}
@@ -225,9 +227,14 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true", help="keep the work directory (logs, site files)")
     ap.add_argument("--json", action="store_true", help="print the raw result as JSON too")
     ap.add_argument("--verbose", action="store_true", help="latency per device and per tracked target")
+    ap.add_argument("--obs-objects", action="store_true",
+                    help="the measuring subscriber decodes every observation into an Observation, as before "
+                         "this option existed (default: it reads the batches' columns, which costs it less)")
+    ap.add_argument("--series", metavar="NPZ", help="write every observation's receive and host-arrival times "
+                                                    "(ns) and device to this file (benchmarks/tail.py reads it)")
     args = ap.parse_args()
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
-              args.obs_wire, args.point_wire)
+              args.obs_wire, args.point_wire, args.series, args.obs_objects)
     report(res, soak=bool(args.soak), verbose=args.verbose)
     if args.floor_seconds > 0:
         cost_and_floors(res, args.floor_seconds)

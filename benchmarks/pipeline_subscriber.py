@@ -14,12 +14,15 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
+from lvmd import obsbatch, obsnode
 from lvmd.bus import Bus, client_settings
 from lvmd.daemon import SWITCH_INTERVAL_S
 from lvmd.heap import freeze_startup_objects
+from lvmd.model import Observation
+from lvmd.obsbatch import NULL_T_HOST, NULL_TARGET
 from lvmd.obsfeed import ObservationFeed
 from lvmd.pointbatch import PointFeed
-from lvmd.sequence import stream_of
+from lvmd.sequence import stream_name, stream_of
 
 
 def main() -> None:
@@ -29,6 +32,11 @@ def main() -> None:
     ap.add_argument("--duration", type=float, required=True)
     ap.add_argument("--warmup", type=float, default=0.0, help="seconds to ignore first")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--obs-objects", dest="obs_columns", action="store_false",
+                    help="decode every observation into an lvmd Observation (lvmd.obsfeed), as before; "
+                         "by default batches are read from their columns, which costs this process less")
+    ap.add_argument("--series", help="also write every observation's (receive, host arrival) times in ns "
+                                     "and device to this .npz file, to find when the tail happens")
     args = ap.parse_args()
     bus = Bus(args.site, client_settings(args.connect))
     lock = threading.Lock()
@@ -36,6 +44,7 @@ def main() -> None:
     target_lat: dict[str, list[float]] = defaultdict(list)   # tracked points, per target
     obs_lat: list[float] = []
     dev_lat: dict[str, list[tuple[float, float]]] = defaultdict(list)   # (recv − t_ns, recv − t_host_ns)
+    series: list[tuple[int, int, str]] = []   # (receive, host arrival, device), with --series
     counts: Counter[str] = Counter()
     last_seq: dict[str, int] = {}
     gaps: Counter[str] = Counter()
@@ -79,15 +88,68 @@ def main() -> None:
                         counts["json_bytes"] += len(o.to_json())
                     if o.t_host_ns:
                         obs_lat.append((now - o.t_host_ns) / 1e6)
+                        if args.series:
+                            series.append((now, o.t_host_ns, dev))
                     dev_lat[dev].append(((now - o.t_ns) / 1e6, (now - (o.t_host_ns or o.t_ns)) / 1e6))
+
+    def on_batch(batch: obsbatch.Batch, now: int) -> None:
+        """One lvm.obsbatch/1 batch read from its columns: no `Observation` per row, so that this
+        measuring process's own work (it shares the two cores) adds as little queueing as it can."""
+        h = batch.header
+        dev, sensors, targets = h["device"], h["sensors"], h["targets"]
+        rows = batch.rows()
+        cols = zip(rows["t_ns"].tolist(), rows["seq"].tolist(), rows["t_host_ns"].tolist(),
+                   rows["sensor"].tolist(), rows["target"].tolist(), rows["nulls"].tolist(), strict=True)
+        with lock:
+            on = measuring.is_set()
+            for t_ns, seq, t_host, s_i, t_i, bits in cols:
+                stream = stream_name(sensors[s_i], None if bits & NULL_TARGET else targets[t_i])
+                prev = last_seq.get(stream)
+                if prev is not None and on:
+                    if seq > prev + 1:
+                        gaps[dev] += seq - prev - 1
+                    elif seq <= prev:
+                        restarts[dev] += 1
+                last_seq[stream] = seq
+                if not on:
+                    continue
+                counts["obs"] += 1
+                host = 0 if bits & NULL_T_HOST else t_host
+                if host:
+                    obs_lat.append((now - host) / 1e6)
+                    if args.series:
+                        series.append((now, host, dev))
+                dev_lat[dev].append(((now - t_ns) / 1e6, (now - (host or t_ns)) / 1e6))
+            if on:
+                counts["samples_batches"] += 1
+                if counts["samples_batches"] % 50 == 1:  # the lvm.obs/1 size, for benchmarks/floor.py
+                    sample, _ = obsbatch.decode_batch(batch)
+                    if sample:
+                        counts["json_sampled"] += 1
+                        counts["json_bytes"] += len(sample[0].to_json())
+
+    def on_batch_sample(key: str, payload: bytes) -> None:
+        now = time.time_ns()
+        parts = obsnode.split(payload) if "/obsnode/" in key else [payload]
+        if measuring.is_set():
+            with lock:
+                counts["samples"] += 1
+        for part in parts:
+            on_batch(obsbatch.read_batch(part), now)
 
     def on_status(key: str, payload: bytes) -> None:
         s = json.loads(payload)
         with lock:
             status[key.rsplit("/", 1)[-1]] = s
 
-    subs = [PointFeed(bus, on_points), ObservationFeed(bus, on_obs),
-            bus.subscribe(bus.keys.status("*"), on_status)]
+    obs_subs = ([bus.subscribe(bus.keys.obsbatch("*"), on_batch_sample),
+                 bus.subscribe(bus.keys.obsnode("*"), on_batch_sample)] if args.obs_columns else [])
+    subs = [PointFeed(bus, on_points), *obs_subs, bus.subscribe(bus.keys.status("*"), on_status)]
+    if not args.obs_columns:
+        subs.append(ObservationFeed(bus, on_obs))
+    else:  # lvm.obs/1 samples (obs_wire "json"), not the copies of batched ones
+        subs.append(bus.subscribe(bus.keys.obs("*"), lambda k, p: on_obs([Observation.from_json(p)]),
+                                  skip_copies=True))
     freeze_startup_objects()  # this process's own full collections would count as lvmd's latency
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # and so would its callbacks' waits for the GIL (as lvmd.daemon)
     while time.monotonic() < t_start:
@@ -118,6 +180,11 @@ def main() -> None:
                "status": status}
     with open(args.out, "w") as f:
         json.dump(out, f)
+    if args.series:
+        devices = sorted({d for _, _, d in series})
+        np.savez(args.series, recv_ns=np.array([r for r, _, _ in series], np.int64),
+                 host_ns=np.array([h for _, h, _ in series], np.int64), devices=np.array(devices),
+                 device=np.array([devices.index(d) for _, _, d in series], np.int16))
 
 
 if __name__ == "__main__":
