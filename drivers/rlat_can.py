@@ -54,6 +54,7 @@ class _Track:
     candidates: list[tuple[float, float, int]] = field(default_factory=list)
     misses: int = 0
     published: bool = False  # this revolution's observation is out (published as its fans were decided)
+    decide_psi: float = math.inf  # ψ past which this revolution's locked fans are decided (inf: at its end)
 
 
 def _dpsi(a: float, b: float) -> float:
@@ -174,6 +175,7 @@ class RlatCanDriver(CanDriver):
         tr.t_strobe = t
         tr.pulses = []
         tr.published = False
+        tr.decide_psi = self._decide_psi(tr.lock)
 
     def _fan(self, diode: int, t: float) -> None:
         for sid in self.tx:
@@ -184,16 +186,20 @@ class RlatCanDriver(CanDriver):
             if 0 <= dt < tr.period:
                 psi = 2 * math.pi * dt / tr.period
                 tr.pulses.append((psi, t))
-                if tr.lock is not None and not tr.published:
-                    self._publish_if_decided(diode, sid, tr, psi)
+                if psi >= tr.decide_psi:
+                    self._publish_decided(diode, sid, tr)
 
     def _decide_at(self, diode: int, t: float) -> None:
         """A strobe of any transmitter at `t` also says how far every locked head on this diode
         has turned: revolutions whose fans are decided by now go out without waiting for a pulse."""
         for sid in self.tx:
             tr = self.tracks.get((diode, sid))
-            if tr is not None and tr.lock is not None and not tr.published and 0 <= t - tr.t_strobe < tr.period:
-                self._publish_if_decided(diode, sid, tr, 2 * math.pi * (t - tr.t_strobe) / tr.period)
+            if (
+                tr is not None
+                and 0 <= t - tr.t_strobe < tr.period
+                and 2 * math.pi * (t - tr.t_strobe) / tr.period >= tr.decide_psi
+            ):
+                self._publish_decided(diode, sid, tr)
 
     def _locked_hits(self, tr: _Track):
         """The pulses of this revolution nearest to the locked ψ of each fan, within `track_deg`."""
@@ -202,21 +208,25 @@ class RlatCanDriver(CanDriver):
             h for h, want in zip(found, tr.lock, strict=True) if h is not None and _dpsi(h[0], want) < self.track_rad
         ]
 
-    def _publish_if_decided(self, diode: int, sid: str, tr: _Track, psi: float) -> None:
-        """A locked revolution's observation as soon as its fans are decided: once the head has
-        passed both locked ψ, no later pulse can be nearer to either, so the hits are those the
-        end of the revolution would take. Waiting for the next strobe instead held every
-        observation for the rest of the revolution (15.5 ms median at 50 Hz in workshop-full),
-        which alone put 4.5 % of its tracked points above 10 ms (docs/performance.md). The period is
-        the one tracked up to this revolution's strobe (the end of the revolution would add a tenth
-        of this one's measured period to it). A window that reaches past 0 or 2π (pulses of the
-        revolution's far end may be nearest) still waits for the strobe."""
-        assert tr.lock is not None
-        if not all(self.track_rad <= want <= 2 * math.pi - self.track_rad and psi >= want for want in tr.lock):
-            return
+    def _decide_psi(self, lock: tuple[float, float] | None) -> float:
+        """Where a revolution's fans are decided: once the head has passed both locked ψ, no later
+        pulse can be nearer to either, so the hits are those the end of the revolution would take.
+        Waiting for the next strobe instead held every observation for the rest of the revolution
+        (15.5 ms median at 50 Hz in workshop-full), which alone put 4.5 % of its tracked points
+        above 10 ms (docs/performance.md). A window that reaches past 0 or 2π (a pulse at the
+        revolution's far end may be nearest) is decided by the strobe (inf), as is an unlocked track."""
+        if lock is None or not all(self.track_rad <= want <= 2 * math.pi - self.track_rad for want in lock):
+            return math.inf
+        return max(lock)
+
+    def _publish_decided(self, diode: int, sid: str, tr: _Track) -> None:
+        """A locked revolution whose fans are decided: its observation now, with the period tracked
+        up to its strobe (the end of the revolution would add a tenth of this one's measured period).
+        A miss or an invalid pair is left to the strobe, which counts it."""
+        tr.decide_psi = math.inf  # decided once
         hits = self._locked_hits(tr)
         if len(hits) != 2 or hits[0] is hits[1]:
-            return  # a miss: the strobe's end of the revolution counts it
+            return
         ang, cov, ok = self._angles(sid, tr, hits[0], hits[1])
         if ok:
             tr.lock, tr.misses, tr.published = (hits[0][0], hits[1][0]), 0, True

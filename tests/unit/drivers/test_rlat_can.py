@@ -47,7 +47,7 @@ def _replay(events, early: bool):
     link = RecordingLink()
     drv = RlatCanDriver(site.devices["rlat-1"], site, link)
     if not early:  # the end-of-revolution path alone, as before early publication
-        drv._publish_if_decided = lambda *a: None
+        drv._decide_psi = lambda lock: float("inf")
     sim = RlatSimulator(default_network(seed=3), server=None)
     by, at = [], []
     for t, diode, kind in events:
@@ -104,16 +104,15 @@ def test_a_locked_revolution_is_published_once_its_fans_are_decided():
             )
 
 
-def test_a_window_at_the_end_of_the_revolution_waits_for_the_strobe():
-    """A locked ψ within `track_deg` of 2π: a pulse just after the next strobe could not be nearer,
-    but one just before it could, so that revolution is decided by the strobe, as before."""
+def test_a_window_at_either_end_of_the_revolution_waits_for_the_strobe():
+    """A locked ψ within `track_deg` of 2π (or 0): a pulse just after the next strobe could not be
+    nearer, but one at the other end of the revolution could, so that revolution is decided by its
+    strobe, as before. Otherwise it is decided once the head passes the later locked ψ."""
     site = _site()
     drv = RlatCanDriver(site.devices["rlat-1"], site, RecordingLink())
-    from drivers.rlat_can import _Track
-
-    tr = _Track(t_strobe=0.0, period=0.02, lock=(1.0, 2 * np.pi - 0.5 * drv.track_rad))
-    tr.pulses = [(1.0, 0.02 / (2 * np.pi)), (6.0, 6.0 * 0.02 / (2 * np.pi))]
-    published = []
-    drv._publish = lambda *a: published.append(a)
-    drv._publish_if_decided(0, next(iter(drv.tx)), tr, 6.0)
-    assert not published and not tr.published
+    w = drv.track_rad
+    assert drv._decide_psi(None) == float("inf")
+    assert drv._decide_psi((1.0, 2 * np.pi - 0.5 * w)) == float("inf")
+    assert drv._decide_psi((0.5 * w, 3.0)) == float("inf")
+    assert drv._decide_psi((4.0, 1.0)) == 4.0
+    assert drv._decide_psi((w, 2 * np.pi - w)) == 2 * np.pi - w
