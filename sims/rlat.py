@@ -10,6 +10,7 @@ occlusion drops single pulses; a fan reaches elevations up to ±`fan_extent`.
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -172,10 +173,15 @@ class RlatSimulator:
             self.unplug.step(t, self.bus)
             self.server.poll()
             if t + 0.02 > t_done:
-                pending += self.net.events(t_done, t_done + 0.05)
+                # a chunk holds the revolutions whose strobe falls in it, and their fan pulses come
+                # up to a revolution later, after the next chunk's first strobes: merged in time
+                # order, as a receiver sends them (appended, they went out up to 20 ms out of order,
+                # ≈ 18 "clock jumped" resets a second in the driver's clock model)
+                for ev in self.net.events(t_done, t_done + 0.05):
+                    heapq.heappush(pending, ev)
                 t_done += 0.05
             while pending and pending[0][0] <= t:
-                te, d, kind = pending.pop(0)
+                te, d, kind = heapq.heappop(pending)
                 self.server.frame(0x300 + self.node, self.frame(te, d, kind), _time.time())
                 self.stats["events"] += 1
             if t >= next_hb:
