@@ -141,6 +141,11 @@ class GeoComDriver(Driver):
         Option("coordinates_every", int, 10, "cycles between TMC_GetCoordinate cross-checks", positive),
     )
     MAX_TIMEOUTS = 3
+    #: After a line that failed to parse (a bad CRC, a cut line), the request is over once the port
+    #: has been quiet this long (at least one empty read, ≤ the port's 50 ms time-out): its answer
+    #: was that line, and no other comes. Waiting out `timeout_s` instead cost 0.5–1 s per
+    #: corrupted reply (docs/protocols/geocom.md).
+    BAD_REPLY_QUIET_S = 0.02
 
     def __init__(self, device, site, link) -> None:
         super().__init__(device, site, link)
@@ -165,13 +170,19 @@ class GeoComDriver(Driver):
 
     def call(self, port, framer: LineFramer, rpc: int, params=()) -> Reply | None:
         """Send one request and wait for the reply with the same transaction id. Replies with
-        another id (late answers to timed-out requests) are counted and discarded."""
+        another id (late answers to timed-out requests) are counted and discarded. None on
+        time-out, or once the port is quiet `BAD_REPLY_QUIET_S` after a line that did not parse
+        (counted `bad_replies`): the instrument answers each request once, so that was the answer."""
         trid = self._next_trid()
         port.write(format_request(rpc, trid, params, self.crc))
         deadline = self.io.monotonic() + self.timeout
+        bad_at: float | None = None  # when a line that failed to parse came
         while self.io.monotonic() < deadline:
             data = read_available(port)
             if not data:
+                if bad_at is not None and self.io.monotonic() - bad_at >= self.BAD_REPLY_QUIET_S:
+                    self.link.count("bad_replies")
+                    return None
                 continue
             for line in framer.feed(data):
                 self.link.count("lines")
@@ -180,6 +191,7 @@ class GeoComDriver(Driver):
                 except GeoComError as e:
                     self.link.count("parse_errors")
                     self.link.diag("bad_line", device=self.device.id, error=str(e))
+                    bad_at = self.io.monotonic()
                     continue
                 if reply.trid != trid:
                     self.link.count("late_replies")

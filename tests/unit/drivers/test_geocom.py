@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -99,3 +101,39 @@ def test_fuzz_driver_resynchronises_on_the_right_transaction(garbage, cut):
     r = drv.call(FakePort(chunks), LineFramer(1024), 2108, (100, 1))
     assert r is not None and r.trid == 42 and r.floats(3) == [2.0, 1.5, 3.0]
     assert link.counters.get("late_replies", 0) >= 1
+
+
+class QuietPort(FakePort):
+    """A FakePort whose empty read waits for the port's time-out, as pyserial's does."""
+
+    def read(self, n):
+        if not self.chunks:
+            time.sleep(0.005)
+            return b""
+        return super().read(n)
+
+
+def test_a_corrupted_reply_ends_its_request_once_the_port_is_quiet():
+    """The instrument answers each request once: after a line with a bad CRC and a quiet port the
+    request is over (counted `bad_replies`), not after `timeout_s`. It used to wait it out."""
+    link = RecordingLink()
+    drv, _ = _driver(link, timeout_s=2.0)
+    drv._trid = 41
+    t0 = time.monotonic()
+    r = drv.call(QuietPort([b"%R1P,0,42,1:0,2.0,1.5,3.0\r\n"]), LineFramer(1024), 2108, (100, 1))
+    took = time.monotonic() - t0
+    assert r is None
+    assert link.counters.get("parse_errors") == 1 and link.counters.get("bad_replies") == 1
+    assert "timeouts" not in link.counters
+    assert drv.BAD_REPLY_QUIET_S <= took < 0.5  # a quiet 20 ms, not the 2 s time-out
+
+
+def test_the_awaited_reply_after_a_corrupted_line_is_still_taken():
+    """A corrupted late reply of an older request, then the awaited one before the port is quiet."""
+    link = RecordingLink()
+    drv, _ = _driver(link, timeout_s=2.0)
+    drv._trid = 41
+    chunks = [b"%R1P,0,41,1:0,1.0,1.0,1.0\r\n", b"%R1P,0,42:0,2.0,1.5,3.0\r\n"]
+    r = drv.call(QuietPort(chunks), LineFramer(1024), 2108, (100, 1))
+    assert r is not None and r.trid == 42 and r.floats(3) == [2.0, 1.5, 3.0]
+    assert "bad_replies" not in link.counters
