@@ -35,7 +35,8 @@ from lvmd.tables import dump_site_toml  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 #: Driver counters that count observations the device made and lvmd did not get.
-LOSS_COUNTERS = ("lost_events", "lost_frames", "seq_gaps", "missed_revolutions", "timeouts", "dropped")
+LOSS_COUNTERS = ("lost_events", "lost_frames", "seq_gaps", "missed_revolutions", "timeouts", "dropped", "bad_replies",
+                 "cut_packets")
 
 
 

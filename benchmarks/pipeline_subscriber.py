@@ -45,6 +45,7 @@ def main() -> None:
     obs_lat: list[float] = []
     dev_lat: dict[str, list[tuple[float, float]]] = defaultdict(list)   # (recv − t_ns, recv − t_host_ns)
     series: list[tuple[int, int, str]] = []   # (receive, host arrival, device), with --series
+    point_series: list[tuple[int, int, str]] = []   # (receive, t_ns, target) of tracked points, with --series
     counts: Counter[str] = Counter()
     last_seq: dict[str, int] = {}
     gaps: Counter[str] = Counter()
@@ -64,6 +65,8 @@ def main() -> None:
                 lat[p.get("method", "?")].append(ms)
                 if p.get("method") == "tracked":
                     target_lat[p.get("target", "?")].append(ms)
+                    if args.series:
+                        point_series.append((now, p["t_ns"], p.get("target", "?")))
                 counts[f"points:{p.get('verdict')}"] += 1
 
     def on_obs(observations) -> None:  # lvm.obsbatch/1 or lvm.obs/1, decoded by lvmd.obsfeed
@@ -182,9 +185,13 @@ def main() -> None:
         json.dump(out, f)
     if args.series:
         devices = sorted({d for _, _, d in series})
+        targets = sorted({t for _, _, t in point_series})
         np.savez(args.series, recv_ns=np.array([r for r, _, _ in series], np.int64),
                  host_ns=np.array([h for _, h, _ in series], np.int64), devices=np.array(devices),
-                 device=np.array([devices.index(d) for _, _, d in series], np.int16))
+                 device=np.array([devices.index(d) for _, _, d in series], np.int16),
+                 point_recv_ns=np.array([r for r, _, _ in point_series], np.int64),
+                 point_t_ns=np.array([t for _, t, _ in point_series], np.int64), targets=np.array(targets),
+                 point_target=np.array([targets.index(t) for _, _, t in point_series], np.int16))
 
 
 if __name__ == "__main__":
