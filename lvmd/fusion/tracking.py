@@ -218,9 +218,10 @@ class Tracker:
                 self.counters["reordered"] += 1
                 ok = [self._apply(tr, o) for o in redo][-1]
             else:
-                # many later observations already in (a rotary-laser revolution arrives ≈ 20–40 ms
-                # late, behind ~30 tracker readings at 1 kHz): update the present state instead of
-                # re-running them all; the history cannot take it in, so it starts again
+                # many later observations already in (a rotary-laser revolution's time is the
+                # middle of its fans, ≈ 8 ms before its second fan decides it, and arrives behind
+                # the tracker readings of those ms): update the present state instead of re-running
+                # them all; the history cannot take it in, so it starts again
                 self.counters["retrodicted"] += 1
                 ok = self._apply(tr, step, lag_s=(tr.t_ns - t_ns) / 1e9)
                 tr.history.clear()
