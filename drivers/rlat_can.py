@@ -203,10 +203,10 @@ class RlatCanDriver(CanDriver):
 
     def _locked_hits(self, tr: _Track):
         """The pulses of this revolution nearest to the locked ψ of each fan, within `track_deg`."""
-        found = [min(tr.pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in tr.lock]
-        return [
-            h for h, want in zip(found, tr.lock, strict=True) if h is not None and _dpsi(h[0], want) < self.track_rad
-        ]
+        lock = tr.lock
+        assert lock is not None  # only a locked track has hits
+        found = [min(tr.pulses, key=lambda p: _dpsi(p[0], want), default=None) for want in lock]
+        return [h for h, want in zip(found, lock, strict=True) if h is not None and _dpsi(h[0], want) < self.track_rad]
 
     def _decide_psi(self, lock: tuple[float, float] | None) -> float:
         """Where a revolution's fans are decided: once the head has passed both locked ψ, no later
