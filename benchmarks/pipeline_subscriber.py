@@ -1,7 +1,12 @@
 """The separate subscriber process of benchmarks/pipeline.py: joins the daemon's zenoh, and for
 `--duration` seconds records every point's latency (receive time − the point's `t_ns`, the site
-time of the measurement), every observation's sequence gaps per stream (sensor, target; summed per device), and the last status
-samples. Writes a JSON summary to `--out`."""
+time of the measurement), every observation's sequence gaps per stream (sensor, target; summed per
+device), and the last status samples. Writes a JSON summary to `--out`, and with `--series` every
+observation's and tracked point's times (benchmarks/tail.py reads them).
+
+Observation batches are read from their columns (`--obs-objects`: an `Observation` per row, as
+before): this process shares the two cores with lvmd's, and its own per-row objects once added
+≈ 24 ms to the p99 it measured (docs/performance.md, "a ninth session")."""
 
 from __future__ import annotations
 
@@ -35,8 +40,8 @@ def main() -> None:
     ap.add_argument("--obs-objects", dest="obs_columns", action="store_false",
                     help="decode every observation into an lvmd Observation (lvmd.obsfeed), as before; "
                          "by default batches are read from their columns, which costs this process less")
-    ap.add_argument("--series", help="also write every observation's (receive, host arrival) times in ns "
-                                     "and device to this .npz file, to find when the tail happens")
+    ap.add_argument("--series", help="also write every observation's (receive, host arrival) times in ns and "
+                                     "device, and every tracked point's (receive, t_ns) and target, to this .npz")
     args = ap.parse_args()
     bus = Bus(args.site, client_settings(args.connect))
     lock = threading.Lock()
