@@ -11,6 +11,7 @@ before): this process shares the two cores with lvmd's, and its own per-row obje
 from __future__ import annotations
 
 import argparse
+from array import array
 import json
 import sys
 import threading
@@ -45,12 +46,22 @@ def main() -> None:
     args = ap.parse_args()
     bus = Bus(args.site, client_settings(args.connect))
     lock = threading.Lock()
-    lat: dict[str, list[float]] = defaultdict(list)
-    target_lat: dict[str, list[float]] = defaultdict(list)   # tracked points, per target
-    obs_lat: list[float] = []
-    dev_lat: dict[str, list[tuple[float, float]]] = defaultdict(list)   # (recv − t_ns, recv − t_host_ns)
-    series: list[tuple[int, int, str]] = []   # (receive, host arrival, device), with --series
-    point_series: list[tuple[int, int, str]] = []   # (receive, t_ns, target) of tracked points, with --series
+    lat: dict[str, array] = defaultdict(lambda: array("d"))
+    # Every figure is kept in a typed array, not a list of floats or tuples: a full garbage
+    # collection walks every list element, and over a 10-minute soak this process's collections grew
+    # to 668 ms (58 of them, 12.3 s in all), which it then measured as lvmd's latency.
+    target_lat: dict[str, array] = defaultdict(lambda: array("d"))   # tracked points, per target
+    obs_lat = array("d")
+    dev_lat: dict[str, tuple[array, array]] = defaultdict(lambda: (array("d"), array("d")))  # since t_ns, host
+    series = (array("q"), array("q"), array("h"))   # receive, host arrival, device index (--series)
+    point_series = (array("q"), array("q"), array("h"))   # receive, t_ns, target index of tracked points
+    devices: dict[str, int] = {}
+    targets: dict[str, int] = {}
+
+    def keep(columns: tuple[array, array, array], a: int, b: int, index: int) -> None:
+        columns[0].append(a)
+        columns[1].append(b)
+        columns[2].append(index)
     counts: Counter[str] = Counter()
     last_seq: dict[str, int] = {}
     gaps: Counter[str] = Counter()
@@ -71,7 +82,7 @@ def main() -> None:
                 if p.get("method") == "tracked":
                     target_lat[p.get("target", "?")].append(ms)
                     if args.series:
-                        point_series.append((now, p["t_ns"], p.get("target", "?")))
+                        keep(point_series, now, p["t_ns"], targets.setdefault(p.get("target", "?"), len(targets)))
                 counts[f"points:{p.get('verdict')}"] += 1
 
     def on_obs(observations) -> None:  # lvm.obsbatch/1 or lvm.obs/1, decoded by lvmd.obsfeed
@@ -97,8 +108,10 @@ def main() -> None:
                     if o.t_host_ns:
                         obs_lat.append((now - o.t_host_ns) / 1e6)
                         if args.series:
-                            series.append((now, o.t_host_ns, dev))
-                    dev_lat[dev].append(((now - o.t_ns) / 1e6, (now - (o.t_host_ns or o.t_ns)) / 1e6))
+                            keep(series, now, o.t_host_ns, devices.setdefault(dev, len(devices)))
+                    since_t, since_host = dev_lat[dev]
+                    since_t.append((now - o.t_ns) / 1e6)
+                    since_host.append((now - (o.t_host_ns or o.t_ns)) / 1e6)
 
     def on_batch(batch: obsbatch.Batch, now: int) -> None:
         """One lvm.obsbatch/1 batch read from its columns: no `Observation` per row, so that this
@@ -126,8 +139,10 @@ def main() -> None:
                 if host:
                     obs_lat.append((now - host) / 1e6)
                     if args.series:
-                        series.append((now, host, dev))
-                dev_lat[dev].append(((now - t_ns) / 1e6, (now - (host or t_ns)) / 1e6))
+                        keep(series, now, host, devices.setdefault(dev, len(devices)))
+                since_t, since_host = dev_lat[dev]
+                since_t.append((now - t_ns) / 1e6)
+                since_host.append((now - (host or t_ns)) / 1e6)
             if on:
                 counts["samples_batches"] += 1
                 if counts["samples_batches"] % 50 == 1:  # the lvm.obs/1 size, for benchmarks/floor.py
@@ -178,25 +193,21 @@ def main() -> None:
                 "p99_ms": float(np.percentile(a, 99)) if len(a) else None,
                 "max_ms": float(a.max()) if len(a) else None}
     with lock:
-        every = [x for v in lat.values() for x in v]
+        every = np.concatenate([np.asarray(v, float) for v in lat.values()]) if lat else []
         out = {"elapsed_s": elapsed, "counts": dict(counts), "latency": {m: pct(v) for m, v in lat.items()},
                "latency_all": pct(every),
                "obs_bus_latency": pct(obs_lat),
                "tracked_latency_by_target": {t: pct(v) for t, v in sorted(target_lat.items())},
-               "obs_latency_by_device": {d: {"since_t_ns": pct([a for a, _ in v]), "since_host": pct([b for _, b in v])}
-                                         for d, v in sorted(dev_lat.items())}, "seq_gaps": dict(gaps), "seq_restarts": dict(restarts),
+               "obs_latency_by_device": {d: {"since_t_ns": pct(a), "since_host": pct(b)}
+                                         for d, (a, b) in sorted(dev_lat.items())}, "seq_gaps": dict(gaps), "seq_restarts": dict(restarts),
                "status": status}
     with open(args.out, "w") as f:
         json.dump(out, f)
     if args.series:
-        devices = sorted({d for _, _, d in series})
-        targets = sorted({t for _, _, t in point_series})
-        np.savez(args.series, recv_ns=np.array([r for r, _, _ in series], np.int64),
-                 host_ns=np.array([h for _, h, _ in series], np.int64), devices=np.array(devices),
-                 device=np.array([devices.index(d) for _, _, d in series], np.int16),
-                 point_recv_ns=np.array([r for r, _, _ in point_series], np.int64),
-                 point_t_ns=np.array([t for _, t, _ in point_series], np.int64), targets=np.array(targets),
-                 point_target=np.array([targets.index(t) for _, _, t in point_series], np.int16))
+        np.savez(args.series, recv_ns=np.array(series[0], np.int64), host_ns=np.array(series[1], np.int64),
+                 devices=np.array(list(devices)), device=np.array(series[2], np.int16),
+                 point_recv_ns=np.array(point_series[0], np.int64), point_t_ns=np.array(point_series[1], np.int64),
+                 targets=np.array(list(targets)), point_target=np.array(point_series[2], np.int16))
 
 
 if __name__ == "__main__":
