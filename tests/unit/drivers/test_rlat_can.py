@@ -40,7 +40,7 @@ def test_fuzz_handler(frames):
 
 def _replay(events, early: bool):
     """Feed the simulator's pulse frames to a driver; (observations, the kind of the frame that
-    published each one, that frame's node time)."""
+    published each one, that frame's simulator time)."""
     from sims.rlat import RlatSimulator
 
     site = _site()
