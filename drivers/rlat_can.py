@@ -212,9 +212,9 @@ class RlatCanDriver(CanDriver):
         """Where a revolution's fans are decided: once the head has passed both locked ψ, no later
         pulse can be nearer to either, so the hits are those the end of the revolution would take.
         Waiting for the next strobe instead held every observation for the rest of the revolution
-        (15.5 ms median at 50 Hz in workshop-full), which alone put 4.5–4.7 % of its tracked points
-        above 10 ms (docs/performance.md). A window that reaches past 0 or 2π (a pulse at the
-        revolution's far end may be nearest) is decided by the strobe (inf), as is an unlocked track."""
+        (15.5 ms median at 50 Hz in workshop-full; they now arrive 7–9 ms sooner, docs/performance.md).
+        A window that reaches past 0 or 2π (a pulse at the revolution's far end may be nearest) is
+        decided by the strobe (inf), as is an unlocked track."""
         if lock is None or not all(self.track_rad <= want <= 2 * math.pi - self.track_rad for want in lock):
             return math.inf
         return max(lock)
