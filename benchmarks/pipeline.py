@@ -52,19 +52,28 @@ def rss_kb(pid: int, field: str = "VmRSS") -> int:
     return 0
 
 
-def lvmd(*args: str, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=open(log, "w"),
-                            stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
+def watched(cmd: list[str], name: str, stalls: Path | None) -> list[str]:
+    """`cmd` (a Python command line) under benchmarks/stallwatch.py, logging to `stalls/name.log`."""
+    if stalls is None:
+        return cmd
+    return [cmd[0], str(ROOT / "benchmarks" / "stallwatch.py"), str(stalls / f"{name}.log"), *cmd[1:]]
+
+
+def lvmd(*args: str, log: Path, stalls: Path | None = None) -> subprocess.Popen:
+    return subprocess.Popen(watched([sys.executable, "-m", "lvmd.cli", *args], log.stem, stalls),
+                            stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
 
 
 def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, processes: int = 2,
         rate_hz: float = 0.0, obs_wire: str = "batch", point_wire: str = "batch", series: str | None = None,
-        obs_objects: bool = False) -> dict:
+        obs_objects: bool = False, stalls: Path | None = None) -> dict:
     work = Path(tempfile.mkdtemp(prefix="lvmd-pipeline-"))
+    if stalls is not None:
+        stalls.mkdir(parents=True, exist_ok=True)
     ep = f"tcp/127.0.0.1:{free_port()}"
     site_sim = work / "site.toml"
     sim = lvmd("sim", "--scenario", scenario, "--site-out", str(site_sim), "--dir", str(work), "--zenoh", ep,
-               log=work / "sim.log")
+               log=work / "sim.log", stalls=stalls)
     procs = {"sim": sim}
     try:
         t_end = time.monotonic() + 30
@@ -80,17 +89,18 @@ def run(seconds: float, warmup: float, mode: str, scenario: str, keep: bool, pro
                                             f"tracked points ≤ {rate_hz or 'every update'} Hz per target"))
         if processes == 1:
             daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--obs-wire", obs_wire,
-                                            "--point-wire", point_wire, log=work / "daemon.log")
+                                            "--point-wire", point_wire, log=work / "daemon.log", stalls=stalls)
         else:   # acquisition and fusion in two processes, each with its own interpreter lock
             daemon = procs["daemon"] = lvmd("run", "--site", str(site), "--role", "acquire", "--obs-wire", obs_wire,
-                                            log=work / "daemon.log")
+                                            log=work / "daemon.log", stalls=stalls)
             procs["fuse"] = lvmd("run", "--site", str(site), "--role", "fuse", "--connect", ep,
-                                 "--point-wire", point_wire, log=work / "fuse.log")
+                                 "--point-wire", point_wire, log=work / "fuse.log", stalls=stalls)
         out = work / "subscriber.json"
-        sub = procs["subscriber"] = subprocess.Popen(
+        sub = procs["subscriber"] = subprocess.Popen(watched(
             [sys.executable, str(ROOT / "benchmarks" / "pipeline_subscriber.py"), "--connect", ep,
              "--site", doc["site"]["name"], "--duration", str(seconds), "--warmup", str(warmup), "--out", str(out)]
             + (["--series", series] if series else []) + (["--obs-objects"] if obs_objects else []),
+            "subscriber", stalls),
             start_new_session=True, cwd=ROOT)
         time.sleep(warmup)
         c0 = {k: cpu_s(p.pid) for k, p in procs.items()}
@@ -231,11 +241,14 @@ def main() -> None:
     ap.add_argument("--obs-objects", action="store_true",
                     help="the measuring subscriber decodes every observation into an Observation, as before "
                          "this option existed (default: it reads the batches' columns, which costs it less)")
+    ap.add_argument("--stalls", metavar="DIR", type=Path,
+                    help="run every process under benchmarks/stallwatch.py, its late wake-ups and garbage "
+                         "collections in DIR/<process>.log (benchmarks/tail.py --stalls DIR lines them up)")
     ap.add_argument("--series", metavar="NPZ", help="write every observation's receive and host-arrival times "
                                                     "(ns) and device to this file (benchmarks/tail.py reads it)")
     args = ap.parse_args()
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
-              args.obs_wire, args.point_wire, args.series, args.obs_objects)
+              args.obs_wire, args.point_wire, args.series, args.obs_objects, args.stalls)
     report(res, soak=bool(args.soak), verbose=args.verbose)
     if args.floor_seconds > 0:
         cost_and_floors(res, args.floor_seconds)

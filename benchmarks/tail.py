@@ -2,15 +2,18 @@
 (every observation's receive and host-arrival times and device, every tracked point's receive time,
 `t_ns` and target) and prints percentiles per device and per target, and the stretches of time in
 which the latency went above `--above` ms, so that a tail made by a few stalls can be told from
-a machine that is queueing all the time.
+a machine that is queueing all the time. With `--stalls DIR` (the logs of `pipeline.py --stalls DIR`)
+it lists, under each stretch, the late wake-ups and garbage collections of every process from 1 s
+before it to 0.3 s after.
 
-    .venv/bin/python benchmarks/pipeline.py --obs-wire node --series /tmp/run.npz
-    .venv/bin/python benchmarks/tail.py /tmp/run.npz [--above 30] [--episodes 20]
+    .venv/bin/python benchmarks/pipeline.py --obs-wire node --series /tmp/run.npz [--stalls /tmp/stalls]
+    .venv/bin/python benchmarks/tail.py /tmp/run.npz [--above 30] [--episodes 20] [--stalls /tmp/stalls]
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
@@ -36,11 +39,23 @@ def episodes(t_s: np.ndarray, ms: np.ndarray, above: float, bin_s: float = 0.01)
     return out
 
 
+def stall_events(folder: Path, t0_ns: int) -> list[tuple[float, str, str, float]]:
+    """(seconds after `t0_ns`, process, "late" or "gc<generation>", ms) from benchmarks/stallwatch.py's logs."""
+    out = []
+    for log in sorted(folder.glob("*.log")):
+        for line in log.read_text().splitlines():
+            ns, kind, ms = line.split()
+            out.append(((int(ns) - t0_ns) / 1e9, log.stem, kind, float(ms)))
+    return sorted(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("series", help="the .npz file of `benchmarks/pipeline.py --series`")
     ap.add_argument("--above", type=float, default=30.0, help="latency (ms) that makes a stretch of the tail (30)")
     ap.add_argument("--episodes", type=int, default=20, help="stretches to list, worst first (20)")
+    ap.add_argument("--stalls", type=Path, metavar="DIR", help="the stall logs of `pipeline.py --stalls DIR`")
+    ap.add_argument("--stall-ms", type=float, default=10.0, help="stall events listed from this long (10 ms)")
     args = ap.parse_args()
     d = np.load(args.series)
     obs_ms = (d["recv_ns"] - d["host_ns"]) / 1e6
@@ -60,8 +75,12 @@ def main() -> None:
     eps = episodes((d["host_ns"] - t0) / 1e9, obs_ms, args.above)
     over = int((obs_ms > args.above).sum())
     print(f"observations above {args.above:g} ms: {over} ({100.0 * over / len(obs_ms):.2f} %), in {len(eps)} stretch(es)")
+    stalls = stall_events(args.stalls, int(t0)) if args.stalls else []
     for start, length, worst, n in sorted(eps, key=lambda e: -e[3])[: args.episodes]:
         print(f"  at {start:7.2f} s for {1e3 * length:5.0f} ms: worst {worst:7.1f} ms, {n} observation(s) above")
+        for t, proc, kind, ms in stalls:
+            if start - 1.0 <= t <= start + length + 0.3 and ms >= args.stall_ms:
+                print(f"      {t:7.2f} s  {proc:<10} {kind:<5} {ms:7.1f} ms")
 
 
 if __name__ == "__main__":
