@@ -245,7 +245,8 @@ def main() -> None:
                     help="run every process under benchmarks/stallwatch.py, its late wake-ups and garbage "
                          "collections in DIR/<process>.log (benchmarks/tail.py --stalls DIR lines them up)")
     ap.add_argument("--series", metavar="NPZ", help="write every observation's receive and host-arrival times "
-                                                    "(ns) and device to this file (benchmarks/tail.py reads it)")
+                                                    "(ns) and device, and every tracked point's receive time, t_ns "
+                                                    "and target, to this file (benchmarks/tail.py reads it)")
     args = ap.parse_args()
     res = run(args.soak or args.seconds, args.warmup, args.mode, args.scenario, args.keep, args.processes, args.rate_hz,
               args.obs_wire, args.point_wire, args.series, args.obs_objects, args.stalls)

@@ -11,11 +11,11 @@ before): this process shares the two cores with lvmd's, and its own per-row obje
 from __future__ import annotations
 
 import argparse
-from array import array
 import json
 import sys
 import threading
 import time
+from array import array
 from collections import Counter, defaultdict
 
 import numpy as np
@@ -55,13 +55,8 @@ def main() -> None:
     dev_lat: dict[str, tuple[array, array]] = defaultdict(lambda: (array("d"), array("d")))  # since t_ns, host
     series = (array("q"), array("q"), array("h"))   # receive, host arrival, device index (--series)
     point_series = (array("q"), array("q"), array("h"))   # receive, t_ns, target index of tracked points
-    devices: dict[str, int] = {}
-    targets: dict[str, int] = {}
-
-    def keep(columns: tuple[array, array, array], a: int, b: int, index: int) -> None:
-        columns[0].append(a)
-        columns[1].append(b)
-        columns[2].append(index)
+    devices: dict[str, int] = {}   # the series' device and target indices
+    point_targets: dict[str, int] = {}
     counts: Counter[str] = Counter()
     last_seq: dict[str, int] = {}
     gaps: Counter[str] = Counter()
@@ -69,6 +64,32 @@ def main() -> None:
     status: dict[str, dict] = {}
     t_start = time.monotonic() + args.warmup
     measuring = threading.Event()
+
+    def keep(columns: tuple[array, array, array], a: int, b: int, index: int) -> None:
+        columns[0].append(a)
+        columns[1].append(b)
+        columns[2].append(index)
+
+    def one_obs(dev: str, stream: str, seq: int, t_ns: int, host: int, now: int, on: bool) -> None:
+        """One observation's sequence gap (always, so the first measured one has a predecessor)
+        and, while measuring, its latencies (`host` 0: no host arrival time). Under `lock`."""
+        prev = last_seq.get(stream)
+        if prev is not None and on:
+            if seq > prev + 1:
+                gaps[dev] += seq - prev - 1
+            elif seq <= prev:
+                restarts[dev] += 1
+        last_seq[stream] = seq
+        if not on:
+            return
+        counts["obs"] += 1
+        if host:
+            obs_lat.append((now - host) / 1e6)
+            if args.series:
+                keep(series, now, host, devices.setdefault(dev, len(devices)))
+        since_t, since_host = dev_lat[dev]
+        since_t.append((now - t_ns) / 1e6)
+        since_host.append((now - (host or t_ns)) / 1e6)
 
     def on_points(points) -> None:  # lvm.point/1 objects, from lvm.pointbatch/1 or not (lvmd.pointbatch)
         now = time.time_ns()
@@ -82,36 +103,20 @@ def main() -> None:
                 if p.get("method") == "tracked":
                     target_lat[p.get("target", "?")].append(ms)
                     if args.series:
-                        keep(point_series, now, p["t_ns"], targets.setdefault(p.get("target", "?"), len(targets)))
+                        target = p.get("target", "?")
+                        keep(point_series, now, p["t_ns"], point_targets.setdefault(target, len(point_targets)))
                 counts[f"points:{p.get('verdict')}"] += 1
 
     def on_obs(observations) -> None:  # lvm.obsbatch/1 or lvm.obs/1, decoded by lvmd.obsfeed
         now = time.time_ns()
         with lock:
-            if measuring.is_set():
-                counts["samples"] += 1
+            on = measuring.is_set()
+            counts["samples"] += on
             for o in observations:
-                dev = o.raw.get("device", o.sensor)
-                stream = stream_of(o)
-                prev = last_seq.get(stream)
-                if prev is not None and measuring.is_set():
-                    if o.seq > prev + 1:
-                        gaps[dev] += o.seq - prev - 1
-                    elif o.seq <= prev:
-                        restarts[dev] += 1
-                last_seq[stream] = o.seq
-                if measuring.is_set():
-                    counts["obs"] += 1
-                    if counts["obs"] % 50 == 1:  # the lvm.obs/1 size, for the floor of benchmarks/floor.py
-                        counts["json_sampled"] += 1
-                        counts["json_bytes"] += len(o.to_json())
-                    if o.t_host_ns:
-                        obs_lat.append((now - o.t_host_ns) / 1e6)
-                        if args.series:
-                            keep(series, now, o.t_host_ns, devices.setdefault(dev, len(devices)))
-                    since_t, since_host = dev_lat[dev]
-                    since_t.append((now - o.t_ns) / 1e6)
-                    since_host.append((now - (o.t_host_ns or o.t_ns)) / 1e6)
+                one_obs(o.raw.get("device", o.sensor), stream_of(o), o.seq, o.t_ns, o.t_host_ns or 0, now, on)
+                if on and counts["obs"] % 50 == 1:  # the lvm.obs/1 size, for the floor of benchmarks/floor.py
+                    counts["json_sampled"] += 1
+                    counts["json_bytes"] += len(o.to_json())
 
     def on_batch(batch: obsbatch.Batch, now: int) -> None:
         """One lvm.obsbatch/1 batch read from its columns: no `Observation` per row, so that this
@@ -125,24 +130,7 @@ def main() -> None:
             on = measuring.is_set()
             for t_ns, seq, t_host, s_i, t_i, bits in cols:
                 stream = stream_name(sensors[s_i], None if bits & NULL_TARGET else targets[t_i])
-                prev = last_seq.get(stream)
-                if prev is not None and on:
-                    if seq > prev + 1:
-                        gaps[dev] += seq - prev - 1
-                    elif seq <= prev:
-                        restarts[dev] += 1
-                last_seq[stream] = seq
-                if not on:
-                    continue
-                counts["obs"] += 1
-                host = 0 if bits & NULL_T_HOST else t_host
-                if host:
-                    obs_lat.append((now - host) / 1e6)
-                    if args.series:
-                        keep(series, now, host, devices.setdefault(dev, len(devices)))
-                since_t, since_host = dev_lat[dev]
-                since_t.append((now - t_ns) / 1e6)
-                since_host.append((now - (host or t_ns)) / 1e6)
+                one_obs(dev, stream, seq, t_ns, 0 if bits & NULL_T_HOST else t_host, now, on)
             if on:
                 counts["samples_batches"] += 1
                 if counts["samples_batches"] % 50 == 1:  # the lvm.obs/1 size, for benchmarks/floor.py
@@ -207,7 +195,7 @@ def main() -> None:
         np.savez(args.series, recv_ns=np.array(series[0], np.int64), host_ns=np.array(series[1], np.int64),
                  devices=np.array(list(devices)), device=np.array(series[2], np.int16),
                  point_recv_ns=np.array(point_series[0], np.int64), point_t_ns=np.array(point_series[1], np.int64),
-                 targets=np.array(list(targets)), point_target=np.array(point_series[2], np.int16))
+                 targets=np.array(list(point_targets)), point_target=np.array(point_series[2], np.int16))
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ full 3×3 (zero-padded for 1 or 2 components), `t_device` as int, float or null,
 Why this encoding (measured, benchmarks/obsbatch.py): one numpy structured array decodes with one
 `frombuffer` and validates with array operations, where JSON, CBOR or msgpack would build a Python
 object per field; the JSON header keeps the strings readable and costs one `json.loads` per batch.
+
 `decode` refuses a batch whose structure is wrong (truncated, oversized, inconsistent tables) with
 a `WireError`, and single rows whose values are wrong (a non-positive distance, a covariance that
 is not positive definite, a non-finite number), returning the rest with the row errors: one bad
