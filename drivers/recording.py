@@ -121,6 +121,15 @@ class SerialTap(_Tap):
             self._rec.event("rx", **chunk_fields(bytes(data)))
         return data
 
+    def read_available(self, max_bytes: int = 65536) -> bytes:
+        """`transport.read_available` of the port, recorded as one input."""
+        from drivers.transport import read_available
+
+        data = self._io(read_available, self._h, max_bytes)
+        if data:
+            self._rec.event("rx", **chunk_fields(bytes(data)))
+        return data
+
     def write(self, data: bytes) -> int | None:
         self._rec.event("tx", **chunk_fields(bytes(data)))
         return self._io(self._h.write, data)

@@ -2,20 +2,28 @@
 
 from __future__ import annotations
 
+from urllib.parse import urlparse
+
 import serial
 
+from drivers.tcp_port import TcpPort
 
-def open_serial(url: str, timeout: float = 0.1, **settings) -> serial.SerialBase:
-    """A serial port by pyserial's `serial_for_url`: a device path, `socket://`, `rfc2217://`,
-    `loop://`, ... with the line settings of the device."""
+
+def open_serial(url: str, timeout: float = 0.1, **settings):
+    """A serial port by pyserial's `serial_for_url` (a device path, `rfc2217://`, `loop://`, ...)
+    with the line settings of the device; `socket://host:port` is a `drivers.tcp_port.TcpPort`
+    (the same interface, one system call per read)."""
+    if url.startswith("socket://"):
+        u = urlparse(url)
+        if not u.hostname or not u.port:
+            raise ValueError(f"serial transport {url!r}: expected socket://host:port")
+        return TcpPort(u.hostname, u.port, timeout)
     return serial.serial_for_url(url, timeout=timeout, **settings)
 
 
 def open_can(url: str, **kwargs):
     """A python-can bus from a URL: `socketcand://host:port/channel`, `socketcan://can0`,
     `virtual://channel`, or `<interface>://<channel>` for any python-can interface."""
-    from urllib.parse import urlparse
-
     import can
 
     u = urlparse(url)
@@ -36,7 +44,10 @@ def read_available(port, max_bytes: int = 65536) -> bytes:
     `port.read(port.in_waiting or 1)` is the usual idiom, but pyserial's `socket://` ports report
     `in_waiting` as 1 whenever anything is readable, so that idiom reads a TCP stream one byte per
     call (8,556 reads for 55 emScon packets, measured). For those ports a zero time-out read after
-    the first byte returns what the OS holds without waiting to fill `max_bytes`."""
+    the first byte returns what the OS holds without waiting to fill `max_bytes`. A port that reads
+    what is there in one call (`TcpPort`, and the recorder's tap around any port) does so."""
+    if hasattr(type(port), "read_available"):
+        return port.read_available(max_bytes)
     n = port.in_waiting
     if n > 1:
         return port.read(n)

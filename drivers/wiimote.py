@@ -31,6 +31,7 @@ import numpy as np
 from drivers.base import OPTIONAL_TARGET, SENSOR, Driver
 from drivers.options import Option, one_of
 from drivers.pixart import decode_basic, decode_extended, decode_full
+from drivers.tcp_port import receive_timeout
 from lvmd.model import UNSTAMPED, Observation
 from lvmd.sensors.camera import CameraModel
 
@@ -71,13 +72,19 @@ class HidapiTransport:
 
 
 class StreamTransport:
-    """HID reports over a TCP stream, one length byte before each report (simulators, CI)."""
+    """HID reports over a TCP stream, one length byte before each report (simulators, CI).
+
+    The socket blocks in recv() for at most the time left (the kernel's SO_RCVTIMEO) instead of
+    Python's socket time-out, which waits in poll() before each recv(): two hand-overs of the
+    interpreter lock per report instead of one (docs/performance.md, "a tenth session")."""
 
     def __init__(self, host: str, port: int) -> None:
         try:
             self.sock = socket.create_connection((host, port), timeout=1.0)
         except OSError as e:
             raise HidUnavailable(f"no HID report stream at {host}:{port}: {e}") from None
+        self.sock.settimeout(None)
+        self._rcvtimeo: float | None = -1.0
         self._buf = bytearray()
 
     def write(self, report: bytes) -> None:
@@ -96,11 +103,11 @@ class StreamTransport:
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            self.sock.settimeout(left)
+            self._rcvtimeo = receive_timeout(self.sock, left, self._rcvtimeo)
             try:
                 chunk = self.sock.recv(4096)
-            except TimeoutError:
-                return None
+            except (BlockingIOError, TimeoutError):  # EAGAIN: SO_RCVTIMEO ran out
+                continue
             if not chunk:
                 raise OSError("report stream closed")
             self._buf += chunk
