@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import select
 from urllib.parse import urlparse
 
 import serial
@@ -48,6 +51,8 @@ def read_available(port, max_bytes: int = 65536) -> bytes:
     what is there in one call (`TcpPort`, and the recorder's tap around any port) does so."""
     if hasattr(type(port), "read_available"):
         return port.read_available(max_bytes)
+    if type(port).__module__ == "serial.serialposix":
+        return _read_posix(port, max_bytes)
     n = port.in_waiting
     if n > 1:
         return port.read(n)
@@ -65,3 +70,27 @@ def read_available(port, max_bytes: int = 65536) -> bytes:
         return first + port.read(max_bytes)
     finally:
         port.timeout = timeout
+
+
+def _read_posix(port, max_bytes: int) -> bytes:
+    """A POSIX serial port's input: the select() and read() pyserial's `read` makes, once.
+
+    `port.read(port.in_waiting)` after a `read(1)` made an ioctl, two select()s and two read()s, and
+    each system call gives up the interpreter lock and takes it back, which on a node of twenty
+    device threads is a wait for the lock each (docs/performance.md, "a tenth session"). The errors
+    are pyserial's: a port that is readable but gives nothing is a disconnected device."""
+    fd = port.fd
+    if fd is None:
+        raise serial.PortNotOpenError()
+    try:
+        ready, _, _ = select.select([fd], [], [], port.timeout)
+        if not ready:
+            return b""
+        data = os.read(fd, max_bytes)
+    except OSError as e:
+        if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+            return b""
+        raise serial.SerialException(f"read failed: {e}") from None
+    if not data:
+        raise serial.SerialException("device reports readiness to read but returned no data (device disconnected?)")
+    return data
