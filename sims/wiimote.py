@@ -236,30 +236,35 @@ class WiimoteSimulator(Listening):
         t0 = _time.monotonic()
         period = 1.0 / self.cam.rate_hz
         next_t = self.cam.phase
+        readable = True
         while not stop.is_set():
             t = _time.monotonic() - t0
             if duration_s is not None and t >= duration_s:
                 break
-            self._poll()
+            if readable or self.client is None:  # a read only when the driver sent something
+                self._poll()
             if t >= next_t:
                 if self.client is not None and self._mode is not None:
                     for rep in self.cam.report(t, self._mode):
                         self._send(rep)
                         self.stats["reports"] += 1
                 next_t += period
-            self._idle(stop, next_t - (_time.monotonic() - t0))
+            readable = self._idle(stop, next_t - (_time.monotonic() - t0))
         self.unplug()
 
-    def _idle(self, stop, until_next_s: float) -> None:
+    def _idle(self, stop, until_next_s: float) -> bool:
         """Sleep until the next report is due, waking at once for the driver's commands (select on
         the stream) and at least every 20 ms for a stop or an unplug. (A 2 ms poll per camera cost
-        the simulator 6,000 wake-ups a second for 12 cameras; benchmarks/pipeline.py.)"""
+        the simulator 6,000 wake-ups a second for 12 cameras; benchmarks/pipeline.py.) True when
+        the stream has input (or its state is unknown), so that only then is it read: each system
+        call gives up the interpreter lock of a process that runs a dozen cameras."""
         wait = min(max(until_next_s, 0.0), 0.02)
         client = self.client
         if client is None:
             stop.wait(wait)
-            return
+            return True
         try:
-            select.select([client], [], [], wait)
+            return bool(select.select([client], [], [], wait)[0])
         except (OSError, ValueError):  # closed meanwhile: the next _poll notices
             stop.wait(wait)
+            return True
