@@ -42,13 +42,16 @@ def open_can(url: str, **kwargs):
 
 
 def read_available(port, max_bytes: int = 65536) -> bytes:
-    """Wait up to the port's time-out for input, then take all that is already there.
+    """Wait up to the port's time-out for input, then take all that is already there, in as few
+    system calls as the port allows (each hands the interpreter lock over):
 
-    `port.read(port.in_waiting or 1)` is the usual idiom, but pyserial's `socket://` ports report
-    `in_waiting` as 1 whenever anything is readable, so that idiom reads a TCP stream one byte per
-    call (8,556 reads for 55 emScon packets, measured). For those ports a zero time-out read after
-    the first byte returns what the OS holds without waiting to fill `max_bytes`. A port that reads
-    what is there in one call (`TcpPort`, and the recorder's tap around any port) does so."""
+    - a port with its own `read_available` (`TcpPort`: one recv(); the recorder's tap, which records
+      what the port under it gave) uses it;
+    - a POSIX serial port: one select() and one read() (`_read_posix`);
+    - any other (`rfc2217://`, `loop://`, a replay's port): `port.read(port.in_waiting or 1)`, the
+      usual idiom, except that pyserial's own `socket://` ports report `in_waiting` as 1 whenever
+      anything is readable (8,556 reads for 55 emScon packets, measured), so after the first byte
+      a zero time-out read takes what the OS holds without waiting to fill `max_bytes`."""
     if hasattr(type(port), "read_available"):
         return port.read_available(max_bytes)
     if type(port).__module__ == "serial.serialposix":
