@@ -17,6 +17,7 @@ from typing import IO, Any
 import can
 
 from drivers.io import LiveIO
+from drivers.transport import read_available
 from lvmd.errors import LvmdError, WireError
 from lvmd.model import parse_json
 
@@ -123,8 +124,6 @@ class SerialTap(_Tap):
 
     def read_available(self, max_bytes: int = 65536) -> bytes:
         """`transport.read_available` of the port, recorded as one input."""
-        from drivers.transport import read_available
-
         data = self._io(read_available, self._h, max_bytes)
         if data:
             self._rec.event("rx", **chunk_fields(bytes(data)))

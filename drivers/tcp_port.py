@@ -22,7 +22,7 @@ import time
 _INT = struct.Struct("i")
 
 
-def receive_timeout(sock: socket.socket, seconds: float | None, current: float | None) -> float | None:
+def _receive_timeout(sock: socket.socket, seconds: float | None, current: float | None) -> float | None:
     """Make a blocking socket's recv() wait at most `seconds` (None: no limit) by SO_RCVTIMEO and
     return the value now set. `current` is the value set before: within 10 % of it nothing is
     done, since a driver asks for the same time-out read after read (-1: nothing set yet)."""
@@ -109,7 +109,7 @@ class TcpPort:
             if wait_s is not None and wait_s <= 0:
                 data = self._sock.recv(n, socket.MSG_DONTWAIT)
             else:
-                self._rcvtimeo = receive_timeout(self._sock, wait_s, self._rcvtimeo)
+                self._rcvtimeo = _receive_timeout(self._sock, wait_s, self._rcvtimeo)
                 data = self._sock.recv(n)
         except (BlockingIOError, TimeoutError):  # EAGAIN: nothing there, or SO_RCVTIMEO ran out
             return b""

@@ -21,7 +21,6 @@ fusion). When the camera cannot be used the driver says why: `not_found` (no suc
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from urllib.parse import urlparse
@@ -31,7 +30,7 @@ import numpy as np
 from drivers.base import OPTIONAL_TARGET, SENSOR, Driver
 from drivers.options import Option, one_of
 from drivers.pixart import decode_basic, decode_extended, decode_full
-from drivers.tcp_port import receive_timeout
+from drivers.tcp_port import TcpPort
 from lvmd.model import UNSTAMPED, Observation
 from lvmd.sensors.camera import CameraModel
 
@@ -72,23 +71,19 @@ class HidapiTransport:
 
 
 class StreamTransport:
-    """HID reports over a TCP stream, one length byte before each report (simulators, CI).
-
-    The socket blocks in recv() for at most the time left (the kernel's SO_RCVTIMEO) instead of
-    Python's socket time-out, which waits in poll() before each recv(): two hand-overs of the
-    interpreter lock per report instead of one (docs/performance.md, "a tenth session")."""
+    """HID reports over a TCP stream, one length byte before each report (simulators, CI). The
+    stream is a `TcpPort`: one recv() per read, bounded by the time left (docs/performance.md,
+    "a tenth session")."""
 
     def __init__(self, host: str, port: int) -> None:
         try:
-            self.sock = socket.create_connection((host, port), timeout=1.0)
+            self.port = TcpPort(host, port, connect_timeout_s=1.0)
         except OSError as e:
             raise HidUnavailable(f"no HID report stream at {host}:{port}: {e}") from None
-        self.sock.settimeout(None)
-        self._rcvtimeo: float | None = -1.0
         self._buf = bytearray()
 
     def write(self, report: bytes) -> None:
-        self.sock.sendall(bytes([len(report)]) + report)
+        self.port.write(bytes([len(report)]) + report)
 
     def read(self, timeout_s: float) -> bytes | None:
         deadline = time.monotonic() + timeout_s
@@ -103,19 +98,13 @@ class StreamTransport:
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            self._rcvtimeo = receive_timeout(self.sock, left, self._rcvtimeo)
-            try:
-                chunk = self.sock.recv(4096)
-            except (BlockingIOError, TimeoutError):  # EAGAIN: SO_RCVTIMEO ran out
-                continue
-            if not chunk:
-                raise OSError("report stream closed")
-            self._buf += chunk
+            self.port.timeout = left
+            self._buf += self.port.read_available(4096)  # b"" on time-out; a closed stream raises OSError
             if len(self._buf) > 1 << 16:
                 raise OSError("report stream overflow")
 
     def close(self) -> None:
-        self.sock.close()
+        self.port.close()
 
 
 def open_hid(url: str):
