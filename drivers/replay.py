@@ -22,20 +22,27 @@ class ReplayEnded(OSError):
 
 
 class ReplayIO(LiveIO):
-    """Replays one device's recording; see the module docstring. When the recording is exhausted it
-    sets `stop` (the driver's run loop then returns) and raises `ReplayEnded`."""
+    """Replays one device's recording; see the module docstring. When the recording is exhausted,
+    or `cancel` is set (the replay was stopped: a signal), it sets `stop` (the driver's run loop
+    then returns) and raises `ReplayEnded`."""
 
     #: A recorded close that the driver does not reproduce by itself is forced after this long.
     CLOSE_SLACK_NS = 10_000_000_000
 
     def __init__(
-        self, events: list[dict[str, Any]], stop: threading.Event, pace: str = "fast", t0_ns: int | None = None
+        self,
+        events: list[dict[str, Any]],
+        stop: threading.Event,
+        pace: str = "fast",
+        t0_ns: int | None = None,
+        cancel: threading.Event | None = None,
     ) -> None:
         if pace not in ("fast", "recorded"):
             raise ValueError(f"pace {pace!r}: expected 'fast' or 'recorded'")
         self.events = events
         self.i = 0
         self.stop = stop
+        self.cancel = cancel or threading.Event()
         self.pace = pace
         self.t = events[0]["t"] if events else 0
         self._wall0 = time.monotonic()
@@ -49,8 +56,8 @@ class ReplayIO(LiveIO):
             self.t = t
             if self.pace == "recorded":
                 lag = (self.t - self._t0) / 1e9 - (time.monotonic() - self._wall0)
-                if lag > 0:
-                    time.sleep(lag)
+                if lag > 0 and self.cancel.wait(lag):
+                    self.stop.set()
 
     def now_ns(self) -> int:
         return self.t
@@ -77,7 +84,7 @@ class ReplayIO(LiveIO):
         """The next recorded input if it arrives within `timeout_s` of now (else None after the
         time-out); raises OSError where the recording has an error or its session closed."""
         self._skip_tx()
-        if self.i >= len(self.events):
+        if self.i >= len(self.events) or self.cancel.is_set():
             raise self._end()
         ev = self.events[self.i]
         deadline = self.t + int((timeout_s if timeout_s is not None else 1.0) * 1e9)

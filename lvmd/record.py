@@ -239,21 +239,29 @@ def _load(directory: str | Path, salvage: bool = False) -> tuple[Site, dict[str,
 
 
 def replay_device(
-    site: Site, device_id: str, events: list, pace: str = "fast", bus=None, t0_ns: int | None = None
+    site: Site,
+    device_id: str,
+    events: list,
+    pace: str = "fast",
+    bus=None,
+    t0_ns: int | None = None,
+    cancel: threading.Event | None = None,
 ) -> ReplayLink:
-    """Run one device's driver over its recording until the recording ends."""
+    """Run one device's driver over its recording until the recording ends or `cancel` is set."""
     stop = threading.Event()
-    rio = ReplayIO(events, stop, pace, t0_ns)
+    rio = ReplayIO(events, stop, pace, t0_ns, cancel)
     dev = site.devices[device_id]
     link = ReplayLink(device_id, dev.driver, rio, bus)
     driver_class(dev.driver)(dev, site, link).run(stop)
     return link
 
 
-def merged_observations(site: Site, recs: dict[str, tuple[dict, list]], bus=None) -> tuple[list[Observation], dict]:
+def merged_observations(
+    site: Site, recs: dict[str, tuple[dict, list]], bus=None, cancel: threading.Event | None = None
+) -> tuple[list[Observation], dict]:
     """Every device replayed in turn (fast), its observations merged in the order the live loop saw
     them: arrival time, then device, then the driver's order. Also the links, per device."""
-    links = {dev: replay_device(site, dev, events, "fast", bus) for dev, (_, events) in recs.items()}
+    links = {dev: replay_device(site, dev, events, "fast", bus, cancel=cancel) for dev, (_, events) in recs.items()}
     keyed = sorted(
         (o.t_host_ns if o.t_host_ns is not None else o.t_ns, di, k, o)
         for di, dev in enumerate(sorted(links))
@@ -277,12 +285,15 @@ def replay(
     method: str = "cooperative",
     errors: IO[str] | None = None,
     salvage: bool = False,
+    cancel: threading.Event | None = None,
 ) -> dict[str, Any]:
-    """`lvmd replay`: returns a summary (observations and diag events per device, points)."""
+    """`lvmd replay`: returns a summary (observations and diag events per device, points).
+    `cancel` (a signal) ends every device's replay where it is; what was replayed is fused."""
     site, recs = _load(directory, salvage)
-    summary: dict[str, Any] = {"devices": {}, "points": 0}
+    cancel = cancel or threading.Event()
+    summary: dict[str, Any] = {"devices": {}, "points": 0, "stopped": False}
     if pace == "fast":
-        merged, links = merged_observations(site, recs, bus)
+        merged, links = merged_observations(site, recs, bus, cancel)
         summary["points"] = _fuse(site, merged, points_out, bus, method, errors)
     else:
         from lvmd.fusion_loop import FusionLoop
@@ -305,16 +316,17 @@ def replay(
         for dev, (_, events) in recs.items():
 
             def run(dev=dev, events=events):
-                links[dev] = replay_device(site, dev, events, "recorded", bus, t_rec0)
+                links[dev] = replay_device(site, dev, events, "recorded", bus, t_rec0, cancel)
 
             threads.append(threading.Thread(target=run, name=f"replay-{dev}", daemon=True))
         for t in threads:
             t.start()
         for t in threads:
             t.join()
-        time.sleep(0.6)  # the loop's grace for the last epochs
+        cancel.wait(0.6)  # the loop's grace for the last epochs
         loop.stop()
         summary["points"] = points["n"]
+    summary["stopped"] = cancel.is_set()
     for dev, link in sorted(links.items()):
         summary["devices"][dev] = {"observations": len(link.obs), "counters": dict(link.counters)}
     return summary

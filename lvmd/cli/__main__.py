@@ -2,6 +2,6 @@
 
 import sys
 
-from lvmd.cli.main import main
+from lvmd.cli.entry import main
 
 sys.exit(main())

@@ -68,12 +68,12 @@ def _observations(path: str, errors):
 
 
 def _live(args: argparse.Namespace, plan):
-    import threading
 
     from lvmd.calibration.live import LiveSession
-    from lvmd.cli.console import stop_on_signals
     from lvmd.cli.sessions import client_bus
+    from lvmd.cli.signals import stop_event
 
+    stop = stop_event()  # a signal ends the capture; the stations captured are solved
     if not args.site:
         raise UsageError("--live needs --site FILE (the running site, with the poses to start from)")
     site = load_site(args.site)
@@ -96,8 +96,6 @@ def _live(args: argparse.Namespace, plan):
     sub = ObservationFeed(bus, session.on_observations, session.on_bad)
     if daemon is not None:
         daemon.start()
-    stop = threading.Event()
-    stop_on_signals(stop)
     where = "this node's devices" if daemon is not None else args.connect or "the bus"
     print(
         f"lvmd calibrate: live, the observations ({bus.keys.obsbatch('*')}, {bus.keys.obsnode('*')}, "

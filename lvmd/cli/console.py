@@ -1,12 +1,10 @@
-"""What a verb shows a person: logging set-up, signals that stop it, a fused point as one line."""
+"""What a verb shows a person: logging set-up, a fused point as one line (signals: lvmd.cli.signals)."""
 
 from __future__ import annotations
 
 import logging
 import os
-import signal
 import sys
-import threading
 from datetime import datetime
 
 
@@ -26,14 +24,6 @@ def setup_logging(verbose: int, target: str = "auto") -> None:
         )
     # python-can's socketcand client warns on every frame split across two TCP reads (normal)
     logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
-
-
-def stop_on_signals(stop: threading.Event) -> None:
-    def handler(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
 
 
 def journal_fields(**fields: str) -> None:

@@ -7,11 +7,11 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 from lvmd.cli.args import Subparsers, positive_float
-from lvmd.cli.console import format_point, stop_on_signals
+from lvmd.cli.console import format_point
+from lvmd.cli.signals import stop_event
 from lvmd.errors import UsageError
 from lvmd.model import FusedPoint
 from lvmd.procs import stop_group
@@ -92,17 +92,17 @@ def run(args: argparse.Namespace) -> int:
         "--seed",
         str(args.seed),
     ]
+    stop = stop_event()  # from here on a signal stops the simulator and the daemon, then the demo
     sim = subprocess.Popen(sim_cmd, start_new_session=True)
-    stop = threading.Event()
-    stop_on_signals(stop)
     daemon = view = view_bus = None
     try:
         t_end = time.monotonic() + 10
         while not os.path.exists(site_path):
+            if stop.wait(0.05):
+                return 0
             if sim.poll() is not None or time.monotonic() > t_end:
                 print("lvmd demo: the simulator did not start", file=sys.stderr)
                 return 1
-            time.sleep(0.05)
         site = load_site(site_path)
         print(
             f"lvmd demo: simulated {args.scenario} site in {directory}; daemon on {site.zenoh.listen[0]}; "

@@ -21,6 +21,7 @@ from lvmd.cli import (
     router,
     run,
     sigma,
+    signals,
     sim,
     view,
     watch,
@@ -57,16 +58,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Parse, run the verb, and turn what it raises into one line and an exit status:
-    2 for a usage, site, bus or file error; 130 for Ctrl-C; 70 for a bug (with -vv the traceback)."""
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose, args.log)
+    2 for a usage, site, bus or file error; 128 + the signal for a SIGINT or SIGTERM that stopped a
+    verb which does not stop by itself (130 for Ctrl-C); 70 for a bug (with -vv the traceback).
+    Called in-process (with `argv`), it puts the signal handlers back as they were on return."""
+    restore = signals.install()
+    try:
+        return _main(argv)
+    finally:
+        if restore is not None and argv is not None:
+            restore()
+
+
+def _main(argv: list[str] | None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        setup_logging(args.verbose, args.log)
+    except KeyboardInterrupt:
+        return signals.exit_status()
     try:
         return args.func(args)
     except LvmdError as e:
         print(f"lvmd {args.verb}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        return 130
+        return signals.exit_status()
     except BrokenPipeError:  # output piped into `head` and the like
         return 0
     except OSError as e:  # a file or directory that cannot be made, read or written

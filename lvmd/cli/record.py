@@ -5,10 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import threading
 
 from lvmd.cli.args import Subparsers, key_values, out_dir, positive_float
-from lvmd.cli.console import stop_on_signals
+from lvmd.cli.signals import stop_event
 from lvmd.siteload import load_site
 
 
@@ -40,8 +39,7 @@ def run(args: argparse.Namespace) -> int:
     provenance = key_values(args.provenance, "--provenance")
     load_site(args.site)  # every site error before the directory is made
     out_dir(args.out, "--out")
-    stop = threading.Event()
-    stop_on_signals(stop)
+    stop = stop_event()
     print(
         f"lvmd record: {args.site} -> {args.out}; " + (f"{args.duration} s" if args.duration else "Ctrl-C stops"),
         file=sys.stderr,

@@ -36,9 +36,11 @@ def add_parser(sub: Subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lvmd.bus import Bus
+    from lvmd.cli.signals import stop_event
     from lvmd.record import SITE_FILE, replay
     from lvmd.siteload import load_site as _load
 
+    stop = stop_event()
     bus = None
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: not a recording directory (no such directory)")
@@ -59,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
             method=args.method,
             errors=sys.stderr,
             salvage=args.salvage,
+            cancel=stop,
         )
     except (OSError, ValueError) as e:
         print(f"lvmd replay: {e}", file=sys.stderr)
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         if bus is not None:
             bus.close()
     print(
-        f"lvmd replay: {summary['points']} point(s); "
+        f"lvmd replay: {'stopped; ' if summary['stopped'] else ''}{summary['points']} point(s); "
         + ", ".join(f"{d}: {v['observations']} obs" for d, v in summary["devices"].items()),
         file=sys.stderr,
     )

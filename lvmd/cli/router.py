@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import tomllib
 from pathlib import Path
 
 from lvmd.cli.args import Subparsers, positive_float
-from lvmd.cli.console import journal_fields, stop_on_signals
+from lvmd.cli.console import journal_fields
+from lvmd.cli.signals import stop_event
 
 
 def _router_acl(args, site: str) -> dict | None:
@@ -103,8 +103,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from lvmd import service
 
-    stop = threading.Event()
-    stop_on_signals(stop)
+    stop = stop_event()
     journal_fields(site=args.site or "", role="router")
     session = open_router(doc, args.listen)
     service.notify("READY=1", f"STATUS=listening on {', '.join(args.listen)}")
@@ -122,4 +121,5 @@ def run(args: argparse.Namespace) -> int:
     finally:
         service.notify("STOPPING=1")
         session.close()
+        print("lvmd router: stopped", file=sys.stderr, flush=True)
     return 0

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import threading
 
 from lvmd.cli.args import Subparsers, out_dir, positive_float
-from lvmd.cli.console import format_point, journal_fields, stop_on_signals
+from lvmd.cli.console import format_point, journal_fields
 from lvmd.cli.sessions import as_client, node_settings, open_bus, site_from_bus
+from lvmd.cli.signals import stop_event
 from lvmd.site import OBS_WIRES, POINT_WIRES
 from lvmd.siteload import load_site
 
@@ -87,8 +87,7 @@ def run(args: argparse.Namespace) -> int:
     from lvmd.daemon import Daemon
     from lvmd.record import Recorder
 
-    stop = threading.Event()
-    stop_on_signals(stop)  # SIGTERM (systemd's stop) ends as cleanly as Ctrl-C
+    stop = stop_event()  # SIGTERM (systemd's stop) ends as cleanly as Ctrl-C
     bus = None
     if args.site_from_bus:
         if args.site:
@@ -165,6 +164,7 @@ def run(args: argparse.Namespace) -> int:
         stop.wait(args.duration)
     finally:
         daemon.stop()
+        print(f"lvmd run: stopped; {_summary(daemon)}", file=sys.stderr, flush=True)
         if rec is not None:
             counts = rec.close()
             print(
@@ -173,3 +173,14 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
     return 0
+
+
+def _summary(daemon) -> str:
+    """What a node did, for its last line: how many observations its devices made and, with fusion, how many it read."""
+    parts = [
+        f"{sum(s.counters['observations'] for s in daemon.supervisors)} observation(s) from "
+        f"{len(daemon.supervisors)} device(s)"
+    ]
+    if daemon.fusion is not None:
+        parts.append(f"fusion read {daemon.fusion.counters['observations']} observation(s)")
+    return ", ".join(parts)

@@ -7,13 +7,12 @@ import json
 import os
 import sys
 import tempfile
-import threading
 from datetime import datetime
 from pathlib import Path
 
 from lvmd.cli.args import Subparsers, out_dir, out_file, positive_float
-from lvmd.cli.console import stop_on_signals
 from lvmd.cli.sessions import node_settings, open_bus
+from lvmd.cli.signals import stop_event
 from lvmd.errors import UsageError
 from lvmd.heap import freeze_startup_objects
 from lvmd.site import DEFAULT_ENDPOINT
@@ -94,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from sims import SCENARIOS
     from sims.scenarios import build
 
+    stop = stop_event()  # from here on a signal ends the simulation with its summary
     if args.scenario not in SCENARIOS:
         print(f"lvmd sim: unknown scenario {args.scenario!r}; known: {', '.join(SCENARIOS)}", file=sys.stderr)
         return 2
@@ -133,8 +133,6 @@ def run(args: argparse.Namespace) -> int:
     os.replace(tmp, args.site_out)
     # ground truth goes to the daemon's endpoint; --zenoh-config gives a secured site's `sim` user
     zen = node_settings(args) or client_settings(args.zenoh)
-    stop = threading.Event()
-    stop_on_signals(stop)
     bus = open_bus(doc["site"]["name"], zen, stop)  # a client waits for its router, like lvmd run
     if bus is None:
         return 0

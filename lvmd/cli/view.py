@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 import time
 
 from lvmd.cli.args import Subparsers, positive_float
-from lvmd.cli.console import stop_on_signals
+from lvmd.cli.signals import stop_event
 from lvmd.errors import UsageError
 from lvmd.site import DEFAULT_ENDPOINT
 from lvmd.view.service import DEFAULT_LISTEN
@@ -63,8 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     host, port = parse_listen(args.listen)
     token = choose_token(host, args.allow_remote, _token(args))
-    stop = threading.Event()
-    stop_on_signals(stop)
+    stop = stop_event()
     view = serve_view(host, port, token, args.rate_hz, args.k)
     bus = None
     try:

@@ -9,8 +9,9 @@ import threading
 from typing import Any
 
 from lvmd.cli.args import Subparsers, non_negative_float
-from lvmd.cli.console import format_point, stop_on_signals
+from lvmd.cli.console import format_point
 from lvmd.cli.sessions import client_bus
+from lvmd.cli.signals import stop_event
 from lvmd.errors import WireError
 from lvmd.site import DEFAULT_ENDPOINT
 
@@ -46,9 +47,8 @@ def run(args: argparse.Namespace) -> int:
     from lvmd.pointbatch import PointFeed, decode_point_sample
     from lvmd.sequence import GapTracker, stream_of
 
+    stop = stop_event()
     bus = client_bus(args, args.site or "*")
-    stop = threading.Event()
-    stop_on_signals(stop)
     key = {"points": "point", "obs": "obs", "diag": "diag", "status": "status", "truth": "truth"}[args.what]
     expr = f"lvm/@v1/{args.site or '*'}/{key}/" + ("**" if key == "diag" else "*")
     lock = threading.Lock()
@@ -108,4 +108,6 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
+    else:
+        print("lvmd watch: stopped", file=sys.stderr, flush=True)
     return 0
