@@ -56,6 +56,10 @@ def flooder_main(endpoint: str, site: str, seconds: float, rate: float, out: str
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(conf)
+    # a publisher of lvm.obs/1 says so (docs/wire-format.md), or lvmd's fusion does not read obs/*:
+    # this flood is a foreign driver gone wrong, not a sample nobody listens to
+    token = session.liveliness().declare_token(f"lvm/@v1/{site}/obsjson/flooder")
+    time.sleep(0.5)  # the fusion node's subscription on obs/* is up
     pub = session.declare_publisher(f"lvm/@v1/{site}/obs/{FLOOD_KEY_SENSOR}")
     samples = bad_samples(site)
     n = 0
@@ -69,6 +73,7 @@ def flooder_main(endpoint: str, site: str, seconds: float, rate: float, out: str
             if ahead > 0:
                 time.sleep(ahead)
     Path(out).write_text(json.dumps({"sent": n, "seconds": time.monotonic() - t0}))
+    token.undeclare()
     session.close()
 
 

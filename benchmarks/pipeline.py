@@ -228,9 +228,10 @@ def main() -> None:
                     help="tracked points per target per second ([fusion] dynamic_rate_hz; default 0: every update)")
     ap.add_argument("--processes", type=int, choices=[1, 2], default=2,
                     help="2 (default): `lvmd run --role acquire` and `--role fuse` apart; 1: one `lvmd run`")
-    ap.add_argument("--obs-wire", choices=["batch", "json", "node"], default="batch",
-                    help="how the acquisition node publishes (default batch: lvm.obsbatch/1; json: lvm.obs/1 as "
-                         "before; node: a node's batches of each flush in one lvm.obsnode/1 sample)")
+    ap.add_argument("--obs-wire", choices=["batch", "auto", "json", "node"], default="batch",
+                    help="how the acquisition node publishes (default batch: lvm.obsbatch/1; auto: the same, and "
+                         "lvm.obs/1 copies while a subscriber matches obs/<sensor> (lvmd's default; none here); "
+                         "json: lvm.obs/1 as before; node: a node's batches of each flush in one lvm.obsnode/1 sample)")
     ap.add_argument("--point-wire", choices=["batch", "json"], default="batch",
                     help="how the fusion node publishes points (default batch: lvm.pointbatch/1; json: lvm.point/1)")
     ap.add_argument("--floor-seconds", type=float, default=10.0,

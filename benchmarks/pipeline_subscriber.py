@@ -27,6 +27,7 @@ from lvmd.heap import freeze_startup_objects
 from lvmd.model import Observation
 from lvmd.obsbatch import NULL_T_HOST, NULL_TARGET
 from lvmd.obsfeed import ObservationFeed
+from lvmd.plainobs import PlainReader
 from lvmd.pointbatch import PointFeed
 from lvmd.sequence import stream_name, stream_of
 
@@ -158,9 +159,10 @@ def main() -> None:
     subs = [PointFeed(bus, on_points), *obs_subs, bus.subscribe(bus.keys.status("*"), on_status)]
     if not args.obs_columns:
         subs.append(ObservationFeed(bus, on_obs))
-    else:  # lvm.obs/1 samples (obs_wire "json"), not the copies of batched ones
-        subs.append(bus.subscribe(bus.keys.obs("*"), lambda k, p: on_obs([Observation.from_json(p)]),
-                                  skip_copies=True))
+    else:  # lvm.obs/1 samples of a node that publishes only those (obs_wire "json"), read as lvmd's own
+        # readers do (lvmd.plainobs): a subscription on obs/* only while such a node is up, so that
+        # this subscriber never makes an "auto" node publish copies
+        subs.append(PlainReader(bus, lambda k, p: on_obs([Observation.from_json(p)])))
     freeze_startup_objects()  # this process's own full collections would count as lvmd's latency
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # and so would its callbacks' waits for the GIL (as lvmd.daemon)
     while time.monotonic() < t_start:

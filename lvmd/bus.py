@@ -1,7 +1,9 @@
 """The zenoh bus: the only door between acquisition and fusion (DESIGN.md §3, §8).
 
 Key space (contract, DESIGN.md §8), `<site>` being one chunk:
-    lvm/@v1/<site>/obs/<sensor>      lvm.obs/1 JSON, one sample per observation
+    lvm/@v1/<site>/obs/<sensor>      lvm.obs/1 JSON, one sample per observation (by default while a
+                                     subscriber matches: lvmd.plainobs)
+    lvm/@v1/<site>/obsjson/<name>    liveliness token of a publisher whose observations are lvm.obs/1 only
     lvm/@v1/<site>/obsbatch/<device> lvm.obsbatch/1, the observations of one device read (lvmd.obsbatch)
     lvm/@v1/<site>/obsnode/<node>    lvm.obsnode/1, a node's lvm.obsbatch/1 batches of one flush (lvmd.obsnode)
     lvm/@v1/<site>/point/<target>    lvm.point/1 JSON, one sample per fused epoch
@@ -26,6 +28,7 @@ import zenoh
 
 from lvmd.errors import BusError, WireError
 from lvmd.model import MAX_SAMPLE_BYTES, dumps, parse_json
+from lvmd.plainobs import Matching
 from lvmd.site import DEFAULT_ENDPOINT, ZenohSettings
 
 log = logging.getLogger("lvmd.bus")
@@ -76,6 +79,10 @@ class Keys:
 
     def obs(self, sensor: str = "*") -> str:
         return f"{self.base}/obs/{sensor}"
+
+    def obsjson(self, name: str = "*") -> str:
+        """Liveliness tokens of the publishers whose observations travel as lvm.obs/1 only (lvmd.plainobs)."""
+        return f"{self.base}/obsjson/{name}"
 
     def obsbatch(self, device: str = "*") -> str:
         return f"{self.base}/obsbatch/{device}"
@@ -253,6 +260,16 @@ class Bus:
         else:
             self._publisher(key).put(payload, attachment=attachment)
 
+    def matching(self, key: str) -> Matching:
+        """Whether a subscriber matches `key` now and from now on (zenoh's matching status of its
+        publisher): `.on`, updated by zenoh's thread."""
+        return Matching(self._publisher(key))
+
+    def announce_plain(self, name: str):
+        """A liveliness token on obsjson/<name>: this publisher's observations are lvm.obs/1 only, so
+        lvmd's readers subscribe to obs/* while it lives (lvmd.plainobs)."""
+        return self.session.liveliness().declare_token(self.keys.obsjson(name))
+
     def put_json(self, key: str, obj: Any) -> None:
         self.put(key, dumps(obj))
 
@@ -286,9 +303,10 @@ class Bus:
                 out.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         return sorted(out)
 
-    def watch_liveliness(self, callback: Callable[[str, bool], None], keys: Keys | None = None):
+    def watch_liveliness(self, callback: Callable[[str, bool], None], keys: Keys | None = None, key: str | None = None):
         """callback(device, alive) for each liveliness token of the site (`keys`: another site's, on
-        this session), those already held first; exceptions in it are logged, never propagated."""
+        this session; `key`: tokens other than alive/*), those already held first; exceptions in it
+        are logged, never propagated."""
 
         def handler(sample: zenoh.Sample) -> None:
             try:
@@ -296,7 +314,7 @@ class Bus:
             except Exception:  # a callback must never kill zenoh's thread
                 log.exception("liveliness callback failed")
 
-        alive = (keys or self.keys).alive("*")
+        alive = key or (keys or self.keys).alive("*")
         return self.session.liveliness().declare_subscriber(alive, handler, history=True)
 
     def serve_config(self, document: dict) -> Any:

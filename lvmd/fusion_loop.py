@@ -20,6 +20,7 @@ from lvmd.fusion.core import FusionCore
 from lvmd.fusion_columnar import ColumnarIntake
 from lvmd.intake import DiagAggregator, Shedder
 from lvmd.model import FusedPoint, Observation
+from lvmd.plainobs import PlainReader
 from lvmd.pointbatch import PointPublisher
 from lvmd.sequence import GapTracker, stream_name, stream_of
 from lvmd.site import Site
@@ -60,8 +61,12 @@ class FusionLoop(ColumnarIntake):
         targets: set[str] | None = None,
         warm_up: bool = True,
         columnar: bool = True,
+        plain_obs: bool | None = None,
     ) -> None:
         self.site = site
+        #: read lvm.obs/1 on obs/* always (True), or only while a publisher announces it (False);
+        #: None: always on a site with no [[device]], which is fed from outside (lvmd.plainobs)
+        self.plain_obs = not site.devices if plain_obs is None else plain_obs
         self.bus = bus
         #: This node's partition of the targets (None: all); a probe's targets go together.
         self.targets = None
@@ -94,7 +99,7 @@ class FusionLoop(ColumnarIntake):
         self.reports = DiagAggregator(lambda event, fields: self.bus.diag("fusion", event, **fields))
         self.shedder = Shedder(self.reports)
         self._next_flush = 0.0
-        self._sub = None
+        self._sub: PlainReader | None = None
         self._batch_sub = None
         self._node_sub = None
         self._point_q = None
@@ -114,7 +119,7 @@ class FusionLoop(ColumnarIntake):
         self.heartbeat = time.monotonic()
 
     def start(self) -> None:
-        self._sub = self.bus.subscribe(self.bus.keys.obs("*"), self._on_sample, skip_copies=True)
+        self._sub = PlainReader(self.bus, self._on_sample, always=self.plain_obs)
         self._batch_sub = self.bus.subscribe(self.bus.keys.obsbatch("*"), self._on_sample)
         self._node_sub = self.bus.subscribe(self.bus.keys.obsnode("*"), self._on_sample)
         self._point_q = self.bus.serve(
@@ -426,6 +431,8 @@ class FusionLoop(ColumnarIntake):
                 **{k: v for k, v in self.shedder.counters.items() if v},
                 **({"json_copies_skipped": self._sub.copies_skipped} if self._sub and self._sub.copies_skipped else {}),
             },
+            # whether it holds a subscription on obs/* (a lvm.obs/1-only publisher is alive: lvmd.plainobs)
+            "reads_obs_json": bool(self._sub and self._sub.subscribed),
             "quarantined": self.shedder.quarantined,
             "tracker": dict(self.core.tracker.counters),
             "tracks": sorted(self.core.tracker.tracks),

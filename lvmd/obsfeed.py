@@ -12,6 +12,7 @@ from lvmd import obsnode
 from lvmd.errors import WireError
 from lvmd.model import Observation
 from lvmd.obsbatch import decode
+from lvmd.plainobs import PlainReader
 
 
 def decode_sample(key: str, payload: bytes) -> tuple[list[Observation], list[WireError]]:
@@ -46,22 +47,24 @@ def _decode_node(key: str, payload: bytes) -> tuple[list[Observation], list[Wire
 
 
 class ObservationFeed:
-    """Subscribes to both keys of a site; `on_obs(list)` gets each sample's observations (in the
-    bus's thread), `on_bad(error)` each refusal. The lvm.obs/1 copies of batched observations
-    (`obs_wire = "both"`, marked by lvmd.bus.COPY) are skipped: each observation arrives once."""
+    """Subscribes to the three keys of a site; `on_obs(list)` gets each sample's observations (in the
+    bus's thread), `on_bad(error)` each refusal. lvm.obs/1 on obs/* is read while a publisher
+    announces it publishes only that (or always, `plain_obs`; lvmd.plainobs); the lvm.obs/1 copies
+    of batched observations (marked by lvmd.bus.COPY) are skipped: each observation arrives once."""
 
     def __init__(
         self,
         bus,
         on_obs: Callable[[list[Observation]], None],
         on_bad: Callable[[WireError], None] | None = None,
+        plain_obs: bool = False,
     ) -> None:
         self.on_obs = on_obs
         self.on_bad = on_bad
         self._subs = [
             bus.subscribe(bus.keys.obsbatch("*"), self._sample),
             bus.subscribe(bus.keys.obsnode("*"), self._sample),
-            bus.subscribe(bus.keys.obs("*"), self._sample, skip_copies=True),
+            PlainReader(bus, self._sample, always=plain_obs),
         ]
 
     def _sample(self, key: str, payload: bytes) -> None:

@@ -172,6 +172,13 @@ class ReplayLink:
         self.diags: list[tuple[str, dict]] = []
         self.counters: Counter[str] = Counter()
         self.seq = SeqStamper()
+        #: its observations go out as lvm.obs/1 only: lvmd's readers are told so (lvmd.plainobs)
+        self._token = bus.announce_plain(f"replay-{device_id}") if bus is not None else None
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
 
     def observation(self, obs: Observation) -> None:
         for ev in self.time.observation(obs):
@@ -252,7 +259,10 @@ def replay_device(
     rio = ReplayIO(events, stop, pace, t0_ns, cancel)
     dev = site.devices[device_id]
     link = ReplayLink(device_id, dev.driver, rio, bus)
-    driver_class(dev.driver)(dev, site, link).run(stop)
+    try:
+        driver_class(dev.driver)(dev, site, link).run(stop)
+    finally:
+        link.close()
     return link
 
 
@@ -309,7 +319,7 @@ def replay(
             raise ValueError("a replay at the recorded pace publishes as live: it needs a bus")
         t_rec0 = min(events[0]["t"] for _, events in recs.values() if events)
         offset = time.time_ns() - t_rec0  # the fusion loop runs on the recording's time
-        loop = FusionLoop(site, bus, on_point, now_ns=lambda: time.time_ns() - offset)
+        loop = FusionLoop(site, bus, on_point, now_ns=lambda: time.time_ns() - offset, plain_obs=True)
         loop.start()
         links = {}
         threads = []

@@ -51,7 +51,10 @@ def acl_config(roles: dict[str, list[str]], site: str = "*") -> dict:
         rule(
             "acquire",
             ["put", "delete", "liveliness_token"],
-            [f"{base}/{k}/**" for k in ("obs", "obsbatch", "obsnode", "status", "alive", "diag/device", "calib")],
+            [
+                f"{base}/{k}/**"
+                for k in ("obs", "obsbatch", "obsnode", "obsjson", "status", "alive", "diag/device", "calib")
+            ],
         ),
         # an acquisition node answers for its recent observations and the site config (late joiners)
         rule(

@@ -116,7 +116,7 @@ class ZenohSettings:
     user: str | None = None
     password_file: str | None = None
     #: how an acquisition node publishes observations (lvmd.batching): "batch", "json" or "both"
-    obs_wire: str = "batch"
+    obs_wire: str = "auto"
     #: how a fusion node publishes points (lvmd.pointbatch): "json", "batch" or "both"
     point_wire: str = "json"
 
@@ -196,9 +196,10 @@ class Site:
         return self.document
 
 
-#: `[zenoh] obs_wire`: lvm.obsbatch/1 batches, lvm.obs/1 JSON per observation, both, or a node's
-#: batches of one flush in one lvm.obsnode/1 sample (lvmd.batching, lvmd.obsnode).
-OBS_WIRES = ("batch", "json", "both", "node")
+#: `[zenoh] obs_wire`: lvm.obsbatch/1 batches and lvm.obs/1 copies while a subscriber matches
+#: obs/<sensor> (auto, the default: lvmd.plainobs), batches alone, lvm.obs/1 JSON per observation,
+#: both always, or a node's batches of one flush in one lvm.obsnode/1 sample (lvmd.batching, lvmd.obsnode).
+OBS_WIRES = ("auto", "batch", "json", "both", "node")
 #: `[zenoh] point_wire`: lvm.point/1 JSON per point, lvm.pointbatch/1 per target and step, or both.
 POINT_WIRES = ("json", "batch", "both")
 
@@ -219,7 +220,7 @@ def parse_zenoh(z_t: dict[str, Any], source: str = "<site>") -> ZenohSettings:
         tls=dict(tls),
         user=tables.get(z_t, "user", "zenoh", source, (str,), None),
         password_file=tables.get(z_t, "password_file", "zenoh", source, (str,), None),
-        obs_wire=tables.get(z_t, "obs_wire", "zenoh", source, (str,), "batch"),
+        obs_wire=tables.get(z_t, "obs_wire", "zenoh", source, (str,), "auto"),
         point_wire=tables.get(z_t, "point_wire", "zenoh", source, (str,), "json"),
     )
     for name, value, allowed in (("obs_wire", zen.obs_wire, OBS_WIRES), ("point_wire", zen.point_wire, POINT_WIRES)):

@@ -16,6 +16,7 @@ from lvmd.batching import DeviceBatcher, Flusher
 from lvmd.bus import COPY, Bus
 from lvmd.clocks import DeviceTime
 from lvmd.model import Observation
+from lvmd.plainobs import PlainCopies
 from lvmd.recent import RecentObservations
 from lvmd.sequence import SeqStamper
 from lvmd.site import DeviceConfig, Site
@@ -60,9 +61,13 @@ class DeviceSupervisor:
         #: lvm.obsbatch/1 and/or lvm.obs/1 JSON (`[zenoh] obs_wire`, lvmd.batching)
         wire = site.zenoh.obs_wire
         self.json = wire in ("json", "both")
+        #: obs_wire "auto": lvm.obs/1 copies of the sensors a subscriber matches (lvmd.plainobs)
+        self.plain = PlainCopies(bus) if wire == "auto" else None
+        #: obs_wire "json": the token that tells lvmd's readers to read obs/* (lvmd.plainobs)
+        self._json_token = None
         self.batcher = (
             DeviceBatcher(device.id, self._publish_batch, flusher or Flusher())
-            if wire in ("batch", "both", "node")
+            if wire in ("batch", "both", "node", "auto")
             else None
         )
         #: where a batch goes: its own sample, or the node's next one (obs_wire "node", lvmd.batching)
@@ -102,11 +107,19 @@ class DeviceSupervisor:
         if self.json:
             for o in held:
                 self._publish_json(o, None, copy=True)
+        elif self.plain is not None:
+            wanted = self.plain.wanted
+            for o in held:
+                if wanted(o.sensor):
+                    self._publish_json(o, None, copy=True)
+                    self.counters["plain_copies"] += 1
 
     def flush(self) -> None:
         """Publish the observations still held for a batch (at stop)."""
         if self.batcher is not None:
             self.batcher.flush()
+        if self.plain is not None:
+            self.plain.close()
 
     def clock_sample(self, t_device: float, t_host_ns: int) -> None:
         self._clock_events(self.time.sample(t_device, t_host_ns))
@@ -174,6 +187,8 @@ class DeviceSupervisor:
         self.bus.put_json(self.bus.keys.status(self.device.id), self.status())
 
     def start(self) -> None:
+        if self.json and self.batcher is None:
+            self._json_token = self.bus.announce_plain(self.device.id)
         self._thread.start()
 
     def stop(self) -> None:
@@ -181,9 +196,10 @@ class DeviceSupervisor:
 
     def join(self, timeout: float) -> None:
         self._thread.join(timeout)
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
+        for token in (self._token, self._json_token):
+            if token is not None:
+                token.undeclare()
+        self._token = self._json_token = None
 
     def _main(self) -> None:
         failures = 0

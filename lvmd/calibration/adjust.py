@@ -82,6 +82,47 @@ def global_test(chi2: float, dof: int, alpha: float = 0.05) -> dict:
     return {"chi2": chi2, "dof": dof, "alpha": alpha, "interval": [lo, hi], "passed": lo <= chi2 <= hi}
 
 
+class Undetermined(ArithmeticError):
+    """The normal equations are singular: the parameters `columns` of x are not fixed by the
+    observations and the datum (a sensor seen at too few stations, a station seen by too few
+    sensors). The caller names them (lvmd.calibration.network)."""
+
+    def __init__(self, columns: np.ndarray) -> None:
+        self.columns = columns
+        super().__init__(f"{len(columns)} parameter(s) not determined by the observations and the datum")
+
+
+#: Above this many unknowns the null space is not computed densely: only unobserved columns are named.
+DENSE_NULL_SPACE_MAX = 4000
+
+
+def undetermined_columns(A: sp.csr_matrix, G: np.ndarray | None, rtol: float = 1e-9) -> np.ndarray:
+    """The columns of x that take part in the null space of [A; Gᵀ]: the directions δ with Aδ = 0
+    and Gᵀδ = 0 that no observation or datum constraint sees. From the eigenvectors of the
+    column-scaled N + G Gᵀ whose eigenvalues are below `rtol` of the largest; a column counts when
+    its share of such a unit vector is above 1 %."""
+    d = np.asarray(A.multiply(A).sum(axis=0)).ravel()
+    blind = np.flatnonzero(d <= 0.0)
+    u = A.shape[1]
+    if u > DENSE_NULL_SPACE_MAX:
+        return blind
+    N = (A.T @ A).toarray()
+    if G is not None and G.shape[1]:
+        N += G @ G.T * (np.max(d) if d.size and np.max(d) > 0 else 1.0)
+    s = 1.0 / np.sqrt(np.where(np.diag(N) > 0, np.diag(N), 1.0))
+    vals, vecs = np.linalg.eigh(N * s[:, None] * s[None, :])
+    null = vecs[:, vals < rtol * max(float(vals[-1]), 1e-300)]
+    involved = np.flatnonzero(np.sum(null**2, axis=1) > 1e-2) if null.size else np.array([], int)
+    return np.union1d(blind, involved)
+
+
+def _factor(M: sp.csc_matrix, A: sp.csr_matrix, G: np.ndarray | None):
+    try:
+        return spla.splu(M)
+    except RuntimeError:  # "Factor is exactly singular": say which parameters
+        raise Undetermined(undetermined_columns(A, G)) from None
+
+
 def _bordered(M: sp.spmatrix, G: np.ndarray | None) -> sp.csc_matrix:
     if G is None or G.shape[1] == 0:
         return sp.csc_matrix(M)
@@ -98,14 +139,14 @@ def _step(lin: Linearized, G: np.ndarray | None, lam: float) -> np.ndarray:
     M = N + sp.diags(lam * d)
     rhs = A.T @ lin.e
     k = 0 if G is None else G.shape[1]
-    sol = spla.splu(_bordered(M, G)).solve(np.concatenate([rhs, np.zeros(k)]))
+    sol = _factor(_bordered(M, G), A, G).solve(np.concatenate([rhs, np.zeros(k)]))
     return sol[: A.shape[1]]
 
 
 def covariance(A: sp.csr_matrix, G: np.ndarray | None) -> np.ndarray:
     """Q_xx: the upper-left block of the bordered normal matrix's inverse (undamped)."""
     u = A.shape[1]
-    lu = spla.splu(_bordered((A.T @ A).tocsr(), G))
+    lu = _factor(_bordered((A.T @ A).tocsr(), G), A, G)
     k = 0 if G is None else G.shape[1]
     Q = np.empty((u, u))
     for j0 in range(0, u, 512):

@@ -26,9 +26,10 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, solve
+from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, Undetermined, solve
 from lvmd.calibration.plan import Plan
 from lvmd.calibration.stations import Assigned, CalibrationError, assign
+from lvmd.calibration.undetermined import bundle_error
 from lvmd.fusion import gls
 from lvmd.fusion.batch import build_batch
 from lvmd.fusion.rigid import rotations
@@ -253,7 +254,7 @@ class Cameras:
         """The bundle, then data snooping: observations whose w-test fails are set aside and the
         bundle solved again (from its solution) until the set no longer changes."""
         problem = self.problem()
-        sol = solve(problem, max_iter=max_iter)
+        sol = self._solve(problem, max_iter)
         out = np.zeros(len(self.obs), bool)
         for _ in range(max_rounds):
             flagged = self._flag(np.abs(self._w(sol)).max(axis=1), out)
@@ -262,7 +263,7 @@ class Cameras:
             out = flagged
             self.weight = np.where(out, 0.0, 1.0)
             problem.x0 = sol.x
-            sol = solve(problem, max_iter=max_iter)
+            sol = self._solve(problem, max_iter)
         # the set-aside rows, and the markers' vague priors (regularisers, not information: their
         # residuals are ≈ 0, and counted they would pull s0 down), leave the dof
         sol.dof -= 2 * int(out.sum()) + (
@@ -271,6 +272,20 @@ class Cameras:
         sol.s0 = float(np.sqrt(sol.chi2 / sol.dof)) if sol.dof > 0 else float("nan")
         self.outliers = out
         return sol
+
+    def _solve(self, problem: Problem, max_iter: int) -> Solution:
+        try:
+            return solve(problem, max_iter=max_iter)
+        except Undetermined as e:  # named, never the linear algebra's "exactly singular"
+            L = self.layout
+            blocks = [(c, 15, "camera", s) for s, c in L.camera_col.items()]
+            blocks += [(c, 3, "marker station", st) for st, c in L.station_col.items() if c >= 0]
+            raise bundle_error(
+                blocks,
+                e.columns,
+                "Each camera needs markers it sees together with other cameras at several stations; walk "
+                "the marker through more of its field of view.",
+            ) from None
 
     def _flag(self, w: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Baarda's snooping per marker, cumulative: a set-aside view stays aside while its |w|

@@ -22,16 +22,11 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, hat_diagonal, solve
+from lvmd.calibration.adjust import W_CRIT, Linearized, Problem, Solution, Undetermined, hat_diagonal, solve
 from lvmd.calibration.plan import Plan
 from lvmd.calibration.starts import distance_cost, resection_pose
-from lvmd.calibration.stations import (
-    SPIN_SIGMA_RAD,
-    CalibrationError,
-    assign,
-    dof_of,
-    spins,
-)
+from lvmd.calibration.stations import SPIN_SIGMA_RAD, CalibrationError, assign, dof_of, spins
+from lvmd.calibration.undetermined import undetermined_error, unstartable_error
 from lvmd.fusion import gls
 from lvmd.fusion.admission import SUPPORTED_KINDS
 from lvmd.fusion.batch import build_batch
@@ -143,8 +138,7 @@ class Network:
         if not self.dropped_stations:
             return plan
         if len(self.dropped_stations) == len(plan.stations):
-            why = "; ".join(f"station {k!r}: {v}" for k, v in self.dropped_stations.items())
-            raise CalibrationError(f"no station's body pose can be started ({why})")
+            raise unstartable_error(self.dropped_stations)
         n_before = len(self.assigned.obs)
         kept = [st for st in plan.stations if st.id not in self.dropped_stations]
         lengths = [ln for ln in plan.lengths if ln.a not in self.dropped_stations and ln.b not in self.dropped_stations]
@@ -433,7 +427,7 @@ class Network:
         no longer changes; a set-aside observation is judged by its predicted residual,
         w = e/√(1 + a Q aᵀ), and is readmitted when that passes."""
         problem = self.problem()
-        sol = solve(problem, max_iter=max_iter)
+        sol = self._solve(problem, max_iter)
         self._check_frame(sol)
         if not robust:
             return sol
@@ -450,13 +444,19 @@ class Network:
             for k in np.nonzero(out)[0]:
                 self.row_weight[obs_rows[k]] = 0.0
             problem.x0 = sol.x
-            sol = solve(problem, max_iter=max_iter)
+            sol = self._solve(problem, max_iter)
         sol.w = self._all_w(sol)
         sol.dof -= int(np.sum(self.row_weight == 0.0))
         sol.s0 = float(np.sqrt(sol.chi2 / sol.dof)) if sol.dof > 0 else float("nan")
         if self.row_weight.min() == 0.0:
             sol.before_snooping = first
         return sol
+
+    def _solve(self, problem: Problem, max_iter: int) -> Solution:
+        try:
+            return solve(problem, max_iter=max_iter)
+        except Undetermined as e:  # a clear message naming what is missing, never the linear algebra's
+            raise undetermined_error(self, e.columns) from None
 
     def _observation_rows(self) -> list[slice]:
         """The rows of each observation, in the order of the groups."""

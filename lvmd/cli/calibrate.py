@@ -93,7 +93,7 @@ def _live(args: argparse.Namespace, plan):
     )
     from lvmd.obsfeed import ObservationFeed
 
-    sub = ObservationFeed(bus, session.on_observations, session.on_bad)
+    sub = ObservationFeed(bus, session.on_observations, session.on_bad, plain_obs=not site.devices)
     if daemon is not None:
         daemon.start()
     where = "this node's devices" if daemon is not None else args.connect or "the bus"
@@ -210,6 +210,23 @@ def _cameras(site, plan, observations):
 SOLVERS = {"network": _network, "cameras": _cameras}
 
 
+def _solved(plan, site, observations):
+    """The plan's solver; a singular system that the solver did not name itself is still a clear
+    error (exit 2), never an internal one."""
+    import numpy as np
+
+    from lvmd.calibration.adjust import Undetermined
+    from lvmd.calibration.stations import CalibrationError
+
+    try:
+        return SOLVERS.get(plan.method, _mscms1)(site, plan, observations)
+    except (Undetermined, np.linalg.LinAlgError) as e:
+        raise CalibrationError(
+            f"{plan.method}: the observations do not determine the calibration ({e}); add stations that "
+            "each estimated sensor sees together with sensors already fixed, or start from better site-file poses"
+        ) from None
+
+
 def run(args: argparse.Namespace) -> int:
     in_file(args.plan, "--plan")
     out_file(args.site_out, "--site-out")
@@ -217,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         out_file(args.report, "--report")
     plan = _plan(args)
     observations, bad, site = _inputs(args, plan)
-    rep, doc = SOLVERS.get(plan.method, _mscms1)(site, plan, observations)
+    rep, doc = _solved(plan, site, observations)
     rep["bad_lines"] = bad
     Path(args.site_out).write_text(
         dump_site_toml(doc, f"Calibrated by `lvmd calibrate` ({plan.method}, datum {plan.datum}, s0 = {rep['s0']:.3f})")

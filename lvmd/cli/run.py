@@ -54,7 +54,8 @@ def add_parser(sub: Subparsers) -> None:
     r.add_argument(
         "--obs-wire",
         choices=OBS_WIRES,
-        help="how this node's devices publish observations (default: the site's [zenoh] obs_wire, else batch): "
+        help="how this node's devices publish observations (default: the site's [zenoh] obs_wire, else auto): "
+        "auto (batches, and lvm.obs/1 on obs/<sensor> while a subscriber matches it), "
         "batch (lvm.obsbatch/1 on obsbatch/<device>), json (lvm.obs/1 on obs/<sensor>, one sample each), both, "
         "or node (the node's batches of each 1-ms flush in one lvm.obsnode/1 sample on obsnode/<host>-<pid>)",
     )

@@ -57,8 +57,9 @@ def _session(tmp_path_factory):
     while not site.exists():
         assert sim.poll() is None and time.time() < t_end, "simulator did not write its site file"
         time.sleep(0.05)
-    # both encodings: this test is an lvm.obs/1 JSON subscriber, and fusion must not fuse the copies twice
-    run = _start(["run", "--site", str(site), "--obs-wire", "both"])
+    # the default obs_wire (auto): this test is an lvm.obs/1 JSON subscriber, so the node publishes
+    # copies beside its batches, and fusion must not fuse them twice
+    run = _start(["run", "--site", str(site)])
     bus = Bus("mscms1", client_settings(endpoint))
     rec = {"points": [], "truth": [], "diag": [], "status": [], "alive": [], "obs": []}
     lock = threading.Lock()
@@ -73,8 +74,11 @@ def _session(tmp_path_factory):
             bus.subscribe(bus.keys.obs("*"), keep("obs"))]
     subs.append(bus.watch_liveliness(lambda dev, up: rec["alive"].append((time.time_ns(), dev, up))))
     watch = _start(["watch", "--connect", endpoint, "--site", "mscms1", "--duration", "6"])
-    time.sleep(3.0)
-    # bad samples on the bus: not JSON, and a well-formed observation from an undeclared sensor
+    time.sleep(2.5)
+    # bad samples on the bus from a publisher of lvm.obs/1, which says so (lvmd.plainobs): not JSON,
+    # and a well-formed observation from an undeclared sensor
+    subs.append(bus.announce_plain("e2e-test"))
+    time.sleep(0.5)
     bus.put(bus.keys.obs("us-01"), b"{not json")
     good = next(o for _, _, o in rec["obs"])
     bus.put_json(bus.keys.obs("ghost"), {**good, "sensor": "ghost"})

@@ -103,7 +103,7 @@ CASES = [
     ("calibrate --plan {d}/plan.toml --obs {d}/empty.toml --site-out {d}/c.toml",
      r"--obs needs --site FILE"),
     ("calibrate --plan {d}/plan.toml --obs {d}/empty.toml --site {d}/good.toml --site-out {d}/c.toml",
-     r"no station's body pose can be started \(station 's1': no observation of its body's targets\)"),
+     r"no station's body pose can be started \(s1: no observation of its body's targets\)$"),
     ("calibrate --plan {d}/one_target_plan.toml --obs {d}/empty.toml --site {d}/good.toml --site-out {d}/c.toml",
      r"body 'probe' has one target"),
     ("demo --duration 0", r"--duration: '0': expected a number > 0"),

@@ -104,6 +104,10 @@ class _Bus:
     def alive_token(self, name):
         return None
 
+    def matching(self, key):  # obs_wire "auto": nobody subscribes to the lvm.obs/1 copies here
+        from types import SimpleNamespace
+        return SimpleNamespace(on=False, undeclare=lambda: None)
+
 
 def test_supervisor_stamps_observations_with_site_time_and_reports_jumps(tmp_path):
     """A Cricket listener whose TS counter runs 80 ppm fast and resets once: observations get the

@@ -124,7 +124,8 @@ def test_a_bad_row_is_counted_and_its_neighbours_fused():
 
 def test_json_copies_of_batched_observations_are_skipped_by_fusion_subscribers(tmp_path):
     """obs_wire "both": a real zenoh session on loopback; the copies carry lvmd.bus.COPY, a fusion
-    subscription (skip_copies) never sees them, a plain lvm.obs/1 subscriber sees every one."""
+    subscription (skip_copies) never sees them, a plain lvm.obs/1 subscriber sees every one; an
+    ObservationFeed reads obs/* once a JSON-only publisher says it publishes (lvmd.plainobs)."""
     import time
 
     from lvmd.bus import COPY
@@ -139,6 +140,14 @@ def test_json_copies_of_batched_observations_are_skipped_by_fusion_subscribers(t
         subs = [bus.subscribe(bus.keys.obs("*"), lambda k, p: plain.append(p)),
                 bus.subscribe(bus.keys.obs("*"), lambda k, p: fused.append(p), skip_copies=True),
                 ObservationFeed(bus, fed.extend)]
+        plain_reader = subs[2]._subs[2]
+        assert not plain_reader.subscribed  # no publisher of lvm.obs/1 alone: it holds no subscription
+        token = bus.announce_plain("json-only")
+        t_end = time.monotonic() + 5
+        while not plain_reader.subscribed:
+            assert time.monotonic() < t_end
+            time.sleep(0.01)
+        time.sleep(0.2)  # the subscription is declared on the session
         obs = [_obs("s0", 1), _obs("s0", 2)]
         bus.put(bus.keys.obsbatch("dev"), obsbatch.encode(obs, "dev"))
         for o in obs:
@@ -152,6 +161,11 @@ def test_json_copies_of_batched_observations_are_skipped_by_fusion_subscribers(t
             time.sleep(0.01)
         assert len(fused) == 1 and subs[1].copies_skipped == 2
         assert sorted((o.sensor, o.seq) for o in fed) == [("s0", 1), ("s0", 2), ("s1", 1)]
+        token.undeclare()
+        t_end = time.monotonic() + 5
+        while plain_reader.subscribed:  # the last such publisher gone: the subscription goes too
+            assert time.monotonic() < t_end
+            time.sleep(0.01)
         for s in subs:
             s.undeclare()
     finally:

@@ -1,0 +1,97 @@
+"""Issue 34 item 1: a program that uses zenoh alone (no lvmd import, its own process) and subscribes
+to `lvm/@v1/<site>/obs/**` receives lvm.obs/1 observations of every sensor kind of the workshop
+within 2 s of subscribing, from a node with the default `obs_wire` ("auto"); before it
+subscribes and after it leaves, the node publishes no copies (its devices' `plain_copies`
+counters, read from their status samples by the same zenoh-only program, do not move)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+from lvmd.procs import free_port, stop_group
+
+WITHIN_S = 2.0
+
+#: The observer: zenoh and the standard library only. It prints one JSON object.
+OBSERVER = r"""
+import json, sys, threading, time
+import zenoh
+
+endpoint, site = sys.argv[1], sys.argv[2]
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(conf)
+lock = threading.Lock()
+copies = {}  # device -> plain_copies counter, newest status sample
+
+def on_status(sample):
+    st = json.loads(sample.payload.to_bytes())
+    with lock:
+        copies[st["device"]] = st.get("counters", {}).get("plain_copies", 0)
+
+def snapshot(wait_s):
+    time.sleep(wait_s)  # status samples come every second
+    with lock:
+        return dict(copies)
+
+status_sub = session.declare_subscriber(f"lvm/@v1/{site}/status/*", on_status)
+before = [snapshot(1.5), snapshot(1.2)]
+first = {}
+bad = []
+t_sub = time.monotonic()
+
+def on_obs(sample):
+    try:
+        o = json.loads(sample.payload.to_bytes())
+        assert o["schema"] == "lvm.obs/1" and str(sample.key_expr).endswith("/obs/" + o["sensor"])
+        assert o["kind"] in ("distance", "angles", "hybrid", "tilt") and isinstance(o["cov"], list)
+    except Exception as e:
+        bad.append(repr(e))
+        return
+    with lock:
+        first.setdefault(o["kind"], time.monotonic() - t_sub)
+
+obs_sub = session.declare_subscriber(f"lvm/@v1/{site}/obs/**", on_obs)
+time.sleep(3.0)
+obs_sub.undeclare()
+after = [snapshot(1.5), snapshot(1.2)]
+status_sub.undeclare()
+session.close()
+print(json.dumps({"first_s": first, "bad": bad[:5], "before": before, "after": after,
+                  "lvmd_imported": any(m == "lvmd" or m.startswith("lvmd.") for m in sys.modules)}))
+"""
+
+
+def test_a_zenoh_only_subscriber_gets_every_sensor_kind_and_costs_nothing_when_gone(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "demo.log"
+    with open(log, "w") as out:
+        demo = subprocess.Popen([sys.executable, "-m", "lvmd.cli", "demo", "--scenario", "workshop", "--no-view",
+                                 "--zenoh", ep], stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        t_end = time.monotonic() + 60
+        while "REJECTED" not in log.read_text() and "ACCEPTED" not in log.read_text():
+            assert demo.poll() is None and time.monotonic() < t_end, log.read_text()
+            time.sleep(0.2)
+        res = subprocess.run([sys.executable, "-I", "-c", OBSERVER, ep, "workshop"], capture_output=True, text=True,
+                             timeout=60, cwd=tmp_path)
+    finally:
+        stop_group(demo, 10.0)
+    assert res.returncode == 0, res.stderr
+    r = json.loads(res.stdout)
+    assert not r["lvmd_imported"]
+    assert not r["bad"], r["bad"]
+    assert set(r["first_s"]) == {"distance", "angles", "hybrid", "tilt"}, r
+    assert max(r["first_s"].values()) <= WITHIN_S, r["first_s"]
+    # nothing extra while nobody subscribes: the counters hold still before and after
+    b0, b1 = r["before"]
+    a0, a1 = r["after"]
+    assert b0 and b1 and a0 and a1, r
+    assert all(b1.get(d, 0) == 0 for d in b1), r["before"]
+    assert any(a0.get(d, 0) > 0 for d in a0), r["after"]  # it did publish copies while subscribed
+    assert all(a1.get(d, 0) == a0.get(d, 0) for d in a0), r["after"]
