@@ -48,6 +48,8 @@ class RecordWriter:
         self._f = stream
         self._lock = threading.Lock()
         self.events = 0
+        #: the time of the newest input not yet taken by the driver's clock (RecordingIO.now_ns)
+        self.input_ns: int | None = None
         self._write({"format": REC_FORMAT, **header})
 
     def _write(self, obj: dict[str, Any]) -> None:
@@ -59,7 +61,10 @@ class RecordWriter:
             self.events += 1
 
     def event(self, ev: str, **fields: Any) -> None:
-        self._write({"t": time.time_ns(), "ev": ev, **fields})
+        t = time.time_ns()
+        if ev == "rx":
+            self.input_ns = t
+        self._write({"t": t, "ev": ev, **fields})
 
     def append(self, event: dict[str, Any]) -> None:
         """An event as it is, its time kept (a recording written again in the current format)."""
@@ -178,6 +183,15 @@ class RecordingIO(LiveIO):
 
     def __init__(self, rec: RecordWriter) -> None:
         self.rec = rec
+
+    def now_ns(self) -> int:
+        """The recorded time of the input just read, the first time the driver asks after it (it
+        stamps what it read with it), else the clock: the stamps are then those a replay gives,
+        exactly. Before, the driver's clock ran after the recorder had written and flushed the
+        input, and under load that was milliseconds later than the recorded time (the cause of
+        test_record_replay_live's failure under load, issue 34 item 4)."""
+        t, self.rec.input_ns = self.rec.input_ns, None
+        return t if t is not None else time.time_ns()
 
     def open(self, kind: str, opener: Callable[..., Any], url: str, **kw: Any) -> Any:
         try:

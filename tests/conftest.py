@@ -23,10 +23,37 @@ def pytest_configure(config) -> None:
     kalman.kernels()
 
 
+#: The modules that take longest (measured, `--durations`), run first: with pytest-xdist's
+#: `--dist loadfile` (README's test command) a module runs whole on one worker, and the workers then
+#: finish together instead of one starting a 100-second live calibration last.
+LONGEST_FIRST = (
+    "e2e/test_calibrate_cameras.py",
+    "e2e/test_calibrate_mscms1.py",
+    "e2e/test_calibrate_workshop.py",
+    "e2e/test_calibrate_mscms1_book.py",
+    "unit/calibration/test_mscms1.py",
+    "e2e/test_e2e.py",
+    "e2e/test_signals.py",
+    "e2e/test_view_browser.py",
+    "e2e/test_netns.py",
+    "unit/calibration/test_network.py",
+    "unit/calibration/test_carried_on.py",
+    "e2e/test_e2e_workshop.py",
+    "e2e/test_e2e_trackers.py",
+    "e2e/test_flood.py",
+)
+
+
+def _rank(item) -> int:
+    path = Path(str(item.fspath)).as_posix()
+    return next((k for k, tail in enumerate(LONGEST_FIRST) if path.endswith(tail)), len(LONGEST_FIRST))
+
+
 def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
         if E2E in Path(str(item.fspath)).parents:
             item.add_marker(pytest.mark.e2e)
+    items.sort(key=_rank)  # stable: within a module, and among the rest, the order of collection
 
 
 @pytest.fixture

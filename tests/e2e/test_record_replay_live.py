@@ -25,15 +25,18 @@ def _wait_for(path: Path, proc, seconds: float = 20.0) -> None:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """7 s of the MScMS-I simulator recorded by `lvmd record`, listener A unplugged for 1 s 4 s after the
-    simulator started (the recorder takes 2–3 s to start on a loaded host: an earlier unplug fell before it)."""
+    """9 s of the MScMS-I simulator recorded by `lvmd record`, listener A unplugged for 1 s at 4 s and
+    again at 8 s after the simulator started: the recorder takes 2–3 s to start on a loaded host (an
+    unplug at 2 s fell before it), more while the suite's other workers run, and one of the two
+    unplugs is then still inside the recording."""
     d = tmp_path_factory.mktemp("rec")
     site = d / "site.toml"
     sim = start_lvmd("sim", "--scenario", "mscms1", "--site-out", str(site), "--dir", str(d),
-                     "--zenoh", f"tcp/127.0.0.1:{free_port()}", "--unplug", "cricket-A:4:1.0")
+                     "--zenoh", f"tcp/127.0.0.1:{free_port()}", "--unplug", "cricket-A:4:1.0",
+                     "--unplug", "cricket-A:8:1.0")
     try:
         _wait_for(site, sim)
-        rec = start_lvmd("record", "--site", str(site), "--out", str(d / "rec"), "--duration", "7")
+        rec = start_lvmd("record", "--site", str(site), "--out", str(d / "rec"), "--duration", "9")
         out, _ = rec.communicate(timeout=60)
         assert rec.returncode == 0, out
     finally:
@@ -54,7 +57,7 @@ def test_a_recorded_session_replays_to_the_recorded_observations(recorded):
         for o, r in zip(link.obs, mine):
             assert (o.sensor, o.values["d"], o.raw["tof_us"], o.t_device) == (r["sensor"], r["d"], r["raw"]["tof_us"],
                                                                             r["t_device"])
-            assert abs(o.t_ns - r["t_ns"]) < 1_000_000      # tap time vs driver time: µs apart
+            assert o.t_ns == r["t_ns"]  # the driver stamped live with the recorded time (RecordingIO.now_ns)
         if dev == "cricket-A":   # the unplug is in the recording, and replays as a lost device
             assert link.counters["disconnects"] >= 1 and link.counters["connects"] >= 2
             assert any(e["ev"] == "error" for e in events)
