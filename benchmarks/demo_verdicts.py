@@ -39,16 +39,18 @@ D2_3SIGMA = 14.16
 TRUTH_GAP_S = 0.25
 
 
-def _site(path: Path, mode: str) -> Path:
+def _site(path: Path, mode: str, fusion_set: dict[str, float]) -> Path:
     doc = tomllib.loads(path.read_text())
-    if mode == "site":
+    if mode == "site" and not fusion_set:
         return path
     probe_targets = sorted({t for p in doc.get("probe", []) for t in p["targets"]})
     fusion = doc.setdefault("fusion", {})
-    fusion.pop("targets", None)
-    fusion["mode"] = "epoch"
+    if mode != "site":
+        fusion.pop("targets", None)
+        fusion["mode"] = "epoch"
     if mode == "dynamic":
         fusion["targets"] = {t: "dynamic" for t in probe_targets}
+    fusion.update(fusion_set)
     out = path.with_name(f"site-{mode}.toml")
     out.write_text(dump_site_toml(doc, f"benchmarks/demo_verdicts.py: {path.name} in {mode} mode"))
     return out
@@ -104,7 +106,7 @@ def judge(tips: list[FusedPoint], truth: list[tuple[int, np.ndarray, bool]]) -> 
             "still": summary([r for r in rows if not r[0]])}
 
 
-def run(scenario: str, seconds: float, mode: str, seed: int, warmup: float) -> dict:
+def run(scenario: str, seconds: float, mode: str, seed: int, warmup: float, fusion_set: dict | None = None) -> dict:
     work = Path(tempfile.mkdtemp(prefix="lvmd-verdicts-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     site = work / "site.toml"
@@ -117,7 +119,7 @@ def run(scenario: str, seconds: float, mode: str, seed: int, warmup: float) -> d
             if sim.poll() is not None or time.monotonic() > t_end:
                 raise SystemExit(f"the simulator did not start: {sim.stdout.read() if sim.stdout else ''}")
             time.sleep(0.1)
-        used = _site(site, mode)
+        used = _site(site, mode, fusion_set or {})
         doc = tomllib.loads(used.read_text())
         tip_ids = [p["tip"] for p in doc.get("probe", [])] or sorted({t for p in doc.get("body", []) for t in p})
         procs.append(start_lvmd("run", "--site", str(used)))
@@ -168,9 +170,12 @@ def main() -> None:
                     help="the site's [fusion] as the simulator wrote it (default), or every target in epoch "
                          "mode, or the probes' targets tracked (dynamic)")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--fusion", action="append", default=[], metavar="KEY=NUMBER",
+                    help="set a [fusion] number of the site (repeatable), e.g. dynamic_accel=0.02")
     ap.add_argument("--json", metavar="FILE", help="write the figures here too")
     args = ap.parse_args()
-    res = run(args.scenario, args.seconds, args.mode, args.seed, args.warmup)
+    fusion_set = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.fusion)}
+    res = run(args.scenario, args.seconds, args.mode, args.seed, args.warmup, fusion_set)
     for part in ("all", "moving", "still"):
         r = res[part]
         print(f"{part:<7} {r['tips']:5d} tips, accepted {r['accepted']:5d} ({100 * r['accepted_share']:5.1f} %), "

@@ -193,8 +193,9 @@ def _cameras_cal(r: Request) -> Scenario:
 def _workshop(r: Request) -> Scenario:
     from sims.workshop import build as build_workshop
 
+    full = r.name == "workshop-full"  # benchmarks/pipeline.py sets its own [fusion]
     doc, runner, transports, _ = build_workshop(
-        r.directory, r.endpoint, seed=r.seed, clean=r.clean, rates="full" if r.name == "workshop-full" else "book"
+        r.directory, r.endpoint, seed=r.seed, clean=r.clean, rates="full" if full else "book", tracked=not full
     )
     return Scenario(r.name, doc, runner, transports)
 

@@ -108,11 +108,28 @@ class _Build:
         return self.motion.pose(t).A
 
 
+#: The `[fusion]` of the workshop's site (issue 34 item 6): the probe moves most of the time (a
+#: 0.6 m step at 20 mm/s after each 8 s hold), and an epoch of 22–24 sensors read at different
+#: instants then fails D3 by hundreds of the trackers' σ. Tracked (docs/fusion-modes.md), at the
+#: default dynamic_accel, 45 s of the demo gave 446 tips: all accepted, 99.8 % inside their 3σ
+#: ellipsoid, median error 0.51 mm (epoch mode: 17.9 % accepted, none while moving;
+#: benchmarks/demo_verdicts.py). Five tips a second per target keep the demo's terminal readable.
+TRACKED = {"targets": {"A": "dynamic", "B": "dynamic"}, "dynamic_rate_hz": 5.0}
+
+
 def build(
-    directory: str, endpoint: str, seed: int = 7, clean: bool = False, rates: str = "book", motion=None, name="workshop"
+    directory: str,
+    endpoint: str,
+    seed: int = 7,
+    clean: bool = False,
+    rates: str = "book",
+    motion=None,
+    name="workshop",
+    tracked: bool = False,
 ):
     """The workshop's simulators and its site document (module docstring); `rates` of RATES;
-    `motion`: how the probe moves (a ProbeMotion; default a random walk of holds)."""
+    `motion`: how the probe moves (a ProbeMotion; default a random walk of holds); `tracked`: the
+    site's probe targets in dynamic mode (TRACKED)."""
     r_geocom, r_emscon, r_camera = RATES[rates]
     world = mscms1_world(seed=seed, clean=clean, motion=motion)
     cricket = CricketSimulator(world, directory)
@@ -124,6 +141,8 @@ def build(
     _inclinometers(b)
     for s in doc["sensor"]:
         s.setdefault("driver", "cricket")
+    if tracked:
+        doc["fusion"] = {**doc.get("fusion", {}), **TRACKED}
     transports = {d["id"]: d["transport"] for d in doc["device"]}
     return doc, WorkshopRunner(b.sims, cricket), transports, b
 

@@ -46,9 +46,11 @@ def format_point(p, truth=None) -> str:
     U = float("nan") if u is None else u * 1000
     errors = [c.name for c in p.checks if not c.passed and "warning only" not in c.detail]
     warned = [c.name for c in p.checks if not c.passed and "warning only" in c.detail]
+    # a tracked point is a filter's state after many observations (docs/fusion-modes.md), not an epoch's
+    used = "tracked        " if p.method == "tracked" else f"{len(p.sensors):2d} sensors {p.n_obs:2d} obs"
     line = (
         f"{ts}  {p.target:<3} x={x[0]:8.1f} y={x[1]:8.1f} z={x[2]:8.1f} mm  U(k=2)={U:5.1f} mm  "
-        f"{len(p.sensors):2d} sensors {p.n_obs:2d} obs  {p.verdict.upper()}"
+        f"{used}  {p.verdict.upper()}"
     )
     if errors:
         line += f" ({', '.join(errors)})"

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import tomllib
 
 import pytest
 
@@ -17,6 +18,7 @@ from lvmd.bus import Bus, client_settings
 from lvmd.obsfeed import ObservationFeed
 from lvmd.procs import stop_group
 from lvmd.sequence import stream_of
+from lvmd.tables import dump_site_toml
 from tests.support.procs import free_port, start_lvmd
 
 pytestmark = pytest.mark.e2e
@@ -37,6 +39,11 @@ def test_workshop(tmp_path, obs_wire):
         while not site.exists():
             assert sim.poll() is None and time.time() < t_end, sim.stdout.read() if sim.poll() is not None else ""
             time.sleep(0.1)
+        # epoch mode, whose points combine the families (the scenario's site tracks the probe: dynamic)
+        doc = tomllib.loads(site.read_text())
+        assert doc["fusion"]["targets"] == {"A": "dynamic", "B": "dynamic"}
+        doc["fusion"] = {"mode": "epoch"}
+        site.write_text(dump_site_toml(doc))
         bus = Bus("workshop", client_settings(endpoint))
         obs_families, points = set(), []
         samples = {"obsbatch": 0, "obsnode": 0, "parts": 0}
