@@ -51,15 +51,32 @@ def inner_constraints(X: np.ndarray) -> np.ndarray:
     return G.reshape(n * 3, 6)
 
 
-def _whitening(rows: Rows, cov: np.ndarray | None) -> np.ndarray | None:
-    """T with Tᵀ T = Σ⁺ on Σ's range: rows = Λ_r^(−½) V_rᵀ of Σ's eigenpairs above 1e-10 λ_max.
-    A singular Σ (more averaged distances than the local positions they come from have dof)
-    says some combinations of the rows are exact to first order; they carry no information
-    beyond the others and are dropped (the generalised Gauss–Markov model's pseudo-inverse)."""
+#: Eigenpairs of the averaged distances' Σ below this share of its largest are dropped. Σ is
+#: first order (J Q Jᵀ): 1e-10 drops what is exact to first order, the generalised Gauss–Markov
+#: model's pseudo-inverse.
+PSEUDO_INVERSE_RTOL = 1e-10
+#: The same for procedure 3's 2-D distances (issue 34 item 3). A distance's neglected second-order
+#: term, σ_C²/(2d) ≈ 1–5 µm for local positions at σ_C ≈ 2–3 mm and d ≈ 1–4 m, is ≈ 1e-3 of the
+#: largest σ (≈ 3 mm), so a combination that Σ says is known better than that is not: kept, such
+#: combinations weighed up to 10⁵× their truth and procedure 3 crawled for 100 iterations in 3 of
+#: 5 16-node sessions (s0 1.5–2.3, ε 4.8–7.1 mm); at 1e-6 it converged in 3–6 in all 5, s0
+#: 0.99–1.26, ε lower in each (3.0–4.0 mm), and its mean ε fell for every topology of
+#: scripts/mscms1_procedures.py. Procedure 2's 3-D distances keep 1e-10: their small eigenpairs are
+#: where the coplanar nodes' heights are seen (to second order), and at 1e-6 its mean ε rose from
+#: 17.9 to 24.7 mm (16 nodes) and from 15.2 to 25.1 mm (20).
+PSEUDO_INVERSE_RTOL_2D = 1e-6
+
+
+def _whitening(rows: Rows, cov: np.ndarray | None, rtol: float = PSEUDO_INVERSE_RTOL) -> np.ndarray | None:
+    """T with Tᵀ T = Σ⁺ on Σ's range: rows = Λ_r^(−½) V_rᵀ of Σ's eigenpairs above rtol·λ_max.
+    A singular Σ (more averaged distances than the local positions they come from have dof) says
+    some combinations of the rows are exact to first order; they carry no information beyond the
+    others and are dropped (the generalised Gauss–Markov model's pseudo-inverse); with
+    PSEUDO_INVERSE_RTOL_2D, so are those known only to first order better than its second-order term."""
     if cov is None:
         return None
     lam, V = np.linalg.eigh(cov)
-    keep = lam > 1e-10 * lam.max()
+    keep = lam > rtol * lam.max()
     return (V[:, keep] / np.sqrt(lam[keep])).T
 
 
@@ -89,7 +106,7 @@ def problem(
     """The Problem for adjust.solve (module docstring); `free`: inner constraints at each iterate;
     `cov`: the rows' full covariance (m × m) when they are correlated, instead of their σ."""
     n, dim = X0.shape
-    T = _whitening(rows, cov)
+    T = _whitening(rows, cov, PSEUDO_INVERSE_RTOL_2D if dim == 2 else PSEUDO_INVERSE_RTOL)
 
     def linearize(x: np.ndarray, whitening=None) -> Linearized:
         r, J = raw(x, n, dim, rows, fixed)

@@ -210,6 +210,35 @@ def _cameras(site, plan, observations):
 SOLVERS = {"network": _network, "cameras": _cameras}
 
 
+def _what_the_tests_say(rep: dict) -> list[str]:
+    """What a failed global test or a stop at the iteration limit means, in the operator's terms
+    (issue 34 item 3: the documented MScMS-I session printed only "NOT converged", "FAILED")."""
+    from lvmd.calibration.adjust import W_CRIT
+
+    out = []
+    test, s0 = rep["global_test"], rep["s0"]
+    if not test["passed"] and test["interval"][1] > 0 and rep["chi2"] > test["interval"][1]:
+        out.append(
+            f"the global test failed high: the residuals are {s0:.2f}× what the observations' stated σ "
+            "predicts. Errors that σ does not cover: for ultrasound, late-cycle errors and reflections "
+            "(book ch. 7; the simulators inject them unless --clean), or a moved sensor or body; "
+            f"{rep['outliers']} observation(s) flagged (|w| > {W_CRIT:.2f}). The poses are the adjustment's; "
+            f"their pose_cov assumes the stated σ: read it as optimistic by about {s0:.1f}×."
+        )
+    elif not test["passed"]:
+        out.append(
+            f"the global test failed low (s0 = {s0:.2f}): the observations agree better than their "
+            "stated σ says; the pose_cov is pessimistic by about that factor"
+        )
+    if not rep["converged"]:
+        out.append(
+            f"the adjustment stopped at its iteration limit ({rep['iterations']}) while χ² still fell: "
+            "the poses are near, not at, the minimum (a network the data barely fix, such as coplanar "
+            "nodes seen from one plane); add stations off that plane or hold a sensor"
+        )
+    return out
+
+
 def _solved(plan, site, observations):
     """The plan's solver; a singular system that the solver did not name itself is still a clear
     error (exit 2), never an internal one."""
@@ -254,6 +283,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  {sid:<12} U(k=2) = {1000 * s['U_position_k2_m']:.2f} mm   m/dof = {s['m_per_dof']:.1f}", file=sys.stderr
         )
+    for line in _what_the_tests_say(rep):
+        _say(line)
     if rep.get("rejected"):
         missing = ", ".join(sorted(rep["rejected"]))
         _say(f"{len(rep['rejected'])} node(s) not localised (the procedure's necessary conditions): {missing}")
