@@ -61,8 +61,8 @@ class DeviceSupervisor:
         #: lvm.obsbatch/1 and/or lvm.obs/1 JSON (`[zenoh] obs_wire`, lvmd.batching)
         wire = site.zenoh.obs_wire
         self.json = wire in ("json", "both")
-        #: obs_wire "auto": lvm.obs/1 copies of the sensors a subscriber matches (lvmd.plainobs)
-        self.plain = PlainCopies(bus) if wire == "auto" else None
+        #: obs_wire "auto" (and "node"): lvm.obs/1 copies of the sensors a subscriber matches (lvmd.plainobs)
+        self.plain = PlainCopies(bus) if wire in ("auto", "node") else None
         #: obs_wire "json": the token that tells lvmd's readers to read obs/* (lvmd.plainobs)
         self._json_token = None
         self.batcher = (

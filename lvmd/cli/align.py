@@ -81,6 +81,12 @@ def run(args: argparse.Namespace) -> int:
             robust=args.robust,
         )
     except (ValueError, np.linalg.LinAlgError) as e:
+        spread = np.linalg.svd(X - X.mean(axis=0), compute_uv=False)
+        if spread[1] < 1e-6 * max(spread[0], 1e-300):
+            raise UsageError(
+                f"the {len(common)} common targets ({', '.join(common)}) lie on one line: the rotation about "
+                "it is not determined; add a common target off that line"
+            ) from None
         raise UsageError(f"the fit failed: {e}") from None
     doc = h.to_dict()
     doc["targets"] = common

@@ -1,6 +1,6 @@
 """Issue 34 item 1: a program that uses zenoh alone (no lvmd import, its own process) and subscribes
 to `lvm/@v1/<site>/obs/**` receives lvm.obs/1 observations of every sensor kind of the workshop
-within 2 s of subscribing, from a node with the default `obs_wire` ("auto"); before it
+within 2 s of subscribing, from a node with the default `obs_wire` ("auto") or "node"; before it
 subscribes and after it leaves, the node publishes no copies (its devices' `plain_copies`
 counters, read from their status samples by the same zenoh-only program, do not move)."""
 
@@ -10,6 +10,8 @@ import json
 import subprocess
 import sys
 import time
+
+import pytest
 
 from lvmd.procs import free_port, stop_group
 
@@ -67,21 +69,33 @@ print(json.dumps({"first_s": first, "bad": bad[:5], "before": before, "after": a
 """
 
 
-def test_a_zenoh_only_subscriber_gets_every_sensor_kind_and_costs_nothing_when_gone(tmp_path):
+@pytest.mark.parametrize("obs_wire", [None, "node"])  # the default ("auto"), and one sample per node flush
+def test_a_zenoh_only_subscriber_gets_every_sensor_kind_and_costs_nothing_when_gone(tmp_path, obs_wire):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    log = tmp_path / "demo.log"
-    with open(log, "w") as out:
-        demo = subprocess.Popen([sys.executable, "-m", "lvmd.cli", "demo", "--scenario", "workshop", "--no-view",
-                                 "--zenoh", ep], stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    site = tmp_path / "site.toml"
+
+    def lvmd(name: str, *args: str) -> subprocess.Popen:
+        with open(tmp_path / f"{name}.log", "w") as out:
+            return subprocess.Popen([sys.executable, "-m", "lvmd.cli", *args], stdout=out, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+
+    procs = [lvmd("sim", "sim", "--scenario", "workshop", "--site-out", str(site), "--dir", str(tmp_path / "dev"),
+                  "--zenoh", ep)]
     try:
         t_end = time.monotonic() + 60
-        while "REJECTED" not in log.read_text() and "ACCEPTED" not in log.read_text():
-            assert demo.poll() is None and time.monotonic() < t_end, log.read_text()
-            time.sleep(0.2)
+        while not site.exists():
+            assert procs[0].poll() is None and time.monotonic() < t_end, (tmp_path / "sim.log").read_text()
+            time.sleep(0.1)
+        procs.append(lvmd("run", "run", "--site", str(site), *(["--obs-wire", obs_wire] if obs_wire else [])))
+        while "Ctrl-C stops" not in (tmp_path / "run.log").read_text():
+            assert procs[1].poll() is None and time.monotonic() < t_end, (tmp_path / "run.log").read_text()
+            time.sleep(0.1)
+        time.sleep(2.0)  # the devices connected and sending
         res = subprocess.run([sys.executable, "-I", "-c", OBSERVER, ep, "workshop"], capture_output=True, text=True,
                              timeout=60, cwd=tmp_path)
     finally:
-        stop_group(demo, 10.0)
+        for p in reversed(procs):
+            stop_group(p, 10.0)
     assert res.returncode == 0, res.stderr
     r = json.loads(res.stdout)
     assert not r["lvmd_imported"]

@@ -88,3 +88,21 @@ def test_lvmd_align_fits_and_carries_a_site_across(tmp_path, capsys):
     np.testing.assert_allclose(cam.position, s * R @ [1.0, 2.0, 3.0] + t, atol=1e-3)
     np.testing.assert_allclose(rotation(*cam.rotation_angles), R @ rotation(0.1, 0.2, 0.3), atol=1e-4)
     assert cam.pose_cov.shape == (6, 6)
+
+
+def test_collinear_common_targets_are_named_not_a_singular_matrix(tmp_path, capsys):
+    """Issue 34 item 2's class: a fit the points cannot determine says why (was "the fit failed:
+    Singular matrix")."""
+    from lvmd.cli.main import main
+    from lvmd.model import FusedPoint
+
+    def lines(P):
+        return "".join(FusedPoint("lab", f"T{i}", 1, np.asarray(p, float), np.eye(3) * 1e-8, "cooperative", [], 3, 0,
+                                  None, None, 1, "accepted").to_json() + "\n" for i, p in enumerate(P))
+
+    line = [[0, 0, 0], [1, 0, 0], [2, 0, 0]]
+    (tmp_path / "here.jsonl").write_text(lines(line))
+    (tmp_path / "ref.jsonl").write_text(lines([[x + 0.1, y, z] for x, y, z in line]))
+    rc = main(["align", "--points", str(tmp_path / "here.jsonl"), "--reference", str(tmp_path / "ref.jsonl")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "lie on one line" in err and "T0, T1, T2" in err, err
