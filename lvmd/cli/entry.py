@@ -8,15 +8,20 @@ from __future__ import annotations
 def main() -> int:
     from lvmd.cli import signals
 
-    signals.install()
+    # Until a verb takes signals over, the first signal raises KeyboardInterrupt wherever this
+    # thread is (installing the handlers, importing the verbs, a short verb's work); only the first
+    # raises, so one handler here catches it. Seen in CI: a demo's simulator stopped while it was
+    # starting the signal watcher thread.
     try:
+        signals.install()
         from lvmd.cli.main import main as lvmd_main
-    except KeyboardInterrupt:  # a signal while the verbs are imported
+
+        rc = lvmd_main()
+    except KeyboardInterrupt:
         rc = signals.exit_status()
-    else:
-        try:
-            rc = lvmd_main()
-        except KeyboardInterrupt:  # a short verb's signal between its return and the line below
-            rc = signals.exit_status()
-    signals.exiting()
+    try:
+        signals.exiting()
+    except KeyboardInterrupt:  # the first signal, arriving just now: no other will raise
+        rc = signals.exit_status()
+        signals.exiting()
     return rc

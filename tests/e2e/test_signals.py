@@ -208,3 +208,25 @@ def test_signal_handler_takes_no_lock_so_a_nested_signal_cannot_hang():
     finally:
         if restore is not None:
             restore()
+
+
+#: A SIGTERM that arrives while lvmd installs its handlers (CI saw it: a demo stopping its simulator
+#: as the simulator started its signal thread, and a KeyboardInterrupt traceback escaped).
+EARLY = r"""
+import os, signal, sys, threading
+from lvmd.cli import entry
+start = threading.Thread.start
+def start_after_a_signal(self):
+    if self.name == "signals":
+        os.kill(os.getpid(), signal.SIGTERM)  # its Python handler runs inside install()
+    start(self)
+threading.Thread.start = start_after_a_signal
+sys.argv = ["lvmd", "drivers"]
+sys.exit(entry.main())
+"""
+
+
+def test_a_signal_while_the_handlers_are_installed_is_an_exit_status_not_a_traceback():
+    res = subprocess.run([sys.executable, "-c", EARLY], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 128 + signal.SIGTERM, res.stderr
+    assert "Traceback" not in res.stderr and "scenarios" not in res.stdout, res.stderr
