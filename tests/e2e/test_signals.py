@@ -170,6 +170,7 @@ def test_a_burst_of_signals_stops_the_verb_with_its_summary(verb, moment, tmp_pa
             if proc.poll() is None:
                 stop_group(proc, 1.0)
         out = log.read_text(errors="replace")
+        print(f"{verb} {moment}: stopped {took:.2f} s after the first signal, exit status {proc.returncode}")
         assert took <= STOP_WITHIN_S, f"{verb} took {took:.2f} s to stop:\n{out}"
         if proc.returncode in BEFORE_LVMD and "lvmd" not in out:
             return
