@@ -50,7 +50,7 @@ def add_parser(sub: Subparsers) -> None:
     )
     c.add_argument("--site-out", required=True, help="where to write the calibrated site file")
     c.add_argument("--report", help="where to write the JSON report")
-    c.set_defaults(func=run)
+    c.set_defaults(func=run, long_running=lambda a: a.live)  # with --live, signals end the capture
 
 
 def _observations(path: str, errors):

@@ -37,7 +37,7 @@ def add_parser(sub: Subparsers) -> None:
         help=f"serve `lvmd view` here (default {DEFAULT_LISTEN}; a free port if that one is taken)",
     )
     d.add_argument("--no-view", action="store_true", help="do not start the browser view")
-    d.set_defaults(func=run)
+    d.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def _view_address(args: argparse.Namespace) -> tuple[str, int] | None:

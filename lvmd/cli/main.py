@@ -70,10 +70,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    if signals.received:  # a signal while the verbs were imported (lvmd.cli.signals)
+        return signals.exit_status()
+    signals.allow_raise()
     try:
         args = build_parser().parse_args(argv)
+        long_running = getattr(args, "long_running", False)
+        if long_running is True or (callable(long_running) and long_running(args)):
+            signals.take_over()  # before the verb's own imports: they must not see KeyboardInterrupt
         setup_logging(args.verbose, args.log)
     except KeyboardInterrupt:
+        return signals.exit_status()
+    if signals.received and not signals.taken_over():
         return signals.exit_status()
     try:
         return args.func(args)

@@ -30,7 +30,7 @@ def add_parser(sub: Subparsers) -> None:
         metavar="KEY=VALUE",
         help="say where the recording comes from in every header (repeatable), e.g. scenario=mscms1 seed=11",
     )
-    rc.set_defaults(func=run)
+    rc.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -31,7 +31,7 @@ def add_parser(sub: Subparsers) -> None:
         action="store_true",
         help="replay a recording that was cut short (a killed writer) up to the cut, instead of refusing it",
     )
-    rp.set_defaults(func=run)
+    rp.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def run(args: argparse.Namespace) -> int:

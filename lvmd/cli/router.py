@@ -58,7 +58,7 @@ def add_parser(sub: Subparsers) -> None:
     )
     ro.add_argument("--site", help="restrict the access control to this site's keys (default: every site)")
     ro.add_argument("--duration", type=positive_float, help="stop after this many seconds")
-    ro.set_defaults(func=run)
+    ro.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -81,7 +81,7 @@ def add_parser(sub: Subparsers) -> None:
         help="also record this node's devices (as `lvmd record`) into DIR; SIGTERM and Ctrl-C close every file whole",
     )
     r.add_argument("--gzip", action="store_true", help="with --record: compress the device recordings")
-    r.set_defaults(func=run)
+    r.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def run(args: argparse.Namespace) -> int:

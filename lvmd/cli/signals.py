@@ -8,9 +8,13 @@ lock: it appends the signal to a list (atomic) and returns. The C-level handler 
 signal's number to a pipe (`signal.set_wakeup_fd`) even while the main thread is blocked in C code,
 and a watcher thread that reads the pipe sets the verbs' stop events outside any signal context.
 
-Until a long-running verb takes signals over (`stop_event()`), the first signal raises
-KeyboardInterrupt, as Ctrl-C does in any Python program: `lvmd fuse`, `lvmd design` and a verb
-still starting up stop at once, and the exit status is 128 + the signal's number. This module
+Three phases. While lvmd imports its verbs (from `install()` to `allow_raise()` or
+`take_over()`), a signal is only recorded, and lvmd.cli.main exits with 128 + its number once
+the imports are done: raised inside an import, KeyboardInterrupt can be turned into another error
+by a C extension (CI saw numpy's "Importing the numpy C-extensions failed"). Then a verb that
+stops by itself (`lvmd fuse`, `lvmd design`) gets KeyboardInterrupt on the first signal, as
+Ctrl-C does in any Python program. A long-running verb takes signals over (`take_over()`, and
+`stop_event()` for the event it waits on): every signal then sets its stop events. This module
 imports nothing heavy, so `python -m lvmd.cli` installs it before the verbs' imports.
 """
 
@@ -30,12 +34,14 @@ _events: list[threading.Event] = []
 _events_lock = threading.Lock()  # taken by verbs and the watcher, never in a handler
 _taken_over = False
 _installed = False
+#: "record" (the imports), "raise" (a verb that stops by itself) or "flag" (taken over)
+_mode = "record"
 
 
 def _handler(signum: int, frame: object) -> None:
     first = not received
     received.append(signum)
-    if first and not _taken_over:
+    if first and _mode == "raise":
         raise KeyboardInterrupt
 
 
@@ -81,19 +87,37 @@ def install() -> Callable[[], None] | None:
             _events.clear()
         received.clear()
         _installed = _taken_over = False
+        _set_mode("record")
 
     return restore
+
+
+def _set_mode(mode: str) -> None:
+    global _mode
+    _mode = mode
+
+
+def allow_raise() -> None:
+    """A verb that stops by itself runs now: the first signal raises KeyboardInterrupt."""
+    if not _taken_over:
+        _set_mode("raise")
+
+
+def take_over() -> None:
+    """A long-running verb runs now: signals set its stop events (stop_event), never raise."""
+    global _taken_over
+    _taken_over = True
+    _set_mode("flag")
 
 
 def stop_event() -> threading.Event:
     """A long-running verb takes signals over: from now on every SIGINT/SIGTERM sets the returned
     event (and only that), which the verb waits on to stop with its usual summary."""
-    global _taken_over
     install()
     ev = threading.Event()
     with _events_lock:
         _events.append(ev)
-    _taken_over = True
+    take_over()
     if received:  # a signal that came in while the verb was taking over
         ev.set()
     return ev
@@ -111,6 +135,7 @@ def exiting() -> None:
     A finalization that hangs is ended by SIGALRM after EXIT_GRACE_S."""
     if threading.current_thread() is not threading.main_thread():
         return
+    _set_mode("flag")
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
     signal.signal(signal.SIGALRM, signal.SIG_DFL)
@@ -120,3 +145,8 @@ def exiting() -> None:
 def exit_status() -> int:
     """128 + the first signal's number (130 for Ctrl-C, 143 for SIGTERM); 130 when none was received."""
     return 128 + (received[0] if received else signal.SIGINT)
+
+
+def taken_over() -> bool:
+    """Whether a long-running verb has taken signals over."""
+    return _taken_over

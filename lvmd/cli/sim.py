@@ -83,7 +83,7 @@ def add_parser(sub: Subparsers) -> None:
         metavar="DEV:AT:FOR",
         help="pull device DEV at AT s for FOR s (repeatable), e.g. cricket-A:5:2",
     )
-    s.set_defaults(func=run)
+    s.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -39,7 +39,7 @@ def add_parser(sub: Subparsers) -> None:
     v.add_argument("--rate-hz", type=positive_float, default=30.0, help="frames to the page per second (default 30)")
     v.add_argument("--k", type=positive_float, default=2.0, help="the ellipsoids' coverage factor (default 2)")
     v.add_argument("--duration", type=positive_float, help="stop after this many seconds")
-    v.set_defaults(func=run)
+    v.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def _token(args: argparse.Namespace) -> str | None:

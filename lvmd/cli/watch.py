@@ -38,7 +38,7 @@ def add_parser(sub: Subparsers) -> None:
         type=non_negative_float,
         help="stop after this many seconds (0: with --last, print the newest points and exit)",
     )
-    w.set_defaults(func=run)
+    w.set_defaults(func=run, long_running=True)  # signals stop it (lvmd.cli.signals)
 
 
 def run(args: argparse.Namespace) -> int:

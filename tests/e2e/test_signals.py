@@ -231,3 +231,24 @@ def test_a_signal_while_the_handlers_are_installed_is_an_exit_status_not_a_trace
     res = subprocess.run([sys.executable, "-c", EARLY], capture_output=True, text=True, timeout=60)
     assert res.returncode == 128 + signal.SIGTERM, res.stderr
     assert "Traceback" not in res.stderr and "scenarios" not in res.stdout, res.stderr
+
+
+#: A signal while lvmd imports its verbs (CI saw SIGTERM land inside numpy's import, which turned
+#: the KeyboardInterrupt into "Importing the numpy C-extensions failed"): recorded, never raised
+#: there, and lvmd exits with its status once the imports are done.
+DURING_IMPORTS = r"""
+import os, signal, sys
+from lvmd.cli import signals
+signals.install()
+os.kill(os.getpid(), signal.SIGINT)
+import numpy  # a C extension imported with the signal already handled
+from lvmd.cli import entry
+sys.argv = ["lvmd", "drivers"]
+sys.exit(entry.main())
+"""
+
+
+def test_a_signal_during_the_imports_is_an_exit_status_not_an_import_error():
+    res = subprocess.run([sys.executable, "-c", DURING_IMPORTS], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 128 + signal.SIGINT, res.stderr
+    assert "Traceback" not in res.stderr and "scenarios" not in res.stdout, res.stderr
