@@ -48,10 +48,10 @@ def _wait_for(log: Path, marker: str, proc: subprocess.Popen, timeout_s: float =
     raise AssertionError(f"{marker!r} not in the output of {proc.args}:\n{log.read_text(errors='replace')}")
 
 
-def _burst(proc: subprocess.Popen, rng: random.Random, n: int) -> list[int]:
+def _burst(proc: subprocess.Popen, rng: random.Random, n: int, first: int | None = None) -> list[int]:
     sent = []
-    for _ in range(n):
-        sig = rng.choice((signal.SIGTERM, signal.SIGINT))
+    for k in range(n):
+        sig = first if k == 0 and first is not None else rng.choice((signal.SIGTERM, signal.SIGINT))
         try:
             os.kill(proc.pid, sig)
         except ProcessLookupError:
@@ -61,10 +61,10 @@ def _burst(proc: subprocess.Popen, rng: random.Random, n: int) -> list[int]:
     return sent
 
 
-def _signal_and_time(proc: subprocess.Popen, rng: random.Random) -> float:
+def _signal_and_time(proc: subprocess.Popen, rng: random.Random, first: int | None = None) -> float:
     """Six signals, then three more while it stops; seconds from the first signal to the exit."""
     t0 = time.monotonic()
-    _burst(proc, rng, 6)
+    _burst(proc, rng, 6, first)
     time.sleep(rng.uniform(0.05, 0.3))
     _burst(proc, rng, 3)
     try:
@@ -161,11 +161,15 @@ def test_a_burst_of_signals_stops_the_verb_with_its_summary(verb, moment, tmp_pa
         proc = _lvmd(*args, log=log)
         try:
             if moment == "start-up":
-                time.sleep(rng.uniform(0.05, 0.8))
+                # from the interpreter's start on; the first is a SIGTERM (systemd's, timeout's), so
+                # that one reaching the interpreter before lvmd's first line ends it silently (a
+                # SIGINT there is Python's own KeyboardInterrupt traceback, not lvmd's to catch)
+                time.sleep(rng.uniform(0.1, 0.8))
+                took = _signal_and_time(proc, rng, first=signal.SIGTERM)
             else:
                 _wait_for(log, running, proc)
                 time.sleep(rng.uniform(0.2, 1.0))
-            took = _signal_and_time(proc, rng)
+                took = _signal_and_time(proc, rng)
         finally:
             if proc.poll() is None:
                 stop_group(proc, 1.0)
