@@ -65,11 +65,7 @@ class DeviceSupervisor:
         self.plain = PlainCopies(bus) if wire in ("auto", "node") else None
         #: obs_wire "json": the token that tells lvmd's readers to read obs/* (lvmd.plainobs)
         self._json_token = None
-        self.batcher = (
-            DeviceBatcher(device.id, self._publish_batch, flusher or Flusher())
-            if wire in ("batch", "both", "node", "auto")
-            else None
-        )
+        self.batcher = DeviceBatcher(device.id, self._publish_batch, flusher or Flusher()) if wire != "json" else None
         #: where a batch goes: its own sample, or the node's next one (obs_wire "node", lvmd.batching)
         self._send_batch: Callable[[bytes], None] = (
             self.batcher.flusher.collect

@@ -32,9 +32,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 received: list[int] = []
 _events: list[threading.Event] = []
 _events_lock = threading.Lock()  # taken by verbs and the watcher, never in a handler
-_taken_over = False
 _installed = False
-#: "record" (the imports), "raise" (a verb that stops by itself) or "flag" (taken over)
+#: "record" (the imports), "raise" (a verb that stops by itself) or "flag" (taken over, or exiting)
 _mode = "record"
 
 
@@ -55,7 +54,7 @@ def _watch(read_fd: int) -> None:
             continue
         except OSError:
             return
-        if _taken_over:
+        if _mode == "flag":
             with _events_lock:
                 for ev in _events:
                     ev.set()
@@ -77,7 +76,7 @@ def install() -> Callable[[], None] | None:
     threading.Thread(target=_watch, args=(read_fd,), name="signals", daemon=True).start()
 
     def restore() -> None:
-        global _installed, _taken_over
+        global _installed
         for s, h in previous.items():
             signal.signal(s, h)
         signal.set_wakeup_fd(old_fd)
@@ -86,7 +85,7 @@ def install() -> Callable[[], None] | None:
         with _events_lock:
             _events.clear()
         received.clear()
-        _installed = _taken_over = False
+        _installed = False
         _set_mode("record")
 
     return restore
@@ -99,14 +98,12 @@ def _set_mode(mode: str) -> None:
 
 def allow_raise() -> None:
     """A verb that stops by itself runs now: the first signal raises KeyboardInterrupt."""
-    if not _taken_over:
+    if _mode == "record":
         _set_mode("raise")
 
 
 def take_over() -> None:
     """A long-running verb runs now: signals set its stop events (stop_event), never raise."""
-    global _taken_over
-    _taken_over = True
     _set_mode("flag")
 
 
@@ -149,4 +146,4 @@ def exit_status() -> int:
 
 def taken_over() -> bool:
     """Whether a long-running verb has taken signals over."""
-    return _taken_over
+    return _mode == "flag"

@@ -231,12 +231,6 @@ sys.exit(entry.main())
 """
 
 
-def test_a_signal_while_the_handlers_are_installed_is_an_exit_status_not_a_traceback():
-    res = subprocess.run([sys.executable, "-c", EARLY], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 128 + signal.SIGTERM, res.stderr
-    assert "Traceback" not in res.stderr and "scenarios" not in res.stdout, res.stderr
-
-
 #: A signal while lvmd imports its verbs (CI saw SIGTERM land inside numpy's import, which turned
 #: the KeyboardInterrupt into "Importing the numpy C-extensions failed"): recorded, never raised
 #: there, and lvmd exits with its status once the imports are done.
@@ -252,7 +246,9 @@ sys.exit(entry.main())
 """
 
 
-def test_a_signal_during_the_imports_is_an_exit_status_not_an_import_error():
-    res = subprocess.run([sys.executable, "-c", DURING_IMPORTS], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 128 + signal.SIGINT, res.stderr
+@pytest.mark.parametrize(("script", "signum"), [(EARLY, signal.SIGTERM), (DURING_IMPORTS, signal.SIGINT)],
+                         ids=["while-installing", "during-imports"])
+def test_a_signal_before_the_verb_runs_is_an_exit_status_not_a_traceback(script, signum):
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 128 + signum, res.stderr
     assert "Traceback" not in res.stderr and "scenarios" not in res.stdout, res.stderr
