@@ -302,6 +302,8 @@ def replay(
     site, recs = _load(directory, salvage)
     cancel = cancel or threading.Event()
     summary: dict[str, Any] = {"devices": {}, "points": 0, "stopped": False}
+    if errors is not None:
+        print(_what_is_replayed(directory, recs, pace), file=errors, flush=True)
     if pace == "fast":
         merged, links = merged_observations(site, recs, bus, cancel)
         summary["points"] = _fuse(site, merged, points_out, bus, method, errors)
@@ -340,6 +342,15 @@ def replay(
     for dev, link in sorted(links.items()):
         summary["devices"][dev] = {"observations": len(link.obs), "counters": dict(link.counters)}
     return summary
+
+
+def _what_is_replayed(directory: str, recs: dict, pace: str) -> str:
+    """The replay's first line: what it reads, how long it lasts at the recorded pace."""
+    times = [e["t"] for _, events in recs.values() for e in events[:1] + events[-1:]]
+    span_s = (max(times) - min(times)) / 1e9 if times else 0.0
+    n = sum(len(events) for _, events in recs.values())
+    how = "at the recorded pace; Ctrl-C stops" if pace == "recorded" else "fast"
+    return f"replay: {directory}: {len(recs)} device(s), {n} event(s) over {span_s:.1f} s, {how}"
 
 
 def _fuse(site: Site, merged: list[Observation], points_out, bus, method, errors) -> int:

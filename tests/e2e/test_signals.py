@@ -124,7 +124,7 @@ class Verbs:
                     r"lvmd record: done; events per device")
         if verb == "replay":
             return (["replay", str(self._recording()), "--pace", "recorded", "--listen",
-                     f"tcp/127.0.0.1:{free_port()}"], "", r"lvmd replay: (stopped; )?\d+ point")
+                     f"tcp/127.0.0.1:{free_port()}"], "Ctrl-C stops", r"lvmd replay: (stopped; )?\d+ point")
         if verb == "calibrate":
             plan = self.tmp / "plan.toml"
             site, _ = self._sim("mscms1-cal", "--plan-out", str(plan))
