@@ -47,6 +47,14 @@ class DeviceConfig:
     normals: np.ndarray  # (N, 3) their unit normals (modelNormals)
     imu: dict[str, list[float]] = field(default_factory=dict)  # acc_bias, acc_scale, gyro_bias, gyro_scale
     raw: dict[str, Any] = field(default_factory=dict)
+    #: the photodiode number a light report gives → its modelPoints index (channelMap[i] is the
+    #: number of photodiode i; libsurvive's `survive_map_sensor_id`); empty: the numbers are the indices
+    channel_map: dict[int, int] = field(default_factory=dict)
+
+    def photodiode(self, reported: int) -> int | None:
+        """The modelPoints index of a reported photodiode number, None if the device has none such."""
+        k = self.channel_map.get(reported, reported) if self.channel_map else reported
+        return k if 0 <= k < len(self.points) and (not self.channel_map or reported in self.channel_map) else None
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> DeviceConfig:
@@ -62,7 +70,11 @@ class DeviceConfig:
         imu_doc = doc.get("imu", {})
         imu = {k: [float(v) for v in imu_doc[k]] for k in ("acc_bias", "acc_scale", "gyro_bias", "gyro_scale")
                if k in imu_doc}  # fmt: skip
-        return cls(serial, points, normals, imu, doc)
+        try:
+            cmap = {int(v): i for i, v in enumerate(lc.get("channelMap") or []) if int(v) >= 0}
+        except (TypeError, ValueError):
+            raise ConfigError("lighthouse_config.channelMap is not a list of integers") from None
+        return cls(serial, points, normals, imu, doc, cmap)
 
 
 class ConfigReader:

@@ -15,7 +15,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.lighthouse_config import REPORT_CONFIG_READ
-from drivers.lighthouse_reports import LightPulse, ReportError, lightcap_lh1
+from drivers.lighthouse_reports import (
+    Gen2Hit,
+    Gen2Sync,
+    ImuSample,
+    LightPulse,
+    ReportError,
+    imu_samples,
+    lightcap_lh1,
+    lightcap_raw1,
+)
 from drivers.usbmon import read_usbmon
 
 DATA = Path(__file__).resolve().parents[2] / "data" / "lighthouse"
@@ -66,3 +75,47 @@ def test_any_bytes_give_pulses_or_a_report_error(data):
     except ReportError:
         return
     assert len(pulses) <= 9 and all(0 <= p.sensor <= 0xFD for p in pulses)
+
+
+# --- Lighthouse 2 raw mode 1 (0x28) and the IMU report (0x20) -----------------------------------
+def _raw1(*items: bytes) -> bytes:
+    body = b"".join(items)
+    return bytes([0x28, len(body)]) + body + bytes(62 - len(body))
+
+
+def test_raw1_documented_bytes():
+    channel = bytes([(10 << 4) | 1])  # cccc ?F?C: channel 10
+    sync = struct.pack("<I", (0x123456 << 2) | (1 << 26))  # bit 1 clear: a sync, OOTX bit 1
+    hit = struct.pack("<I", (17 << 27) | (0xABCDEF << 3) | 4 | 2)  # sensor 17, half tick
+    raw = lightcap_raw1(_raw1(channel, sync, hit))
+    assert raw.problem is None
+    assert raw.items == [Gen2Sync(10, 0x123456, 1, 0), Gen2Hit(10, 17, 0xABCDEF, True)]
+
+
+@pytest.mark.parametrize(("body", "why"), [
+    (struct.pack("<I", 2), "before any channel"),
+    (bytes([0x0B]), "undocumented"),
+    (bytes([0x61, 0x00, 0x01]), "left"),
+])
+def test_raw1_malformed_items_stop_the_report_with_a_reason(body, why):
+    raw = lightcap_raw1(_raw1(body))
+    assert raw.items == [] and why in raw.problem
+
+
+@given(st.binary(max_size=70))
+def test_any_bytes_give_items_or_a_report_error(data):
+    try:
+        raw = lightcap_raw1(b"\x28" + data)
+    except ReportError:
+        return
+    assert all(0 <= i.channel < 16 and 0 <= i.time24 < 1 << 24 for i in raw.items)
+
+
+def test_imu_documented_bytes():
+    samples = [(-1416, -3901, -475, 10, -4, 15, 1_697_804_796, 1), (1, 2, 3, 4, 5, 6, 7, 2), (0,) * 8]
+    report = bytes([0x20]) + b"".join(struct.pack("<6hIB", *s) for s in samples)
+    assert len(report) == 52
+    got = imu_samples(report)
+    assert got[0] == ImuSample((-1416, -3901, -475), (10, -4, 15), 1_697_804_796, 1) and len(got) == 3
+    with pytest.raises(ReportError):
+        imu_samples(b"\x21" + report[1:])
