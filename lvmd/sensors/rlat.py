@@ -175,3 +175,118 @@ class Transmitter:
                 return math.atan(new)
             u = new
         return math.atan(u)
+
+
+# --- SteamVR Lighthouse base stations (issue 31 item 1) -------------------------------------------
+# The station's frame here is DESIGN.md §4's sensor frame: x straight ahead (libsurvive's −z: its
+# stations look along −z), y to the left (its −x), z up (its y; Lighthouse 2's rotor axis).
+# Lighthouse 2 is `Transmitter` with two fans tilted ±30° (plus the OOTX tilt) and lags 2π/3, 4π/3
+# after the sync, so libsurvive's plane angle is ψ_k − γ_k = θ − asin(tan λ_k tan φ). Lighthouse 1
+# has two rotors: the X rotor's vertical fan gives the azimuth θ, the Y rotor's horizontal one
+# atan(tan φ / cos θ). The factory calibration (OOTX) enters as libsurvive's reprojection does
+# (src/generated/lighthouse_gen1.py, lighthouse_gen2.py at 4fb6d88), written here from its
+# equations; with every term zero both are the ideal models above.
+LH2_TILT = np.pi / 6
+LH2_LAG = (2 * np.pi / 3, 4 * np.pi / 3)
+#: libsurvive's fitted curve for the LH2 "curve" term (`calc_cal_series`), highest power first
+_LH2_SERIES = (-8.0108022e-06, 0.0028679863, 5.3685255000000001e-06, 0.0076069798, 0.0, 0.0)
+CAL_TERMS = ("phase", "tilt", "curve", "gibphase", "gibmag", "ogeephase", "ogeemag")
+
+
+def lighthouse2(rev_hz: float, tilt_cal: tuple[float, float] = (0.0, 0.0)) -> Transmitter:
+    """A Lighthouse 2 station as the planar-fan model: its two fans at ±30° plus the OOTX tilt,
+    lags 2π/3 and 4π/3 from the sync (plane 0, plane 1)."""
+    return Transmitter(rev_hz, (LH2_TILT + tilt_cal[0], -LH2_TILT + tilt_cal[1]), LH2_LAG)
+
+
+def _libsurvive_xyz(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(X, Y, Z) of libsurvive's reprojection (Z = −z of its station frame: ahead) from a
+    direction in the station frame here (module note)."""
+    return -d[..., 1], d[..., 2], d[..., 0]
+
+
+def _series(s):
+    m, a = _LH2_SERIES[0], 0.0
+    for f in _LH2_SERIES:
+        a = a * s + m
+        m = m * s + f
+    return m, a
+
+
+def lh2_plane_angles(d, cal: tuple[dict, dict] | None = None) -> np.ndarray:
+    """Plane angles (…, 2) of directions d (…, 3), station frame, as libsurvive's convention
+    measures them (lighthouse_timing), the OOTX calibration of each plane applied."""
+    X, Y, Z = _libsurvive_xyz(np.asarray(d, float))
+    B, rho, r = np.arctan2(Z, X), np.hypot(X, Z), np.sqrt(X * X + Y * Y + Z * Z)
+    out = []
+    for plane in (0, 1):
+        c = {k: 0.0 for k in CAL_TERMS} | (dict(cal[plane]) if cal else {})
+        lam = c["tilt"] + (-1 if plane else 1) * LH2_TILT
+        asin_arg = np.tan(lam) * Y / rho
+        curved = np.sin(B - np.arcsin(asin_arg) + c["ogeephase"]) * c["ogeemag"] + c["curve"]
+        mod, acc = _series(np.arcsin(Y / r / np.cos(lam)))
+        asin2 = np.arcsin(asin_arg + mod * curved / (np.cos(lam) - acc * curved * np.sin(lam)))
+        out.append(B - asin2 + np.sin(B - asin2 + c["gibphase"]) * c["gibmag"] - c["phase"] - np.pi / 2)
+    return np.stack(out, -1)
+
+
+def lh1_sweep_angles(d, cal: tuple[dict, dict] | None = None) -> np.ndarray:
+    """X and Y sweep angles (…, 2) of directions d (…, 3) in libsurvive's Lighthouse 1 convention
+    (π·(Δt/400000 − 1/2)), the OOTX calibration applied (its `tilt` as libsurvive keeps it: the
+    tangent of the broadcast value)."""
+    X, Y, Z = _libsurvive_xyz(np.asarray(d, float))
+    out = []
+    for axis, (u, v) in enumerate(((X, Y), (-Y, X))):
+        c = {k: 0.0 for k in CAL_TERMS} | (dict(cal[axis]) if cal else {})
+        ang = np.pi / 2 - np.arctan2(u, Z) - c["phase"]
+        ang = ang - np.arcsin(c["tilt"] * v / np.hypot(u, Z))
+        ang = ang - np.cos(c["gibphase"] + ang) * c["gibmag"] + c["curve"] * np.arctan2(v, Z) ** 2
+        out.append(ang - np.pi / 2)
+    return np.stack(out, -1)
+
+
+def _direction(tp: np.ndarray) -> np.ndarray:
+    th, ph = tp[..., 0], tp[..., 1]
+    return np.stack([np.cos(ph) * np.cos(th), np.cos(ph) * np.sin(th), np.sin(ph)], -1)
+
+
+def _ideal_inverse(gen: int, a: np.ndarray, rev_hz: float) -> np.ndarray:
+    if gen == 1:
+        th = a[..., 0]
+        return np.stack([th, np.arctan(np.tan(a[..., 1]) * np.cos(th))], -1)
+    tx = lighthouse2(rev_hz)
+    t1, t2 = (a[..., 0] + LH2_LAG[0]) / tx.omega, (a[..., 1] + LH2_LAG[1]) / tx.omega
+    return tx.angles(np.zeros_like(t1), t1, t2)[0]
+
+
+def lighthouse_angles(gen: int, a, sigma_a: float, cal: tuple[dict, dict] | None = None, rev_hz: float = 50.0,
+                      iterations: int = 8):  # fmt: skip
+    """(θ, φ) (…, 2) of the photodiode from its two plane/sweep angles a (…, 2) in libsurvive's
+    convention, the OOTX calibration applied, and their covariance (…, 2, 2) from each plane
+    angle's standard deviation `sigma_a` (rad: the timing jitter times the rotor's rate), and the
+    residual of the inversion. Newton's method on the forward model (`lh2_plane_angles`,
+    `lh1_sweep_angles`) from the ideal model's closed form; the Jacobian by central differences."""
+    a = np.asarray(a, float)
+    fwd = lh2_plane_angles if gen == 2 else lh1_sweep_angles
+    tp = _ideal_inverse(gen, a, rev_hz)
+    h = 1e-7
+    for _ in range(iterations):
+        J = _jacobian(fwd, tp, cal, h)
+        r = fwd(_direction(tp), cal) - a
+        tp = tp - np.linalg.solve(J, r[..., None])[..., 0]
+        if np.all(np.abs(r) < 1e-13):
+            break
+    J = _jacobian(fwd, tp, cal, h)
+    Ji = np.linalg.inv(J)
+    cov = sigma_a**2 * Ji @ np.swapaxes(Ji, -1, -2)
+    residual = np.abs(fwd(_direction(tp), cal) - a).max(axis=-1)
+    return tp, cov, residual
+
+
+def _jacobian(fwd, tp: np.ndarray, cal, h: float) -> np.ndarray:
+    cols = []
+    for k in (0, 1):
+        e = np.zeros(2)
+        e[k] = h
+        cols.append((fwd(_direction(tp + e), cal) - fwd(_direction(tp - e), cal)) / (2 * h))
+    return np.stack(cols, -1)
