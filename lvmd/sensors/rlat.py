@@ -220,7 +220,7 @@ def lh2_plane_angles(d, cal: tuple[dict, dict] | None = None) -> np.ndarray:
     B, rho, r = np.arctan2(Z, X), np.hypot(X, Z), np.sqrt(X * X + Y * Y + Z * Z)
     out = []
     for plane in (0, 1):
-        c = {k: 0.0 for k in CAL_TERMS} | (dict(cal[plane]) if cal else {})
+        c = dict.fromkeys(CAL_TERMS, 0.0) | (dict(cal[plane]) if cal else {})
         lam = c["tilt"] + (-1 if plane else 1) * LH2_TILT
         asin_arg = np.tan(lam) * Y / rho
         curved = np.sin(B - np.arcsin(asin_arg) + c["ogeephase"]) * c["ogeemag"] + c["curve"]
@@ -237,7 +237,7 @@ def lh1_sweep_angles(d, cal: tuple[dict, dict] | None = None) -> np.ndarray:
     X, Y, Z = _libsurvive_xyz(np.asarray(d, float))
     out = []
     for axis, (u, v) in enumerate(((X, Y), (-Y, X))):
-        c = {k: 0.0 for k in CAL_TERMS} | (dict(cal[axis]) if cal else {})
+        c = dict.fromkeys(CAL_TERMS, 0.0) | (dict(cal[axis]) if cal else {})
         ang = np.pi / 2 - np.arctan2(u, Z) - c["phase"]
         ang = ang - np.arcsin(c["tilt"] * v / np.hypot(u, Z))
         ang = ang - np.cos(c["gibphase"] + ang) * c["gibmag"] + c["curve"] * np.arctan2(v, Z) ** 2
