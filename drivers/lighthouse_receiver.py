@@ -16,6 +16,7 @@ from drivers.lighthouse_reports import (
     REPORT_IMU,
     REPORT_LIGHTCAP_LH1,
     REPORT_LIGHTCAP_RAW1,
+    REPORT_LIGHTCAP_V2,
     Gen2Hit,
     ImuSample,
     ReportError,
@@ -64,11 +65,13 @@ class Receiver:
 
     config: DeviceConfig | None = None
     last_imu: int = 0
+    gen: int | None = None  # 2 once a Lighthouse 2 report came: Lighthouse 1 reports are then ignored
     _imu_seq: int = 0
     gen2: Gen2Timing = field(default_factory=Gen2Timing)
     gen1: Gen1Timing = field(default_factory=Gen1Timing)
     counters: dict[str, int] = field(default_factory=lambda: {"reports": 0, "before_config": 0, "unknown": 0,
-                                                              "malformed": 0, "unmapped_sensor": 0})  # fmt: skip
+                                                              "malformed": 0, "unmapped_sensor": 0,
+                                                              "lh1_in_lh2_system": 0})  # fmt: skip
 
     def report(self, data: bytes) -> list[Event]:
         """One input report (its id first)."""
@@ -84,7 +87,13 @@ class Receiver:
                 return self._imu(data)
             if data[0] == REPORT_LIGHTCAP_RAW1:
                 return self._raw1(data)
+            if data[0] == REPORT_LIGHTCAP_V2:
+                self.gen = 2  # libsurvive's cue that the receiver sees Lighthouse 2 light
+                return []
             if data[0] == REPORT_LIGHTCAP_LH1:
+                if self.gen == 2:
+                    self.counters["lh1_in_lh2_system"] += 1
+                    return []
                 return self._lh1(data)
         except ReportError:
             self.counters["malformed"] += 1
@@ -101,6 +110,7 @@ class Receiver:
         return out
 
     def _raw1(self, data: bytes) -> list[Event]:
+        self.gen = 2
         raw = lightcap_raw1(data)
         if raw.problem:
             self.counters["malformed"] += 1

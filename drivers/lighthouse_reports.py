@@ -35,6 +35,7 @@ EMPTY_SENSOR = 0xFD  # a sensor id above this is an empty entry
 
 
 REPORT_LIGHTCAP_RAW1 = 0x28
+REPORT_LIGHTCAP_V2 = 0x27  # Lighthouse 2 light in the receiver's default mode: the cue to switch to raw mode 1
 REPORT_IMU = 0x20
 _IMU = struct.Struct("<6hIB")
 NO_CHANNEL = -1

@@ -81,6 +81,11 @@ def str_list(table: dict, key: str, where: str, source: str, default: Any = ...)
     return list(v)
 
 
+def toml_key(k: str) -> str:
+    """A key as TOML writes it: bare when it can be (A-Z a-z 0-9 _ -), else quoted (`"LHR-1:3"`)."""
+    return k if k and all(c.isascii() and (c.isalnum() or c in "_-") for c in k) else _toml_value(str(k))
+
+
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -96,7 +101,7 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, (list, tuple, np.ndarray)):
         return "[" + ", ".join(_toml_value(a) for a in v) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(a)}" for k, a in v.items()) + " }"
+        return "{ " + ", ".join(f"{toml_key(k)} = {_toml_value(a)}" for k, a in v.items()) + " }"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
@@ -108,11 +113,11 @@ def dump_site_toml(doc: dict[str, Any], header: str = "") -> str:
     for key, val in doc.items():
         if isinstance(val, dict):
             out.append(f"\n[{key}]")
-            out += [f"{k} = {_toml_value(v)}" for k, v in val.items()]
+            out += [f"{toml_key(k)} = {_toml_value(v)}" for k, v in val.items()]
         elif isinstance(val, list) and val and all(isinstance(x, dict) for x in val):
             for item in val:
                 out.append(f"\n[[{key}]]")
-                out += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+                out += [f"{toml_key(k)} = {_toml_value(v)}" for k, v in item.items()]
         else:
             out.insert(len(header.splitlines()), f"{key} = {_toml_value(val)}")
     return "\n".join(out) + "\n"

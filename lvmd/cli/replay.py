@@ -20,7 +20,14 @@ def add_parser(sub: Subparsers) -> None:
         "lines. --pace fast (default) is deterministic: the same recording always "
         "gives the same points.",
     )
-    rp.add_argument("dir", metavar="DIR", help="recording directory")
+    rp.add_argument("dir", metavar="DIR", nargs="?", help="recording directory (or --usbmon CAPTURE)")
+    rp.add_argument(
+        "--usbmon",
+        metavar="CAPTURE",
+        help="replay a Linux usbmon capture (pcap, gzipped or not) of Lighthouse receivers instead",
+    )
+    rp.add_argument("--obs-out", metavar="FILE", help="with --usbmon: write the lvm.obs/1 lines here")
+    rp.add_argument("--site-out", metavar="FILE", help="with --usbmon: write the site file the capture implies")
     rp.add_argument("--pace", choices=["fast", "recorded"], default="fast")
     rp.add_argument("--points-out", metavar="FILE", help="write the lvm.point/1 lines here")
     rp.add_argument("--method", choices=["cooperative", "competitive"], default="cooperative")
@@ -42,6 +49,16 @@ def run(args: argparse.Namespace) -> int:
 
     stop = stop_event()
     bus = None
+    if args.usbmon is not None:
+        if args.dir is not None:
+            raise UsageError("give a recording directory or --usbmon CAPTURE, not both")
+        from lvmd.cli import replay_usbmon
+
+        return replay_usbmon.run(args, stop)
+    if args.dir is None:
+        raise UsageError("a recording directory (from `lvmd record`) or --usbmon CAPTURE is needed")
+    if args.obs_out or args.site_out:
+        raise UsageError("--obs-out and --site-out go with --usbmon")
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: not a recording directory (no such directory)")
     if args.points_out:
