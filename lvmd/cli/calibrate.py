@@ -24,13 +24,20 @@ def add_parser(sub: Subparsers) -> None:
         "residuals, outliers). Observations from --obs (lvm.obs/1 JSONL, as `lvmd record` "
         "writes them) or --replay DIR (a recording, through its drivers). Methods: network "
         "(seed 003), mscms1-anchored, mscms1-free, mscms1-planar (book §5.5 procedures 1–3), cameras "
-        "(book §5.6: single-marker self-calibration, 15 parameters per camera).",
+        "(book §5.6: single-marker self-calibration, 15 parameters per camera). --usbmon CAPTURE: the "
+        "base stations of a Lighthouse capture, without a plan (docs/calibration.md).",
     )
     c.add_argument("--site", help="site file with the poses to start from (an installation drawing's)")
-    c.add_argument("--plan", required=True, help="calibration plan (TOML, docs/calibration.md)")
+    c.add_argument("--plan", help="calibration plan (TOML, docs/calibration.md); not with --usbmon")
     src = c.add_mutually_exclusive_group(required=True)
     src.add_argument("--obs", metavar="FILE", help="lvm.obs/1 JSONL observations ('-' for stdin)")
     src.add_argument("--replay", metavar="DIR", help="a recording directory (its site.toml unless --site)")
+    src.add_argument(
+        "--usbmon",
+        metavar="CAPTURE",
+        help="a usbmon capture of Lighthouse receivers: every base station's pose, a station per interval "
+        "in which the device is still, the datum the first one's body frame (no --plan, no --site)",
+    )
     src.add_argument(
         "--live",
         action="store_true",
@@ -216,8 +223,11 @@ def _what_the_tests_say(rep: dict) -> list[str]:
     from lvmd.calibration.adjust import W_CRIT
 
     out = []
-    test, s0 = rep["global_test"], rep["s0"]
-    if not test["passed"] and test["interval"][1] > 0 and rep["chi2"] > test["interval"][1]:
+    test = rep["global_test"]
+    # the test's own χ² (of all observations when data snooping set some aside), not the final one
+    chi2 = test.get("chi2", rep["chi2"])
+    s0 = (chi2 / test["dof"]) ** 0.5 if test.get("dof") else rep["s0"]
+    if not test["passed"] and test["interval"][1] > 0 and chi2 > test["interval"][1]:
         out.append(
             f"the global test failed high: the residuals are {s0:.2f}× what the observations' stated σ "
             "predicts. Errors that σ does not cover: for ultrasound, late-cycle errors and reflections "
@@ -256,13 +266,39 @@ def _solved(plan, site, observations):
         ) from None
 
 
+def _from_capture(args: argparse.Namespace):
+    """(plan, observations, bad lines, site) of `--usbmon` (lvmd.calibration.from_capture)."""
+    from drivers.lighthouse_obs import decode_observations, site_document
+    from lvmd.calibration.from_capture import plan_from_capture, start_site
+    from lvmd.site import site_from_document
+
+    if args.plan or args.site or args.method:
+        raise UsageError("--usbmon makes its own plan and site: no --plan, --site or --method")
+    capture = in_file(args.usbmon, "--usbmon")
+    dec = decode_observations(capture)
+    for e in dec.errors:
+        _say(e)
+    site = site_from_document(site_document(dec, capture), capture)
+    plan = plan_from_capture(site, dec.observations, capture)
+    _say(
+        f"{capture}: {len(dec.observations)} observation(s) of {len(dec.stations)} base station(s); "
+        f"{len(plan.stations)} still interval(s) of {plan.stations[0].body} as stations, the datum its first"
+    )
+    return plan, dec.observations, 0, start_site(site, plan, dec.observations)
+
+
 def run(args: argparse.Namespace) -> int:
-    in_file(args.plan, "--plan")
     out_file(args.site_out, "--site-out")
     if args.report:
         out_file(args.report, "--report")
-    plan = _plan(args)
-    observations, bad, site = _inputs(args, plan)
+    if args.usbmon:
+        plan, observations, bad, site = _from_capture(args)
+    else:
+        if not args.plan:
+            raise UsageError("--plan FILE is needed (only --usbmon makes its own)")
+        in_file(args.plan, "--plan")
+        plan = _plan(args)
+        observations, bad, site = _inputs(args, plan)
     rep, doc = _solved(plan, site, observations)
     rep["bad_lines"] = bad
     Path(args.site_out).write_text(

@@ -129,6 +129,19 @@ def initial_guess(b: ObsBatch, frame: tuple | None = None) -> tuple[np.ndarray, 
     return x, have, ambiguous
 
 
+def _one_ray(b: ObsBatch) -> np.ndarray:
+    """(B,) epochs whose only observations are angles from one place: any number of samples of
+    one angular sensor fix a ray, not a point (issue 31: a calibration's start, which calls this
+    solver without the fusion's admission, got such photodiodes 'ok' at the sensor's origin)."""
+    if b.a_mask.shape[1] == 0:
+        return np.zeros(b.B, bool)
+    pos = np.where(b.a_mask[..., None], b.a_pos, np.nan)
+    spread = np.nanmax(pos, axis=1) - np.nanmin(pos, axis=1) if b.a_mask.any() else np.zeros((b.B, 3))
+    with np.errstate(invalid="ignore"):
+        one_place = np.nan_to_num(np.abs(spread).max(axis=1), nan=0.0) < 1e-9
+    return one_place & b.a_mask.any(1) & ~b.d_mask.any(1) & ~b.h_mask.any(1)
+
+
 def solve(
     b: ObsBatch, x0: np.ndarray | None = None, max_iter: int = 50, tol_m: float = 1e-9, multistart: bool = True
 ) -> Solution:
@@ -150,7 +163,8 @@ def solve(
         x, have, ambiguous = np.array(x0, float), np.ones(B, bool), np.zeros(B, bool)
     status[~have] = STATUS_UNOBSERVABLE
     status[n_eq < 3] = STATUS_UNOBSERVABLE
-    active = have & (n_eq >= 3)
+    status[_one_ray(b)] = STATUS_UNOBSERVABLE
+    active = have & (n_eq >= 3) & (status == STATUS_OK)
     x, iters, conv = levenberg_marquardt(sysm, x, active, max_iter, tol_m)
     cands = cand.Candidates(x, sysm.cost(x, sysm.angle_weights(x)), conv, iters)
     cand.mirror_candidates(b, cands, active, frame, max_iter, tol_m)

@@ -154,3 +154,21 @@ def test_rotated_sensors_use_seed000_rotation():
     sol = solve(b)
     np.testing.assert_allclose(sol.x[0], X, atol=1e-9)
     assert sol.dof[0] == 0
+
+
+def test_many_samples_of_one_angular_sensor_are_a_ray_not_a_point():
+    """Issue 31: a photodiode seen by one base station only, 87 samples of it in a calibration's
+    start, came back 'ok' at the station's origin. Any number of one sensor's angles fix a ray."""
+    n = 40
+    rng = np.random.default_rng(3)
+    pos = np.zeros((n, 3))
+    th, ph = 0.3 + rng.normal(0, 1e-5, n), -0.2 + rng.normal(0, 1e-5, n)
+    sol = solve(_one_angle_sensor_batch(pos, np.array([np.eye(3)] * n), th, ph))
+    assert sol.status[0] == "unobservable"
+    # the same samples from two places are a point again
+    pos[n // 2 :] = [0.0, 1.0, 0.0]
+    X = np.array([3.0, 1.0, -0.5])
+    v = X - pos
+    th, ph = np.arctan2(v[:, 1], v[:, 0]), np.arcsin(v[:, 2] / np.linalg.norm(v, axis=1))
+    sol = solve(_one_angle_sensor_batch(pos, np.array([np.eye(3)] * n), th, ph))
+    assert sol.status[0] == "ok" and np.allclose(sol.x[0], X, atol=1e-6)
