@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from drivers.lighthouse_capture import CapturedDevice, CaptureEvent, decode_capture
-from drivers.lighthouse_receiver import Hit, Sync
+from drivers.lighthouse_imu import imu_tilts, tilt_sensor
+from drivers.lighthouse_receiver import Hit, Imu, Sync
 from lvmd.model import Observation
 from lvmd.sensors.lighthouse_timing import CHANNEL_HZ, SWEEP_TICKS, TICK_HZ
 from lvmd.sensors.ootx import BaseStationInfo, OotxDecoder, parse_payload
@@ -130,19 +131,24 @@ def _jitter(events: list[CaptureEvent], dec: CaptureDecode) -> None:
             dec.stations[sid].sigma_plane = float(np.median(sig))
 
 
-def _pairs(events: list[CaptureEvent], dec: CaptureDecode) -> list[tuple[CaptureEvent, Hit, Hit, int]]:
-    """(event, plane-0 hit, plane-1 hit, t_ns) of one revolution (LH2) or one X-then-Y (LH1)."""
+def _clock(events: list[CaptureEvent], dec: CaptureDecode) -> tuple[list[int], dict[int, int]]:
+    """Each event's unwrapped device counter (0 for those without one) and each device's offset
+    (ns) from it to the capture's time (module docstring)."""
     offsets: dict[int, int] = {}
     counters = {id(d): _LongCounter() for d in dec.devices}
     longs = []
     for ev in events:
-        if isinstance(ev.event, Hit | Sync):
-            tc = counters[id(ev.device)](ev.event.timecode)
-            longs.append(tc)
-            off = ev.t_ns - int(tc * 1e9 / TICK_HZ)
-            offsets[id(ev.device)] = min(offsets.get(id(ev.device), off), off)
-        else:
-            longs.append(0)
+        e = ev.event
+        raw = e.sample.timecode if isinstance(e, Imu) else e.timecode
+        tc = counters[id(ev.device)](raw) if id(ev.device) in counters else 0
+        longs.append(tc)
+        off = ev.t_ns - int(tc * 1e9 / TICK_HZ)
+        offsets[id(ev.device)] = min(offsets.get(id(ev.device), off), off)
+    return longs, offsets
+
+
+def _pairs(events: list[CaptureEvent], dec: CaptureDecode, longs: list[int], offsets: dict[int, int]) -> list:
+    """(event, plane-0 hit, plane-1 hit, t_ns) of one revolution (LH2) or one X-then-Y (LH1)."""
     last0: dict[tuple, tuple[Hit, int]] = {}
     out = []
     for ev, tc in zip(events, longs, strict=True):
@@ -173,7 +179,8 @@ def decode_observations(capture: str | Path, site_name: str | None = None) -> Ca
     dec.devices = [d for d in seen.values() if d.receiver.config is not None]
     _ootx(events, dec)
     _jitter(events, dec)
-    pairs = _pairs(events, dec)
+    longs, offsets = _clock(events, dec)
+    pairs = _pairs(events, dec, longs, offsets)
     by_station: dict[str, list] = defaultdict(list)
     for p in pairs:
         by_station[station_id(p[1].gen, p[1].channel)].append(p)
@@ -190,6 +197,7 @@ def decode_observations(capture: str | Path, site_name: str | None = None) -> Ca
         for (ev, h0, h1, t_ns), v, c, good in zip(group, tp, cov, ok, strict=True):
             if good:
                 obs.append((t_ns, _observation(dec.site_name, st, ev.device, h0, h1, t_ns, v, c)))
+    obs += imu_tilts(events, longs, offsets, dec.site_name, dec.counters)
     obs.sort(key=lambda x: x[0])
     for seq, (_, o) in enumerate(obs):
         o.seq = seq
@@ -239,5 +247,10 @@ def site_document(dec: CaptureDecode, capture: str | Path) -> dict[str, Any]:
         if cfg is None:
             continue
         targets = {f"{cfg.serial}:{i}": [float(v) for v in p] for i, p in enumerate(cfg.points)}
-        bodies.append({"id": cfg.serial, "targets": targets})
+        body: dict[str, Any] = {"id": cfg.serial, "targets": targets}
+        tilt = tilt_sensor(cfg, dec.observations)
+        if tilt is not None:
+            sensors.append(tilt[0])
+            body |= tilt[1]
+        bodies.append(body)
     return {"site": {"name": dec.site_name, "epoch_window_s": 0.02}, "sensor": sensors, "body": bodies}

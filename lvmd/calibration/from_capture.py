@@ -7,8 +7,10 @@ site drawing.
   same photodiode's previous revolution (≤ 50 ms before) is below `STILL_Z`; runs of still
   revolutions lasting `MIN_STILL_S` or more, less `TRIM_S` at each end, are stations. The
   device is the one with the most observations; each station's body is that device's body.
-- Datum: the first station's body frame (that station's pose is held at zero); the base stations'
-  poses are estimated in it.
+- Datum: the first station's body frame (that station's pose is held), levelled when the body has
+  an inclinometer (a Lighthouse receiver's accelerometer): then the global z is up, turned from
+  the body's z by the least rotation that takes the body's median "up" there, so the tilt rows of
+  every station hold. The base stations' poses are estimated in it.
 - Start: each base station's pose by resection of the photodiodes it sees at the first station in
   which it sees 4 or more (their median directions), by orthogonal iteration (Lu, Hager and
   Mjolsness 2000: alternate a rigid fit of the body's points to points on the measured rays and
@@ -25,7 +27,7 @@ import numpy as np
 
 from lvmd.calibration.plan import Body, Plan, Station
 from lvmd.calibration.stations import CalibrationError
-from lvmd.geometry import angles_of, rigid_fit, spherical_to_cartesian
+from lvmd.geometry import angles_of, rigid_fit, rotation, spherical_to_cartesian
 from lvmd.model import Observation
 from lvmd.site import Site
 
@@ -33,6 +35,7 @@ STILL_Z = 4.0
 MIN_STILL_S = 1.0
 TRIM_S = 0.2
 MIN_RAYS = 4
+GOOD_START_RAD = 5e-4  # rms of a resection good enough to start from (the jitter is ~2e-5, the model's ~1e-4)
 
 
 def still_intervals(observations: list[Observation], body_targets: set[str]) -> list[tuple[int, int]]:
@@ -80,20 +83,40 @@ def plan_from_capture(site: Site, observations: list[Observation], source: str) 
         raise CalibrationError(
             f"{source}: {body.id} is never still for {MIN_STILL_S:g} s: no station to calibrate from"
         )
+    datum = _levelled(body, observations, intervals[0])
     stations = [
-        Station(f"still-{k + 1}", body.id, t0, t1, np.zeros(6) if k == 0 else None)
-        for k, (t0, t1) in enumerate(intervals)
+        Station(f"still-{k + 1}", body.id, t0, t1, datum if k == 0 else None) for k, (t0, t1) in enumerate(intervals)
     ]
     estimate = sorted(s for s, cfg in site.sensors.items() if "lighthouse" in cfg.params)
     doc = {"calibration": {"method": "network", "datum": "fixed", "estimate": estimate}}
-    bodies = {body.id: Body(body.id, dict(body.targets))}
+    bodies = {body.id: Body(body.id, dict(body.targets), 0.0, body.tilt, body.tilt_rotation)}
     return Plan("network", estimate, "fixed", bodies, stations, source, "lighthouse-capture", doc)
+
+
+def _levelled(body, observations: list[Observation], window: tuple[int, int]) -> np.ndarray:
+    """The datum pose (module docstring): zero, or the least rotation levelling the body."""
+    rp = [o.vector() for o in observations if o.sensor == body.tilt and window[0] <= o.t_ns <= window[1]]
+    if body.tilt is None or not rp:
+        return np.zeros(6)
+    roll, pitch = np.median(np.array(rp), axis=0)
+    u_sensor = np.array([-np.sin(pitch), np.cos(pitch) * np.sin(roll), np.cos(pitch) * np.cos(roll)])
+    up = rotation(*body.tilt_rotation) @ u_sensor  # the body's "up", body frame
+    axis = np.cross(up, [0.0, 0.0, 1.0])
+    s, c = np.linalg.norm(axis), float(up[2])
+    if s < 1e-12:
+        R = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        k = axis / s
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + s * K + (1 - c) * K @ K
+    return np.concatenate([np.zeros(3), angles_of(R)])
 
 
 def resect(points: np.ndarray, rays: np.ndarray, starts: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """R, t with rays ∝ R·points + t (rays unit, (N, 3)): least squares of the rays' (θ, φ) from
     `starts` orientations (a fixed seed; the first the orthogonal iteration's, module docstring),
-    each placed at the distance the rays' spread implies; the best fit is kept. A small body seen
+    each placed at the distance the rays' spread implies; the first fit within GOOD_START_RAD rms, or
+    the best. A small body seen
     from metres has shallow local minima that one start does not escape (on the LH2 capture the
     orthogonal iteration alone stopped at 2.6 mrad rms where the best fit is 0.13 mrad)."""
     from scipy.optimize import least_squares
@@ -122,6 +145,8 @@ def resect(points: np.ndarray, rays: np.ndarray, starts: int = 64) -> tuple[np.n
         fit = least_squares(residual, x0, x_scale="jac")
         if best is None or fit.cost < best.cost:
             best = fit
+        if np.sqrt(2 * best.cost / len(best.fun)) < GOOD_START_RAD:
+            break  # a start the network refines; the rest would only find the same minimum
     assert best is not None
     return Rotation.from_rotvec(best.x[:3]).as_matrix(), best.x[3:]
 
@@ -154,7 +179,8 @@ def start_site(site: Site, plan: Plan, observations: list[Observation]) -> Site:
             tp = np.array([np.median(per_target[k], axis=0) for k in labels])
             u = spherical_to_cartesian(np.ones(len(tp)), tp[:, 0], tp[:, 1])
             R, t = resect(np.array([body.targets[k] for k in labels]), u)
-            poses[sid] = (R.T, -R.T @ t)  # the station's frame in the body's: X = R x + X0
+            Rb, tb = rotation(*st.pose[3:]), st.pose[:3]  # the body in the global frame
+            poses[sid] = (Rb @ R.T, Rb @ (-R.T @ t) + tb)  # the station's frame: X = R x + X0
     missing = [s for s in plan.estimate if s not in poses]
     if missing:
         raise CalibrationError(

@@ -231,7 +231,8 @@ def _what_the_tests_say(rep: dict) -> list[str]:
         out.append(
             f"the global test failed high: the residuals are {s0:.2f}× what the observations' stated σ "
             "predicts. Errors that σ does not cover: for ultrasound, late-cycle errors and reflections "
-            "(book ch. 7; the simulators inject them unless --clean), or a moved sensor or body; "
+            "(book ch. 7; the simulators inject them unless --clean); for Lighthouse, the factory photodiode "
+            "positions (docs/protocols/lighthouse.md); or a moved sensor or body; "
             f"{rep['outliers']} observation(s) flagged (|w| > {W_CRIT:.2f}). The poses are the adjustment's; "
             f"their pose_cov assumes the stated σ: read it as optimistic by about {s0:.1f}×."
         )

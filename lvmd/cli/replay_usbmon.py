@@ -37,7 +37,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
               file=sys.stderr)  # fmt: skip
     for d in dec.devices:
         c = d.receiver.counters
-        print(f"replay: device {d.serial} (bus {d.bus} address {d.address}): {c['reports']} report(s), "
+        tilts = sum(1 for o in dec.observations if o.kind == "tilt" and o.sensor == f"{d.serial}:imu")
+        print(f"replay: device {d.serial} (bus {d.bus} address {d.address}): {tilts} tilt observation(s) of its IMU, "
+              f"{c['reports']} report(s), "
               f"{c['before_config']} before its configuration, {c['malformed']} malformed, {c['unknown']} of other "
               f"kinds", file=sys.stderr)  # fmt: skip
     if args.site_out:

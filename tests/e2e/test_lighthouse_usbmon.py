@@ -38,9 +38,12 @@ def test_replay_usbmon_writes_observations_and_their_site(case, tmp_path):
     res = _lvmd("replay", "--usbmon", str(DATA / capture), "--obs-out", str(obs_out), "--site-out", str(site_out),
                 "--no-publish")  # fmt: skip
     assert res.returncode == 0, res.stderr
-    assert "observation(s) from 2 station(s)" in res.stderr
-    lines = [json.loads(x) for x in obs_out.read_text().splitlines()]
-    assert len(lines) > 5000
+    assert "observation(s) from 2 station(s)" in res.stderr, res.stderr
+    every = [json.loads(x) for x in obs_out.read_text().splitlines()]
+    lines = [o for o in every if o["kind"] == "angles"]
+    tilts = [o for o in every if o["kind"] == "tilt"]
+    assert len(lines) > 5000 and len(tilts) > 1000 and len(lines) + len(tilts) == len(every)
+    assert all(o["sensor"].endswith(":imu") and "lighthouse_imu" in o["raw"] for o in tilts)
     # every hit behind an observation is one of libsurvive's, with its angle (from its first one on)
     ref = {}
     for p in _ref_lines(ref_name, kind):
@@ -60,10 +63,12 @@ def test_replay_usbmon_writes_observations_and_their_site(case, tmp_path):
                 continue
             assert abs(ref[(lh["channel"], lh["sensor"], h["timecode"], h["plane"])] - h["angle"]) < 1e-6
         assert np.all(np.linalg.eigvalsh(np.array(o["cov"])) > 0)
-    assert {o["sensor"] for o in lines} == set(site.sensors) and len(site.sensors) == 2
+    stations = {k for k, v in site.sensors.items() if "lighthouse" in v.params}
+    assert {o["sensor"] for o in lines} == stations and len(stations) == 2
+    assert {o["sensor"] for o in tilts} == {b.tilt for b in site.bodies.values()}
     targets = {t for b in site.bodies.values() for t in b.targets}
     assert {o["target"] for o in lines} <= targets
-    for s in site.sensors.values():  # the OOTX calibration is carried as the station's intrinsics
+    for s in (site.sensors[k] for k in stations):  # the OOTX calibration is the station's intrinsics
         assert len(s.params["lighthouse"]["cal"]) == 2 and s.params["lighthouse"]["sigma_plane_measured"]
 
 
@@ -117,6 +122,7 @@ def test_calibrate_usbmon_agrees_with_libsurvives_base_stations(case, tmp_path):
     assert "still interval(s)" in res.stderr and "data snooping" in res.stderr
     site = load_site(site_out)
     ours = {int(sid.split("-")[1]): s for sid, s in site.sensors.items() if "lighthouse" in s.params}
+    assert any(s.kind == "tilt" for s in site.sensors.values()) and all(b.tilt for b in site.bodies.values())
     ref = _lh_poses(ref_name)
     assert set(ours) == set(ref)  # one-to-one with libsurvive's numbering
     a, b = sorted(ref)
@@ -126,6 +132,19 @@ def test_calibrate_usbmon_agrees_with_libsurvives_base_stations(case, tmp_path):
     rot_ours = _angle_deg(rotation(*ours[a].rotation_angles), rotation(*ours[b].rotation_angles))
     rot_ref = _angle_deg(_quat(ref[a][3:]), _quat(ref[b][3:]))
     assert abs(rot_ours - rot_ref) < 1.0, (rot_ours, rot_ref)
+    # the datum is levelled by the tracker's accelerometer (its IMU is the body's inclinometer); each
+    # base station's own "up" (OOTX) must then point up too. An error in either frame convention
+    # shows as tens of degrees; the stations' own accelerometers disagree with each other by 1.2°
+    # (LH2) and 2.9° (LH1) here, so 5° is the bound that tests the conventions (measured: 0.6°,
+    # 1.6° on LH2; 1.7°, 2.7° on LH1)
+    for s in ours.values():
+        u = np.array(s.params["lighthouse"]["up"], float)
+        g = rotation(*s.rotation_angles) @ (np.array([-u[2], -u[0], u[1]]) / np.linalg.norm(u))
+        assert np.degrees(np.arccos(g[2])) < 5.0
+    # libsurvive's frame is levelled by the stations' up vectors: the height difference agrees
+    # within the distance goal plus what 1° of tilt moves over the baseline
+    dz_ours, dz_ref = ours[a].position[2] - ours[b].position[2], ref[a][2] - ref[b][2]
+    assert abs(dz_ours - dz_ref) < 0.030 + d_ref * np.sin(np.radians(1.0)), (dz_ours, dz_ref)
     rep = json.loads(report.read_text())
     assert rep["converged"] and set(rep["sensors"]) == {f"lh{2 if case == 'lh2' else 1}-{k}" for k in ref}
     print(f"{case}: distance {d_ours:.4f} m (libsurvive {d_ref:.4f}), rotation {rot_ours:.2f}° ({rot_ref:.2f}°)")

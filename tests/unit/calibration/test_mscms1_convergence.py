@@ -41,3 +41,7 @@ def test_a_failed_global_test_and_an_iteration_limit_are_explained():
     assert "iteration limit (100)" in lines[1]
     rep |= {"global_test": {"passed": True, "interval": [60.0, 115.0]}, "chi2": 80.0, "converged": True}
     assert _what_the_tests_say(rep) == []
+    # data snooping set rows aside: the test is of all observations, with its own χ² (issue 31)
+    rep |= {"global_test": {"passed": False, "interval": [11510.0, 12113.0], "chi2": 402567.0, "dof": 11810},
+            "chi2": 9696.0, "s0": 1.17}
+    assert "failed high" in _what_the_tests_say(rep)[0] and "5.84×" in _what_the_tests_say(rep)[0]
