@@ -207,9 +207,14 @@ def solve(problem: Problem, max_iter: int = 50, lam0: float = 1e-3) -> Solution:
         small = bool(np.all(np.abs(delta) <= nil))
         log.append({"iteration": it, "chi2": cost, "lambda": lam, "max_step": float(np.max(np.abs(delta)))})
         lam = max(lam / 3.0, 1e-12)
-        # χ² falling by < 1e-6 is six orders below its own spread (√(2 dof)): a crawl along a
-        # nearly flat direction (a planar network's fold) is over
-        if small or 0 <= rel < 1e-14 or 0 <= cost_prev - cost < 1e-6:
+        # χ² falling by less than 1e-6 of its own spread is a crawl along a nearly flat direction (a
+        # planar network's fold, weights that move with x): over. The spread of χ² is √(2 dof)
+        # scaled by the variance factor χ²/dof; below 1e-6 absolute in any case (noise-free data).
+        # (It was 1e-6 absolute alone: a 13-node MScMS-I session crawled at 2e-5 a step, 6e-7 of
+        # its spread, to the iteration limit; the steps were 1 mm against a U(k=2) of 100 mm.)
+        dof_now = max(lin.A.shape[0] - lin.A.shape[1], 1)
+        crawl = max(1e-6, 1e-6 * cost * np.sqrt(2.0 / dof_now))
+        if small or 0 <= rel < 1e-14 or 0 <= cost_prev - cost < crawl:
             converged = True
             break
     G = problem.constraints(x)
