@@ -160,6 +160,13 @@ def _rlat(r: Request) -> Scenario:
     return Scenario(r.name, rlat_site(net, srv.url, r.endpoint), sim, {"rlat-1": srv.url})
 
 
+def _lighthouse_deck(r: Request) -> Scenario:
+    from sims.lighthouse_deck import lighthouse_deck_scenario
+
+    doc, sim, transports = lighthouse_deck_scenario(r.directory, r.endpoint, r.seed, 0.0 if r.clean else 1e-4)
+    return Scenario(r.name, doc, sim, transports)
+
+
 def _mscms1_probe_cal(r: Request) -> Scenario:
     from sims.mscms1_probe_cal import build as build_cal
 
@@ -207,6 +214,7 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "emscon": (_emscon, ()),
     "tilt": (_tilt, ("can", "cia410-1", "mm7-1")),
     "rlat": (_rlat, ("rlat-1",)),
+    "lighthouse-deck": (_lighthouse_deck, ()),
     "workshop": (_workshop, ()),
     "workshop-full": (_workshop, ()),
     "design": (_design, ()),

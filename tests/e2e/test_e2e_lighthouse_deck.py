@@ -1,0 +1,90 @@
+"""End to end (issue 31 items 5, 6): `lvmd sim --scenario lighthouse-deck` (a Bitcraze deck on a
+pty, two Lighthouse 2 stations) and `lvmd run` as separate processes. The site knows the
+stations' poses; the test takes their factory calibration out of it, so the driver must decode it
+from the OOTX bits (a frame is ≈ 443 revolutions, 8.7 s; joining mid-frame, the driver has one
+within 17.4 s). From then on the photodiodes' triangulated points agree with the truth within
+their covariance; the observations before it are flagged `uncalibrated-station`."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import tomllib
+
+import numpy as np
+import pytest
+
+from lvmd.bus import Bus, client_settings
+from lvmd.obsfeed import ObservationFeed
+from lvmd.procs import stop_group
+from lvmd.tables import dump_site_toml
+from tests.support.procs import free_port, start_lvmd
+
+pytestmark = pytest.mark.e2e
+
+
+def test_deck_end_to_end(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    site = tmp_path / "site.toml"
+    sim = start_lvmd("sim", "--scenario", "lighthouse-deck", "--clean", "--site-out", str(site), "--dir", str(tmp_path),
+                     "--zenoh", endpoint)  # fmt: skip
+    try:
+        t_end = time.time() + 20
+        while not site.exists():
+            assert sim.poll() is None and time.time() < t_end
+            time.sleep(0.05)
+        # the site as one made without the stations' calibration: the driver must decode the OOTX
+        doc = tomllib.loads(site.read_text())
+        for s in doc["sensor"]:
+            s["lighthouse"].pop("cal")
+        site.write_text(dump_site_toml(doc))
+        bus = Bus("deck", client_settings(endpoint))
+        pts, truth, obs = [], {}, []
+        lock = threading.Lock()
+
+        def on_point(k, p):
+            with lock:
+                pts.append((time.monotonic(), json.loads(p)))
+
+        def on_truth(k, p):
+            d = json.loads(p)
+            truth[d["target"]] = np.array(d["x"])
+
+        def on_obs(observations):
+            now = time.monotonic()
+            with lock:
+                obs.extend((now, o) for o in observations)
+
+        subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.truth("*"), on_truth),
+                ObservationFeed(bus, on_obs)]  # fmt: skip
+        run = start_lvmd("run", "--site", str(site))
+        t_run = time.monotonic()
+        time.sleep(24.0)
+        for s in subs:
+            s.undeclare()
+        bus.close()
+        out = (stop_group(run, 10), run.stdout.read())[1]
+    finally:
+        stop_group(sim, 10)
+    assert len(obs) > 1000, out[-2000:]
+    assert all(o.kind == "angles" and o.raw["lighthouse"]["gen"] == 2 for _, o in obs)
+    early = [o for t, o in obs if t < t_run + 4.0]
+    late = [o for t, o in obs if t > t_run + 19.0]
+    assert early and all("uncalibrated-station" in o.flags for o in early)
+    assert len(late) > 300 and not any("uncalibrated-station" in o.flags for o in late), out[-2000:]
+    good = [p for t, p in pts if t > t_run + 19.5 and p["x"] is not None and p["verdict"] == "accepted"]
+    from collections import Counter
+
+    (tmp_path.parent / "deck_points.json").write_text(json.dumps([p for _, p in pts][-20:]))
+
+    assert len(good) > 50, (Counter((p["verdict"], p["x"] is None) for _, p in pts), json.dumps(pts[-1][1])[-2500:] if pts else None)
+    d2 = [(np.array(p["x"]) - truth[p["target"]]) @ np.linalg.solve(np.array(p["cov"]), np.array(p["x"]) - truth[p["target"]])
+          for p in good]  # fmt: skip
+    print(f"deck: {len(good)} accepted points after the OOTX, mean d² = {np.mean(d2):.2f}")
+    # χ²(3) has mean 3, and the mean of n independent ones σ √(6/n); but the deck's count errs with
+    # variance f(1 − f), f the count's phase, fixed per photodiode and plane for a still deck (the
+    # driver's σ takes its mean, 1/6): over these 16 phases that mean itself varies by
+    # 6·std(f(1 − f))/√16 = 11 %, so the bound is 3σ of both
+    spread = np.hypot(np.sqrt(6 / len(good)), 3 * 6 * np.sqrt(1 / 30 - 1 / 36) / 4)
+    assert abs(np.mean(d2) - 3) < 3 * spread
