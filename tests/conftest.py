@@ -28,18 +28,19 @@ def pytest_configure(config) -> None:
 #: finish together instead of one starting a 100-second live calibration last. The four live
 #: calibration sessions are not all started at once: on two cores, four at a time starved their
 #: acquisition (issue 31's session: the MScMS-I session's us-02 then converged 0.58 m off, in
-#: three runs out of three; any three of them at once passed), so the fourth waits for a worker
-#: behind an in-process module.
+#: three runs out of three; any three of them at once passed; with the in-process MScMS-I module
+#: as the fourth, once more), so the fourth worker starts with modules that mostly wait (the network
+#: namespaces' nodes) and the CPU-bound ones come after.
 LONGEST_FIRST = (
     "e2e/test_calibrate_cameras.py",
     "e2e/test_calibrate_mscms1.py",
     "e2e/test_calibrate_workshop.py",
+    "e2e/test_netns.py",
+    "e2e/test_signals.py",
+    "e2e/test_e2e.py",
     "unit/calibration/test_mscms1.py",
     "e2e/test_calibrate_mscms1_book.py",
-    "e2e/test_e2e.py",
-    "e2e/test_signals.py",
     "e2e/test_view_browser.py",
-    "e2e/test_netns.py",
     "unit/calibration/test_network.py",
     "unit/calibration/test_carried_on.py",
     "e2e/test_e2e_workshop.py",
