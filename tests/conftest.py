@@ -25,21 +25,18 @@ def pytest_configure(config) -> None:
 
 #: The modules that take longest (measured, `--durations`), run first: with pytest-xdist's
 #: `--dist loadfile` (README's test command) a module runs whole on one worker, and the workers then
-#: finish together instead of one starting a 100-second live calibration last. The four live
-#: calibration sessions are not all started at once: on two cores, four at a time starved their
-#: acquisition (issue 31's session: the MScMS-I session's us-02 then converged 0.58 m off, in
-#: three runs out of three; any three of them at once passed; with the in-process MScMS-I module
-#: as the fourth, once more), so the fourth worker starts with modules that mostly wait (the network
-#: namespaces' nodes) and the CPU-bound ones come after.
+#: finish together instead of one starting a 100-second live calibration last. At most two live
+#: calibration sessions run at once (tests/support/calibration_e2e.py, LIVE_SLOTS): the first two
+#: start at once, the other two after modules that mostly wait.
 LONGEST_FIRST = (
     "e2e/test_calibrate_cameras.py",
     "e2e/test_calibrate_mscms1.py",
-    "e2e/test_calibrate_workshop.py",
     "e2e/test_netns.py",
     "e2e/test_signals.py",
+    "e2e/test_calibrate_workshop.py",
+    "e2e/test_calibrate_mscms1_book.py",
     "e2e/test_e2e.py",
     "unit/calibration/test_mscms1.py",
-    "e2e/test_calibrate_mscms1_book.py",
     "e2e/test_view_browser.py",
     "unit/calibration/test_network.py",
     "unit/calibration/test_carried_on.py",

@@ -135,11 +135,12 @@ def _one_ray(b: ObsBatch) -> np.ndarray:
     solver without the fusion's admission, got such photodiodes 'ok' at the sensor's origin)."""
     if b.a_mask.shape[1] == 0:
         return np.zeros(b.B, bool)
-    pos = np.where(b.a_mask[..., None], b.a_pos, np.nan)
-    spread = np.nanmax(pos, axis=1) - np.nanmin(pos, axis=1) if b.a_mask.any() else np.zeros((b.B, 3))
-    with np.errstate(invalid="ignore"):
-        one_place = np.nan_to_num(np.abs(spread).max(axis=1), nan=0.0) < 1e-9
-    return one_place & b.a_mask.any(1) & ~b.d_mask.any(1) & ~b.h_mask.any(1)
+    m = b.a_mask[..., None]
+    hi = np.where(m, b.a_pos, -np.inf).max(axis=1)
+    lo = np.where(m, b.a_pos, np.inf).min(axis=1)
+    any_angle = b.a_mask.any(1)
+    spread = np.where(any_angle[:, None], hi - lo, 0.0)
+    return (np.abs(spread).max(axis=1) < 1e-9) & any_angle & ~b.d_mask.any(1) & ~b.h_mask.any(1)
 
 
 def solve(

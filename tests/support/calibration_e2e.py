@@ -3,6 +3,8 @@ calibrate --live` against it, and the judging of tips held still against the tru
 
 from __future__ import annotations
 
+import contextlib
+import os
 import subprocess
 import sys
 import time
@@ -22,10 +24,45 @@ def wait_for(path, proc, seconds=20.0) -> None:
         time.sleep(0.1)
 
 
+#: At most this many live calibration sessions at once across pytest-xdist's workers: a session is
+#: a simulator and `lvmd calibrate --live` in real time, and on two cores three or four at once
+#: starved their acquisition (issue 31's session: MScMS-I's us-02 converged 0.58 m off, the
+#: workshop's s0 rose to 12.9; each alone, or any two, passed).
+LIVE_SLOTS = 2
+
+
+@contextlib.contextmanager
+def live_slot():
+    """One of LIVE_SLOTS lock files in the temporary directory, held while the session runs."""
+    import fcntl
+    import tempfile
+
+    while True:
+        for k in range(LIVE_SLOTS):
+            f = open(os.path.join(tempfile.gettempdir(), f"lvmd-live-calibration-{os.getuid()}-{k}.lock"), "w")  # noqa: SIM115
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.close()
+                continue
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+                f.close()
+            return
+        time.sleep(0.5)
+
+
 def sim_and_calibrate(tmp_path, scenario: str, sim_args=(), calibrate_args=(), duration_s=100.0, then=None):
     """Serve `scenario` (its site, plan and truth in tmp_path), run `lvmd calibrate --live` on it
     (cal.toml, r.json), call `then(ep)` while the simulator still runs, stop it; returns
-    (the calibrate CompletedProcess, what `then` returned)."""
+    (the calibrate CompletedProcess, what `then` returned). Waits for a LIVE_SLOTS slot first."""
+    with live_slot():
+        return _sim_and_calibrate(tmp_path, scenario, sim_args, calibrate_args, duration_s, then)
+
+
+def _sim_and_calibrate(tmp_path, scenario, sim_args, calibrate_args, duration_s, then):
     ep = f"tcp/127.0.0.1:{free_port()}"
     site, plan, truth = tmp_path / "site.toml", tmp_path / "plan.toml", tmp_path / "truth.toml"
     sim = start_lvmd("sim", "--scenario", scenario, *sim_args, "--site-out", str(site), "--plan-out", str(plan),
