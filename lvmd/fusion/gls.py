@@ -138,7 +138,7 @@ def _one_ray(b: ObsBatch) -> np.ndarray:
     m = b.a_mask[..., None]
     hi = np.where(m, b.a_pos, -np.inf).max(axis=1)
     lo = np.where(m, b.a_pos, np.inf).min(axis=1)
-    any_angle = b.a_mask.any(1)
+    any_angle = np.asarray(b.a_mask.any(axis=1), bool)
     spread = np.where(any_angle[:, None], hi - lo, 0.0)
     return (np.abs(spread).max(axis=1) < 1e-9) & any_angle & ~b.d_mask.any(1) & ~b.h_mask.any(1)
 
