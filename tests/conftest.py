@@ -26,15 +26,15 @@ def pytest_configure(config) -> None:
 #: The modules that take longest (measured, `--durations`), run first: with pytest-xdist's
 #: `--dist loadfile` (README's test command) a module runs whole on one worker, and the workers then
 #: finish together instead of one starting a 100-second live calibration last. At most two live
-#: calibration sessions run at once (tests/support/calibration_e2e.py, LIVE_SLOTS): the two
-#: heaviest start at once (the workshop's solve is the longest: started fifth, beside the CPU-bound
-#: modules, it ran past its 140 s margin), the other two after modules that mostly wait.
+#: calibration sessions run at once (tests/support/calibration_e2e.py, LIVE_SLOTS): two start at
+#: once, the other two after modules that mostly wait. (The workshop's session, the heaviest,
+#: started first starved the other real-time modules: five failed.)
 LONGEST_FIRST = (
-    "e2e/test_calibrate_workshop.py",
+    "e2e/test_calibrate_cameras.py",
     "e2e/test_calibrate_mscms1.py",
     "e2e/test_netns.py",
     "e2e/test_signals.py",
-    "e2e/test_calibrate_cameras.py",
+    "e2e/test_calibrate_workshop.py",
     "e2e/test_calibrate_mscms1_book.py",
     "e2e/test_e2e.py",
     "unit/calibration/test_mscms1.py",

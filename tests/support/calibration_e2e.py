@@ -29,6 +29,10 @@ def wait_for(path, proc, seconds=20.0) -> None:
 #: starved their acquisition (issue 31's session: MScMS-I's us-02 converged 0.58 m off, the
 #: workshop's s0 rose to 12.9; each alone, or any two, passed).
 LIVE_SLOTS = 2
+#: How long after its capture `lvmd calibrate --live` may take to solve and write before the test
+#: gives up on it: the workshop's network (31 sensors, 51k rows, data snooping) took more than the
+#: 140 s this was, beside the suite's CPU-bound modules on two cores.
+SOLVE_MARGIN_S = 300.0
 
 
 @contextlib.contextmanager
@@ -73,7 +77,7 @@ def _sim_and_calibrate(tmp_path, scenario, sim_args, calibrate_args, duration_s,
         cal = subprocess.run([sys.executable, "-m", "lvmd.cli", "calibrate", "--site", str(site), "--plan", str(plan),
                               "--live", *calibrate_args, "--site-out", str(tmp_path / "cal.toml"),
                               "--report", str(tmp_path / "r.json"), "--duration", str(duration_s)],
-                             capture_output=True, text=True, timeout=duration_s + 140)
+                             capture_output=True, text=True, timeout=duration_s + SOLVE_MARGIN_S)
         if then is not None and cal.returncode == 0:
             after = then(ep)
     finally:
