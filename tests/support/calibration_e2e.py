@@ -30,9 +30,9 @@ def wait_for(path, proc, seconds=20.0) -> None:
 #: workshop's s0 rose to 12.9; each alone, or any two, passed).
 LIVE_SLOTS = 2
 #: How long after its capture `lvmd calibrate --live` may take to solve and write before the test
-#: gives up on it: the workshop's network (31 sensors, 51k rows, data snooping) took more than the
-#: 140 s this was, beside the suite's CPU-bound modules on two cores.
-SOLVE_MARGIN_S = 300.0
+#: gives up on it. Under this session's CI load the workshop's session did not end within 300 s
+#: either (issue 31's note): longer is not the remedy, so it stays at 140 s.
+SOLVE_MARGIN_S = 140.0
 
 
 @contextlib.contextmanager
