@@ -32,6 +32,7 @@ import numpy as np
 
 from drivers.base import Driver
 from drivers.lighthouse_deck_frames import BAUDRATE, DeckFramer, DeckPulse
+from drivers.lighthouse_obs import station_id
 from drivers.options import Option, in_range, one_of, positive
 from drivers.transport import open_serial, read_available
 from lvmd.model import Observation
@@ -211,12 +212,9 @@ class LighthouseDeckDriver(Driver):
                     self._publish(decoder, pair)
         return "stopped"
 
-    def _station(self, gen: int, channel: int) -> str:
-        return f"lh{gen}-{channel}"
-
     def _publish(self, decoder: DeckDecoder, pair: tuple[DeckHit, DeckHit]) -> None:
         h0, h1 = pair
-        sid = self._station(h0.gen, h0.channel)
+        sid = station_id(h0.gen, h0.channel)
         cfg = self.site.sensors.get(sid)
         lh = cfg.params.get("lighthouse", {}) if cfg is not None else {}
         cal = None

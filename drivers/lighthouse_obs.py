@@ -92,6 +92,13 @@ class _LongCounter:
         return self.high + tc
 
 
+def _station(dec: CaptureDecode, gen: int, channel: int) -> Station:
+    """The capture's station of (gen, channel), made at its first sight."""
+    sid = station_id(gen, channel)
+    rev_hz = CHANNEL_HZ[channel] if gen == 2 else LH1_REV_HZ
+    return dec.stations.setdefault(sid, Station(sid, gen, channel, rev_hz))
+
+
 def _ootx(events: list[CaptureEvent], dec: CaptureDecode) -> None:
     decoders: dict[tuple[int, str], OotxDecoder] = {}
     for ev in events:
@@ -99,9 +106,7 @@ def _ootx(events: list[CaptureEvent], dec: CaptureDecode) -> None:
         if not isinstance(e, Sync) or (e.gen == 2 and e.revolutions is None):
             continue
         sid = station_id(e.gen, e.channel)
-        st = dec.stations.setdefault(
-            sid, Station(sid, e.gen, e.channel, CHANNEL_HZ[e.channel] if e.gen == 2 else LH1_REV_HZ)
-        )
+        st = _station(dec, e.gen, e.channel)
         if st.info is not None:
             continue
         d = decoders.setdefault((id(ev.device), sid), OotxDecoder())
@@ -185,10 +190,8 @@ def decode_observations(capture: str | Path, site_name: str | None = None) -> Ca
     for p in pairs:
         by_station[station_id(p[1].gen, p[1].channel)].append(p)
     obs: list[tuple[int, Observation]] = []
-    for sid, group in by_station.items():
-        st = dec.stations.setdefault(
-            sid, Station(sid, group[0][1].gen, group[0][1].channel, CHANNEL_HZ[group[0][1].channel]
-                         if group[0][1].gen == 2 else LH1_REV_HZ))  # fmt: skip
+    for group in by_station.values():
+        st = _station(dec, group[0][1].gen, group[0][1].channel)
         a = np.array([[h0.angle, h1.angle] for _, h0, h1, _ in group])
         tp, cov, residual = lighthouse_angles(st.gen, a, st.sigma, st.cal, st.rev_hz)
         ok = np.isfinite(tp).all(axis=1) & (residual < 1e-9)
