@@ -4,7 +4,16 @@ every test under tests/e2e/ is marked `e2e` (separate processes, OS transports),
 
 from __future__ import annotations
 
-from pathlib import Path
+import os
+
+# One BLAS thread per process, set before numpy loads (here, in every xdist worker and in every
+# process the tests start, which inherit it): the suite runs four workers and their live sessions on
+# two cores, where OpenBLAS's own threads only contend (measured: the book-ordering calibration test
+# took 114 s of CPU with them, 72 s without, and less wall time).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from pathlib import Path  # noqa: E402
 
 import pytest
 

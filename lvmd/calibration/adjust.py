@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.stats import chi2 as chi2_dist
+
+from lvmd.distributions import chi2_ppf
 
 #: Baarda's w-test: |w| above this (α0 = 0.1 %, two-sided) flags an outlier.
 W_CRIT = 3.29
@@ -78,7 +79,7 @@ class Solution:
 
 def global_test(chi2: float, dof: int, alpha: float = 0.05) -> dict:
     """χ² of an adjustment against its two-sided χ²(dof) interval at α."""
-    lo, hi = (float(chi2_dist.ppf(q, dof)) for q in (alpha / 2, 1 - alpha / 2)) if dof > 0 else (0.0, 0.0)
+    lo, hi = (float(chi2_ppf(q, dof)) for q in (alpha / 2, 1 - alpha / 2)) if dof > 0 else (0.0, 0.0)
     return {"chi2": chi2, "dof": dof, "alpha": alpha, "interval": [lo, hi], "passed": lo <= chi2 <= hi}
 
 

@@ -15,12 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
 
+from lvmd.distributions import chi2_ppf
 from lvmd.fusion.rigid import axes
 from lvmd.geometry import angles_of, rotation
 
-OUTLIER_CHI2_3 = float(chi2_dist.ppf(0.999, 3))
+OUTLIER_CHI2_3 = float(chi2_ppf(0.999, 3))
 
 
 @dataclass

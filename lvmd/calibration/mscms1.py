@@ -42,13 +42,13 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.special import gammaln
-from scipy.stats import norm
 
 from lvmd.calibration import layout
 from lvmd.calibration.adjust import W_CRIT, Solution
 from lvmd.calibration.mds import embed, orthogonal_fit
 from lvmd.calibration.plan import Plan
 from lvmd.calibration.stations import Assigned, CalibrationError, assign
+from lvmd.distributions import norm_logcdf, norm_logpdf, norm_logsf
 from lvmd.geometry import rotation, to_global
 from lvmd.site import Site
 
@@ -114,8 +114,8 @@ def median_factor(n: int) -> float:
         k = n // 2
         g = np.linspace(-7.0, 7.0, 1401)
         h = g[1] - g[0]
-        lx = (k - 1) * norm.logcdf(g) + norm.logpdf(g)
-        ly = (k - 1) * norm.logsf(g) + norm.logpdf(g)
+        lx = (k - 1) * norm_logcdf(g) + norm_logpdf(g)
+        ly = (k - 1) * norm_logsf(g) + norm_logpdf(g)
         joint = np.exp(gammaln(n + 1) - 2 * gammaln(k) + lx[:, None] + ly[None, :]) * (
             np.triu(np.ones((len(g),) * 2), 1) + 0.5 * np.eye(len(g))
         )
@@ -124,7 +124,7 @@ def median_factor(n: int) -> float:
     k = (n - 1) // 2
     x = np.linspace(-8.0, 8.0, 8001)
     log_c = gammaln(n + 1) - 2 * gammaln(k + 1)
-    dens = np.exp(log_c + k * (norm.logcdf(x) + norm.logsf(x)) + norm.logpdf(x))
+    dens = np.exp(log_c + k * (norm_logcdf(x) + norm_logsf(x)) + norm_logpdf(x))
     return float(np.sqrt(np.trapezoid(x * x * dens, x) * n))
 
 

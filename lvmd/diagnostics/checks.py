@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
-from scipy import stats
 
+from lvmd.distributions import chi2_ppf, norm_ppf
 from lvmd.model import Check
 
 
@@ -21,13 +21,13 @@ from lvmd.model import Check
 def chi2_quantile(p: float, dof: int) -> float:
     """χ²_p(dof), cached: scipy's ppf costs ≈ 0.1 ms a call and the live loop asks thousands of
     times a second for a handful of (p, dof) pairs."""
-    return float(stats.chi2.ppf(p, dof))
+    return float(chi2_ppf(p, dof))
 
 
 @lru_cache(maxsize=1024)
 def z_quantile(p: float) -> float:
     """z_p of the standard normal, cached (see chi2_quantile)."""
-    return float(stats.norm.ppf(p))
+    return float(norm_ppf(p))
 
 
 def energy_dof(n_obs: int, n_unknowns: int, dof_mode: str) -> int:

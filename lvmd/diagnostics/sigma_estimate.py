@@ -18,8 +18,8 @@ from datetime import UTC, datetime
 from typing import IO, Any
 
 import numpy as np
-from scipy import stats
 
+from lvmd.distributions import chi2_sf, norm_ppf
 from lvmd.errors import WireError
 from lvmd.geometry import cartesian_to_spherical, to_local
 from lvmd.model import Observation, bounded_lines, parse_json
@@ -52,11 +52,11 @@ def normality_gof(eps: np.ndarray, classes: int | None = None) -> tuple[float, i
     mu, sd = float(np.mean(eps)), float(np.std(eps, ddof=1))
     if sd <= 0:
         return None
-    edges = stats.norm.ppf(np.linspace(0, 1, k + 1)[1:-1], mu, sd)
+    edges = norm_ppf(np.linspace(0, 1, k + 1)[1:-1], mu, sd)
     observed = np.bincount(np.searchsorted(edges, eps), minlength=k)
     chi2 = float(np.sum((observed - m / k) ** 2 / (m / k)))
     dof = k - 3
-    return chi2, dof, float(stats.chi2.sf(chi2, dof))
+    return chi2, dof, float(chi2_sf(chi2, dof))
 
 
 def component_stats(eps: np.ndarray) -> ComponentStats:

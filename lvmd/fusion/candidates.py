@@ -14,8 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
 
+from lvmd.distributions import chi2_isf
 from lvmd.fusion.equations import ObsBatch, System, line_of_sight
 from lvmd.fusion.lm import levenberg_marquardt
 
@@ -25,7 +25,7 @@ EXACT_PLANE_RATIO = 1e-9
 #: Two minima "fit equally well" when their χ² differ by less than χ²₁(0.95): the likelihood-ratio
 #: test of one binary choice (which side) cannot tell them apart. Only then does a preference for
 #: the side the sensors face decide (`choose`).
-EQUAL_FIT_DCHI2 = float(chi2_dist.isf(0.05, 1))
+EQUAL_FIT_DCHI2 = float(chi2_isf(0.05, 1))
 #: A converged χ² above this many times its χ²_dof(0.95) quantile triggers the multi-start: a fit
 #: that bad is a wrong basin or gross outliers, and only trying other starts tells which.
 MULTISTART_FACTOR = 100.0
@@ -132,7 +132,7 @@ def multistart_candidates(b: ObsBatch, cands: Candidates, active: np.ndarray, ma
     """Epochs whose best χ² fails the energy test by `MULTISTART_FACTOR`: LM from `_starts`."""
     dof = np.maximum(b.n_equations() - 3, 1)
     best = cands.cost.min(axis=1)
-    idx = np.nonzero(active & (best > MULTISTART_FACTOR * chi2_dist.isf(0.05, dof)))[0]
+    idx = np.nonzero(active & (best > MULTISTART_FACTOR * chi2_isf(0.05, dof)))[0]
     if len(idx):
         cands.add(idx, *_solve_from(b, idx, _starts(b, idx), max_iter, tol_m))
 

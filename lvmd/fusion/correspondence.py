@@ -19,9 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
-from scipy.optimize import linear_sum_assignment
 
+from lvmd.distributions import chi2_ppf
 from lvmd.fusion.equations import ObsBatch, System, line_of_sight
 from lvmd.fusion.gls import solve
 
@@ -79,6 +78,8 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
     apart (two markers nearly on one line of sight make a poor reference, book C5); every other
     view's blobs are assigned to the reference blobs by the threshold + minimum-|e| rule,
     one-to-one."""
+    from scipy.optimize import linear_sum_assignment  # here: scipy.optimize costs ≈ 0.3 s to import
+
     if len(views) < 2:
         return []
 
@@ -127,7 +128,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
     seeds = [[groups[gi][pairs[best[gi][1]][1]], groups[gi][pairs[best[gi][1]][2]]] for gi in keep]
     X = psol.x[[best[gi][1] for gi in keep]]
     XC = psol.cov[[best[gi][1] for gi in keep]]
-    gate = stats.chi2.ppf(0.999, 2)
+    gate = chi2_ppf(0.999, 2)
     new_groups = [list(s) for s in seeds]
     for vi, v in enumerate(views):
         if len(v.angles) == 0:
@@ -149,7 +150,7 @@ def match_blobs(views: list[View], eps: float = 2e-3, alpha: float = 0.01) -> li
         dof = int(sol.dof[gi])
         ok = bool(sol.ok[gi])
         chi2 = float(sol.chi2[gi])
-        passed = ok and (dof < 1 or chi2 <= stats.chi2.ppf(1 - alpha, dof))
+        passed = ok and (dof < 1 or chi2 <= float(chi2_ppf(1 - alpha, dof)))
         out.append(Match(g, sol.x[gi] if ok else None, sol.cov[gi] if ok else None, chi2, dof, passed))
     return out
 
