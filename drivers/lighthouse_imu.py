@@ -99,7 +99,7 @@ def imu_tilts(events: list[CaptureEvent], longs: list[int], offsets: dict[int, i
             raw_field: dict[str, Any] = {"lighthouse_imu": {"serial": cfg.serial, "accel": list(s.accel),
                                                             "gyro": list(s.gyro), "timecode": s.timecode,
                                                             "sequence": s.sequence}}  # fmt: skip
-            out.append((t_ns, Observation(site, tilt_id(cfg.serial), None, t_ns, 0, "tilt",
+            out.append((t_ns, Observation(site, tilt_id(cfg.serial), cfg.serial, t_ns, 0, "tilt",
                                           {"roll": float(v[0]), "pitch": float(v[1])},
                                           np.diag([sr**2, sp**2]), raw_field, s.timecode)))  # fmt: skip
     return out

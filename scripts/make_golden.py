@@ -29,7 +29,7 @@ from lvmd.procs import free_port  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "data" / "golden"
 #: scenario → seconds recorded; together they exercise every driver
-SCENARIOS = {"mscms1": 5.0, "workshop": 4.0, "lighthouse-deck": 2.0}
+SCENARIOS = {"mscms1": 5.0, "workshop": 4.0, "lighthouse-deck": 2.0, "lighthouse-usb": 1.5}
 SEED = 11
 
 

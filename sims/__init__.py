@@ -12,6 +12,8 @@ SCENARIOS = {
     "rlat": "4 rotary-laser transmitters and a 2-photodiode V-bar probe on a socketcand CAN receiver node",
     "lighthouse-deck": "a Bitcraze Lighthouse deck (pty, 230,400 Bd) seeing two Lighthouse 2 base stations that "
     "send their factory calibration as OOTX",
+    "lighthouse-usb": "a Vive Tracker (2018) served over USB/IP, seeing two Lighthouse 2 base stations that send "
+    "their factory calibration as OOTX",
     "workshop": "every family around one probe: 16 Cricket beacons, 2 laser trackers (GeoCOM, emScon), "
     "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
     "design": "the cameras of a site file from `lvmd design --site-out` (needs --site-in FILE)",

@@ -167,6 +167,13 @@ def _lighthouse_deck(r: Request) -> Scenario:
     return Scenario(r.name, doc, sim, transports)
 
 
+def _lighthouse_usb(r: Request) -> Scenario:
+    from sims.lighthouse_usb import lighthouse_usb_scenario
+
+    doc, sim, transports = lighthouse_usb_scenario(r.endpoint, r.seed, r.unplug_of("tracker-1"))
+    return Scenario(r.name, doc, sim, transports)
+
+
 def _mscms1_probe_cal(r: Request) -> Scenario:
     from sims.mscms1_probe_cal import build as build_cal
 
@@ -215,6 +222,7 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "tilt": (_tilt, ("can", "cia410-1", "mm7-1")),
     "rlat": (_rlat, ("rlat-1",)),
     "lighthouse-deck": (_lighthouse_deck, ()),
+    "lighthouse-usb": (_lighthouse_usb, ("tracker-1",)),
     "workshop": (_workshop, ()),
     "workshop-full": (_workshop, ()),
     "design": (_design, ()),

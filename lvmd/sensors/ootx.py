@@ -5,7 +5,9 @@ Framing, bit by bit: a preamble of 17 zeros and a one; then 16-bit words, each f
 bit that must be 1 (a 0 there abandons the frame); the first word is the payload's length in bytes
 (little-endian), then the payload (padded to an even length), then its CRC-32 (zlib's,
 little-endian). Bits are written most significant first into each byte. A bit the receiver missed
-(a skipped revolution) is given as -1: it leaves the bit unknown, so the frame's CRC decides.
+(a skipped revolution) is given as -1: it leaves the bit unknown, and a frame with at most
+`MAX_ERASURES` unknown bits is read if one setting of them makes its CRC right (libsurvive guesses
+0 and loses the frame: a receiver that misses a sync every few seconds never reads one).
 
 The payload, little-endian, half-precision floats (IEEE 754 binary16):
 - Lighthouse 1 (protocol 6): fw u16, id u32, phase[2], tilt[2], unlock u8, hw u8, curve[2],
@@ -129,8 +131,7 @@ class OotxDecoder:
     def _frame(self) -> bytes | None:
         if len(self._bits) % 8 or len(self._bits) < 16:
             return None
-        data = bytes(int("".join("1" if b > 0 else "0" for b in self._bits[k : k + 8]), 2)
-                     for k in range(0, len(self._bits), 8))  # fmt: skip
+        data = _bytes(self._bits)
         length = data[0] | data[1] << 8
         padded = length + (length & 1)
         if 2 + padded + 4 > MAX_FRAME_BYTES:
@@ -138,12 +139,42 @@ class OotxDecoder:
             return None
         if len(data) < 2 + padded + 4:
             return None
-        payload = data[2 : 2 + length]
-        crc = struct.unpack_from("<I", data, 2 + padded)[0]
-        self._in_frame, self._bits = False, []
-        if crc != zlib.crc32(payload):
+        bits, self._in_frame, self._bits = self._bits, False, []
+        payload = _resolve(bits, length, padded)
+        if payload is None:
             self.stats["bad_crcs"] += 1
             return None
+        if any(b < 0 for b in bits):
+            self.stats["erasures_resolved"] = self.stats.get("erasures_resolved", 0) + 1
         self.stats["packets"] += 1
         self.packets.append(payload)
         return payload
+
+
+#: unknown bits a frame may have and still be read: each combination of their values is tried
+#: against the CRC-32, whose chance to pass a wrong one is 2^-32 a try (2^-24 for all 256 here)
+MAX_ERASURES = 8
+
+
+def _bytes(bits: list[int]) -> bytes:
+    return bytes(int("".join("1" if b > 0 else "0" for b in bits[k : k + 8]), 2) for k in range(0, len(bits), 8))
+
+
+def _resolve(bits: list[int], length: int, padded: int) -> bytes | None:
+    """The payload whose CRC is right, the frame's unknown bits (-1: missed revolutions) set to
+    each of their combinations in turn (at most MAX_ERASURES of them; libsurvive sets them to 0
+    and loses the frame); None if none passes."""
+    unknown = [k for k, b in enumerate(bits) if b < 0]
+    if len(unknown) > MAX_ERASURES:
+        return None
+    trial = list(bits)
+    for combo in range(1 << len(unknown)):
+        for j, k in enumerate(unknown):
+            trial[k] = (combo >> j) & 1
+        data = _bytes(trial)
+        if (data[0] | data[1] << 8) != length:
+            continue  # an unknown bit in the length: this guess is another frame
+        payload = data[2 : 2 + length]
+        if struct.unpack_from("<I", data, 2 + padded)[0] == zlib.crc32(payload):
+            return payload
+    return None

@@ -215,19 +215,17 @@ def _series(s):
 
 def lh2_plane_angles(d, cal: tuple[dict, dict] | None = None) -> np.ndarray:
     """Plane angles (…, 2) of directions d (…, 3), station frame, as libsurvive's convention
-    measures them (lighthouse_timing), the OOTX calibration of each plane applied."""
-    X, Y, Z = _libsurvive_xyz(np.asarray(d, float))
+    measures them (lighthouse_timing), the OOTX calibration of each plane applied. Both planes at
+    once: the calibration terms are (2,) arrays on the last axis."""
+    X, Y, Z = (v[..., None] for v in _libsurvive_xyz(np.asarray(d, float)))
+    c = {k: np.array([(cal[p].get(k, 0.0) if cal else 0.0) for p in (0, 1)]) for k in CAL_TERMS}
     B, rho, r = np.arctan2(Z, X), np.hypot(X, Z), np.sqrt(X * X + Y * Y + Z * Z)
-    out = []
-    for plane in (0, 1):
-        c = dict.fromkeys(CAL_TERMS, 0.0) | (dict(cal[plane]) if cal else {})
-        lam = c["tilt"] + (-1 if plane else 1) * LH2_TILT
-        asin_arg = np.tan(lam) * Y / rho
-        curved = np.sin(B - np.arcsin(asin_arg) + c["ogeephase"]) * c["ogeemag"] + c["curve"]
-        mod, acc = _series(np.arcsin(Y / r / np.cos(lam)))
-        asin2 = np.arcsin(asin_arg + mod * curved / (np.cos(lam) - acc * curved * np.sin(lam)))
-        out.append(B - asin2 + np.sin(B - asin2 + c["gibphase"]) * c["gibmag"] - c["phase"] - np.pi / 2)
-    return np.stack(out, -1)
+    lam = c["tilt"] + np.array([LH2_TILT, -LH2_TILT])
+    asin_arg = np.tan(lam) * Y / rho
+    curved = np.sin(B - np.arcsin(asin_arg) + c["ogeephase"]) * c["ogeemag"] + c["curve"]
+    mod, acc = _series(np.arcsin(Y / r / np.cos(lam)))
+    asin2 = np.arcsin(asin_arg + mod * curved / (np.cos(lam) - acc * curved * np.sin(lam)))
+    return B - asin2 + np.sin(B - asin2 + c["gibphase"]) * c["gibmag"] - c["phase"] - np.pi / 2
 
 
 def lh1_sweep_angles(d, cal: tuple[dict, dict] | None = None) -> np.ndarray:
@@ -271,22 +269,26 @@ def lighthouse_angles(gen: int, a, sigma_a: float, cal: tuple[dict, dict] | None
     tp = _ideal_inverse(gen, a, rev_hz)
     h = 1e-7
     for _ in range(iterations):
-        J = _jacobian(fwd, tp, cal, h)
-        r = fwd(_direction(tp), cal) - a
+        f, J = _forward_and_jacobian(fwd, tp, cal, h)
+        r = f - a
         tp = tp - np.linalg.solve(J, r[..., None])[..., 0]
         if np.all(np.abs(r) < 1e-13):
             break
-    J = _jacobian(fwd, tp, cal, h)
+    f, J = _forward_and_jacobian(fwd, tp, cal, h)
     Ji = np.linalg.inv(J)
     cov = sigma_a**2 * Ji @ np.swapaxes(Ji, -1, -2)
-    residual = np.abs(fwd(_direction(tp), cal) - a).max(axis=-1)
+    residual = np.abs(f - a).max(axis=-1)
     return tp, cov, residual
 
 
-def _jacobian(fwd, tp: np.ndarray, cal, h: float) -> np.ndarray:
-    cols = []
-    for k in (0, 1):
-        e = np.zeros(2)
-        e[k] = h
-        cols.append((fwd(_direction(tp + e), cal) - fwd(_direction(tp - e), cal)) / (2 * h))
-    return np.stack(cols, -1)
+#: the five evaluation points of the forward model per Newton step: tp, then ±h on θ and on φ
+_STEPS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def _forward_and_jacobian(fwd, tp: np.ndarray, cal, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The forward model at tp and its Jacobian by central differences, in one call of the model
+    on the five points stacked (the model's cost is mostly per call: ≈ 5× fewer numpy calls)."""
+    steps = (h * _STEPS).reshape((5,) + (1,) * (tp.ndim - 1) + (2,))
+    f = fwd(_direction(tp[None] + steps), cal)
+    J = np.stack([(f[1] - f[2]) / (2 * h), (f[3] - f[4]) / (2 * h)], -1)
+    return f[0], J

@@ -19,6 +19,7 @@ from lvmd.bus import Bus, client_settings
 from lvmd.obsfeed import ObservationFeed
 from lvmd.procs import stop_group
 from lvmd.tables import dump_site_toml
+from tests.support.lighthouse import wait_calibrated
 from tests.support.procs import free_port, start_lvmd
 
 pytestmark = pytest.mark.e2e
@@ -60,20 +61,24 @@ def test_deck_end_to_end(tmp_path):
                 ObservationFeed(bus, on_obs)]  # fmt: skip
         run = start_lvmd("run", "--site", str(site))
         t_run = time.monotonic()
-        time.sleep(24.0)
+        # each station's OOTX frame is 443 bits at one a revolution (≈ 9 s), so its calibration
+        # comes 9–18 s after the driver starts, later on a loaded machine: wait for both, then 5 s more
+        t_cal = wait_calibrated(obs, lock, {"lh2-0", "lh2-4"}, t_run + 60)
+        time.sleep(5.0)
         for s in subs:
             s.undeclare()
         bus.close()
         out = (stop_group(run, 10), run.stdout.read())[1]
     finally:
         stop_group(sim, 10)
+    assert t_cal is not None, out[-2000:]
     assert len(obs) > 1000, out[-2000:]
     assert all(o.kind == "angles" and o.raw["lighthouse"]["gen"] == 2 for _, o in obs)
     early = [o for t, o in obs if t < t_run + 4.0]
-    late = [o for t, o in obs if t > t_run + 19.0]
+    late = [o for t, o in obs if t > t_cal + 0.5]
     assert early and all("uncalibrated-station" in o.flags for o in early)
     assert len(late) > 300 and not any("uncalibrated-station" in o.flags for o in late), out[-2000:]
-    good = [p for t, p in pts if t > t_run + 19.5 and p["x"] is not None and p["verdict"] == "accepted"]
+    good = [p for t, p in pts if t > t_cal + 1.0 and p["x"] is not None and p["verdict"] == "accepted"]
     from collections import Counter
 
     (tmp_path.parent / "deck_points.json").write_text(json.dumps([p for _, p in pts][-20:]))

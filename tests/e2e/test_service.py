@@ -235,5 +235,5 @@ def test_udev_rules_are_well_formed_and_cover_the_device_families():
                                            or (key in ("ATTR", "ENV") and op in ("==", "!="))), r
         assert 'GROUP="lvmd"' in r and 'MODE="0660"' in r
     joined = "\n".join(rules)
-    for vid_pid in ("0403", "10c4", "1a86", "067b", "057E:0306", "057E:0330", "1d50"):
+    for vid_pid in ("0403", "10c4", "1a86", "067b", "057E:0306", "057E:0330", "1d50", "28de"):
         assert vid_pid in joined, vid_pid

@@ -9,7 +9,7 @@ import zlib
 import numpy as np
 import pytest
 
-from lvmd.sensors.ootx import OotxDecoder, parse_payload
+from lvmd.sensors.ootx import MAX_ERASURES, OotxDecoder, parse_payload
 
 
 def _bits(payload: bytes) -> list[int]:
@@ -54,14 +54,38 @@ def test_a_flipped_bit_is_a_bad_crc_and_a_zero_sync_bit_abandons_the_frame():
     assert all(d.push(b) is None for b in bad_sync) and d.stats["bad_sync_bits"] == 1
 
 
-def test_a_missed_bit_spoils_only_its_frame():
+def _data_bits(bits: list[int]) -> list[int]:
+    """Indices of the frame's data bits (not the preamble, not a sync bit)."""
+    return [i for i in range(18, len(bits)) if (i - 17) % 17]
+
+
+def test_missed_bits_are_resolved_by_the_crc_up_to_the_limit():
     payload = _lh2_payload()
     bits = _bits(payload)
-    d = OotxDecoder()
-    k = next(i for i in range(60, len(bits)) if bits[i] == 1 and (i - 17) % 17)  # a data bit of 1
-    missed = bits[:k] + [-1] + bits[k + 1 :]  # unknown: the frame's CRC decides, and fails
-    assert all(d.push(b) is None for b in missed)
-    assert [p for p in (d.push(b) for b in bits) if p] == [payload]
+    data = _data_bits(bits)
+    for n in (1, MAX_ERASURES):
+        missed = list(bits)
+        for i in data[5 :: len(data) // n][:n]:  # spread over the frame, the length word included
+            missed[i] = -1
+        d = OotxDecoder()
+        assert [p for p in (d.push(b) for b in missed) if p] == [payload]
+        assert d.stats["erasures_resolved"] == 1 and d.stats["bad_crcs"] == 0
+
+
+def test_too_many_missed_bits_or_a_wrong_one_spoil_only_their_frame():
+    payload = _lh2_payload()
+    bits = _bits(payload)
+    data = _data_bits(bits)
+    too_many = list(bits)
+    for i in data[40 : 40 + MAX_ERASURES + 1]:
+        too_many[i] = -1
+    wrong = list(bits)
+    wrong[data[30]] = -1
+    wrong[data[60]] ^= 1  # a bit received wrong: no setting of the unknown one passes the CRC
+    for spoiled in (too_many, wrong):
+        d = OotxDecoder()
+        assert all(d.push(b) is None for b in spoiled) and d.stats["bad_crcs"] == 1
+        assert [p for p in (d.push(b) for b in bits) if p] == [payload]
 
 
 def test_short_or_unknown_payloads_are_refused():
