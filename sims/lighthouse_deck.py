@@ -77,6 +77,17 @@ class SimStation:
         return round(48e6 / CHANNEL_HZ[self.channel], -3) / 48e6
 
 
+def revolutions_until(stations: list[SimStation], next_rev: dict[int, int], until_s: float, revolution) -> list:
+    """Every station's revolutions that start before `until_s` and were not made yet (`next_rev`:
+    each station's next revolution number, advanced here), made by `revolution(station, k)`."""
+    out: list = []
+    for st in stations:
+        while st.phase_s + next_rev[id(st)] * st.period_s < until_s:
+            out += revolution(st, next_rev[id(st)])
+            next_rev[id(st)] += 1
+    return out
+
+
 def frame(sensor: int, npoly: int, width: int, offset: int, beam: int, timestamp: int) -> bytes:
     w0 = (sensor & 3) | (npoly & 0x3F) << 2 | (width & 0xFFFF) << 8
     return b"".join(int(w).to_bytes(3, "little") for w in (w0, offset & 0x1FFFF, beam & 0x1FFFF, timestamp & 0xFFFFFF))
@@ -130,10 +141,7 @@ class DeckSimulator:
             now = time.monotonic() - t0
             if duration_s is not None and now >= duration_s:
                 break
-            for st in self.stations:  # the next revolutions, 40 ms ahead
-                while st.phase_s + next_rev[id(st)] * st.period_s < now + 0.04:
-                    events += self.revolution(st, next_rev[id(st)])
-                    next_rev[id(st)] += 1
+            events += revolutions_until(self.stations, next_rev, now + 0.04, self.revolution)  # 40 ms ahead
             events.sort(key=lambda e: e[0])
             out = bytearray()
             while events and events[0][0] <= now:

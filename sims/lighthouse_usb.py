@@ -36,7 +36,7 @@ import numpy as np
 from lvmd.geometry import angles_of, rotation
 from lvmd.sensors.lighthouse_timing import CHANNEL_HZ
 from lvmd.sensors.rlat import LH2_LAG, lh2_plane_angles
-from sims.lighthouse_deck import CALS, FOV_RAD, SimStation, _looking_at
+from sims.lighthouse_deck import CALS, FOV_RAD, SimStation, _looking_at, revolutions_until
 from sims.transport import publish_truth
 from sims.unplug import UnplugSchedule
 from sims.usbip_server import STALL, Gadget, UsbipServer
@@ -207,10 +207,7 @@ class TrackerSimulator:
             now = time.monotonic() - t0
             if duration_s is not None and now >= duration_s:
                 break
-            for st in self.stations:  # the next revolutions, 20 ms ahead
-                while st.phase_s + next_rev[id(st)] * st.period_s < now + 0.02:
-                    pending += self.revolution(st, next_rev[id(st)])
-                    next_rev[id(st)] += 1
+            pending += revolutions_until(self.stations, next_rev, now + 0.02, self.revolution)  # 20 ms ahead
             pending.sort(key=lambda e: e[0])
             due = [e for e in pending if e[0] <= now]
             pending = pending[len(due) :]

@@ -68,6 +68,9 @@ def _publish(args: argparse.Namespace, doc: dict, observations: list, stop: thre
         site.zenoh.listen = [args.listen]
     bus = Bus(site.name, site.zenoh)
     token = bus.announce_plain("replay-usbmon")
+    print(f"replay: publishing {len(observations)} observation(s) on lvm/@v1/{site.name}/obs/<sensor> "
+          f"({', '.join(site.zenoh.listen) or 'peer'}) at the {args.pace} pace; Ctrl-C stops", file=sys.stderr,
+          flush=True)  # fmt: skip
     n = 0
     try:
         t_first, wall0 = (observations[0].t_ns if observations else 0), time.monotonic()

@@ -8,7 +8,6 @@ their covariance; the observations before it are flagged `uncalibrated-station`.
 from __future__ import annotations
 
 import json
-import threading
 import time
 import tomllib
 
@@ -16,10 +15,9 @@ import numpy as np
 import pytest
 
 from lvmd.bus import Bus, client_settings
-from lvmd.obsfeed import ObservationFeed
 from lvmd.procs import stop_group
 from lvmd.tables import dump_site_toml
-from tests.support.lighthouse import wait_calibrated
+from tests.support.lighthouse import SiteListener, wait_calibrated
 from tests.support.procs import free_port, start_lvmd
 
 pytestmark = pytest.mark.e2e
@@ -40,34 +38,15 @@ def test_deck_end_to_end(tmp_path):
         for s in doc["sensor"]:
             s["lighthouse"].pop("cal")
         site.write_text(dump_site_toml(doc))
-        bus = Bus("deck", client_settings(endpoint))
-        pts, truth, obs = [], {}, []
-        lock = threading.Lock()
-
-        def on_point(k, p):
-            with lock:
-                pts.append((time.monotonic(), json.loads(p)))
-
-        def on_truth(k, p):
-            d = json.loads(p)
-            truth[d["target"]] = np.array(d["x"])
-
-        def on_obs(observations):
-            now = time.monotonic()
-            with lock:
-                obs.extend((now, o) for o in observations)
-
-        subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.truth("*"), on_truth),
-                ObservationFeed(bus, on_obs)]  # fmt: skip
+        heard = SiteListener(Bus("deck", client_settings(endpoint)))
+        pts, truth, obs, lock = heard.pts, heard.truth, heard.obs, heard.lock
         run = start_lvmd("run", "--site", str(site))
         t_run = time.monotonic()
         # each station's OOTX frame is 443 bits at one a revolution (≈ 9 s), so its calibration
         # comes 9–18 s after the driver starts, later on a loaded machine: wait for both, then 5 s more
         t_cal = wait_calibrated(obs, lock, {"lh2-0", "lh2-4"}, t_run + 60)
         time.sleep(5.0)
-        for s in subs:
-            s.undeclare()
-        bus.close()
+        heard.close()
         out = (stop_group(run, 10), run.stdout.read())[1]
     finally:
         stop_group(sim, 10)

@@ -7,22 +7,20 @@ puts its photodiodes where the truth has them, within their covariance."""
 
 from __future__ import annotations
 
-import json
-import threading
 import time
 import tomllib
 
 import numpy as np
 
 from lvmd.bus import Bus, client_settings
-from lvmd.obsfeed import ObservationFeed
 from lvmd.procs import stop_group
 from lvmd.tables import dump_site_toml
-from tests.support.lighthouse import wait_calibrated
+from tests.support.lighthouse import SiteListener, wait_calibrated, wait_points
 from tests.support.procs import free_port, start_lvmd
 
 UNPLUG_AT_S, UNPLUG_FOR_S = 5.0, 1.5
 SERIAL = "LHR-5EA10001"
+EPOCHS = 40
 
 
 def test_tracker_over_usbip_end_to_end(tmp_path):
@@ -35,38 +33,18 @@ def test_tracker_over_usbip_end_to_end(tmp_path):
         while not site.exists():
             assert sim.poll() is None and time.time() < t_end
             time.sleep(0.05)
-        t_sim = time.monotonic()
         doc = tomllib.loads(site.read_text())
         for s in doc["sensor"]:
             s.get("lighthouse", {}).pop("cal", None)
         site.write_text(dump_site_toml(doc))
-        bus = Bus("tracker", client_settings(endpoint))
-        pts, truth, obs, diag = [], {}, [], []
-        lock = threading.Lock()
-
-        def on_point(k, p):
-            with lock:
-                pts.append((time.monotonic(), json.loads(p)))
-
-        def on_truth(k, p):
-            d = json.loads(p)
-            truth[d["target"]] = np.array(d["x"])
-
-        def on_obs(observations):
-            now = time.monotonic()
-            with lock:
-                obs.extend((now, o) for o in observations)
-
-        subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.truth("*"), on_truth),
-                bus.subscribe(bus.keys.diag("*"), lambda k, p: diag.append(json.loads(p))),
-                ObservationFeed(bus, on_obs)]  # fmt: skip
+        heard = SiteListener(Bus("tracker", client_settings(endpoint)))
+        pts, truth, obs, diag, lock = heard.pts, heard.truth, heard.obs, heard.diag, heard.lock
         run = start_lvmd("run", "--site", str(site))
         t_run = time.monotonic()
         t_cal = wait_calibrated(obs, lock, {"lh2-0", "lh2-4"}, t_run + 60)
-        time.sleep(4.0)
-        for s in subs:
-            s.undeclare()
-        bus.close()
+        if t_cal is not None:  # then 40 epochs' points (2 s unloaded; a loaded machine fuses later)
+            wait_points(pts, lock, t_cal + 1.0, EPOCHS, time.monotonic() + 40)
+        heard.close()
         out = (stop_group(run, 10), run.stdout.read())[1]
     finally:
         stop_group(sim, 10)
@@ -86,7 +64,7 @@ def test_tracker_over_usbip_end_to_end(tmp_path):
     good = [p for t, p in pts if t > t_cal + 1.0 and p["x"] is not None and p["verdict"] == "accepted"
             and p["target"] in truth]  # fmt: skip
     epochs = {p["t_ns"] for p in good}
-    assert len(epochs) > 30, (len(good), len(pts))
+    assert len(epochs) >= EPOCHS, (len(good), len(pts))
     d2 = {}
     for p in good:
         e = np.array(p["x"]) - truth[p["target"]]

@@ -22,3 +22,58 @@ def wait_calibrated(obs: list, lock, stations: set[str], deadline: float) -> flo
             return max(first.values())
         time.sleep(0.1)
     return None
+
+
+def wait_points(pts: list, lock, after: float, epochs: int, deadline: float) -> int:
+    """Wait (until time.monotonic() ≥ deadline) for accepted points of `epochs` distinct epochs
+    (their t_ns) arriving after `after` in `pts` (a list of (arrival, lvm.point/1) filled under
+    `lock`); the number of epochs seen."""
+    n = 0
+    while time.monotonic() < deadline:
+        with lock:
+            n = len({p["t_ns"] for t, p in pts if t > after and p["x"] is not None and p["verdict"] == "accepted"})
+        if n >= epochs:
+            break
+        time.sleep(0.2)
+    return n
+
+
+class SiteListener:
+    """What a Lighthouse end-to-end test hears on a site's bus: points (arrival, lvm.point/1),
+    the truth (target → x), observations (arrival, Observation) and diag samples, under `lock`."""
+
+    def __init__(self, bus) -> None:
+        import json
+        import threading
+
+        import numpy as np
+
+        from lvmd.obsfeed import ObservationFeed
+
+        self.bus, self.lock = bus, threading.Lock()
+        self.pts: list = []
+        self.truth: dict = {}
+        self.obs: list = []
+        self.diag: list = []
+
+        def on_point(k, p):
+            with self.lock:
+                self.pts.append((time.monotonic(), json.loads(p)))
+
+        def on_truth(k, p):
+            d = json.loads(p)
+            self.truth[d["target"]] = np.array(d["x"])
+
+        def on_obs(observations):
+            now = time.monotonic()
+            with self.lock:
+                self.obs.extend((now, o) for o in observations)
+
+        self.subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.truth("*"), on_truth),
+                     bus.subscribe(bus.keys.diag("*"), lambda k, p: self.diag.append(json.loads(p))),
+                     ObservationFeed(bus, on_obs)]  # fmt: skip
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.bus.close()
