@@ -32,32 +32,42 @@ def pytest_configure(config) -> None:
     kalman.kernels()
 
 
-#: The modules that take longest (measured, `--durations`), run first: with pytest-xdist's
-#: `--dist loadfile` (README's test command) a module runs whole on one worker, and the workers then
-#: finish together instead of one starting a 100-second live calibration last. At most two live
-#: calibration sessions run at once (tests/support/calibration_e2e.py, LIVE_SLOTS): two start at
-#: once, the other two after modules that mostly wait. (The workshop's session, the heaviest,
-#: started first starved the other real-time modules: five failed.)
-LONGEST_FIRST = (
+#: The live calibrations: a simulated site and `lvmd calibrate --live` for 1–3 minutes each, about a
+#: core each while they run. They run one after another on one worker (an xdist group, README's
+#: `--dist loadgroup`), first: two at once with the rest of the suite left the machine without the
+#: CPU their real-time sessions need (the workshop's failed in two runs of three).
+LIVE_CALIBRATION = (
+    "e2e/test_calibrate_workshop.py",
     "e2e/test_calibrate_cameras.py",
     "e2e/test_calibrate_mscms1.py",
-    "e2e/test_netns.py",
-    "e2e/test_signals.py",
-    "e2e/test_calibrate_workshop.py",
     "e2e/test_calibrate_mscms1_book.py",
-    "e2e/test_e2e.py",
+)
+#: Then the modules that take longest (measured, `--durations`), so that the workers finish
+#: together instead of one starting a long module last. Every other module is a group of its own,
+#: so a module runs whole on one worker (its module fixtures, a shared live session, once).
+LONGEST_FIRST = LIVE_CALIBRATION + (
     "unit/calibration/test_mscms1.py",
-    "e2e/test_view_browser.py",
-    "unit/calibration/test_network.py",
+    "unit/calibration/test_ablations.py",
     "unit/calibration/test_carried_on.py",
+    "e2e/test_lighthouse_usbmon.py",
+    "unit/calibration/test_network.py",
+    "e2e/test_signals.py",
+    "e2e/test_design_cli.py",
+    "e2e/test_netns.py",
+    "e2e/test_e2e.py",
+    "e2e/test_view_browser.py",
     "e2e/test_e2e_workshop.py",
     "e2e/test_e2e_trackers.py",
     "e2e/test_flood.py",
 )
 
 
+def _module(item) -> str:
+    return Path(str(item.fspath)).as_posix()
+
+
 def _rank(item) -> int:
-    path = Path(str(item.fspath)).as_posix()
+    path = _module(item)
     return next((k for k, tail in enumerate(LONGEST_FIRST) if path.endswith(tail)), len(LONGEST_FIRST))
 
 
@@ -65,6 +75,9 @@ def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
         if E2E in Path(str(item.fspath)).parents:
             item.add_marker(pytest.mark.e2e)
+        path = _module(item)
+        live = any(path.endswith(tail) for tail in LIVE_CALIBRATION)
+        item.add_marker(pytest.mark.xdist_group("live-calibration" if live else path))
     items.sort(key=_rank)  # stable: within a module, and among the rest, the order of collection
 
 
