@@ -196,7 +196,11 @@ class UsbipLink:
             self._inbound[seq] = inbound
             header = BASIC.pack(CMD_SUBMIT, seq, self.dev.devid, int(inbound), ep & 0x0F)
             header += SUBMIT.pack(0, length if inbound else len(out), 0, NON_ISO, 0, setup)
-            self.sock.sendall(header + (b"" if inbound else out))
+            try:
+                self.sock.sendall(header + (b"" if inbound else out))
+            except OSError as e:  # the server went away: as a device that was pulled
+                self.closed = self.closed or str(e)
+                raise usb.core.USBError(f"USB/IP device {self.dev.busid}: {e}", errno=errno.ENODEV) from None
         return seq
 
     def read_stream(self, ep: int, length: int, timeout_s: float | None) -> tuple[int, bytes]:
@@ -235,7 +239,11 @@ class UsbipLink:
             self._seq += 1
             useq = self._seq
             self._pending[useq] = u
-            self.sock.sendall(BASIC.pack(CMD_UNLINK, useq, self.dev.devid, 0, 0) + UNLINK.pack(seq))
+            try:
+                self.sock.sendall(BASIC.pack(CMD_UNLINK, useq, self.dev.devid, 0, 0) + UNLINK.pack(seq))
+            except OSError as e:
+                self.closed = self.closed or str(e)
+                raise usb.core.USBError(f"USB/IP device {self.dev.busid}: {e}", errno=errno.ENODEV) from None
         u.done.wait(2.0)
         if p.done.is_set():
             return

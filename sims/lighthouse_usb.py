@@ -154,7 +154,8 @@ class TrackerSimulator:
         local = (self.world - st.position) @ rotation(*st.angles)
         d = local / np.linalg.norm(local, axis=1)[:, None]
         back = st.position - self.world  # towards the station
-        facing = np.einsum("ij,ij->i", self.normals, back) > 0.2 * np.linalg.norm(back, axis=1)
+        # a photodiode sees a station within 70° of its normal
+        facing = np.einsum("ij,ij->i", self.normals, back) > 0.35 * np.linalg.norm(back, axis=1)
         seen = facing & (d[:, 0] > math.cos(FOV_RAD))
         if not seen.any():
             return []
@@ -257,7 +258,7 @@ def lighthouse_usb_scenario(endpoint: str, seed: int = 7, unplug: Sequence[tuple
         [cfg["imu"]["plus_x"], np.cross(cfg["imu"]["plus_z"], cfg["imu"]["plus_x"]), cfg["imu"]["plus_z"]], -1
     )
     doc = {
-        "site": {"name": "tracker", "epoch_window_s": 0.05},
+        "site": {"name": "tracker", "epoch_window_s": 0.1},
         "zenoh": {"mode": "peer", "listen": [endpoint], "connect": []},
         "sensor": [
             {"id": f"lh2-{st.channel}", "system": "lighthouse", "kind": "angles",

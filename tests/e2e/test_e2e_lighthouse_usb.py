@@ -64,7 +64,7 @@ def test_tracker_over_usbip_end_to_end(tmp_path):
     good = [p for t, p in pts if t > t_cal + 1.0 and p["x"] is not None and p["verdict"] == "accepted"
             and p["target"] in truth]  # fmt: skip
     epochs = {p["t_ns"] for p in good}
-    assert len(epochs) >= EPOCHS, (len(good), len(pts))
+    assert len(epochs) >= EPOCHS, (len(good), len(pts), out[-1500:])
     d2 = {}
     for p in good:
         e = np.array(p["x"]) - truth[p["target"]]

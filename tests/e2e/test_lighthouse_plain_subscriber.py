@@ -12,21 +12,12 @@ import time
 from pathlib import Path
 
 from lvmd.procs import free_port, stop_group
+from tests.support.plain_zenoh import PEER_SESSION
 
 CAPTURE = Path(__file__).resolve().parents[1] / "data" / "lighthouse" / "lh2_test_cal.pcap.gz"
 SITE = "lighthouse-lh2_test_cal"
 
-OBSERVER = r"""
-import json, sys, threading, time
-import zenoh
-
-endpoint, site = sys.argv[1], sys.argv[2]
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
-lock = threading.Lock()
+OBSERVER = PEER_SESSION + r"""
 seen = {"angles": 0, "tilt": 0}
 bad, example = [], {}
 
@@ -34,17 +25,17 @@ def on_obs(sample):
     try:
         o = json.loads(sample.payload.to_bytes())
         assert o["schema"] == "lvm.obs/1" and str(sample.key_expr) == f"lvm/@v1/{site}/obs/" + o["sensor"]
-        n = len(o["values"])
-        assert len(o["cov"]) == n and all(len(row) == n for row in o["cov"])
+        names = ("theta", "phi") if o["kind"] == "angles" else ("roll", "pitch")
+        assert all(isinstance(o[k], float) for k in names)
+        assert len(o["cov"]) == 2 and all(len(row) == 2 for row in o["cov"])
         if o["kind"] == "angles":
             lh = o["raw"]["lighthouse"]
             assert lh["gen"] == 2 and o["sensor"] == f"lh2-{lh['channel']}"
             assert o["target"] == f"{lh['serial']}:{lh['sensor']}"
             assert sorted(h["plane"] for h in lh["hits"]) == [0, 1]
             assert all(isinstance(h["timecode"], int) and abs(h["angle"]) < 3.2 for h in lh["hits"])
-            assert set(o["values"]) == {"theta", "phi"}
         else:
-            assert o["kind"] == "tilt" and set(o["values"]) == {"roll", "pitch"}
+            assert o["kind"] == "tilt" and o["target"] == o["sensor"].rsplit(":", 1)[0]
     except Exception as e:
         bad.append(repr(e))
         return

@@ -14,21 +14,12 @@ import time
 import pytest
 
 from lvmd.procs import free_port, stop_group
+from tests.support.plain_zenoh import PEER_SESSION
 
 WITHIN_S = 2.0
 
 #: The observer: zenoh and the standard library only. It prints one JSON object.
-OBSERVER = r"""
-import json, sys, threading, time
-import zenoh
-
-endpoint, site = sys.argv[1], sys.argv[2]
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
-lock = threading.Lock()
+OBSERVER = PEER_SESSION + r"""
 copies = {}  # device -> plain_copies counter, newest status sample
 
 def on_status(sample):
