@@ -32,10 +32,9 @@ import numpy as np
 
 from drivers.base import Driver
 from drivers.lighthouse_deck_frames import BAUDRATE, DeckFramer, DeckPulse
-from drivers.lighthouse_obs import station_id
+from drivers.lighthouse_obs import angles_observation, site_calibration, station_id
 from drivers.options import Option, in_range, one_of, positive
 from drivers.transport import open_serial, read_available
-from lvmd.model import Observation
 from lvmd.sensors.lighthouse_timing import CHANNEL_HZ, TICK_HZ, Gen1Timing, SweepAngle
 from lvmd.sensors.ootx import OotxDecoder, parse_payload
 from lvmd.sensors.rlat import LH2_LAG, lighthouse_angles
@@ -215,11 +214,10 @@ class LighthouseDeckDriver(Driver):
     def _publish(self, decoder: DeckDecoder, pair: tuple[DeckHit, DeckHit]) -> None:
         h0, h1 = pair
         sid = station_id(h0.gen, h0.channel)
-        cfg = self.site.sensors.get(sid)
-        lh = cfg.params.get("lighthouse", {}) if cfg is not None else {}
+        _, site_cal = site_calibration(self.site, sid)
         cal = None
-        if self.opt["calibration"] == "site" and lh.get("cal"):
-            cal = (dict(lh["cal"][0]), dict(lh["cal"][1]))
+        if self.opt["calibration"] == "site" and site_cal is not None:
+            cal = site_cal
         elif h0.gen == 2 and h0.channel in decoder.channels:
             cal = decoder.channels[h0.channel].cal
         rev_hz = CHANNEL_HZ[h0.channel] if h0.gen == 2 else 60.0
@@ -229,10 +227,5 @@ class LighthouseDeckDriver(Driver):
             self.link.count("not_invertible")
             return
         hits = [{"plane": h.plane, "timecode": h.timestamp, "angle": h.angle} for h in pair]
-        raw = {"lighthouse": {"gen": h0.gen, "serial": self.deck, "channel": h0.channel, "sensor": h0.sensor,
-                              "hits": hits}}  # fmt: skip
-        self.link.observation(Observation(
-            self.site.name, sid, f"{self.deck}:{h0.sensor}", self.io.now_ns(), 0, "angles",
-            {"theta": float(tp[0]), "phi": float(tp[1])}, cov, raw, h1.timestamp, None,
-            [] if cal is not None else ["uncalibrated-station"],
-        ))  # fmt: skip
+        self.link.observation(angles_observation(self.site.name, sid, self.deck, h0.gen, h0.channel, h0.sensor, hits,
+                                                 self.io.now_ns(), tp, cov, h1.timestamp, cal is not None))  # fmt: skip

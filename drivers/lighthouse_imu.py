@@ -28,6 +28,7 @@ import numpy as np
 from drivers.lighthouse_capture import CaptureEvent
 from drivers.lighthouse_config import DeviceConfig
 from drivers.lighthouse_receiver import Imu
+from drivers.lighthouse_reports import ImuSample
 from lvmd.geometry import angles_of
 from lvmd.model import Observation
 from lvmd.sensors.lighthouse_timing import TICK_HZ
@@ -63,6 +64,30 @@ def roll_pitch(u: np.ndarray) -> np.ndarray:
     return np.stack([np.arctan2(u[..., 1], u[..., 2]), np.arctan2(-u[..., 0], np.hypot(u[..., 1], u[..., 2]))], -1)
 
 
+def accel_sigma_counts(raw: np.ndarray) -> float:
+    """σ of an accelerometer count (module docstring): the robust spread of each axis's change
+    between successive samples of `raw` (N, 3), over √2, the median over the axes."""
+    d = np.diff(raw, axis=0)
+    return float(np.median(1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0))) / math.sqrt(2)
+
+
+def tilts(cfg: DeviceConfig, raw: np.ndarray, sigma_counts: float) -> tuple[np.ndarray, np.ndarray]:
+    """(roll, pitch) (N, 2) of raw accelerometer samples (N, 3) and their σ (N, 2) (module
+    docstring; at least half a count, the quantisation)."""
+    a = specific_force(cfg, raw)
+    u = a / np.linalg.norm(a, axis=1)[:, None]
+    sigma_u = max(sigma_counts, 0.5) / np.linalg.norm(raw, axis=1)
+    return roll_pitch(u), np.stack([sigma_u / np.hypot(u[:, 1], u[:, 2]), sigma_u], -1)
+
+
+def tilt_observation(site: str, serial: str, s: ImuSample, t_ns: int, rp, sigma) -> Observation:
+    """A `tilt` observation of the device's IMU, its target the body (the serial)."""
+    raw: dict[str, Any] = {"lighthouse_imu": {"serial": serial, "accel": list(s.accel), "gyro": list(s.gyro),
+                                              "timecode": s.timecode, "sequence": s.sequence}}  # fmt: skip
+    return Observation(site, tilt_id(serial), serial, t_ns, 0, "tilt", {"roll": float(rp[0]), "pitch": float(rp[1])},
+                       np.diag(np.square(sigma)), raw, s.timecode)  # fmt: skip
+
+
 def tilt_id(serial: str) -> str:
     return f"{serial}:imu"
 
@@ -84,24 +109,12 @@ def imu_tilts(events: list[CaptureEvent], longs: list[int], offsets: dict[int, i
             continue
         samples = [it[0].event.sample for it in items if isinstance(it[0].event, Imu)]
         raw = np.asarray([sm.accel for sm in samples], dtype=float)
-        a = specific_force(cfg, raw)
-        norm = np.linalg.norm(a, axis=1)
-        d = np.diff(raw, axis=0)
-        sigma_counts = float(np.median(1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0))) / math.sqrt(2)
-        sigma_u = max(sigma_counts, 0.5) / np.linalg.norm(raw, axis=1)  # at least half a count (quantisation)
-        u = a / norm[:, None]
-        rp = roll_pitch(u)
-        s_roll = sigma_u / np.hypot(u[:, 1], u[:, 2])
-        for (ev, tc), v, sr, sp in zip(items, rp, s_roll, sigma_u, strict=True):
+        rp, sig = tilts(cfg, raw, accel_sigma_counts(raw))
+        for (ev, tc), v, sg in zip(items, rp, sig, strict=True):
             s = ev.event.sample if isinstance(ev.event, Imu) else None
             assert s is not None
             t_ns = offsets[id(dev)] + int(tc * 1e9 / TICK_HZ)
-            raw_field: dict[str, Any] = {"lighthouse_imu": {"serial": cfg.serial, "accel": list(s.accel),
-                                                            "gyro": list(s.gyro), "timecode": s.timecode,
-                                                            "sequence": s.sequence}}  # fmt: skip
-            out.append((t_ns, Observation(site, tilt_id(cfg.serial), cfg.serial, t_ns, 0, "tilt",
-                                          {"roll": float(v[0]), "pitch": float(v[1])},
-                                          np.diag([sr**2, sp**2]), raw_field, s.timecode)))  # fmt: skip
+            out.append((t_ns, tilt_observation(site, cfg.serial, s, t_ns, v, sg)))
     return out
 
 

@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 
 from drivers.lighthouse_config import DeviceConfig
-from drivers.lighthouse_imu import imu_rotation, roll_pitch, specific_force, tilt_id
-from drivers.lighthouse_obs import LH1_REV_HZ, station_id
+from drivers.lighthouse_imu import accel_sigma_counts, imu_rotation, tilt_observation, tilts
+from drivers.lighthouse_obs import LH1_REV_HZ, angles_observation, pair_span_ticks, site_calibration, station_id
 from drivers.lighthouse_receiver import Event, Hit, Imu, Sync
 from lvmd.model import Observation
-from lvmd.sensors.lighthouse_timing import CHANNEL_HZ, SWEEP_TICKS, TICK_HZ
+from lvmd.sensors.lighthouse_timing import CHANNEL_HZ, TICK_HZ
 from lvmd.sensors.ootx import OotxDecoder, parse_payload
 from lvmd.sensors.rlat import lighthouse_angles
 
@@ -101,8 +101,7 @@ class LiveDecoder:
             self.first[key] = e
             return None
         first = self.first.pop(key, None)
-        span = (TICK_HZ / CHANNEL_HZ[e.channel]) if e.gen == 2 else 2 * SWEEP_TICKS
-        if first is None or not 0 < (e.timecode - first.timecode) % (1 << 32) < span:
+        if first is None or not 0 < (e.timecode - first.timecode) % (1 << 32) < pair_span_ticks(e.gen, e.channel):
             self.counters["unpaired"] += 1
             return None
         self.counters["pairs"] += 1
@@ -110,9 +109,7 @@ class LiveDecoder:
 
     def _angles(self, gen: int, channel: int, group: list[tuple[Hit, Hit]], t_ns: int) -> list[Observation]:
         sid = station_id(gen, channel)
-        sensor = self.site.sensors.get(sid)
-        lh = sensor.params.get("lighthouse", {}) if sensor is not None else {}
-        cal = (dict(lh["cal"][0]), dict(lh["cal"][1])) if lh.get("cal") else None
+        lh, cal = site_calibration(self.site, sid)
         if cal is None and (gen, channel) in self.channels:
             cal = self.channels[(gen, channel)].cal
         rev_hz = CHANNEL_HZ[channel] if gen == 2 else LH1_REV_HZ
@@ -125,11 +122,8 @@ class LiveDecoder:
                 self.counters["not_invertible"] += 1
                 continue
             hits = [{"plane": h.plane, "timecode": h.timecode, "angle": h.angle} for h in (h0, h1)]
-            raw = {"lighthouse": {"gen": gen, "serial": self.config.serial, "channel": channel, "sensor": h0.sensor,
-                                  "hits": hits}}  # fmt: skip
-            out.append(Observation(self.site.name, sid, f"{self.config.serial}:{h0.sensor}", t_ns, 0, "angles",
-                                   {"theta": float(v[0]), "phi": float(v[1])}, np.asarray(c), raw, h1.timecode,
-                                   None, [] if cal is not None else ["uncalibrated-station"]))  # fmt: skip
+            out.append(angles_observation(self.site.name, sid, self.config.serial, gen, channel, h0.sensor, hits,
+                                          t_ns, v, c, h1.timecode, cal is not None))  # fmt: skip
         return out
 
     def _imu(self, e: Imu, t_ns: int) -> Observation | None:
@@ -139,15 +133,5 @@ class LiveDecoder:
         if self.imu_R is None or len(self.imu_raw) < 3 or self._imu_n % self.imu_every:
             return None
         raw = np.asarray(self.imu_raw, float)
-        d = np.diff(raw, axis=0)
-        sigma_counts = float(np.median(1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0))) / math.sqrt(2)
-        a = specific_force(self.config, np.asarray(s.accel, float))
-        u = a / np.linalg.norm(a)
-        sigma_u = max(sigma_counts, 0.5) / float(np.linalg.norm(s.accel))
-        rp = roll_pitch(u)
-        s_roll = sigma_u / math.hypot(u[1], u[2])
-        raw_field = {"lighthouse_imu": {"serial": self.config.serial, "accel": list(s.accel), "gyro": list(s.gyro),
-                                        "timecode": s.timecode, "sequence": s.sequence}}  # fmt: skip
-        return Observation(self.site.name, tilt_id(self.config.serial), self.config.serial, t_ns, 0, "tilt",
-                           {"roll": float(rp[0]), "pitch": float(rp[1])}, np.diag([s_roll**2, sigma_u**2]),
-                           raw_field, s.timecode)  # fmt: skip
+        rp, sig = tilts(self.config, raw[-1:], accel_sigma_counts(raw))
+        return tilt_observation(self.site.name, self.config.serial, s, t_ns, rp[0], sig[0])

@@ -165,8 +165,7 @@ def _pairs(events: list[CaptureEvent], dec: CaptureDecode, longs: list[int], off
             last0[key] = (e, tc)
             continue
         first = last0.pop(key, None)
-        span = (1 / CHANNEL_HZ[e.channel] if e.gen == 2 else 2 * SWEEP_TICKS / TICK_HZ) * TICK_HZ
-        if first is None or not 0 < tc - first[1] < span:
+        if first is None or not 0 < tc - first[1] < pair_span_ticks(e.gen, e.channel):
             dec.counters["hits_unpaired"] += 1
             continue
         t_ns = offsets[id(ev.device)] + int((first[1] + tc) / 2 * 1e9 / TICK_HZ)
@@ -209,20 +208,32 @@ def decode_observations(capture: str | Path, site_name: str | None = None) -> Ca
 
 
 def _observation(site: str, st: Station, dev: CapturedDevice, h0: Hit, h1: Hit, t_ns: int, v, c) -> Observation:
-    serial = dev.serial or f"{dev.bus}-{dev.address}"
-    raw = {
-        "lighthouse": {
-            "gen": st.gen,
-            "serial": serial,
-            "channel": st.channel,
-            "sensor": h0.sensor,
-            "hits": [{"plane": h.plane, "timecode": h.timecode, "angle": h.angle} for h in (h0, h1)],
-        }
-    }
-    flags = [] if st.info is not None else ["uncalibrated-station"]
-    return Observation(site, st.id, f"{serial}:{h0.sensor}", t_ns, 0, "angles",
-                       {"theta": float(v[0]), "phi": float(v[1])}, np.asarray(c), raw, h1.timecode, None,
-                       flags)  # fmt: skip
+    hits = [{"plane": h.plane, "timecode": h.timecode, "angle": h.angle} for h in (h0, h1)]
+    return angles_observation(site, st.id, dev.serial or f"{dev.bus}-{dev.address}", st.gen, st.channel, h0.sensor,
+                              hits, t_ns, v, c, h1.timecode, st.info is not None)  # fmt: skip
+
+
+def pair_span_ticks(gen: int, channel: int) -> float:
+    """How long after a photodiode's plane-0 hit its plane-1 hit of the same revolution may come,
+    48 MHz ticks: one rotor period (LH2), an X and a Y sweep (LH1)."""
+    return TICK_HZ / CHANNEL_HZ[channel] if gen == 2 else 2 * SWEEP_TICKS
+
+
+def site_calibration(site: Any, sid: str) -> tuple[dict[str, Any], tuple[dict, dict] | None]:
+    """A station's `lighthouse` table in the site (empty without the sensor) and the factory
+    calibration it carries (None when it carries none)."""
+    sensor = site.sensors.get(sid)
+    lh = sensor.params.get("lighthouse", {}) if sensor is not None else {}
+    return lh, ((dict(lh["cal"][0]), dict(lh["cal"][1])) if lh.get("cal") else None)
+
+
+def angles_observation(site: str, sid: str, serial: str, gen: int, channel: int, sensor: int, hits: list[dict],
+                       t_ns: int, v, c, t_device: int, calibrated: bool) -> Observation:  # fmt: skip
+    """A photodiode's (θ, φ) of one revolution as lvm.obs/1 `angles`, with the issue's fixed
+    `raw.lighthouse` form; flagged `uncalibrated-station` without the station's calibration."""
+    raw = {"lighthouse": {"gen": gen, "serial": serial, "channel": channel, "sensor": sensor, "hits": hits}}
+    return Observation(site, sid, f"{serial}:{sensor}", t_ns, 0, "angles", {"theta": float(v[0]), "phi": float(v[1])},
+                       np.asarray(c), raw, t_device, None, [] if calibrated else ["uncalibrated-station"])  # fmt: skip
 
 
 def site_document(dec: CaptureDecode, capture: str | Path) -> dict[str, Any]:

@@ -9,15 +9,13 @@ from __future__ import annotations
 
 import json
 import time
-import tomllib
 
 import numpy as np
 import pytest
 
 from lvmd.bus import Bus, client_settings
 from lvmd.procs import stop_group
-from lvmd.tables import dump_site_toml
-from tests.support.lighthouse import SiteListener, wait_calibrated
+from tests.support.lighthouse import SiteListener, serve_uncalibrated, wait_calibrated
 from tests.support.procs import free_port, start_lvmd
 
 pytestmark = pytest.mark.e2e
@@ -26,18 +24,8 @@ pytestmark = pytest.mark.e2e
 def test_deck_end_to_end(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     site = tmp_path / "site.toml"
-    sim = start_lvmd("sim", "--scenario", "lighthouse-deck", "--clean", "--site-out", str(site), "--dir", str(tmp_path),
-                     "--zenoh", endpoint)  # fmt: skip
+    sim, _ = serve_uncalibrated("lighthouse-deck", site, endpoint, "--clean", "--dir", str(tmp_path))
     try:
-        t_end = time.time() + 20
-        while not site.exists():
-            assert sim.poll() is None and time.time() < t_end
-            time.sleep(0.05)
-        # the site as one made without the stations' calibration: the driver must decode the OOTX
-        doc = tomllib.loads(site.read_text())
-        for s in doc["sensor"]:
-            s["lighthouse"].pop("cal")
-        site.write_text(dump_site_toml(doc))
         heard = SiteListener(Bus("deck", client_settings(endpoint)))
         pts, truth, obs, lock = heard.pts, heard.truth, heard.obs, heard.lock
         run = start_lvmd("run", "--site", str(site))

@@ -8,14 +8,12 @@ puts its photodiodes where the truth has them, within their covariance."""
 from __future__ import annotations
 
 import time
-import tomllib
 
 import numpy as np
 
 from lvmd.bus import Bus, client_settings
 from lvmd.procs import stop_group
-from lvmd.tables import dump_site_toml
-from tests.support.lighthouse import SiteListener, wait_calibrated, wait_points
+from tests.support.lighthouse import SiteListener, serve_uncalibrated, wait_calibrated, wait_points
 from tests.support.procs import free_port, start_lvmd
 
 UNPLUG_AT_S, UNPLUG_FOR_S = 5.0, 1.5
@@ -26,17 +24,9 @@ EPOCHS = 40
 def test_tracker_over_usbip_end_to_end(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     site = tmp_path / "site.toml"
-    sim = start_lvmd("sim", "--scenario", "lighthouse-usb", "--site-out", str(site), "--zenoh", endpoint,
-                     "--unplug", f"tracker-1:{UNPLUG_AT_S}:{UNPLUG_FOR_S}")  # fmt: skip
+    unplug = f"tracker-1:{UNPLUG_AT_S}:{UNPLUG_FOR_S}"
+    sim, doc = serve_uncalibrated("lighthouse-usb", site, endpoint, "--unplug", unplug)
     try:
-        t_end = time.time() + 20
-        while not site.exists():
-            assert sim.poll() is None and time.time() < t_end
-            time.sleep(0.05)
-        doc = tomllib.loads(site.read_text())
-        for s in doc["sensor"]:
-            s.get("lighthouse", {}).pop("cal", None)
-        site.write_text(dump_site_toml(doc))
         heard = SiteListener(Bus("tracker", client_settings(endpoint)))
         pts, truth, obs, diag, lock = heard.pts, heard.truth, heard.obs, heard.diag, heard.lock
         run = start_lvmd("run", "--site", str(site))

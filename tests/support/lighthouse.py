@@ -3,6 +3,28 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
+
+
+def serve_uncalibrated(scenario: str, site: Path, endpoint: str, *args: str):
+    """`lvmd sim --scenario <scenario>` writing `site`, then the site as one made without the
+    stations' factory calibration (the driver must decode their OOTX); returns (the simulator's
+    process, the site document)."""
+    import tomllib
+
+    from lvmd.tables import dump_site_toml
+    from tests.support.procs import start_lvmd
+
+    sim = start_lvmd("sim", "--scenario", scenario, "--site-out", str(site), "--zenoh", endpoint, *args)
+    t_end = time.time() + 20
+    while not site.exists():
+        assert sim.poll() is None and time.time() < t_end
+        time.sleep(0.05)
+    doc = tomllib.loads(site.read_text())
+    for s in doc["sensor"]:
+        s.get("lighthouse", {}).pop("cal", None)
+    site.write_text(dump_site_toml(doc))
+    return sim, doc
 
 
 def wait_calibrated(obs: list, lock, stations: set[str], deadline: float) -> float | None:
