@@ -233,11 +233,12 @@ class TrackerSimulator:
 
 
 def sigma_plane(rev_hz: float, sigma_t_s: float) -> float:
-    """σ of a plane angle here (rad): the hit's jitter, its count to half a tick and the sync's
-    to a tick (uniform errors: a count²/12 each), at the rotor's rate; what a capture's measured
-    jitter gives a site (`lighthouse.sigma_plane`)."""
-    q_hit, q_sync = 0.5 / TICK_HZ, 1.0 / TICK_HZ
-    return 2 * math.pi * rev_hz * math.sqrt(sigma_t_s**2 + (q_hit**2 + q_sync**2) / 12)
+    """σ of a plane angle here (rad): the hit's jitter and its count to half a tick (a uniform
+    error, a count²/12), at the rotor's rate; what a capture's measured jitter gives a site
+    (`lighthouse.sigma_plane`). The syncs add nothing: here the stations run at the tracker's
+    rate, their periods whole thousands of ticks and their phases whole ticks, so every sync
+    falls on a tick. (Counting a sync's rounding too overstated σ by 7 %: z-scores of std 0.93.)"""
+    return 2 * math.pi * rev_hz * math.sqrt(sigma_t_s**2 + (0.5 / TICK_HZ) ** 2 / 12)
 
 
 def lighthouse_usb_scenario(endpoint: str, seed: int = 7, unplug: Sequence[tuple[float, float]] = ()):
