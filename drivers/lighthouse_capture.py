@@ -80,9 +80,11 @@ def decode_capture(
 
 
 def _control(dev: CapturedDevice, r, pending: dict[int, bytes]) -> None:
-    """Feature-report answers feed the device's configuration reader (lighthouse_config)."""
+    """Feature-report answers feed the device's configuration reader (lighthouse_config); every
+    request the host sent reaches the receiver (a radio device's raw mode follows it)."""
     if r.event == "S" and r.setup is not None:
         pending[r.urb_id] = r.setup
+        dev.receiver.control_request(r.setup, r.data)
         return
     setup = pending.pop(r.urb_id, None) if r.event == "C" else None
     if setup is None or (setup[0], setup[1]) != GET_REPORT or setup[3] != FEATURE or r.status or not r.data:

@@ -38,6 +38,11 @@ class ConfigError(ValueError):
     """A configuration stream that does not decompress or is not the JSON of a device."""
 
 
+#: the models whose radio packets have the first layout on Lighthouse 1 (DeviceConfig.radio_v1)
+RADIO_V1_MODELS = frozenset({"Vive Controller MV", "Vive. Controller MV", "VIVE Controller Pro MV",
+                             "Vive Tracker MV", "Vive. Tracker MV"})  # fmt: skip
+
+
 @dataclass
 class DeviceConfig:
     """What lvmd uses of a device's configuration JSON (the rest is kept in `raw`)."""
@@ -50,6 +55,15 @@ class DeviceConfig:
     #: the photodiode number a light report gives → its modelPoints index (channelMap[i] is the
     #: number of photodiode i; libsurvive's `survive_map_sensor_id`); empty: the numbers are the indices
     channel_map: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def radio_v1(self) -> bool:
+        """The device's radio packets have the first layout on Lighthouse 1 (lighthouse_watchman):
+        a Vive wand or a first-generation tracker, by the model libsurvive names them with
+        (src/survive_default_devices.c: `model_number`, or `model_name` "Vive Tracker MV")."""
+        return (
+            str(self.raw.get("model_number", "")) in RADIO_V1_MODELS or self.raw.get("model_name") == "Vive Tracker MV"
+        )
 
     def photodiode(self, reported: int) -> int | None:
         """The modelPoints index of a reported photodiode number, None if the device has none such."""
@@ -67,7 +81,7 @@ class DeviceConfig:
             raise ConfigError(f"not a Lighthouse device's configuration: {type(e).__name__} {e}") from None
         if points.shape != normals.shape:
             raise ConfigError(f"{len(points)} photodiode positions but {len(normals)} normals")
-        imu_doc = doc.get("imu", {})
+        imu_doc = doc.get("imu") or doc  # first-generation devices keep acc_bias… at the top
         imu = {k: [float(v) for v in imu_doc[k]] for k in ("acc_bias", "acc_scale", "gyro_bias", "gyro_scale")
                if k in imu_doc}  # fmt: skip
         try:

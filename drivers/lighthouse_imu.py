@@ -38,8 +38,12 @@ SAMPLES_FOR_SIGMA = 20
 
 def imu_rotation(cfg: DeviceConfig) -> np.ndarray | None:
     """The IMU's axes in the body frame (columns plus_x, plus_y = plus_z × plus_x, plus_z),
-    orthonormalised; None without them."""
+    orthonormalised; else the rotation of a first-generation device's `trackref_from_imu`
+    (qx, qy, qz, qw, then the position: libsurvive's `vive_json_pose_to_survive_pose`); None
+    without either."""
     imu = cfg.raw.get("imu", {})
+    if not isinstance(imu, dict) or "plus_x" not in imu:
+        return _trackref_from_imu(cfg.raw.get("trackref_from_imu"))
     try:
         px, pz = np.asarray(imu["plus_x"], float), np.asarray(imu["plus_z"], float)
     except (KeyError, TypeError, ValueError):
@@ -50,6 +54,18 @@ def imu_rotation(cfg: DeviceConfig) -> np.ndarray | None:
     px = px - (px @ pz) * pz
     px /= np.linalg.norm(px)
     return np.stack([px, np.cross(pz, px), pz], -1)
+
+
+def _trackref_from_imu(pose: Any) -> np.ndarray | None:
+    try:
+        q = np.asarray(pose, float)[:4]
+    except (TypeError, ValueError):
+        return None
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
+        return None
+    from scipy.spatial.transform import Rotation  # scalar-last, as the configuration writes it
+
+    return np.asarray(Rotation.from_quat(q).as_matrix())
 
 
 def specific_force(cfg: DeviceConfig, raw: np.ndarray) -> np.ndarray:

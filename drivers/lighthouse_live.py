@@ -52,7 +52,8 @@ class LiveDecoder:
         self.imu_R = imu_rotation(config)
         self._imu_n = 0
         self.counters: dict[str, int] = {"pairs": 0, "unpaired": 0, "not_invertible": 0, "ootx_frames": 0,
-                                         "ootx_not_calibration": 0, "ootx_bad_crcs": 0}  # fmt: skip
+                                         "ootx_not_calibration": 0, "ootx_bad_crcs": 0,
+                                         "flash_not_seen": 0}  # fmt: skip
 
     def events(self, events: list[Event], t_ns: int) -> list[Observation]:
         pairs: list[tuple[Hit, Hit]] = []
@@ -96,6 +97,9 @@ class LiveDecoder:
         ch.ootx_id, ch.cal = info.id, (info.axes[0].as_dict(), info.axes[1].as_dict())
 
     def _pair(self, e: Hit) -> tuple[Hit, Hit] | None:
+        if e.predicted:  # as in a capture (lighthouse_obs._pairs): no σ covers its sync's drift
+            self.counters["flash_not_seen"] += 1
+            return None
         key = (e.gen, e.channel, e.sensor)
         if e.plane == 0:
             self.first[key] = e

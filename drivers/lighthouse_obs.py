@@ -124,7 +124,7 @@ def _jitter(events: list[CaptureEvent], dec: CaptureDecode) -> None:
     series: dict[tuple, list[float]] = defaultdict(list)
     for ev in events:
         e = ev.event
-        if isinstance(e, Hit):
+        if isinstance(e, Hit) and not e.predicted:
             series[(id(ev.device), e.gen, e.channel, e.sensor, e.plane)].append(e.angle)
     per_station: dict[str, list[float]] = defaultdict(list)
     for (_, gen, ch, _, _), a in series.items():
@@ -159,6 +159,9 @@ def _pairs(events: list[CaptureEvent], dec: CaptureDecode, longs: list[int], off
     for ev, tc in zip(events, longs, strict=True):
         e = ev.event
         if not isinstance(e, Hit):
+            continue
+        if e.predicted:  # decoded as libsurvive decodes it, but no σ covers its sync's drift
+            dec.counters["hits_flash_not_seen"] += 1
             continue
         key = (id(ev.device), e.gen, e.channel, e.sensor)
         if e.plane == 0:

@@ -16,14 +16,19 @@ from drivers.lighthouse_reports import (
     REPORT_IMU,
     REPORT_LIGHTCAP_LH1,
     REPORT_LIGHTCAP_RAW1,
+    REPORT_LIGHTCAP_USB_V1,
     REPORT_LIGHTCAP_V2,
     Gen2Hit,
+    Gen2Sync,
     ImuSample,
+    LightPulse,
     ReportError,
     imu_samples,
     lightcap_lh1,
     lightcap_raw1,
+    lightcap_usb_v1,
 )
+from drivers.lighthouse_watchman import REPORT_RF, REPORT_RF_TURN_OFF, REPORT_RF_X2, Mode, Watchman, rf_packets
 from lvmd.sensors.lighthouse_timing import FlashSeen, Gen1Timing, Gen2Timing, SweepAngle, extend_time24
 
 
@@ -49,6 +54,7 @@ class Hit:
     plane: int  # 0, 1 (LH1: the X and Y sweeps)
     angle: float  # rad, libsurvive's convention
     period_s: float
+    predicted: bool = False  # LH1: its station's flash was not seen (lighthouse_timing.SweepAngle)
 
 
 @dataclass(frozen=True)
@@ -69,9 +75,15 @@ class Receiver:
     _imu_seq: int = 0
     gen2: Gen2Timing = field(default_factory=Gen2Timing)
     gen1: Gen1Timing = field(default_factory=Gen1Timing)
+    watchman: Watchman = field(default_factory=Watchman)  # a radio device's packet state
     counters: dict[str, int] = field(default_factory=lambda: {"reports": 0, "before_config": 0, "unknown": 0,
                                                               "malformed": 0, "unmapped_sensor": 0,
-                                                              "lh1_in_lh2_system": 0})  # fmt: skip
+                                                              "lh1_in_lh2_system": 0, "radio_packets": 0,
+                                                              "radio_problems": 0})  # fmt: skip
+
+    def control_request(self, setup: bytes, data: bytes) -> None:
+        """A control request the host sent to the device (a radio device's raw mode follows it)."""
+        self.watchman.control_request(setup, data)
 
     def report(self, data: bytes) -> list[Event]:
         """One input report (its id first)."""
@@ -90,11 +102,16 @@ class Receiver:
             if data[0] == REPORT_LIGHTCAP_V2:
                 self.gen = 2  # libsurvive's cue that the receiver sees Lighthouse 2 light
                 return []
-            if data[0] == REPORT_LIGHTCAP_LH1:
+            if data[0] in (REPORT_RF, REPORT_RF_X2):
+                return self._radio(data)
+            if data[0] == REPORT_RF_TURN_OFF:
+                return []
+            if data[0] in (REPORT_LIGHTCAP_LH1, REPORT_LIGHTCAP_USB_V1):
                 if self.gen == 2:
                     self.counters["lh1_in_lh2_system"] += 1
                     return []
-                return self._lh1(data)
+                pulses = lightcap_lh1(data) if data[0] == REPORT_LIGHTCAP_LH1 else lightcap_usb_v1(data)
+                return self._pulses(pulses)
         except ReportError:
             self.counters["malformed"] += 1
             return []
@@ -109,13 +126,36 @@ class Receiver:
                 out.append(Imu(s))
         return out
 
+    def _radio(self, data: bytes) -> list[Event]:
+        """A Watchman report's packets (lighthouse_watchman)."""
+        out: list[Event] = []
+        lh2 = self.gen == 2 or self.watchman.mode != Mode.RAW0
+        v1 = self.config is not None and self.config.radio_v1
+        for time16, payload in rf_packets(data):
+            self.counters["radio_packets"] += 1
+            items = self.watchman.packet(time16, payload, self.last_imu, v1, lh2)
+            if items.problem:
+                self.counters["radio_problems"] += 1
+            for s in items.imu:
+                self.last_imu = s.timecode
+                out.append(Imu(s))
+            if items.raw:
+                self.gen = 2
+                out += self._items(items.raw)
+            elif items.pulses and self.gen != 2:
+                out += self._pulses(items.pulses)
+        return out
+
     def _raw1(self, data: bytes) -> list[Event]:
         self.gen = 2
         raw = lightcap_raw1(data)
         if raw.problem:
             self.counters["malformed"] += 1
+        return self._items(raw.items)
+
+    def _items(self, items: list[Gen2Sync | Gen2Hit]) -> list[Event]:
         out: list[Event] = []
-        for item in raw.items:
+        for item in items:
             t = extend_time24(item.time24, self.last_imu)
             if isinstance(item, Gen2Hit):
                 sensor = self.config.photodiode(item.sensor) if self.config else None
@@ -129,9 +169,9 @@ class Receiver:
                 out.append(Sync(2, item.channel, t, item.ootx, self.gen2.sync(item.channel, t)))
         return out
 
-    def _lh1(self, data: bytes) -> list[Event]:
+    def _pulses(self, pulses: list[LightPulse]) -> list[Event]:
         out: list[Event] = []
-        for p in lightcap_lh1(data):
+        for p in pulses:
             sensor = self.config.photodiode(p.sensor) if self.config else None
             if sensor is None:
                 self.counters["unmapped_sensor"] += 1
@@ -145,4 +185,4 @@ class Receiver:
 
 
 def _hit(gen: int, a: SweepAngle) -> Hit:
-    return Hit(gen, a.channel, a.sensor, a.timecode, a.plane, a.angle, a.period_s)
+    return Hit(gen, a.channel, a.sensor, a.timecode, a.plane, a.angle, a.period_s, a.predicted)

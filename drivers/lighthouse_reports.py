@@ -14,6 +14,9 @@
   a hit (bits 3-26 the 24-bit time, bit 2 half a tick more, bits 27-31 the photodiode as the device
   numbers it before its configuration's `channelMap`). The receiver has decoded the channel from
   the base station's LFSR-modulated light itself: nothing here sees the code.
+- Lighthouse 1, report `0x21` on the first-generation tracker's (28de:2022) light endpoint: the id
+  then seven entries of 8 bytes, `u16 sensor, u16 length, u32 timecode` little-endian, the same
+  pulses as `0x25` (libsurvive's `USB_IF_TRACKER0_LIGHTCAP`); a sensor above 0xFD is empty.
 - the IMU report `0x20` on endpoint 1: three samples of 17 bytes, each `i16 accel[3], i16 gyro[3],
   u32 timecode, u8 sequence` little-endian (the timecode is the 32-bit counter the 24-bit light
   times are extended with).
@@ -33,6 +36,10 @@ _ENTRY = struct.Struct("<BHI")
 ENTRIES_LH1 = 9
 EMPTY_SENSOR = 0xFD  # a sensor id above this is an empty entry
 
+
+REPORT_LIGHTCAP_USB_V1 = 0x21
+_ENTRY_USB_V1 = struct.Struct("<HHI")
+ENTRIES_USB_V1 = 7
 
 REPORT_LIGHTCAP_RAW1 = 0x28
 REPORT_LIGHTCAP_V2 = 0x27  # Lighthouse 2 light in the receiver's default mode: the cue to switch to raw mode 1
@@ -66,6 +73,18 @@ def lightcap_lh1(report: bytes) -> list[LightPulse]:
     return out
 
 
+def lightcap_usb_v1(report: bytes) -> list[LightPulse]:
+    """The pulses of a first-generation tracker's light report `0x21` (module docstring)."""
+    if not report or report[0] != REPORT_LIGHTCAP_USB_V1:
+        raise ReportError(f"report id {report[:1].hex() or 'none'}: not a tracker light report (21)")
+    out = []
+    for k in range(min(ENTRIES_USB_V1, (len(report) - 1) // _ENTRY_USB_V1.size)):
+        sensor, length, timecode = _ENTRY_USB_V1.unpack_from(report, 1 + k * _ENTRY_USB_V1.size)
+        if sensor & 0xFF <= EMPTY_SENSOR:  # libsurvive keeps the low byte of the u16
+            out.append(LightPulse(sensor & 0xFF, timecode, length))
+    return out
+
+
 @dataclass(frozen=True)
 class Gen2Sync:
     channel: int
@@ -94,7 +113,12 @@ def lightcap_raw1(report: bytes) -> RawItems:
         raise ReportError(f"report id {report[:1].hex() or 'none'}: not a Lighthouse 2 raw report (28)")
     if len(report) < 2:
         raise ReportError("Lighthouse 2 raw report without its length byte")
-    packet = report[2 : 2 + report[1]]
+    return raw1_items(report[2 : 2 + report[1]])
+
+
+def raw1_items(packet: bytes) -> RawItems:
+    """The raw-mode-1 item stream (module docstring) of a report `0x28` or of a Watchman packet
+    (lighthouse_watchman)."""
     items: list[Gen2Sync | Gen2Hit] = []
     channel, k = NO_CHANNEL, 0
     while k < len(packet):

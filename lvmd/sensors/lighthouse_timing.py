@@ -71,6 +71,10 @@ class SweepAngle:
     plane: int
     angle: float  # rad, libsurvive's convention (module docstring)
     period_s: float  # the revolution time the angle was computed with
+    #: its sync flash was not seen but placed whole slots after its station's last (Gen1Timing):
+    #: the angle is libsurvive's, but carries the clocks' drift over those slots (up to ~3 mrad
+    #: on the captures), which no stated σ covers
+    predicted: bool = False
 
 
 class Gen2Timing:
@@ -158,6 +162,10 @@ PAIR_TICKS = 20_000  # the second station's flash follows the first's by this mu
 SYNC_LENGTHS = (2250, 6750)  # a pulse this long (ticks) is a sync flash; shorter ones are sweeps
 MAX_SWEEP_LENGTH = 10_000  # longer pulses are not a rotor's sweep (libsurvive's bound too)
 SKIP, DATA, AXIS = 4, 2, 1  # the bits of a flash's code
+#: who sweeps in successive slots with two stations: station 0's X and Y, then station 1's (one
+#: station alone: the first two); read from the captures' flash codes
+SLOT_CYCLE = ((0, 0), (0, 1), (1, 0), (1, 1))
+MAX_PREDICTED_SLOTS = 8  # a sweep is placed in a slot without a flash seen up to this many slots on
 
 
 def flash_code(length: int) -> int:
@@ -169,6 +177,11 @@ def flash_code(length: int) -> int:
     return min(max(round((length - 3000) / 500), 0), 7)
 
 
+def _signed(d: int) -> int:
+    """A difference of two 32-bit counter values as a signed number of ticks."""
+    return ((d + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+
+
 @dataclass
 class _Flash:
     t: int  # the earliest rising edge among the photodiodes that saw it
@@ -177,6 +190,7 @@ class _Flash:
     station: int = 0  # 0: the second of a slot (or a station alone), 1: the first of a pair
     code: int = 0
     second: bool = False
+    predicted: bool = False  # not seen: its time is its station's last flash plus whole slots
 
 
 @dataclass(frozen=True)
@@ -202,7 +216,11 @@ class Gen1Timing:
     longest pulse, and the sweep keeps the pulses between a quarter and three times the sweep's
     mean length (shorter and longer ones are reflections and overlaps: libsurvive's filter, the
     same bounds). Stations are numbered as libsurvive numbers them: 1 the first flash of a slot,
-    0 the second; a station that never has a partner is 0."""
+    0 the second; a station that never has a partner is 0. A flash whose partner was missed is
+    numbered by its place in the slot. A receiver that misses a slot's flashes (a moving wand
+    does) still sees its sweep: the slot's sweeper is the next in SLOT_CYCLE after the last slot
+    whose sweeper was seen, and its flash is placed whole slots after that station's last one, as
+    libsurvive places it (up to MAX_PREDICTED_SLOTS slots on)."""
 
     def __init__(self, min_length: int = 100) -> None:
         self.min_length = min_length
@@ -212,8 +230,10 @@ class Gen1Timing:
         self.paired = False
         self.sweep: dict[int, tuple[int, int]] = {}  # sensor → (timecode, length) of this sweep
         self.sweeper: _Flash | None = None
+        self.slot: tuple[int, int] | None = None  # (start, SLOT_CYCLE index) of the last seen sweeper's slot
         self.counters: dict[str, int] = {"pulses": 0, "flashes": 0, "sweep_pulses": 0, "hits": 0,
-                                         "hits_filtered": 0, "hits_unsynced": 0}  # fmt: skip
+                                         "hits_filtered": 0, "hits_unsynced": 0,
+                                         "slots_predicted": 0}  # fmt: skip
 
     def pulse(self, sensor: int, timecode: int, length: int) -> list[SweepAngle | FlashSeen]:
         """One light pulse (modelPoints index, rising edge, width in ticks); returns what it closed."""
@@ -229,6 +249,11 @@ class Gen1Timing:
             self.flash = _Flash(timecode, length)
             return out
         out += self._close_flash()
+        if self.sweeper is not None and ticks_between(timecode, self.sweeper.t) > SWEEP_TICKS:
+            out += self._close_sweep()  # the slot ended without a flash seen: its sweep is complete
+            self.sweeper = None
+        if self.sweeper is None and length < MAX_SWEEP_LENGTH:
+            self.sweeper = self._predicted_sweeper(timecode)
         if length < MAX_SWEEP_LENGTH:
             self.counters["sweep_pulses"] += 1
             if self.sweeper is None:
@@ -249,14 +274,47 @@ class Gen1Timing:
             self.paired = True
             p.station = 1  # the first of its pair (a lone station's flash until now)
             self.last[1] = p
-        f.station = 0 if f.second or not self.paired else 1
+        f.station = 0 if f.second or not self.paired else self._lone_station(f)
         self.previous = f
         self.last[f.station] = f
         if not f.code & SKIP:
             self.sweeper = f
+            role = (f.station, f.code & AXIS)
+            if self.paired or f.station == 0:
+                self.slot = (
+                    (f.t - (PAIR_TICKS if f.station == 0 and self.paired else 0)) & 0xFFFFFFFF,
+                    SLOT_CYCLE.index(role),
+                )
         elif self.sweeper is not None and ticks_between(f.t, self.sweeper.t) > SWEEP_TICKS // 2:
             self.sweeper = None  # a new slot began and its sweeper's flash is not seen yet
         return [FlashSeen(f.station, f.t, f.length, f.code)]
+
+    def _predicted_sweeper(self, t: int) -> _Flash | None:
+        """The sweeper of the slot `t` falls in when none of its flashes was seen (class docstring)."""
+        if self.slot is None:
+            return None
+        start, role = self.slot
+        k, into = divmod(_signed(t - start), SWEEP_TICKS)
+        if not 1 <= k <= MAX_PREDICTED_SLOTS or into < 2 * PAIR_TICKS:
+            return None  # too far on, or where the slot's flashes are (72° off the axis and more)
+        station, axis = SLOT_CYCLE[(role + k) % (4 if self.paired else 2)]
+        g = self.last.get(station)
+        if g is None:
+            return None
+        at = start + k * SWEEP_TICKS + (PAIR_TICKS if station == 0 and self.paired else 0)
+        slots = round(_signed(at - g.t) / SWEEP_TICKS)
+        self.counters["slots_predicted"] += 1
+        return _Flash((g.t + slots * SWEEP_TICKS) & 0xFFFFFFFF, 0, 0, station, axis, predicted=True)
+
+    def _lone_station(self, f: _Flash) -> int:
+        """The station of a flash whose partner was not seen: 0 if it comes PAIR_TICKS into a slot
+        after the last flash seen (the first of its pair was missed), else 1."""
+        ref = max(self.last.values(), key=lambda g: g.t, default=None)
+        if ref is None:
+            return 1
+        slot_start = ref.t - (PAIR_TICKS if ref.station == 0 else 0)
+        phase = (f.t - slot_start) % SWEEP_TICKS
+        return 0 if abs(phase - PAIR_TICKS) < PAIR_TICKS // 2 else 1
 
     def _close_sweep(self) -> list[SweepAngle | FlashSeen]:
         hits, self.sweep = self.sweep, {}
@@ -276,5 +334,5 @@ class Gen1Timing:
                 continue
             self.counters["hits"] += 1
             out.append(SweepAngle(s.station, sensor, t, s.code & AXIS, math.pi * (dt / SWEEP_TICKS - 0.5),
-                                  2 * SWEEP_TICKS / TICK_HZ))  # fmt: skip
+                                  2 * SWEEP_TICKS / TICK_HZ, s.predicted))  # fmt: skip
         return out
