@@ -28,7 +28,16 @@ from drivers.lighthouse_reports import (
     lightcap_raw1,
     lightcap_usb_v1,
 )
-from drivers.lighthouse_watchman import REPORT_RF, REPORT_RF_TURN_OFF, REPORT_RF_X2, Mode, Watchman, rf_packets
+from drivers.lighthouse_watchman import (
+    LH2_AFTER_PULSES,
+    REPORT_RF,
+    REPORT_RF_TURN_OFF,
+    REPORT_RF_X2,
+    RF_RAW_MODE_1,
+    Mode,
+    Watchman,
+    rf_packets,
+)
 from lvmd.sensors.lighthouse_timing import FlashSeen, Gen1Timing, Gen2Timing, SweepAngle, extend_time24
 
 
@@ -84,6 +93,13 @@ class Receiver:
     def control_request(self, setup: bytes, data: bytes) -> None:
         """A control request the host sent to the device (a radio device's raw mode follows it)."""
         self.watchman.control_request(setup, data)
+
+    def radio_command(self) -> bytes | None:
+        """The radio command a live driver should send now, once: raw mode 1 when a radio device's
+        light shows Lighthouse 2 (LH2_AFTER_PULSES pulses and no sync flash, libsurvive's rule)."""
+        g = self.gen1.counters
+        radio_raw0 = self.counters["radio_packets"] > 0 and self.watchman.mode == Mode.RAW0
+        return RF_RAW_MODE_1 if radio_raw0 and g["flashes"] == 0 and g["pulses"] >= LH2_AFTER_PULSES else None
 
     def report(self, data: bytes) -> list[Event]:
         """One input report (its id first)."""

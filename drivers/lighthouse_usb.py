@@ -16,9 +16,13 @@ first, then the input reports in arrival order: the session feeds them to the sa
 capture's replay uses, and a recording (`lvmd record`) holds the whole exchange.
 
 When the device reports Lighthouse 2 light in its default format (report 0x27) the driver switches
-it to raw mode 1 (`04 01 00 00 00`), as libsurvive does. Wireless devices behind a Watchman dongle
-(28de:2101) and the Index controllers (28de:2102) send the radio's reports 0x23/0x24, which lvmd
-does not decode yet: they are opened and counted as unknown reports.
+it to raw mode 1 (`04 01 00 00 00`), as libsurvive does.
+
+Radio devices: a Watchman dongle (28de:2101) with the wireless device paired to it, and the Index
+controllers (28de:2102), get libsurvive's radio commands at open instead (lighthouse_watchman.RF_INIT:
+the radio configured, raw mode 0) and send reports 0x23/0x24 on endpoint 0x81. Once their light
+shows Lighthouse 2 (500 pulses, no sync flash) the driver sends raw mode 1
+(`ff 87 06 01 01 00 02 00 00`, SET_REPORT 0x3ff) and tells the receiver, as a capture tells it.
 """
 
 from __future__ import annotations
@@ -33,10 +37,12 @@ from drivers.lighthouse_config import REPORT_CONFIG_READ, REPORT_CONFIG_READMODE
 from drivers.lighthouse_live import LiveDecoder
 from drivers.lighthouse_receiver import Event, Imu, Receiver
 from drivers.lighthouse_reports import REPORT_LIGHTCAP_V2
+from drivers.lighthouse_watchman import RF_INIT, rf_setup
 from drivers.options import Option, in_range
 from lvmd.sensors.lighthouse_timing import TICK_HZ
 
 VALVE = 0x28DE
+RADIO_PIDS = (0x2101, 0x2102)  # a Watchman dongle, an Index controller
 ENABLE_LIGHTHOUSE = (bytes([0x04, 0, 0, 0, 0]), bytes([0x07, 0x03, 0, 0, 0]))
 RAW_MODE_1 = bytes([0x04, 0x01, 0, 0, 0])
 MAX_CONFIG_READS = 2048  # 62 bytes each: far more than any device's configuration
@@ -103,7 +109,7 @@ class UsbReceiver:
             self._claim()
             for report in self._configuration():
                 self._q.put(report)
-            for report in ENABLE_LIGHTHOUSE:
+            for report in RF_INIT if self.dev.idProduct in RADIO_PIDS else ENABLE_LIGHTHOUSE:
                 self.write(report)
         except usb.core.USBError as e:
             self.close()
@@ -226,6 +232,11 @@ class LighthouseUsbDriver(Driver):
                     t.write(RAW_MODE_1)  # libsurvive's switch to the raw light reports
                     raw_mode = True
                 events += rx.report(r)
+                command = rx.radio_command()
+                if command is not None:
+                    t.write(command)
+                    rx.control_request(rf_setup(command), command)
+                    self.link.diag("radio_raw_mode_1", device=self.device.id)
             arrival = self.io.now_ns()
             for ev in events:
                 if isinstance(ev, Imu):

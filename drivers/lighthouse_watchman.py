@@ -51,6 +51,12 @@ PACKET_BYTES = 29
 SET_REPORT_RF = (0x21, 0x09, 0x03FF)  # bmRequestType, bRequest, wValue of a radio command
 COMMAND_CHANGE_PROTOCOL = 0x87
 IGNORED_AFTER_MODE_SWITCH = 10
+#: what libsurvive sends a radio device at open: configure the radio, raw mode 0, switch protocol
+RF_INIT = (bytes.fromhex("ff9610be5b325411cf8375538a086a5358d0b1"), bytes.fromhex("ff8706010000020000"),
+           bytes.fromhex("ff8703000100"))  # fmt: skip
+RF_RAW_MODE_1 = bytes.fromhex("ff8706010100020000")
+#: libsurvive's cue that a receiver sees Lighthouse 2: this many pulses and no sync flash among them
+LH2_AFTER_PULSES = 500
 _M32 = 0xFFFFFFFF
 _MAX_TIMES = 16
 
@@ -90,6 +96,11 @@ def rf_packets(report: bytes) -> list[tuple[int, bytes]]:
             raise ReportError(f"radio packet {k} announces {p[1]} bytes, {len(p) - 2} there")
         out.append((p[0] << 8 | p[2], bytes(p[3 : 3 + size])))
     return out
+
+
+def rf_setup(command: bytes) -> bytes:
+    """The setup bytes of the SET_REPORT that carries a radio command."""
+    return bytes([0x21, 0x09, 0xFF, 0x03, 0, 0, len(command) & 0xFF, len(command) >> 8])
 
 
 def mode_switch(setup: bytes, data: bytes) -> Mode | None:

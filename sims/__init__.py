@@ -14,6 +14,8 @@ SCENARIOS = {
     "send their factory calibration as OOTX",
     "lighthouse-usb": "a Vive Tracker (2018) served over USB/IP, seeing two Lighthouse 2 base stations that send "
     "their factory calibration as OOTX",
+    "lighthouse-radio": "lighthouse-usb's tracker paired to a Watchman dongle (28de:2101): radio reports 0x23/0x24, "
+    "raw mode 0 until the driver asks for raw mode 1",
     "workshop": "every family around one probe: 16 Cricket beacons, 2 laser trackers (GeoCOM, emScon), "
     "4 rotary lasers, 12 IR cameras (Wii Remote, PixArt), a CiA 410 inclinometer and an MM7.10",
     "design": "the cameras of a site file from `lvmd design --site-out` (needs --site-in FILE)",

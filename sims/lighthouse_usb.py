@@ -172,6 +172,19 @@ class TrackerSimulator:
                 self.stats["hits"] += 1
         return out
 
+    def emit_light(self, due: list[tuple[float, int, bytes]]) -> None:
+        """The light items now due: 0x28 reports in raw mode, else one 0x27 report."""
+        if self.gadget.raw_mode:
+            self._light(due)
+        else:
+            self.server.push(self.gadget, EP_LIGHT, bytes([0x27]) + bytes(63))
+            self.stats["v2_reports"] += 1
+
+    def emit_imu(self, t: float, samples: list[bytes]) -> None:
+        """A report 0x20 of the three newest IMU samples."""
+        self.server.push(self.gadget, EP_IMU, bytes([0x20]) + b"".join(samples).ljust(51, b"\0"))
+        self.stats["imu_reports"] += 1
+
     def _light(self, items: list[tuple[float, int, bytes]]) -> None:
         """Items in time order → 0x28 reports of at most 62 bytes, a channel byte before each run."""
         packet, channel = bytearray(), None
@@ -212,16 +225,12 @@ class TrackerSimulator:
             pending.sort(key=lambda e: e[0])
             due = [e for e in pending if e[0] <= now]
             pending = pending[len(due) :]
-            if due and self.gadget.raw_mode:
-                self._light(due)
-            elif due:
-                self.server.push(self.gadget, EP_LIGHT, bytes([0x27]) + bytes(63))
-                self.stats["v2_reports"] += 1
+            if due:
+                self.emit_light(due)
             while next_imu <= now:
                 seq += 1
                 samples = [self.imu_sample(next_imu, seq), *samples][:3]
-                self.server.push(self.gadget, EP_IMU, bytes([0x20]) + b"".join(samples).ljust(51, b"\0"))
-                self.stats["imu_reports"] += 1
+                self.emit_imu(next_imu, samples)
                 next_imu += IMU_PERIOD_S
             self.unplug.step(now, self.bus)
             if self.bus is not None and now >= next_truth:
@@ -241,19 +250,24 @@ def sigma_plane(rev_hz: float, sigma_t_s: float) -> float:
     return 2 * math.pi * rev_hz * math.sqrt(sigma_t_s**2 + (0.5 / TICK_HZ) ** 2 / 12)
 
 
-def lighthouse_usb_scenario(endpoint: str, seed: int = 7, unplug: Sequence[tuple[float, float]] = ()):
+def lighthouse_usb_scenario(endpoint: str, seed: int = 7, unplug: Sequence[tuple[float, float]] = (),
+                            gadget_cls: type[TrackerGadget] | None = None,
+                            sim_cls: type[TrackerSimulator] | None = None, model: str | None = None):  # fmt: skip
     """`lvmd sim --scenario lighthouse-usb`: a tracker 0.8 m up between two LH2 stations (channels 0
     and 4), served over USB/IP on a free loopback port; the site carries the stations' poses and
-    calibration (as a capture's calibrated site does) and the tracker as a body."""
+    calibration (as a capture's calibrated site does) and the tracker as a body. `gadget_cls`,
+    `sim_cls` and `model` make another USB face of the same tracker (sims/lighthouse_radio.py)."""
     serial = "LHR-5EA10001"
     cfg = tracker_config(serial)
+    if model is not None:
+        cfg["model_number"] = model
     at, turn = np.array([0.3, 0.2, 0.8]), np.array([0.12, -0.07, 0.4])  # tilted: the IMU's tilt is not zero
     places = ((0, np.array([-2.0, 1.5, 2.2])), (4, np.array([2.2, -1.4, 2.0])))
     stations = [SimStation(ch, pos, _looking_at(pos, at), CALS[k], 0x5EA10000 + ch, phase_s=0.0021 * k)
                 for k, (ch, pos) in enumerate(places)]  # fmt: skip
-    gadget = TrackerGadget("1-1", 1, 2, cfg)
+    gadget = (gadget_cls or TrackerGadget)("1-1", 1, 2, cfg)
     server = UsbipServer([gadget])
-    sim = TrackerSimulator(server, gadget, stations, cfg, (at, turn), seed, unplug=list(unplug))
+    sim = (sim_cls or TrackerSimulator)(server, gadget, stations, cfg, (at, turn), seed, unplug=list(unplug))
     targets = {f"{serial}:{i}": [float(v) for v in p] for i, p in enumerate(cfg["lighthouse_config"]["modelPoints"])}
     imu_R = np.stack(
         [cfg["imu"]["plus_x"], np.cross(cfg["imu"]["plus_z"], cfg["imu"]["plus_x"]), cfg["imu"]["plus_z"]], -1

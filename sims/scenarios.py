@@ -174,6 +174,13 @@ def _lighthouse_usb(r: Request) -> Scenario:
     return Scenario(r.name, doc, sim, transports)
 
 
+def _lighthouse_radio(r: Request) -> Scenario:
+    from sims.lighthouse_radio import lighthouse_radio_scenario
+
+    doc, sim, transports = lighthouse_radio_scenario(r.endpoint, r.seed, r.unplug_of("tracker-1"))
+    return Scenario(r.name, doc, sim, transports)
+
+
 def _mscms1_probe_cal(r: Request) -> Scenario:
     from sims.mscms1_probe_cal import build as build_cal
 
@@ -223,6 +230,7 @@ BUILDERS: dict[str, tuple[Callable[[Request], Scenario], tuple[str, ...]]] = {
     "rlat": (_rlat, ("rlat-1",)),
     "lighthouse-deck": (_lighthouse_deck, ()),
     "lighthouse-usb": (_lighthouse_usb, ("tracker-1",)),
+    "lighthouse-radio": (_lighthouse_radio, ("tracker-1",)),
     "workshop": (_workshop, ()),
     "workshop-full": (_workshop, ()),
     "design": (_design, ()),

@@ -95,3 +95,47 @@ def _check_tilt(tilts: list, R_body: np.ndarray, doc: dict) -> None:
           f"mean z {z.mean(0).round(2)}, std z {z.std(0).round(2)}")
     assert np.all(np.abs(z.mean(0)) < 3 / np.sqrt(len(tilts)) + 0.5)  # the accelerometer's bias: < 0.5 σ
     assert np.all(z.std(0) < 1.5)
+
+
+def _d2_per_epoch(pts: list, truth: dict, after: float) -> tuple[list[float], list[dict]]:
+    good = [p for t, p in pts if t > after and p["x"] is not None and p["verdict"] == "accepted"
+            and p["target"] in truth]  # fmt: skip
+    d2: dict[int, list[float]] = {}
+    for p in good:
+        e = np.array(p["x"]) - truth[p["target"]]
+        d2.setdefault(p["t_ns"], []).append(float(e @ np.linalg.solve(np.array(p["cov"]), e)))
+    return [float(np.mean(v)) for v in d2.values()], good
+
+
+def test_tracker_behind_a_watchman_dongle_end_to_end(tmp_path):
+    """The same tracker paired to a Watchman dongle (`lighthouse-radio`): the driver sends the
+    radio's set-up, reads its raw-mode-0 pulses, switches it to raw mode 1 and fuses the radio's
+    packets; unplugged once. The site has the stations' calibration: no OOTX wait."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    site = tmp_path / "site.toml"
+    sim = start_lvmd("sim", "--scenario", "lighthouse-radio", "--site-out", str(site), "--zenoh", endpoint,
+                     "--unplug", "tracker-1:3.0:1.0")  # fmt: skip
+    try:
+        t_end = time.time() + 20
+        while not site.exists():
+            assert sim.poll() is None and time.time() < t_end
+            time.sleep(0.05)
+        heard = SiteListener(Bus("tracker", client_settings(endpoint)))
+        run = start_lvmd("run", "--site", str(site))
+        t_run = time.monotonic()
+        wait_points(heard.pts, heard.lock, t_run + 5.0, EPOCHS, time.monotonic() + 40)
+        heard.close()
+        out = (stop_group(run, 10), run.stdout.read())[1]
+    finally:
+        stop_group(sim, 10)
+    assert "device lost" in out and out.count("connected on usbip://") >= 2, out[-2000:]
+    events = [d.get("event") for d in heard.diag]
+    assert "replugged" in events and "radio_raw_mode_1" in events[events.index("replugged") :], events
+    angles = [o for _, o in heard.obs if o.kind == "angles"]
+    assert len(angles) > 1000 and {o.raw["lighthouse"]["serial"] for o in angles} == {SERIAL}
+    per_epoch, good = _d2_per_epoch(heard.pts, heard.truth, t_run + 5.0)
+    assert len(per_epoch) >= EPOCHS, (len(good), out[-1500:])
+    err = np.median([np.linalg.norm(np.array(p["x"]) - heard.truth[p["target"]]) for p in good])
+    print(f"radio: {len(good)} accepted points in {len(per_epoch)} epochs, mean d² = {np.mean(per_epoch):.2f}, "
+          f"median |x − truth| = {err * 1e3:.3f} mm")
+    assert abs(np.mean(per_epoch) - 3) < 3 * np.sqrt(6 / len(per_epoch))

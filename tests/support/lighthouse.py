@@ -92,7 +92,7 @@ class SiteListener:
                 self.obs.extend((now, o) for o in observations)
 
         self.subs = [bus.subscribe(bus.keys.point("*"), on_point), bus.subscribe(bus.keys.truth("*"), on_truth),
-                     bus.subscribe(bus.keys.diag("*"), lambda k, p: self.diag.append(json.loads(p))),
+                     bus.subscribe(bus.keys.diag("**"), lambda k, p: self.diag.append(json.loads(p))),
                      ObservationFeed(bus, on_obs)]  # fmt: skip
 
     def close(self) -> None:

@@ -113,13 +113,31 @@ def test_a_configuration_descriptor_of_any_bytes_parses_or_says_why(raw):
     assert cfg.bNumInterfaces == len(cfg.interfaces)
 
 
-def test_the_driver_reads_a_simulated_tracker_as_a_real_one():
+def _radio_scenario(endpoint: str, seed: int):
+    from sims.lighthouse_radio import lighthouse_radio_scenario
+
+    return lighthouse_radio_scenario(endpoint, seed)
+
+
+#: the SET_REPORTs each USB face must get: light on, then raw mode 1 once the tracker sent
+#: Lighthouse 2 light in its default format; through a dongle, the radio's set-up, then raw mode 1
+#: once its raw-mode-0 pulses showed no sync flash
+FACES = {
+    "usb": (lighthouse_usb_scenario, [bytes([4, 0, 0, 0, 0]), bytes([7, 3, 0, 0, 0]), bytes([4, 1, 0, 0, 0])]),
+    "radio": (_radio_scenario, None),
+}
+
+
+@pytest.mark.parametrize("face", sorted(FACES))
+def test_the_driver_reads_a_simulated_tracker_as_a_real_one(face):
     """In-process: the driver's angles of each photodiode agree with the simulated truth within
     their covariance (the site carries the stations' calibration and the jitter's σ)."""
     from drivers.lighthouse_usb import LighthouseUsbDriver
+    from drivers.lighthouse_watchman import RF_INIT, RF_RAW_MODE_1
     from lvmd.siteload import site_from_document
 
-    doc, sim, _ = lighthouse_usb_scenario("tcp/127.0.0.1:1", seed=3)
+    scenario, requests = FACES[face]
+    doc, sim, _ = scenario("tcp/127.0.0.1:1", seed=3)
     stop = threading.Event()
     th = threading.Thread(target=sim.run, args=(stop, 30.0), daemon=True)
     th.start()
@@ -130,8 +148,7 @@ def test_the_driver_reads_a_simulated_tracker_as_a_real_one():
     finally:
         stop.set()
         sim.server.close()
-    # light on, then raw mode 1 once the tracker sent Lighthouse 2 light in its default format
-    assert sim.gadget.requests == [bytes([4, 0, 0, 0, 0]), bytes([7, 3, 0, 0, 0]), bytes([4, 1, 0, 0, 0])]
+    assert sim.gadget.requests == (requests or [*RF_INIT, RF_RAW_MODE_1])
     stations = {f"lh2-{s.channel}": s for s in sim.stations}
     z = []
     for o in link.obs:
@@ -148,3 +165,5 @@ def test_the_driver_reads_a_simulated_tracker_as_a_real_one():
     assert np.all(np.abs(z.mean(0)) < 4 / np.sqrt(len(z)) + 0.05), z.mean(0)
     assert np.all(np.abs(z.std(0) - 1) < 0.1), z.std(0)
     assert link.counters.get("unmapped_sensor", 0) == 0 and link.counters.get("not_invertible", 0) == 0
+    if face == "radio":  # every packet read: raw mode 0's pulses, then raw mode 1's items
+        assert link.counters["radio_packets"] > 1000 and link.counters.get("radio_problems", 0) == 0, link.counters
