@@ -1,4 +1,5 @@
-"""CPU per decoded Lighthouse hit (issue 31's goals), on the shared captures.
+"""CPU per decoded Lighthouse hit (issue 31's goals), on the shared captures and WM1-wand (a wand
+through a Watchman dongle, a tracker and a headset: tests/data/lighthouse/README.md).
 
 Three stages, each timed in this process over `--repeat` runs (best of them, as machines here are
 noisy): reading the capture's records (`drivers/usbmon.py`, the baseline), decoding every hit
@@ -25,7 +26,8 @@ from drivers.lighthouse_receiver import Hit
 from drivers.usbmon import read_usbmon
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "lighthouse"
-CAPTURES = {"lh2_test_cal.pcap.gz": "lh2_test_cal.ref.rec.gz", "index-lhv1.pcap.gz": "index-lhv1.ref.rec.gz"}
+CAPTURES = {"lh2_test_cal.pcap.gz": "lh2_test_cal.ref.rec.gz", "index-lhv1.pcap.gz": "index-lhv1.ref.rec.gz",
+            "WM1-wand.pcap.gz": "WM1-wand.ref.rec.gz"}  # fmt: skip
 
 
 def _best(fn, repeat: int) -> tuple[float, object]:
