@@ -27,6 +27,7 @@ import errno
 import socket
 import struct
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -47,6 +48,7 @@ RET = struct.Struct(">iiiii8x")
 UNLINK = struct.Struct(">I24x")
 HEADER = 48
 READ_AHEAD = 16  # interrupt IN transfers in flight per endpoint
+BUSY_RETRY_S = 0.05  # between imports of a device the server still holds for a closed connection
 NON_ISO = -1  # number_of_packets of a transfer that is not isochronous (0xffffffff)
 _DEVICE_DESC = struct.Struct("<BBHBBBBHHHBBBB")
 _CONFIG_DESC = struct.Struct("<BBHBBBBB")
@@ -140,12 +142,19 @@ class UsbipLink:
 
     def __init__(self, host: str, port: int, dev: ExportedDevice, timeout_s: float = 2.0) -> None:
         self.dev = dev
-        self.sock = _connect(host, port, timeout_s)
-        self.sock.sendall(OP.pack(VERSION, OP_REQ_IMPORT, 0) + dev.busid.encode().ljust(32, b"\0"))
-        _, code, status = OP.unpack(_recv_exact(self.sock, OP.size))
-        if code != OP_REP_IMPORT or status:
+        # a device released a moment ago (the descriptors' import of `find`, a lost session) is
+        # busy until the server has seen that connection close: ask again for up to timeout_s
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.sock = _connect(host, port, timeout_s)
+            self.sock.sendall(OP.pack(VERSION, OP_REQ_IMPORT, 0) + dev.busid.encode().ljust(32, b"\0"))
+            _, code, status = OP.unpack(_recv_exact(self.sock, OP.size))
+            if code == OP_REP_IMPORT and not status:
+                break
             self.sock.close()
-            raise usb.core.USBError(f"USB/IP import of {dev.busid} refused (status {status})", errno=errno.EBUSY)
+            if code != OP_REP_IMPORT or time.monotonic() > deadline:
+                raise usb.core.USBError(f"USB/IP import of {dev.busid} refused (status {status})", errno=errno.EBUSY)
+            time.sleep(BUSY_RETRY_S)
         _recv_exact(self.sock, DEVICE.size)
         self.sock.settimeout(None)
         self._lock = threading.Lock()

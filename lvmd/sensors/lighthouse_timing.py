@@ -59,7 +59,7 @@ def ticks_between(later: int, earlier: int) -> int:
 @dataclass
 class _Channel:
     last_sync: int = 0  # 0: not synchronised
-    period: int = 0  # ticks between the last two accepted syncs (whole revolutions removed)
+    period: float = 0.0  # ticks a revolution: the span between the last two accepted syncs over its revolutions
     mean: list[float] = field(default_factory=lambda: [math.nan, math.nan])  # running angle per plane
 
 
@@ -105,13 +105,16 @@ class Gen2Timing:
         delta = ticks_between(timecode, ch.last_sync)
         revolutions = (delta + nominal // 2) // nominal
         skipped = revolutions - 1
-        delta = (delta - nominal * skipped) & 0xFFFFFFFF
-        if delta == 0 or abs(TICK_HZ / delta - CHANNEL_HZ[channel]) > 1.0:
+        last = (delta - nominal * skipped) & 0xFFFFFFFF  # the last revolution, if the others were nominal
+        if last == 0 or abs(TICK_HZ / last - CHANNEL_HZ[channel]) > 1.0:
             if skipped > MAX_MISSED_REVOLUTIONS:
                 ch.last_sync = 0
             self.counters["syncs_rejected"] += 1
             return None
-        ch.period, ch.last_sync = delta, timecode
+        # the period is the span over its revolutions: the nominal rate's whole ticks are not the
+        # rotor's (channel 4: 946,999 against the simulator's 947,000), and over missed syncs the
+        # last revolution alone would carry their difference, times the revolutions missed
+        ch.period, ch.last_sync = delta / revolutions, timecode
         return revolutions
 
     def hit(self, channel: int, sensor: int, timecode: int, half_tick: bool = False) -> SweepAngle | None:

@@ -53,16 +53,19 @@ def test_replay_usbmon_writes_observations_and_their_site(case, tmp_path):
         ref[key] = float(p[7])
     first = min(k[2] for k in ref)  # libsurvive's first hit (LH1: it locks on 0.35 s after lvmd)
     site = load_site(site_out)
+    d = []
     for o in lines:
         assert o["schema"] == "lvm.obs/1" and o["kind"] == "angles" and o["sensor"] in site.sensors
         lh = o["raw"]["lighthouse"]
         assert lh["gen"] == (2 if case == "lh2" else 1) and o["target"] == f"{lh['serial']}:{lh['sensor']}"
         assert [h["plane"] for h in lh["hits"]] == [0, 1]
-        for h in lh["hits"]:
-            if h["timecode"] < first:
-                continue
-            assert abs(ref[(lh["channel"], lh["sensor"], h["timecode"], h["plane"])] - h["angle"]) < 1e-6
+        d += [abs(ref[(lh["channel"], lh["sensor"], h["timecode"], h["plane"])] - h["angle"])
+              for h in lh["hits"] if h["timecode"] >= first]  # fmt: skip
         assert np.all(np.linalg.eigvalsh(np.array(o["cov"])) > 0)
+    # libsurvive's angle to 1e-6, but for hits after missed LH2 syncs: there its rotor period is
+    # off by up to a tick per missed revolution (test_lighthouse_decode.AFTER_SKIP), lvmd's is not
+    d = np.array(d)
+    assert np.mean(d > 1e-6) < 1e-3 and d.max() < 1e-6 + 10 * 6.6e-6
     stations = {k for k, v in site.sensors.items() if "lighthouse" in v.params}
     assert {o["sensor"] for o in lines} == stations and len(stations) == 2
     assert {o["sensor"] for o in tilts} == {b.tilt for b in site.bodies.values()}

@@ -38,15 +38,27 @@ def _reference(name: str, kind: str) -> dict[tuple[int, int, int, int], float]:
 
 def _decoded(capture: str, usb_name: str) -> tuple[dict, list]:
     hits, syncs = {}, []
+    after_skip: dict[int, bool] = {}  # LH2: the channel's last accepted sync came after missed ones
     for ev in decode_capture(DATA / capture):
         if ev.device.codename != usb_name:
             continue
         e = ev.event
         if isinstance(e, Hit):
             hits[(e.channel, e.sensor, e.timecode, e.plane)] = e.angle
+            if after_skip.get(e.channel):
+                AFTER_SKIP.add((e.channel, e.sensor, e.timecode, e.plane))
         elif isinstance(e, Sync):
             syncs.append(e)
+            if e.revolutions is not None:
+                after_skip[e.channel] = e.revolutions > 1
     return hits, syncs
+
+
+#: LH2 hits whose sync followed missed revolutions: libsurvive takes the rotor period from the last
+#: revolution as if the missed ones had the nominal rate's whole ticks (src/survive_process_gen2.c,
+#: `time_delta -= predicted_time * skipped_syncs`), lvmd from the span over its revolutions
+#: (lighthouse_timing.Gen2Timing.sync); those angles differ by up to (skipped × < 1 tick) / period
+AFTER_SKIP: set = set()
 
 
 CASES = {
@@ -71,7 +83,10 @@ def test_every_hit_libsurvive_found_with_its_angle(case):
     # beyond the goals: the same hits, and each angle as libsurvive printed it
     assert found == set(ref) and set(mine_after) == set(ref)
     tol = np.maximum(printed, 5e-7 * np.abs([ref[k] for k in found])) if kind == "B" else printed
-    assert np.all(d <= tol)
+    differ = {k for k, dk, tk in zip(found, d, np.broadcast_to(tol, d.shape), strict=True) if dk > tk}
+    assert differ <= AFTER_SKIP and len(differ) <= 1e-3 * len(found), (len(differ), len(AFTER_SKIP))
+    # a tick is 2π/48e6 of a revolution's time over its period: ≈ 6.5 µrad; at most 10 missed
+    assert np.all(d <= np.broadcast_to(tol, d.shape) + 10 * 6.6e-6)
     per_station = Counter((k[0], k[3]) for k in found)
     assert len(per_station) == 4  # two base stations × two planes, numbered as libsurvive numbers them
 

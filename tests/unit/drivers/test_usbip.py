@@ -162,8 +162,8 @@ def test_the_driver_reads_a_simulated_tracker_as_a_real_one(face):
         z.append(r / np.sqrt(np.diag(o.cov)))
     z = np.array(z)
     assert len(z) > 2000 and not any(o.flags for o in link.obs)
-    assert np.all(np.abs(z.mean(0)) < 4 / np.sqrt(len(z)) + 0.05), z.mean(0)
-    assert np.all(np.abs(z.std(0) - 1) < 0.1), z.std(0)
+    assert np.all(np.abs(z.mean(0)) < 4 / np.sqrt(len(z)) + 0.05), (z.mean(0), dict(link.counters))
+    assert np.all(np.abs(z.std(0) - 1) < 0.1), (z.std(0), np.sort(np.abs(z).max(1))[-5:], dict(link.counters))
     assert link.counters.get("unmapped_sensor", 0) == 0 and link.counters.get("not_invertible", 0) == 0
     if face == "radio":  # every packet read: raw mode 0's pulses, then raw mode 1's items
         assert link.counters["radio_packets"] > 1000 and link.counters.get("radio_problems", 0) == 0, link.counters
