@@ -35,6 +35,7 @@ CHANNEL_HZ = (50.0521, 50.1567, 50.3673, 50.5796, 50.6864, 50.9014, 51.0096, 51.
               51.2273, 51.6685, 52.2307, 52.6894, 52.9217, 53.2741, 53.7514, 54.1150)  # fmt: skip
 PLANE_OFFSET = (2 * math.pi / 3, 4 * math.pi / 3)
 MAX_MISSED_REVOLUTIONS = 10
+SYNC_SLACK_TICKS = 50  # a sync's own jitter is a few ticks; a wrong one (a time in the wrong 2^24 window) is far off
 BORDER = 0.05  # libsurvive's m: the half-turn ± 2m·π is borderline, ± m·π undecided without a mean
 
 
@@ -106,9 +107,12 @@ class Gen2Timing:
         revolutions = (delta + nominal // 2) // nominal
         skipped = revolutions - 1
         last = (delta - nominal * skipped) & 0xFFFFFFFF  # the last revolution, if the others were nominal
-        if last == 0 or abs(TICK_HZ / last - CHANNEL_HZ[channel]) > 1.0:
+        # libsurvive's test (the last revolution within 1 Hz, 2 %), then: whole revolutions of the
+        # period known so far, within what clocks drift (1e-4) and a sync's jitter
+        off = abs(delta - revolutions * ch.period) if ch.period else 0.0
+        if last == 0 or abs(TICK_HZ / last - CHANNEL_HZ[channel]) > 1.0 or off > SYNC_SLACK_TICKS + 1e-4 * delta:
             if skipped > MAX_MISSED_REVOLUTIONS:
-                ch.last_sync = 0
+                ch.last_sync, ch.period = 0, 0.0
             self.counters["syncs_rejected"] += 1
             return None
         # the period is the span over its revolutions: the nominal rate's whole ticks are not the

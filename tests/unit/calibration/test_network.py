@@ -116,6 +116,7 @@ def test_a_fixed_datum_with_nothing_held_is_refused():
         _session(rng, held=())
 
 
+@pytest.mark.slow  # a Monte Carlo honesty check: the fast layer leaves it to the whole suite
 def test_the_calibration_is_honest_nees_and_s0_follow_their_chi2_laws():
     """200 noisy sessions of one layout (seed 003 §6.5 test 4): each estimated sensor's pose error
     against its own covariance is χ²(6) (cameras) or χ²(3) (beacons); σ̂0² ~ χ²(dof)/dof.

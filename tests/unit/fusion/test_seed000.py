@@ -42,6 +42,7 @@ def test_i_laser_trackers_cooperative_equals_competitive():
     assert max(rel) < 0.03
 
 
+@pytest.mark.slow  # a Monte Carlo honesty check: the fast layer leaves it to the whole suite
 def test_ii_triangulation_plus_multilateration():
     rng = np.random.default_rng(39)
     wins = strictly = total = 0

@@ -31,6 +31,7 @@ def nees():
     return out
 
 
+@pytest.mark.slow  # its fixture is a Monte Carlo of the whole chain (30 s)
 @pytest.mark.parametrize("target", ["A", "B", "V"])
 def test_mean_nees_is_three(nees, target):
     values = np.array(nees[target])
@@ -39,6 +40,7 @@ def test_mean_nees_is_three(nees, target):
     assert abs(values.mean() - 3.0) <= 0.2
 
 
+@pytest.mark.slow  # the same fixture
 def test_tip_uncertainty_matches_book_order_of_magnitude(nees):
     """book §8.7.3: the expected overall tip uncertainty is of the order of 1 cm (U_V = 0.020 m)."""
     world = mscms1_world(seed=12, clean=True)

@@ -10,6 +10,7 @@ import json
 import sys
 
 import numpy as np
+import pytest
 
 from lvmd.fusion.core import FusionCore
 from lvmd.fusion.offline import fuse_stream
@@ -51,6 +52,7 @@ def _cv_truth_obs(rng, txs, seconds, q, v0=None):
     return obs, dict(truth)
 
 
+@pytest.mark.slow  # a Monte Carlo honesty check: the fast layer leaves it to the whole suite
 def test_tracker_covariance_is_honest_nees_near_3():
     """NEES of tracked points at 0.5 s spacing over 60 independent runs; under a consistent filter
     each is χ²(3): mean 3, SD √(6/n)."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -57,6 +58,7 @@ def device_batches(draw):
     return rows
 
 
+@pytest.mark.slow  # 400 hypothesis examples (25 s)
 @settings(max_examples=400, deadline=None)
 @given(st.lists(device_batches(), min_size=1, max_size=4))
 def test_the_bytes_are_those_of_obsbatch_encode(batches):

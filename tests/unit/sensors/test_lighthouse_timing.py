@@ -61,3 +61,13 @@ def test_lh1_sweeps_in_slots_whose_flashes_were_missed_are_predicted_and_flagged
     assert len(hits) == 1 and hits[0].predicted and hits[0].channel == 0 and hits[0].plane == 0
     assert abs(hits[0].angle - math.pi * ((150_000 + 100) / slot - 0.5)) < 1e-9
     assert g.counters["slots_predicted"] == 1
+
+
+def test_lh2_a_sync_within_2_percent_but_not_whole_periods_is_rejected():
+    """libsurvive's test alone accepts a last revolution within 1 Hz (≈ 19,000 ticks); one 300 ticks
+    off would then give every later angle an error growing to 2π·300/947,000 = 2 mrad."""
+    g = Gen2Timing()
+    for k in range(3):
+        g.sync(4, 1_000_000 + k * PERIOD)
+    assert g.sync(4, 1_000_000 + 5 * PERIOD + 300) is None and g.channels[4].period == PERIOD
+    assert g.sync(4, 1_000_000 + 6 * PERIOD + 3) == 4  # a jitter of a few ticks is a sync
