@@ -108,9 +108,9 @@ class Gen2Timing:
         skipped = revolutions - 1
         last = (delta - nominal * skipped) & 0xFFFFFFFF  # the last revolution, if the others were nominal
         # libsurvive's test (the last revolution within 1 Hz, 2 %), then: whole revolutions of the
-        # period known so far, within what clocks drift (1e-4) and a sync's jitter
+        # period known so far, within a sync's jitter and that period's own error (1e-5)
         off = abs(delta - revolutions * ch.period) if ch.period else 0.0
-        if last == 0 or abs(TICK_HZ / last - CHANNEL_HZ[channel]) > 1.0 or off > SYNC_SLACK_TICKS + 1e-4 * delta:
+        if last == 0 or abs(TICK_HZ / last - CHANNEL_HZ[channel]) > 1.0 or off > SYNC_SLACK_TICKS + 1e-5 * delta:
             if skipped > MAX_MISSED_REVOLUTIONS:
                 ch.last_sync, ch.period = 0, 0.0
             self.counters["syncs_rejected"] += 1
