@@ -88,6 +88,7 @@ class Gen2Timing:
         self.counters: dict[str, int] = {
             "syncs": 0,
             "syncs_rejected": 0,
+            "syncs_restarted": 0,
             "hits": 0,
             "hits_unsynced": 0,
             "hits_too_late": 0,
@@ -106,6 +107,12 @@ class Gen2Timing:
         delta = ticks_between(timecode, ch.last_sync)
         revolutions = (delta + nominal // 2) // nominal
         skipped = revolutions - 1
+        if not ch.period and skipped > MAX_MISSED_REVOLUTIONS:
+            # nothing to check a long span against (2^25 ticks, a time two 24-bit windows off, is
+            # 34.99 revolutions of channel 0: within libsurvive's 1 Hz): start again from this one
+            ch.last_sync = timecode
+            self.counters["syncs_restarted"] += 1
+            return 0
         last = (delta - nominal * skipped) & 0xFFFFFFFF  # the last revolution, if the others were nominal
         # libsurvive's test (the last revolution within 1 Hz, 2 %), then: whole revolutions of the
         # period known so far, within a sync's jitter and that period's own error (1e-5)

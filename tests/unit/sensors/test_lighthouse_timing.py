@@ -71,3 +71,14 @@ def test_lh2_a_sync_within_2_percent_but_not_whole_periods_is_rejected():
         g.sync(4, 1_000_000 + k * PERIOD)
     assert g.sync(4, 1_000_000 + 5 * PERIOD + 300) is None and g.channels[4].period == PERIOD
     assert g.sync(4, 1_000_000 + 6 * PERIOD + 3) == 4  # a jitter of a few ticks is a sync
+
+
+def test_lh2_with_no_period_yet_a_span_of_more_than_ten_revolutions_starts_again():
+    """Channel 0 (959,000 ticks): a time two 24-bit windows off (2^25 ticks, 34.99 revolutions)
+    passes libsurvive's 1 Hz test of the last revolution; with no period to check it against,
+    lvmd starts again from it rather than take a period 290 ticks off."""
+    g = Gen2Timing()
+    g.sync(0, 3_000_000)
+    assert g.sync(0, 3_000_000 + (1 << 25)) == 0 and g.channels[0].period == 0
+    assert g.counters["syncs_restarted"] == 1
+    assert g.sync(0, 3_000_000 + (1 << 25) + 959_000) == 1 and g.channels[0].period == 959_000
