@@ -39,8 +39,9 @@ def test_lh2_angles_stay_exact_over_missed_syncs():
 def test_lh2_a_sync_off_by_its_24_bits_window_is_rejected():
     g = Gen2Timing()
     g.sync(4, 5_000_000)
-    assert g.sync(4, 5_000_000 + PERIOD + (1 << 24)) is None  # 17.7 revolutions: not whole
-    assert g.counters["syncs_rejected"] == 1 and g.channels[4].period == 0
+    g.sync(4, 5_000_000 + PERIOD)
+    assert g.sync(4, 5_000_000 + 2 * PERIOD + (1 << 24)) is None  # 17.7 revolutions: not whole
+    assert g.counters["syncs_rejected"] == 1 and g.channels[4].period == PERIOD
 
 
 def test_lh1_sweeps_in_slots_whose_flashes_were_missed_are_predicted_and_flagged():
