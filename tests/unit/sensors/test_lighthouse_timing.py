@@ -41,7 +41,7 @@ def test_lh2_a_sync_off_by_its_24_bits_window_is_rejected():
     g.sync(4, 5_000_000)
     g.sync(4, 5_000_000 + PERIOD)
     assert g.sync(4, 5_000_000 + 2 * PERIOD + (1 << 24)) is None  # 17.7 revolutions: not whole
-    assert g.counters["syncs_rejected"] == 1 and g.channels[4].period == PERIOD
+    assert g.counters["syncs_rejected"] == 1 and g.channels[4].last_sync == 0  # more than 10 missed: reset
 
 
 def test_lh1_sweeps_in_slots_whose_flashes_were_missed_are_predicted_and_flagged():
