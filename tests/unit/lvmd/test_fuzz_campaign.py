@@ -7,9 +7,12 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from tests.support import ROOT
 
 
+@pytest.mark.slow  # every parser's campaign in a process of its own (15 s)
 def test_every_parser_survives_a_short_campaign(tmp_path):
     out = tmp_path / "fuzz.json"
     res = subprocess.run([sys.executable, str(ROOT / "scripts" / "fuzz.py"), "--frames", "4000", "--parser", "all",
