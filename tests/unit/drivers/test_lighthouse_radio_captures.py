@@ -52,23 +52,9 @@ def _reference(name: str, codename: str) -> dict[str, list]:
     return out
 
 
-def _decoded(capture: str, address: int, pulses: list | None = None) -> tuple[dict, list, list[str]]:
-    hits, imu, errors = {}, [], []
-    for ev in decode_capture(DATA / capture, errors=errors):
-        if ev.device.address != address:
-            continue
-        if isinstance(ev.event, Hit):
-            e = ev.event
-            hits[(e.channel, e.sensor, e.timecode, e.plane)] = e.angle
-        elif isinstance(ev.event, Imu):
-            s = ev.event.sample
-            imu.append((s.timecode, (*s.accel, *s.gyro)))
-    return hits, imu, errors
-
-
-@pytest.fixture(scope="module")
-def wand_capture() -> dict[int, tuple[dict, list]]:
-    """Each device's hits and IMU samples in one pass, and every pulse the wand's receiver was fed."""
+def _decode(capture: str) -> tuple[dict[int, tuple[dict, list]], dict[int, list], list[str]]:
+    """One pass over a capture: each device's (hits, IMU samples) and the pulses its receiver was
+    fed, by USB address, and the capture's errors."""
     from drivers import lighthouse_receiver
 
     fed: dict[int, list] = {}
@@ -79,10 +65,11 @@ def wand_capture() -> dict[int, tuple[dict, list]]:
         return original(self, pulses)
 
     lighthouse_receiver.Receiver._pulses = spy  # type: ignore[method-assign]
+    per: dict[int, tuple[dict, list]] = {}
+    receivers: dict[int, int] = {}
+    errors: list[str] = []
     try:
-        per: dict[int, tuple[dict, list]] = {}
-        receivers: dict[int, int] = {}
-        for ev in decode_capture(DATA / WAND):
+        for ev in decode_capture(DATA / capture, errors=errors):
             hits, imu = per.setdefault(ev.device.address, ({}, []))
             receivers[ev.device.address] = id(ev.device.receiver)
             if isinstance(ev.event, Hit):
@@ -93,14 +80,20 @@ def wand_capture() -> dict[int, tuple[dict, list]]:
                 imu.append((s.timecode, (*s.accel, *s.gyro)))
     finally:
         lighthouse_receiver.Receiver._pulses = original  # type: ignore[method-assign]
-    per[-1] = ({a: fed.get(r, []) for a, r in receivers.items()}, [])
-    return per
+    return per, {a: fed.get(r, []) for a, r in receivers.items()}, errors
+
+
+@pytest.fixture(scope="module")
+def wand_capture() -> tuple[dict[int, tuple[dict, list]], dict[int, list]]:
+    per, pulses, errors = _decode(WAND)
+    assert not errors
+    return per, pulses
 
 
 @pytest.mark.parametrize("codename,address", [("WM1", 92), ("T20", 95), ("HMD", 89)])
 def test_lighthouse_1_hits_of_the_wand_tracker_and_headset_are_libsurvives(wand_capture, codename, address):
     ref = dict(_reference("WM1-wand.ref.rec.gz", codename)["A"])
-    mine = wand_capture[address][0]
+    mine = wand_capture[0][address][0]
     first = min(k[2] for k in ref)
     after = {k for k in mine if k[2] >= first}
     found = set(ref) & set(mine)
@@ -115,33 +108,21 @@ def test_lighthouse_1_hits_of_the_wand_tracker_and_headset_are_libsurvives(wand_
 
 def test_the_wands_radio_pulses_and_imu_samples_are_libsurvives_one_for_one(wand_capture):
     ref = _reference("WM1-wand.ref.rec.gz", "WM1")
-    pulses = wand_capture[-1][0][92]
+    pulses = wand_capture[1][92]
     # libsurvive records pulses once it has told Lighthouse 1 from 2: ours before that are first
     k = pulses.index(ref["C"][0])
     assert k < 20 and pulses[k:] == ref["C"]
-    assert wand_capture[92][1] == ref["i"]
+    assert wand_capture[0][92][1] == ref["i"]
 
 
 def test_first_generation_wired_tracker_pulses_and_imu_and_its_corrupt_end():
     ref = _reference("tracker-gen1-wired-buttons.ref.rec.gz", "TR0")
-    from drivers import lighthouse_receiver
-
-    fed: list = []
-    original = lighthouse_receiver.Receiver._pulses
-
-    def spy(self, pulses):
-        fed.extend((p.sensor, p.timecode, p.length) for p in pulses)
-        return original(self, pulses)
-
-    lighthouse_receiver.Receiver._pulses = spy  # type: ignore[method-assign]
-    try:
-        _, imu, errors = _decoded("tracker-gen1-wired-buttons.pcap.gz", 13)
-    finally:
-        lighthouse_receiver.Receiver._pulses = original  # type: ignore[method-assign]
+    per, pulses, errors = _decode("tracker-gen1-wired-buttons.pcap.gz")
     assert len(errors) == 1 and "record 4436" in errors[0]  # named; everything before it kept
+    fed = pulses[13]
     k = fed.index(ref["C"][0])
     assert fed[k:] == ref["C"] and len(ref["C"]) == 3895
-    assert imu == ref["i"]
+    assert per[13][1] == ref["i"]
 
 
 def _libsurvive_session(name: str) -> dict[int, dict]:
