@@ -73,7 +73,11 @@ def test_workshop(tmp_path, obs_wire):
                 bus.subscribe(bus.keys.obsnode("*"), count("obsnode")),
                 bus.subscribe(bus.keys.point("*"), lambda k, p: points.append(json.loads(p)))]
         run = start(["run", "--site", str(site), "--obs-wire", obs_wire])
-        time.sleep(12.0)
+        # 12 s of the node's output, longer until a point of A combines the four families (a loaded
+        # machine fuses later: waited for, not slept for)
+        t0 = time.monotonic()
+        while time.monotonic() < t0 + 40 and (time.monotonic() < t0 + 12 or not _full(points, lock)):
+            time.sleep(0.25)
         config = bus.get_json(bus.keys.config)
         for s in subs:
             s.undeclare()
@@ -90,10 +94,16 @@ def test_workshop(tmp_path, obs_wire):
         assert samples["obsnode"] == 0 and samples["obsbatch"] > 0, samples
     # every stream's sequence numbers consecutive: nothing missing on the bus, whichever the wire
     assert not gaps, gaps[:10]
-    full = [p for p in points if p["target"] == "A" and p["x"] is not None
-            and {s.split("-")[0] for s in p["sensors"]} >= {"us", "lt", "tx", "cam"}]
+    full = _full(points, lock)
     assert full, out[-2000:]
     print(f"workshop: {len(points)} points; {len(full)} of A combine Cricket, trackers, rotary lasers and "
           f"cameras; largest n_obs {max(p['n_obs'] for p in full)}")
     drivers = {s["driver"] for s in config[0]["sensor"]}
     assert drivers >= {"cricket", "geocom", "emscon", "rlat-can", "wiimote", "pixart-serial", "cia410", "mm7"}
+
+
+def _full(points: list, lock) -> list:
+    """The points of A that combine Cricket, trackers, rotary lasers and cameras."""
+    with lock:
+        return [p for p in points if p["target"] == "A" and p["x"] is not None
+                and {s.split("-")[0] for s in p["sensors"]} >= {"us", "lt", "tx", "cam"}]  # fmt: skip
