@@ -34,6 +34,7 @@ def test_the_grid_has_the_density_of_its_spacing():
         assert np.all(g[:, 2] == 4.5) and g[:, :2].min() > 0 and g[:, :2].max() < 15.0
 
 
+@pytest.mark.slow  # Table A1's Monte Carlo (12 s)
 def test_sigma_d_matches_table_a1_within_25_percent(tmp_path):
     """The issue's acceptance: σ_d within ±25 % of Table A.1 for rows with Cvg ≥ 95 % (R = 30 here,
     the paper's 200 in docs/validation.md)."""

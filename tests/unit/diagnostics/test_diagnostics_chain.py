@@ -80,6 +80,7 @@ def test_false_alarm_rates_under_h0_match_alpha():
     assert only_sigma and all(p.verdict == "accepted" for p in only_sigma)
 
 
+@pytest.mark.slow  # a false-alarm rate over many simulated epochs (10 s)
 def test_sidak_keeps_the_epoch_false_alarm_rate_at_alpha_over_many_links():
     """Four doubled links: α per link gives 1 − 0.95⁴ = 18.5 % epoch alarms (the book's rule);
     Šidák brings it back to 5 % (book_ch6-8 §1 remark 3)."""

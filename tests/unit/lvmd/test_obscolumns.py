@@ -63,6 +63,7 @@ def test_valid_batches_give_the_decoders_fields(obs):
     assert _agree(obsbatch.encode(obs, "dev-1"))
 
 
+@pytest.mark.slow  # 600 hypothesis examples (12 s)
 @settings(max_examples=600, deadline=None)
 @given(batches(), st.data())
 def test_a_mutated_row_is_refused_by_both_or_neither(obs, data):
